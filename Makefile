@@ -1,0 +1,35 @@
+# rnav: the two commands of the README, and a few more.
+#   make sim    set everything up (once) and fly the default simulated mission
+#   make test   set everything up (once) and run the whole test suite
+PYTHON ?= $(shell command -v python3.11 2>/dev/null || command -v python3)
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: setup sim test lint bench clean
+
+$(STAMP): pyproject.toml constraints/dev.txt scripts/ensure-libusb.sh
+	@scripts/ensure-libusb.sh
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --disable-pip-version-check --upgrade pip
+	$(BIN)/python -m pip install -q --disable-pip-version-check -c constraints/dev.txt -e '.[dev]'
+	@touch $(STAMP)
+
+setup: $(STAMP)
+
+sim: $(STAMP)
+	$(BIN)/rnav sim
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/mypy app/core
+
+test: $(STAMP) lint
+	$(BIN)/pytest -q
+
+bench: $(STAMP)
+	$(BIN)/rnav bench nmpc --json out/bench/nmpc.json
+	$(BIN)/rnav bench perception --json out/bench/perception.json
+
+clean:
+	rm -rf $(VENV) out .pytest_cache .ruff_cache .mypy_cache
