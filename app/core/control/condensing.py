@@ -1,0 +1,205 @@
+"""Condensing of the RTI subproblem into a dense QP, compiled with numba.
+
+The states are eliminated with the sensitivities ``G[j] = d x_{j+1} / d u`` (block lower
+triangular); the result is the QP
+
+    min 0.5 dz^T H dz + g^T dz   s.t.  bl_z <= dz <= bu_z,  bl_A <= A dz <= bu_A
+
+in the input increments ``dz`` (4N). Loops skip the structurally zero blocks of ``G``.
+Written as explicit loops and compiled by numba (cached on disk), one call costs tens of
+microseconds, where the same work as numpy calls costs hundreds (call overhead on small
+arrays) and as CasADi-generated C about as much (its generic sparse products).
+
+Array conventions: the linearisation's outputs arrive as CasADi wrote them (column-major):
+``X`` (13, N+1), ``A`` (13, 13N), ``B`` (13, 4N), ``acc`` (3, N), ``dax`` (3, 13N),
+``dau`` (3, 4N). Rows of the constraint matrix (m = 5N + KN):
+[tilt_1..N, rate_x/y/z per node (3N), speed_1..N, CBF node-major (N x K)].
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+NX, NU = 13, 4
+BIG = 1e30
+
+
+@nb.njit(cache=True, nogil=True)
+def condense(
+    X, A, B, acc, dax, dau, xref, uref, u_guess, W, nu, r_diag,
+    pts, n_pts, lam, r2, cos_tilt, rmax, vmax2, tmax,
+    G, H, g, Amat, bl, bu,
+):  # pragma: no cover - compiled
+    """Fill ``G`` (N, 13, nz), ``H`` (nz, nz), ``g`` (nz), ``Amat`` (m, nz), ``bl``/``bu`` (nz + m).
+
+    ``xref`` (N, 13), ``uref`` (N*4,), ``W`` (N, 13) diagonal weights, ``pts`` (K, 3) with
+    the first ``n_pts`` rows in use, ``rmax`` (3,). Returns nothing; outputs in place.
+    """
+    N = X.shape[1] - 1
+    nz = NU * N
+    K = (Amat.shape[0] - 5 * N) // N
+
+    # --- sensitivities
+    for j in range(N):
+        lim = NU * j
+        for r in range(NX):
+            for c in range(nz):
+                G[j, r, c] = 0.0
+        if j > 0:
+            for r in range(NX):
+                for s in range(NX):
+                    a = A[r, NX * j + s]
+                    if a != 0.0:
+                        for c in range(lim):
+                            G[j, r, c] += a * G[j - 1, s, c]
+        for r in range(NX):
+            for c in range(NU):
+                G[j, r, lim + c] = B[r, NU * j + c]
+
+    # --- cost: H = nu G^T W G + r I, g = nu G^T W err + r (u - u_ref)
+    for a in range(nz):
+        for b in range(nz):
+            H[a, b] = 0.0
+        g[a] = 0.0
+    err = np.empty(NX)
+    for j in range(N):
+        lim = NU * (j + 1)
+        dot = 0.0
+        for s in range(6, 10):
+            dot += X[s, j + 1] * xref[j, s]
+        sign = -1.0 if dot < 0.0 else 1.0  # q and -q are the same attitude
+        for s in range(NX):
+            ref = xref[j, s] * sign if 6 <= s < 10 else xref[j, s]
+            err[s] = X[s, j + 1] - ref
+        for s in range(NX):
+            w = W[j, s] * nu
+            if w == 0.0:
+                continue
+            for a in range(lim):
+                ga = w * G[j, s, a]
+                if ga == 0.0:
+                    continue
+                g[a] += ga * err[s]
+                for b in range(a + 1):
+                    H[a, b] += ga * G[j, s, b]
+    for a in range(nz):
+        H[a, a] += r_diag[0]
+        g[a] += r_diag[1] * (u_guess[a] - uref[a])
+        for b in range(a):
+            H[b, a] = H[a, b]
+
+    # --- simple bounds on dz: 0 <= u + dz <= T_max
+    for a in range(nz):
+        bl[a] = -u_guess[a]
+        bu[a] = tmax - u_guess[a]
+
+    # --- state bounds (rows 0 .. 5N-1)
+    for j in range(N):
+        qx, qy = X[7, j + 1], X[8, j + 1]
+        row = j
+        for c in range(nz):
+            Amat[row, c] = -4.0 * qx * G[j, 7, c] - 4.0 * qy * G[j, 8, c]
+        bl[nz + row] = cos_tilt - (1.0 - 2.0 * (qx * qx + qy * qy))
+        bu[nz + row] = BIG
+        for ax in range(3):
+            row = N + 3 * j + ax
+            for c in range(nz):
+                Amat[row, c] = G[j, 10 + ax, c]
+            w = X[10 + ax, j + 1]
+            bl[nz + row] = -rmax[ax] - w
+            bu[nz + row] = rmax[ax] - w
+        row = 4 * N + j
+        v2 = 0.0
+        for ax in range(3):
+            v2 += X[3 + ax, j + 1] ** 2
+        for c in range(nz):
+            acc_c = 0.0
+            for ax in range(3):
+                acc_c += 2.0 * X[3 + ax, j + 1] * G[j, 3 + ax, c]
+            Amat[row, c] = acc_c
+        bl[nz + row] = -BIG
+        bu[nz + row] = vmax2 - v2
+
+    # --- CBF rows: dc/du = (2a + 4 lam v)^T Gp + 4 v^T Gv + d_k^T (-2 lam^2 Gp - 4 lam Gv - 2 Ma)
+    base = 5 * N
+    common = np.empty(nz)
+    T = np.empty((3, nz))
+    for j in range(N):
+        lim = NU * (j + 1)
+        ju = min(j + 1, N - 1)
+        for ax in range(3):
+            for c in range(nz):
+                T[ax, c] = 0.0
+        for c in range(nz):
+            common[c] = 0.0
+        if n_pts > 0:
+            for ax in range(3):
+                aj = acc[ax, j]
+                vj = X[3 + ax, j + 1]
+                for c in range(lim):
+                    ma = 0.0
+                    for s in range(NX):
+                        ma += dax[ax, NX * j + s] * G[j, s, c]
+                    T[ax, c] = -2.0 * lam * lam * G[j, ax, c] - 4.0 * lam * G[j, 3 + ax, c] - 2.0 * ma
+                    common[c] += (2.0 * aj + 4.0 * lam * vj) * G[j, ax, c] + 4.0 * vj * G[j, 3 + ax, c]
+                for c in range(NU):
+                    cc = NU * ju + c
+                    T[ax, cc] += -2.0 * dau[ax, NU * j + c]
+        v2 = 0.0
+        for ax in range(3):
+            v2 += X[3 + ax, j + 1] ** 2
+        for k in range(K):
+            row = base + j * K + k
+            if k >= n_pts:
+                for c in range(nz):
+                    Amat[row, c] = 0.0
+                bl[nz + row] = -BIG
+                bu[nz + row] = BIG
+                continue
+            d0 = pts[k, 0] - X[0, j + 1]
+            d1 = pts[k, 1] - X[1, j + 1]
+            d2 = pts[k, 2] - X[2, j + 1]
+            for c in range(nz):
+                Amat[row, c] = common[c] + d0 * T[0, c] + d1 * T[1, c] + d2 * T[2, c]
+            h = d0 * d0 + d1 * d1 + d2 * d2 - r2
+            hd = -2.0 * (d0 * X[3, j + 1] + d1 * X[4, j + 1] + d2 * X[5, j + 1])
+            hdd = 2.0 * v2 - 2.0 * (d0 * acc[0, j] + d1 * acc[1, j] + d2 * acc[2, j])
+            bl[nz + row] = -(hdd + 2.0 * lam * hd + lam * lam * h)
+            bu[nz + row] = BIG
+
+
+@nb.njit(cache=True, nogil=True)
+def expand(X, G, dz, u_guess, tmax, pts, n_pts, r2, Amat, bl, bu, x_pred, u_new):  # pragma: no cover
+    """After the QP: ``u_new = clip(u + dz)``, ``x_pred`` (N+1, 13) = rollout + G dz.
+
+    Returns (largest constraint violation over the soft rows, smallest h over the
+    prediction and the points; inf without points).
+    """
+    N = X.shape[1] - 1
+    nz = dz.shape[0]
+    for a in range(nz):
+        u = u_guess[a] + dz[a]
+        u_new[a] = min(max(u, 0.0), tmax)
+    for s in range(NX):
+        x_pred[0, s] = X[s, 0]
+    for j in range(N):
+        for s in range(NX):
+            acc_v = X[s, j + 1]
+            for c in range(NU * (j + 1)):
+                acc_v += G[j, s, c] * dz[c]
+            x_pred[j + 1, s] = acc_v
+    viol = 0.0
+    for r in range(Amat.shape[0]):
+        az = 0.0
+        for c in range(nz):
+            az += Amat[r, c] * dz[c]
+        viol = max(viol, bl[nz + r] - az, az - bu[nz + r])
+    min_h = np.inf
+    for j in range(N + 1):
+        for k in range(n_pts):
+            d2 = 0.0
+            for ax in range(3):
+                d2 += (x_pred[j, ax] - pts[k, ax]) ** 2
+            min_h = min(min_h, d2 - r2)
+    return viol, min_h

@@ -1,0 +1,363 @@
+"""The CBF-NMPC: one real-time SQP iteration (RTI) per control step.
+
+Formulation (../shared/METHOD.md, "CBF-NMPC"):
+
+    min   sum_{j=1..N} nu ||x_j - x_ref_j||^2_Q  +  sum_{j=0..N-1} ||u_j - u_ref_j||^2_R
+    s.t.  x_{j+1} = F(x_j, u_j)                       (RK4 of the 13-state model, dt = T/N)
+          0 <= u_j <= T_max                           (hard)
+          tilt_j <= tilt_max, |omega_j| <= omega_max, ||v_j|| <= v_max      (soft, L1 penalty)
+          hdd_k + 2 lambda hd_k + lambda^2 h_k >= 0   for every point k, nodes 1..N (soft, L1)
+
+Each step linearises about a forward rollout of the previous inputs (shifted by the
+elapsed time) from the measured state, condenses the states out (decision variables:
+the 4N input increments) and solves the dense QP with DAQP, whose native soft
+constraints give an exact L1 penalty without extra variables. Linearisation and
+condensing are one CasADi function, generated as C, compiled once and cached
+(:mod:`app.core.control.codegen`); only numbers change between calls.
+
+The solver never raises on a numerical failure: :meth:`Nmpc.step` returns an
+:class:`~app.core.types.NmpcResult` whose status the caller maps to a fallback.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import casadi as ca
+import daqp
+import numpy as np
+
+from app.core.control.codegen import CodegenError, CompiledFunction, InterpretedFunction, compile_function
+from app.core.control.condensing import condense, expand
+from app.core.control.quad_model import QuadParams, export_casadi_model
+from app.core.types import FloatArray, NmpcResult, NmpcStatus
+
+log = logging.getLogger(__name__)
+
+NX, NU = 13, 4
+BIG = 1e30  # DAQP's "no bound"
+_DAQP_ACTIVE, _DAQP_LOWER, _DAQP_SOFT = 1, 2, 8  # DAQP's constraint-sense flags
+
+
+@dataclass(frozen=True)
+class NmpcConfig:
+    """Shape and tuning of the OCP.
+
+    Attributes
+    ----------
+    horizon_steps : N shooting intervals.
+    horizon_s : prediction horizon, s.
+    max_points : K, the number of CBF slots compiled in; unused slots are switched off per call.
+    rk4_substeps : RK4 steps per shooting interval.
+    q_pos, q_vel, q_att, q_rate : diagonal state weights (position m^-2, velocity (m/s)^-2,
+        quaternion components (w, x, y, z), body rates (rad/s)^-2).
+    terminal_scale : multiplies Q at node N.
+    r_thrust : input weight per motor, N^-2.
+    cbf_lambda : lambda of the second-order CBF, 1/s.
+    r_safe_m : safety radius around each point, m (max(Qx, Qy) + psi).
+    tilt_max_deg, rate_max_rad_s (roll, pitch, yaw), speed_max_m_s : soft state bounds.
+    cbf_penalty : L1 weight on CBF violation, per m^2/s^2.
+    bound_penalty : L1 weight on state-bound violation (in each bound's unit).
+    lm_regularisation : Levenberg-Marquardt term added to the Hessian diagonal.
+    qp_iter_limit : DAQP iteration cap.
+    """
+
+    horizon_steps: int = 10
+    horizon_s: float = 1.0
+    max_points: int = 10
+    rk4_substeps: int = 1
+    q_pos: tuple[float, float, float] = (60.0, 60.0, 80.0)
+    q_vel: tuple[float, float, float] = (8.0, 8.0, 8.0)
+    q_att: tuple[float, float, float, float] = (0.0, 20.0, 20.0, 40.0)
+    q_rate: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    terminal_scale: float = 2.0
+    r_thrust: float = 0.05
+    cbf_lambda: float = 2.0
+    r_safe_m: float = 0.5
+    tilt_max_deg: float = 60.0
+    rate_max_rad_s: tuple[float, float, float] = (8.0, 8.0, 3.0)
+    speed_max_m_s: float = 15.0
+    cbf_penalty: float = 1e4
+    bound_penalty: float = 1e3
+    lm_regularisation: float = 1e-6
+    qp_iter_limit: int = 200
+
+    @property
+    def dt_s(self) -> float:
+        return self.horizon_s / self.horizon_steps
+
+
+@dataclass
+class NmpcReference:
+    """Reference over the horizon.
+
+    Attributes
+    ----------
+    x_ref : (N, 13) desired states at nodes 1..N.
+    u_ref : (N, 4) desired motor thrusts at nodes 0..N-1, N.
+    """
+
+    x_ref: FloatArray
+    u_ref: FloatArray
+
+
+def build_linearisation(quad: QuadParams, cfg: NmpcConfig) -> ca.Function:
+    """The CasADi function that rolls the model out and linearises it along the way.
+
+    Inputs: ``x0`` (13), ``ubar`` (4N: the inputs to linearise about).
+    Outputs (dense, column-major): ``X`` (13 x (N+1): the rollout, node 0 = x0),
+    ``A`` (13 x 13N: d x_{j+1} / d x_j, blocks side by side), ``B`` (13 x 4N: d x_{j+1} / d u_j),
+    ``acc`` (3 x N: the NED acceleration at nodes 1..N, node N under u_{N-1}),
+    ``dacc_dx`` (3 x 13N) and ``dacc_du`` (3 x 4N) its Jacobians.
+    """
+    N = cfg.horizon_steps
+    model = export_casadi_model(quad, cfg.dt_s, cfg.rk4_substeps)
+    xs = ca.SX.sym("x", NX)
+    us = ca.SX.sym("u", NU)
+    xn = model.f_disc(xs, us)
+    step = ca.Function("step_jac", [xs, us], [xn, ca.jacobian(xn, xs), ca.jacobian(xn, us)], {"cse": True})
+    acc = model.accel(xs, us)
+    acc_fn = ca.Function("acc_jac", [xs, us], [acc, ca.jacobian(acc, xs), ca.jacobian(acc, us)], {"cse": True})
+
+    x0 = ca.MX.sym("x0", NX)
+    ubar = ca.MX.sym("ubar", NU * N)
+    X, As, Bs, accs, dax, dau = [x0], [], [], [], [], []
+    for j in range(N):
+        x_next, A, B = step(X[j], ubar[NU * j : NU * (j + 1)])
+        X.append(x_next)
+        As.append(A)
+        Bs.append(B)
+    for j in range(1, N + 1):
+        ju = min(j, N - 1)
+        a, da_dx, da_du = acc_fn(X[j], ubar[NU * ju : NU * (ju + 1)])
+        accs.append(a)
+        dax.append(da_dx)
+        dau.append(da_du)
+    outs = [ca.horzcat(*X), ca.horzcat(*As), ca.horzcat(*Bs), ca.horzcat(*accs), ca.horzcat(*dax), ca.horzcat(*dau)]
+    return ca.Function(
+        "rnav_rti_lin",
+        [x0, ubar],
+        [ca.densify(o) for o in outs],
+        ["x0", "ubar"],
+        ["X", "A", "B", "acc", "dacc_dx", "dacc_du"],
+    )
+
+
+def constraint_rows(cfg: NmpcConfig) -> tuple[int, int]:
+    """(state-bound rows, CBF rows) of the QP: 5 per node, then K per node."""
+    N, K = cfg.horizon_steps, cfg.max_points
+    return 5 * N, K * N
+
+
+class Nmpc:
+    """The CBF-NMPC solver: built once, then only numbers change.
+
+    Parameters
+    ----------
+    quad : the controller's model of the vehicle (may differ from the plant).
+    cfg : the OCP's shape and tuning.
+    codegen : compile the linearisation to C (cached); False evaluates it in CasADi's VM.
+    cache_dir : where compiled artefacts live (default: :func:`codegen.default_cache_dir`).
+    """
+
+    def __init__(
+        self, quad: QuadParams, cfg: NmpcConfig, codegen: bool = True, cache_dir: Path | None = None
+    ) -> None:
+        self.quad, self.cfg = quad, cfg
+        N, K = cfg.horizon_steps, cfg.max_points
+        self.N, self.K = N, K
+        self.nz = nz = NU * N
+        ns, nc = constraint_rows(cfg)
+        self.m = ns + nc
+        t0 = time.perf_counter()
+        fn = build_linearisation(quad, cfg)
+        self.backend = "interpreted"
+        self._fn: CompiledFunction | InterpretedFunction
+        if codegen:
+            try:
+                self._fn = CompiledFunction(compile_function(fn, cache_dir), fn)
+                self.backend = "compiled"
+            except CodegenError as e:
+                log.warning("falling back to CasADi's VM for the NMPC linearisation: %s", e)
+                self._fn = InterpretedFunction(fn)
+        else:
+            self._fn = InterpretedFunction(fn)
+        self.build_s = time.perf_counter() - t0
+
+        self._lin_out = self._fn.outputs  # X, A, B, acc, dax, dau (column-major, see build_linearisation)
+        self._x0_in = self._fn.inputs[0][:, 0]
+        self._u_in = self._fn.inputs[1][:, 0]
+
+        # Condensing buffers (see condensing.condense).
+        self._G = np.zeros((N, NX, nz))
+        Qd = np.concatenate([cfg.q_pos, cfg.q_vel, cfg.q_att, cfg.q_rate]).astype(float)
+        self._W = np.tile(Qd, (N, 1))
+        self._W[-1] *= cfg.terminal_scale
+        self._H = np.zeros((nz, nz))
+        self._gvec = np.zeros(nz)
+        self._Abuf = np.zeros((self.m, nz))
+        self._bu = np.zeros(nz + self.m)
+        self._bl = np.zeros(nz + self.m)
+        self._pts = np.zeros((max(K, 1), 3))
+        self._r_diag = np.array([cfg.r_thrust + cfg.lm_regularisation, cfg.r_thrust])
+        self._rmax = np.asarray(cfg.rate_max_rad_s, dtype=float)
+        self._cos_tilt = math.cos(math.radians(cfg.tilt_max_deg))
+        self._x_pred = np.zeros((N + 1, NX))
+        sense = np.zeros(nz + self.m, dtype=np.int32)
+        sense[nz:] = _DAQP_SOFT
+        self._sense = sense
+        # DAQP's one-shot interface takes one L1 weight (w_soft) for all soft rows; the
+        # state-bound rows get theirs by scaling: violation in scaled units = s x violation.
+        self._bound_scale = cfg.bound_penalty / cfg.cbf_penalty
+        self._daqp_settings = {"rho_soft": 1e8, "w_soft": cfg.cbf_penalty, "iter_limit": cfg.qp_iter_limit}
+        self._Az = np.zeros(self.m)
+        self._warm = np.zeros(nz + self.m, dtype=np.int32)  # last active set: the next QP's start
+        self._u_guess = np.tile(np.full(NU, quad.hover_thrust_per_motor_N), N)
+        self._u_next = np.zeros(nz)
+        self._last_t: float | None = None
+
+    # ------------------------------------------------------------------ warm start
+    def reset(self, u_guess_N: FloatArray | None = None) -> None:
+        """Forget the previous solution (e.g. on entering offboard); default guess: hover."""
+        u = np.full(NU, self.quad.hover_thrust_per_motor_N) if u_guess_N is None else u_guess_N
+        self._u_guess = np.tile(u, self.N)
+        self._last_t = None
+        self._warm[:] = 0
+
+    def _shift(self, t_s: float) -> None:
+        """Move the input guess forward by the time elapsed since the last step (piecewise linear)."""
+        if self._last_t is None:
+            return
+        alpha = (t_s - self._last_t) / self.cfg.dt_s
+        if alpha <= 0.0:
+            return
+        u = self._u_guess
+        if alpha < 1.0:  # the usual case: control period << node spacing
+            nxt = self._u_next
+            nxt[:-NU] = u[NU:]
+            nxt[-NU:] = u[-NU:]
+            u += alpha * (nxt - u)
+            return
+        U = u.reshape(self.N, NU)
+        idx = np.arange(self.N) + alpha
+        i0 = np.minimum(idx.astype(int), self.N - 1)
+        i1 = np.minimum(i0 + 1, self.N - 1)
+        f = (idx - np.floor(idx))[:, None]
+        self._u_guess = ((1 - f) * U[i0] + f * U[i1]).reshape(-1)
+
+    # ------------------------------------------------------------------ one step
+    def step(
+        self,
+        t_s: float,
+        x0: FloatArray,
+        ref: NmpcReference,
+        nu: float,
+        points_world_m: FloatArray | None = None,
+    ) -> NmpcResult:
+        """One real-time iteration.
+
+        Parameters
+        ----------
+        t_s : time of the state estimate, s (used to shift the warm start).
+        x0 : (13,) measured state.
+        ref : reference over the horizon.
+        nu : tracking-weight scale in (0, 1].
+        points_world_m : (n, 3) risk points, NED, n <= K; extra points are dropped.
+        """
+        t0 = time.perf_counter()
+        cfg = self.cfg
+        N, K, nz = self.N, self.K, self.nz
+        self._shift(t_s)
+        self._last_t = t_s
+        if not math.isfinite(float(np.sum(x0)) + nu):
+            return self._fail(NmpcStatus.NAN, t0, nu)
+        self._x0_in[:] = x0
+        self._u_in[:] = self._u_guess
+        if self._fn() != 0:
+            return self._fail(NmpcStatus.NAN, t0, nu)
+        X, A, B, acc, dax, dau = self._lin_out
+        if not math.isfinite(float(X.sum())):
+            return self._fail(NmpcStatus.NAN, t0, nu)
+        n_pts = 0
+        if points_world_m is not None and K:
+            n_pts = min(len(points_world_m), K)
+            self._pts[:n_pts] = points_world_m[:n_pts]
+        condense(
+            X, A, B, acc, dax, dau, ref.x_ref, ref.u_ref.reshape(-1), self._u_guess, self._W, nu,
+            self._r_diag, self._pts, n_pts, cfg.cbf_lambda, cfg.r_safe_m**2, self._cos_tilt,
+            self._rmax, cfg.speed_max_m_s**2, self.quad.motor_thrust_max_N,
+            self._G, self._H, self._gvec, self._Abuf, self._bl, self._bu,
+        )
+        dz, exitflag, iters, softened = self._solve_qp(self._H, self._gvec)
+        if exitflag < 0 or not math.isfinite(float(np.sum(dz))):
+            return self._fail(NmpcStatus.QP_FAILED, t0, nu, iters)
+        u = np.empty(nz)
+        x_pred = np.empty((N + 1, NX))
+        viol, min_h = expand(
+            X, self._G, dz, self._u_guess, self.quad.motor_thrust_max_N, self._pts, n_pts,
+            cfg.r_safe_m**2, self._Abuf, self._bl, self._bu, x_pred, u,
+        )
+        self._u_guess = u
+        slack = max(0.0, viol) if softened else 0.0
+        return NmpcResult(
+            status=NmpcStatus.SOFTENED if slack > 1e-6 else NmpcStatus.OK,
+            u_motor_N=u[:NU].copy(),
+            x_pred=x_pred,
+            u_pred=u.reshape(N, NU).copy(),
+            slack=slack,
+            min_cbf_pred=min_h,
+            solve_ms=(time.perf_counter() - t0) * 1e3,
+            qp_iter=iters,
+            nu=nu,
+        )
+
+    def _solve_qp(self, H: FloatArray, g: FloatArray) -> tuple[FloatArray, int, int, bool]:
+        """Solve the condensed QP; returns (dz, DAQP exit flag, iterations, softened).
+
+        First as a hard QP, warm-started from the previous active set (one or two
+        iterations in steady flight). Only if that QP is infeasible is it solved again with
+        every state-bound and CBF row softened by an exact L1 penalty, which always has a
+        solution; when the hard QP is feasible the exact penalty would return the same point.
+        """
+        nz, ns = self.nz, 5 * self.N
+        A, bl, bu = self._Abuf, self._bl, self._bu
+        dz, _f, flag, info = daqp.solve(H, g, A, bu, bl, self._warm.copy(), iter_limit=self.cfg.qp_iter_limit)
+        iters = int(info["iterations"])
+        if flag >= 0:
+            lam = info["lam"]
+            warm = self._warm
+            warm[:] = 0
+            act = np.abs(lam) > 1e-12
+            warm[act] = _DAQP_ACTIVE
+            warm[act & (lam < 0)] |= _DAQP_LOWER
+            return dz, flag, iters, False
+        self._warm[:] = 0
+        # Soft re-solve. DAQP's one-shot call takes one L1 weight for all soft rows; the
+        # state-bound rows get theirs by scaling (violation in scaled units = s x violation).
+        sc = self._bound_scale
+        A[:ns] *= sc
+        bl[nz : nz + ns] *= sc
+        bu[nz : nz + ns] *= sc
+        dz, _f, flag, info = daqp.solve(H, g, A, bu, bl, self._sense.copy(), **self._daqp_settings)
+        A[:ns] /= sc
+        bl[nz : nz + ns] /= sc
+        bu[nz : nz + ns] /= sc
+        return dz, flag, iters + int(info["iterations"]), True
+
+    def _fail(self, status: NmpcStatus, t0: float, nu: float, iters: int = 0) -> NmpcResult:
+        N = self.N
+        return NmpcResult(
+            status=status,
+            u_motor_N=np.full(NU, np.nan),
+            x_pred=np.full((N + 1, NX), np.nan),
+            u_pred=np.full((N, NU), np.nan),
+            slack=math.inf,
+            min_cbf_pred=math.nan,
+            solve_ms=(time.perf_counter() - t0) * 1e3,
+            qp_iter=iters,
+            nu=nu,
+        )

@@ -1,0 +1,180 @@
+"""The quadrotor rigid-body model, shared by the NMPC (CasADi) and the simulator (numpy).
+
+State ``x`` (13,): ``p_world_m`` (NED), ``v_world_m_s`` (NED), ``q_wxyz`` (body FRD -> NED),
+``omega_body_rad_s`` (FRD). Input ``u`` (4,): motor thrusts, N, PX4 quad-x order:
+1 front-right (CCW), 2 rear-left (CCW), 3 front-left (CW), 4 rear-right (CW).
+
+Each motor pushes along body -z (up). A CCW propeller (seen from above) drags the body
+clockwise seen from above, which is a positive yaw torque about FRD z (down).
+This module is the only place that knows the motor geometry.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from app.core.types import FloatArray
+
+GRAVITY_M_S2 = 9.81
+
+# Motor positions in units of arm_length / sqrt(2): (forward, right).
+_MOTOR_XY = np.array([[1.0, 1.0], [-1.0, -1.0], [1.0, -1.0], [-1.0, 1.0]])
+# Spin direction as yaw-torque sign: +1 for CCW (1, 2), -1 for CW (3, 4).
+_MOTOR_YAW_SIGN = np.array([1.0, 1.0, -1.0, -1.0])
+
+
+@dataclass(frozen=True)
+class QuadParams:
+    """Physical parameters of the quadrotor.
+
+    Attributes
+    ----------
+    mass_kg : total mass.
+    inertia_kg_m2 : (Jxx, Jyy, Jzz), body FRD principal axes.
+    arm_length_m : centre-to-motor distance (half the diagonal motor span).
+    yaw_coeff_m : yaw torque per newton of thrust, N m / N.
+    motor_thrust_max_N : thrust of one motor at full command.
+    drag_coeff_1_s : linear aerodynamic drag, acceleration = -c * (v - wind), 1/s.
+    """
+
+    mass_kg: float = 1.2
+    inertia_kg_m2: tuple[float, float, float] = (0.0060, 0.0060, 0.0105)
+    arm_length_m: float = 0.125
+    yaw_coeff_m: float = 0.016
+    motor_thrust_max_N: float = 4.0 * 1.2 * GRAVITY_M_S2 / 4.0
+    drag_coeff_1_s: float = 0.0
+
+    @property
+    def hover_thrust_per_motor_N(self) -> float:
+        return self.mass_kg * GRAVITY_M_S2 / 4.0
+
+    @property
+    def thrust_to_weight(self) -> float:
+        return 4.0 * self.motor_thrust_max_N / (self.mass_kg * GRAVITY_M_S2)
+
+
+def allocation_matrix(params: QuadParams) -> FloatArray:
+    """(4, 4) matrix ``A`` with ``[T_N, tau_x, tau_y, tau_z] = A @ motor_thrusts_N``.
+
+    ``T_N`` is the collective thrust (along body -z); torques are FRD, N m.
+    """
+    a = params.arm_length_m / math.sqrt(2.0)
+    x, y = _MOTOR_XY[:, 0] * a, _MOTOR_XY[:, 1] * a
+    # tau = r x F with F = (0, 0, -T): tau_x = -y T, tau_y = x T.
+    return np.vstack([np.ones(4), -y, x, _MOTOR_YAW_SIGN * params.yaw_coeff_m])
+
+
+def motors_from_wrench(params: QuadParams, thrust_N: float, torque_Nm: FloatArray) -> FloatArray:
+    """Motor thrusts (4,), N, that produce the collective thrust and FRD torque (unclipped)."""
+    return np.linalg.solve(allocation_matrix(params), np.concatenate([[thrust_N], torque_Nm]))
+
+
+def dynamics_numpy(
+    x: FloatArray, u: FloatArray, params: QuadParams, wind_world_m_s: FloatArray | None = None
+) -> FloatArray:
+    """Continuous dynamics ``dx/dt`` (13,) for state ``x`` (13,) and motor thrusts ``u`` (4,), N."""
+    alloc = allocation_matrix(params)
+    wrench = alloc @ u
+    qw, qx, qy, qz = x[6:10]
+    wx, wy, wz = x[10:13]
+    T = wrench[0] / params.mass_kg
+    # Body -z in the world: third column of R(q), negated.
+    acc = np.array(
+        [
+            -T * 2 * (qx * qz + qw * qy),
+            -T * 2 * (qy * qz - qw * qx),
+            -T * (1 - 2 * (qx * qx + qy * qy)) + GRAVITY_M_S2,
+        ]
+    )
+    if params.drag_coeff_1_s:
+        wind = np.zeros(3) if wind_world_m_s is None else wind_world_m_s
+        acc = acc - params.drag_coeff_1_s * (x[3:6] - wind)
+    qdot = 0.5 * np.array(
+        [
+            -qx * wx - qy * wy - qz * wz,
+            qw * wx + qy * wz - qz * wy,
+            qw * wy - qx * wz + qz * wx,
+            qw * wz + qx * wy - qy * wx,
+        ]
+    )
+    J = np.asarray(params.inertia_kg_m2)
+    w = x[10:13]
+    wdot = (wrench[1:4] - np.cross(w, J * w)) / J
+    return np.concatenate([x[3:6], acc, qdot, wdot])
+
+
+def rk4_numpy(
+    x: FloatArray, u: FloatArray, dt_s: float, params: QuadParams, wind_world_m_s: FloatArray | None = None
+) -> FloatArray:
+    """One RK4 step of :func:`dynamics_numpy`, quaternion renormalised."""
+    k1 = dynamics_numpy(x, u, params, wind_world_m_s)
+    k2 = dynamics_numpy(x + 0.5 * dt_s * k1, u, params, wind_world_m_s)
+    k3 = dynamics_numpy(x + 0.5 * dt_s * k2, u, params, wind_world_m_s)
+    k4 = dynamics_numpy(x + dt_s * k3, u, params, wind_world_m_s)
+    xn = x + dt_s / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    xn[6:10] /= np.linalg.norm(xn[6:10])
+    return xn
+
+
+@dataclass(frozen=True)
+class CasadiModel:
+    """The model exported for the OCP (acados' ``export_*_model`` shape).
+
+    ``f_cont(x, u) -> xdot``, ``f_disc(x, u) -> x_next`` over ``dt_s`` with ``rk4_steps``
+    RK4 sub-steps, and ``accel(x, u) -> a_world`` (3,), the translational acceleration.
+    """
+
+    f_cont: ca.Function
+    f_disc: ca.Function
+    accel: ca.Function
+    dt_s: float
+    nx: int = 13
+    nu: int = 4
+
+
+def export_casadi_model(params: QuadParams, dt_s: float, rk4_steps: int = 1) -> CasadiModel:
+    """Build the CasADi functions of the model (pure: no state, no side effects)."""
+    x = ca.SX.sym("x", 13)
+    u = ca.SX.sym("u", 4)
+    alloc = ca.DM(allocation_matrix(params))
+    wrench = ca.mtimes(alloc, u)
+    qw, qx, qy, qz = x[6], x[7], x[8], x[9]
+    wx, wy, wz = x[10], x[11], x[12]
+    T = wrench[0] / params.mass_kg
+    acc = ca.vertcat(
+        -T * 2 * (qx * qz + qw * qy),
+        -T * 2 * (qy * qz - qw * qx),
+        -T * (1 - 2 * (qx * qx + qy * qy)) + GRAVITY_M_S2,
+    )
+    if params.drag_coeff_1_s:
+        acc = acc - params.drag_coeff_1_s * x[3:6]
+    qdot = 0.5 * ca.vertcat(
+        -qx * wx - qy * wy - qz * wz,
+        qw * wx + qy * wz - qz * wy,
+        qw * wy - qx * wz + qz * wx,
+        qw * wz + qx * wy - qy * wx,
+    )
+    J = params.inertia_kg_m2
+    wdot = ca.vertcat(
+        (wrench[1] - (wy * J[2] * wz - wz * J[1] * wy)) / J[0],
+        (wrench[2] - (wz * J[0] * wx - wx * J[2] * wz)) / J[1],
+        (wrench[3] - (wx * J[1] * wy - wy * J[0] * wx)) / J[2],
+    )
+    xdot = ca.vertcat(x[3:6], acc, qdot, wdot)
+    f_cont = ca.Function("f_cont", [x, u], [xdot], ["x", "u"], ["xdot"])
+    accel = ca.Function("accel", [x, u], [acc], ["x", "u"], ["a"])
+
+    h = dt_s / rk4_steps
+    xk = x
+    for _ in range(rk4_steps):
+        k1 = f_cont(xk, u)
+        k2 = f_cont(xk + 0.5 * h * k1, u)
+        k3 = f_cont(xk + 0.5 * h * k2, u)
+        k4 = f_cont(xk + h * k3, u)
+        xk = xk + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    f_disc = ca.Function("f_disc", [x, u], [xk], ["x", "u"], ["x_next"])
+    return CasadiModel(f_cont=f_cont, f_disc=f_disc, accel=accel, dt_s=dt_s)

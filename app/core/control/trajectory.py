@@ -1,0 +1,359 @@
+"""Min-jerk reference through waypoints, and the flat outputs -> states and motor thrusts map.
+
+The path is a quintic spline (C4 at the interior knots: the minimum-jerk interpolant)
+through knots placed on the waypoint polyline at uniform times of a rest-to-rest speed
+profile (min-jerk ramps to the cruise speed, cruise, ramp down), so the vehicle cruises at
+a constant speed; the spline rounds the corners, and time is stretched until the peak
+acceleration respects the limit.
+
+Differential flatness (NED, thrust along body -z): with ``t = a - g``, the body z axis is
+``z_B = -t / ||t||`` and the collective thrust ``T = m ||t||``; yaw fixes x_B through
+``x_C = [cos psi, sin psi, 0]``; the body rates follow from the jerk,
+``p = m y_B . j / T``, ``q = -m x_B . j / T``, ``r = psi_dot z_B[2]``; the torques from the
+rates' derivative, and the motor thrusts from the allocation matrix.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.core.control.quad_model import GRAVITY_M_S2, QuadParams, allocation_matrix, motors_from_wrench
+from app.core.geometry import rot_to_quat, rot_to_quat_batch
+from app.core.types import FloatArray
+
+
+class TrajectoryError(ValueError):
+    """The waypoints cannot be turned into a trajectory (e.g. fewer than two distinct points)."""
+
+
+@dataclass(frozen=True)
+class FlatSample:
+    """Flat outputs and their derivatives at one time, NED.
+
+    Attributes: ``p`` m, ``v`` m/s, ``a`` m/s^2, ``j`` m/s^3, ``s`` m/s^4 (each (3,)),
+    ``yaw`` rad, ``yaw_rate`` rad/s.
+    """
+
+    p: FloatArray
+    v: FloatArray
+    a: FloatArray
+    j: FloatArray
+    s: FloatArray
+    yaw: float
+    yaw_rate: float
+
+
+def _quintic_spline(knots: FloatArray, times: FloatArray) -> FloatArray:
+    """Coefficients (M, 6, 3) of the C4 quintic spline through ``knots`` (M+1, 3) at ``times`` (M+1,).
+
+    Rest-to-rest: zero velocity and acceleration at both ends. Segment i is
+    ``sum_k c[i, k] tau^k`` with ``tau = t - times[i]``.
+    """
+    M = len(knots) - 1
+    n = 6 * M
+    Amat = np.zeros((n, n))
+    rhs = np.zeros((n, 3))
+    row = 0
+
+    def deriv_row(tau: float, order: int) -> FloatArray:
+        r = np.zeros(6)
+        for k in range(order, 6):
+            r[k] = math.factorial(k) / math.factorial(k - order) * tau ** (k - order)
+        return r
+
+    for i in range(M):
+        T = times[i + 1] - times[i]
+        Amat[row, 6 * i : 6 * i + 6] = deriv_row(0.0, 0)
+        rhs[row] = knots[i]
+        row += 1
+        Amat[row, 6 * i : 6 * i + 6] = deriv_row(T, 0)
+        rhs[row] = knots[i + 1]
+        row += 1
+    for order in (1, 2):
+        Amat[row, 0:6] = deriv_row(0.0, order)
+        row += 1
+        T = times[M] - times[M - 1]
+        Amat[row, 6 * (M - 1) : 6 * M] = deriv_row(T, order)
+        row += 1
+    for i in range(M - 1):
+        T = times[i + 1] - times[i]
+        for order in (1, 2, 3, 4):
+            Amat[row, 6 * i : 6 * i + 6] = deriv_row(T, order)
+            Amat[row, 6 * (i + 1) : 6 * (i + 2)] = -deriv_row(0.0, order)
+            row += 1
+    assert row == n
+    coef = np.linalg.solve(Amat, rhs)
+    return coef.reshape(M, 6, 3)
+
+
+def _speed_profile(
+    total_m: float, cruise_m_s: float, accel_max_m_s2: float
+) -> tuple[Callable[[FloatArray], FloatArray], float]:
+    """A rest-to-rest arc-length profile s(t) over ``total_m``; returns (s(t), duration).
+
+    The speed ramps up along a min-jerk curve v(t) = v_c (10 s^3 - 15 s^4 + 6 s^5),
+    s = t / T_r, whose peak acceleration 1.875 v_c / T_r equals ``accel_max_m_s2``; cruises
+    at v_c; ramps down symmetrically. v_c is lowered when the path is too short to reach
+    the cruise speed.
+    """
+    v_c = cruise_m_s
+    ramp_dist = 0.9375 * v_c**2 / accel_max_m_s2
+    if 2 * ramp_dist > total_m:
+        v_c = math.sqrt(total_m * accel_max_m_s2 / 1.875)
+        ramp_dist = total_m / 2
+    T_r = 1.875 * v_c / accel_max_m_s2
+    t_cruise = (total_m - 2 * ramp_dist) / v_c
+    duration = 2 * T_r + t_cruise
+
+    def s_ramp(x: FloatArray) -> FloatArray:
+        return v_c * T_r * (2.5 * x**4 - 3 * x**5 + x**6)
+
+    def s_of_t(t: FloatArray) -> FloatArray:
+        t = np.clip(t, 0.0, duration)
+        up = s_ramp(np.clip(t / T_r, 0.0, 1.0))
+        cruise = ramp_dist + v_c * (t - T_r)
+        down = total_m - s_ramp(np.clip((duration - t) / T_r, 0.0, 1.0))
+        return np.where(t < T_r, up, np.where(t < T_r + t_cruise, cruise, down))
+
+    return s_of_t, duration
+
+
+class MinJerkTrajectory:
+    """A min-jerk trajectory through waypoints at a cruise speed.
+
+    Parameters
+    ----------
+    waypoints_m : (n, 3) NED waypoints, the first being the start.
+    cruise_m_s : the speed to cruise at, m/s.
+    accel_max_m_s2 : acceleration limit, m/s^2.
+    yaw_rad : (n,) yaw to hold on each leg's end, rad; None faces along each leg.
+    knot_dt_s : time between spline knots, s (at most 400 segments).
+    """
+
+    def __init__(
+        self,
+        waypoints_m: FloatArray,
+        cruise_m_s: float,
+        accel_max_m_s2: float = 4.0,
+        yaw_rad: FloatArray | None = None,
+        knot_dt_s: float = 0.2,
+    ) -> None:
+        wps = np.asarray(waypoints_m, dtype=float)
+        keep = [0]
+        for i in range(1, len(wps)):
+            if np.linalg.norm(wps[i] - wps[keep[-1]]) > 1e-6:
+                keep.append(i)
+        if len(keep) < 2:
+            raise TrajectoryError("need at least two distinct waypoints")
+        if cruise_m_s <= 0 or accel_max_m_s2 <= 0:
+            raise TrajectoryError(f"cruise speed and acceleration must be positive, got {cruise_m_s}, {accel_max_m_s2}")
+        wps = wps[keep]
+        self.waypoints_m = wps
+        self.cruise_m_s = cruise_m_s
+        self.accel_max_m_s2 = accel_max_m_s2
+        legs = np.diff(wps, axis=0)
+        if yaw_rad is None:
+            leg_yaw = np.array([math.atan2(d[1], d[0]) if np.hypot(d[0], d[1]) > 1e-3 else 0.0 for d in legs])
+        else:
+            leg_yaw = np.asarray(yaw_rad, dtype=float)[keep][1:]
+        self._leg_yaw = np.unwrap(leg_yaw)
+
+        # Knots: the polyline sampled at uniform times along the speed profile, so the
+        # spline follows the profile's ramps; corners are rounded by the spline.
+        leg_len = np.linalg.norm(legs, axis=1)
+        cum = np.concatenate([[0.0], np.cumsum(leg_len)])
+        t_of_s, duration = _speed_profile(float(cum[-1]), cruise_m_s, accel_max_m_s2)
+        n_seg = int(min(max(math.ceil(duration / knot_dt_s), 4), 400))
+        times = np.linspace(0.0, duration, n_seg + 1)
+        arc = t_of_s(times)
+        leg_idx = np.clip(np.searchsorted(cum, arc, side="right") - 1, 0, len(legs) - 1)
+        frac = ((arc - cum[leg_idx]) / leg_len[leg_idx])[:, None]
+        self._knots = wps[leg_idx] + frac * legs[leg_idx]
+        self._knots[-1] = wps[-1]
+        self._knot_leg = leg_idx[1:]
+        for _ in range(40):
+            self._times, self._coef = times, _quintic_spline(self._knots, times)
+            _vmax, amax = self._peaks()
+            if amax <= accel_max_m_s2 * 1.03:
+                break
+            times = times * min(math.sqrt(amax / accel_max_m_s2), 1.25)
+        self.duration_s = float(self._times[-1])
+
+    def _peaks(self) -> tuple[float, float]:
+        ts = np.linspace(0.0, self._times[-1], max(400, int(self._times[-1] * 100)))
+        d = self.derivatives(ts, 2)
+        return float(np.linalg.norm(d[1], axis=1).max()), float(np.linalg.norm(d[2], axis=1).max())
+
+    def derivatives(self, t_s: FloatArray, max_order: int) -> list[FloatArray]:
+        """Position and derivatives up to ``max_order`` at times ``t_s`` (n,): a list of (n, 3)."""
+        t = np.clip(np.asarray(t_s, dtype=float), 0.0, self._times[-1])
+        i = np.clip(np.searchsorted(self._times, t, side="right") - 1, 0, len(self._coef) - 1)
+        tau = t - self._times[i]
+        c = self._coef[i]  # (n, 6, 3)
+        out = []
+        for order in range(max_order + 1):
+            k = np.arange(order, 6)
+            fac = np.array([math.factorial(kk) / math.factorial(kk - order) for kk in k])
+            powers = tau[:, None] ** (k - order)[None, :] * fac[None, :]  # (n, 6 - order)
+            out.append(np.einsum("nk,nkc->nc", powers, c[:, order:, :]))
+        return out
+
+    def _eval(self, t: float, max_order: int) -> list[FloatArray]:
+        return [d[0] for d in self.derivatives(np.array([t]), max_order)]
+
+    def _yaw(self, t: float) -> tuple[float, float]:
+        """Yaw blends between legs over the knot segment that starts each new leg."""
+        t = min(max(t, 0.0), self._times[-1])
+        i = int(np.searchsorted(self._times, t, side="right") - 1)
+        i = min(max(i, 0), len(self._knot_leg) - 1)
+        leg = self._knot_leg[i]
+        yaw = self._leg_yaw[leg]
+        if leg > 0 and (i == 0 or self._knot_leg[i - 1] != leg):
+            T = self._times[i + 1] - self._times[i]
+            s = (t - self._times[i]) / T
+            blend = s * s * (3 - 2 * s)
+            dblend = 6 * s * (1 - s) / T
+            y0 = self._leg_yaw[leg - 1]
+            return y0 + blend * (yaw - y0), dblend * (yaw - y0)
+        return float(yaw), 0.0
+
+    def sample(self, t_s: float) -> FlatSample:
+        """Flat outputs at time ``t_s`` after the start (held at the ends)."""
+        p, v, a, j, s = self._eval(t_s, 4)
+        if t_s <= 0.0 or t_s >= self._times[-1]:
+            v, a, j, s = (np.zeros(3) for _ in range(4))
+        yaw, yaw_rate = self._yaw(t_s)
+        return FlatSample(p, v, a, j, s, yaw, yaw_rate)
+
+    @property
+    def goal_m(self) -> FloatArray:
+        return self.waypoints_m[-1]
+
+
+def flat_to_state(sample: FlatSample, params: QuadParams) -> tuple[FloatArray, float]:
+    """State (13,) and collective thrust (N) of the flat sample.
+
+    Raises nothing: at zero thrust (free fall) the attitude is taken level.
+    """
+    g = np.array([0.0, 0.0, GRAVITY_M_S2])
+    t = sample.a - g
+    tn = float(np.linalg.norm(t))
+    z_b = -t / tn if tn > 1e-6 else np.array([0.0, 0.0, 1.0])
+    x_c = np.array([math.cos(sample.yaw), math.sin(sample.yaw), 0.0])
+    y_b = np.cross(z_b, x_c)
+    y_b /= np.linalg.norm(y_b)
+    x_b = np.cross(y_b, z_b)
+    R = np.column_stack([x_b, y_b, z_b])
+    T = params.mass_kg * tn
+    j = sample.j
+    if T > 1e-6:
+        p_rate = params.mass_kg * float(y_b @ j) / T
+        q_rate = -params.mass_kg * float(x_b @ j) / T
+    else:
+        p_rate = q_rate = 0.0
+    r_rate = sample.yaw_rate * float(z_b[2])
+    x = np.concatenate([sample.p, sample.v, rot_to_quat(R), [p_rate, q_rate, r_rate]])
+    return x, T
+
+
+def flat_to_reference(
+    traj: MinJerkTrajectory, t_s: float, params: QuadParams, dt_fd_s: float = 1e-3
+) -> tuple[FloatArray, FloatArray]:
+    """Desired state (13,) and motor thrusts (4,), N, at ``t_s``.
+
+    The torque needs the angular acceleration; it is the central difference of the
+    flatness body rates over ``dt_fd_s`` (the rates themselves are analytic).
+    """
+    x, T = flat_to_state(traj.sample(t_s), params)
+    w = x[10:13]
+    wp = flat_to_state(traj.sample(t_s + dt_fd_s), params)[0][10:13]
+    wm = flat_to_state(traj.sample(t_s - dt_fd_s), params)[0][10:13]
+    wdot = (wp - wm) / (2 * dt_fd_s)
+    J = np.asarray(params.inertia_kg_m2)
+    tau = J * wdot + np.cross(w, J * w)
+    u = motors_from_wrench(params, T, tau)
+    return x, np.clip(u, 0.0, params.motor_thrust_max_N)
+
+
+def flat_states(
+    p: FloatArray, v: FloatArray, a: FloatArray, j: FloatArray, yaw: FloatArray, yaw_rate: FloatArray,
+    params: QuadParams,
+) -> tuple[FloatArray, FloatArray]:
+    """Vectorised :func:`flat_to_state`: states (n, 13) and collective thrusts (n,), N."""
+    t = a - np.array([0.0, 0.0, GRAVITY_M_S2])
+    tn = np.linalg.norm(t, axis=1)
+    z_b = np.where(tn[:, None] > 1e-6, -t / np.maximum(tn, 1e-9)[:, None], np.array([0.0, 0.0, 1.0]))
+    x_c = np.stack([np.cos(yaw), np.sin(yaw), np.zeros_like(yaw)], axis=1)
+    y_b = np.cross(z_b, x_c)
+    y_b /= np.linalg.norm(y_b, axis=1, keepdims=True)
+    x_b = np.cross(y_b, z_b)
+    R = np.stack([x_b, y_b, z_b], axis=2)  # columns
+    T = params.mass_kg * tn
+    safe_T = np.maximum(T, 1e-6)
+    p_rate = np.where(T > 1e-6, params.mass_kg * (y_b * j).sum(1) / safe_T, 0.0)
+    q_rate = np.where(T > 1e-6, -params.mass_kg * (x_b * j).sum(1) / safe_T, 0.0)
+    r_rate = yaw_rate * z_b[:, 2]
+    q = rot_to_quat_batch(R)
+    return np.concatenate([p, v, q, np.stack([p_rate, q_rate, r_rate], axis=1)], axis=1), T
+
+
+class ReferenceTable:
+    """The trajectory's desired states and motor thrusts, tabulated for cheap lookups.
+
+    The control loop needs 2N reference samples every step; the table is built once,
+    vectorised, at ``dt_s`` spacing and read by linear interpolation (quaternions
+    renormalised). Angular accelerations, for the feed-forward torques, are central
+    differences of the flatness rates on the table grid.
+
+    Parameters
+    ----------
+    traj : the trajectory.
+    params : the controller's vehicle model (mass, inertia, allocation).
+    dt_s : table spacing, s.
+    """
+
+    def __init__(self, traj: MinJerkTrajectory, params: QuadParams, dt_s: float = 0.01) -> None:
+        self.traj = traj
+        self.dt_s = dt_s
+        n = int(math.ceil(traj.duration_s / dt_s)) + 2
+        self.t_s = np.arange(n) * dt_s
+        p, v, a, j = traj.derivatives(self.t_s, 3)
+        inside = (self.t_s > 0.0) & (self.t_s < traj.duration_s)
+        v, a, j = (np.where(inside[:, None], d, 0.0) for d in (v, a, j))
+        yaw = np.empty(n)
+        yaw_rate = np.empty(n)
+        for i, t in enumerate(self.t_s):
+            yaw[i], yaw_rate[i] = traj._yaw(float(t))
+        self.x, T = flat_states(p, v, a, j, yaw, yaw_rate, params)
+        # Keep consecutive quaternions on the same hemisphere so interpolation is smooth.
+        sign = np.ones(n)
+        for i in range(1, n):
+            if self.x[i, 6:10] @ self.x[i - 1, 6:10] * sign[i - 1] < 0:
+                sign[i] = -sign[i - 1]
+            else:
+                sign[i] = sign[i - 1]
+        self.x[:, 6:10] *= sign[:, None]
+        w = self.x[:, 10:13]
+        wdot = np.gradient(w, dt_s, axis=0)
+        J = np.asarray(params.inertia_kg_m2)
+        tau = J * wdot + np.cross(w, J * w)
+        wrench = np.concatenate([T[:, None], tau], axis=1)
+        self.u = np.clip(np.linalg.solve(allocation_matrix(params), wrench.T).T, 0.0, params.motor_thrust_max_N)
+
+    @property
+    def duration_s(self) -> float:
+        return self.traj.duration_s
+
+    def lookup(self, t_s: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Desired states (n, 13) and motor thrusts (n, 4) at times ``t_s`` (n,), held at the ends."""
+        f = np.clip(np.asarray(t_s, dtype=float) / self.dt_s, 0.0, len(self.t_s) - 1.0)
+        i0 = np.minimum(f.astype(int), len(self.t_s) - 2)
+        w = (f - i0)[:, None]
+        x = (1 - w) * self.x[i0] + w * self.x[i0 + 1]
+        x[:, 6:10] /= np.linalg.norm(x[:, 6:10], axis=1, keepdims=True)
+        u = (1 - w) * self.u[i0] + w * self.u[i0 + 1]
+        return x, u
