@@ -1,0 +1,86 @@
+"""Perception per frame: depth completion, TTC, pooling, size filter, top-K, back-projection.
+
+The network's inference is separate (:mod:`app.core.perception.depth_net`): the runtime runs
+it under a deadline and hands the result here, or ``None`` when there is none (backend
+off, failed, or too slow), in which case the sensed depth alone is used within the
+sensor's range.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from app.core.geometry import quat_to_rot
+from app.core.perception.completion import CompletionConfig, DepthCompletion
+from app.core.perception.ttc import RiskSelector, SelectorConfig
+from app.core.types import CameraExtrinsics, CameraIntrinsics, PerceptionResult, RgbdFrame, VehicleState
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    selector: SelectorConfig = field(default_factory=SelectorConfig)
+    completion: CompletionConfig = field(default_factory=CompletionConfig)
+    raw_depth_max_m: float = 3.0
+
+
+@dataclass
+class PerceptionDebug:
+    """Intermediate images of one frame, for the debug figures."""
+
+    completed_depth_m: np.ndarray
+    ttc_s: np.ndarray
+    rel_depth: np.ndarray | None
+
+
+class Perception:
+    """The per-frame pipeline; holds the completion's state and the precomputed rays."""
+
+    def __init__(self, intr: CameraIntrinsics, extr: CameraExtrinsics, cfg: PerceptionConfig, seed: int = 0) -> None:
+        self.intr, self.extr, self.cfg = intr, extr, cfg
+        self.completion = DepthCompletion(cfg.completion, seed)
+        self.selector = RiskSelector(intr, extr, cfg.selector)
+
+    def sanitize(self, depth_m: np.ndarray) -> tuple[np.ndarray, int]:
+        """Sensed depth with NaN, inf, negative and saturated values marked invalid (0); returns (depth, n_bad)."""
+        d = np.asarray(depth_m, dtype=np.float32)
+        bad = ~np.isfinite(d) | (d < 0) | (d > 65.0)
+        n_bad = int(np.count_nonzero(bad & (d != 0)))
+        if n_bad or bad.any():
+            d = np.where(bad, np.float32(0.0), d)
+        return d, n_bad
+
+    def process(
+        self, frame: RgbdFrame, state: VehicleState, rel: np.ndarray | None, keep_maps: bool = False
+    ) -> tuple[PerceptionResult, PerceptionDebug | None]:
+        """Risk points of ``frame`` seen from ``state`` (the vehicle's state at the frame's time)."""
+        t0 = time.perf_counter()
+        depth, n_bad = self.sanitize(frame.depth_m)
+        diag: dict[str, float | str] = {}
+        if n_bad:
+            diag["bad_depth_px"] = float(n_bad)
+        if rel is not None and rel.shape == depth.shape and np.isfinite(rel).mean() > 0.5:
+            comp = self.completion.complete(depth, rel)
+            completed = comp.depth_m
+            source = "completed" if comp.status != "none" else "raw"
+            diag.update(comp.diagnostics)
+            diag["completion"] = comp.status
+        else:
+            completed = np.where(
+                (depth > 0) & (depth <= self.cfg.raw_depth_max_m), depth, np.float32(np.inf)
+            ).astype(np.float32)
+            source = "raw"
+            diag["completion"] = "off" if rel is None else "bad network output"
+        if source == "raw" and not np.isfinite(completed).any():
+            source = "none"
+        R_wb = quat_to_rot(state.q_wxyz)
+        v_cam = self.extr.R_body_cam.T @ (R_wb.T @ state.v_world_m_s)
+        points, ttc = self.selector.select(completed, v_cam, R_wb, state.p_world_m)
+        min_ttc = min((p.ttc_s for p in points), default=math.inf)
+        diag["perception_ms"] = (time.perf_counter() - t0) * 1e3
+        res = PerceptionResult(frame.t_s, tuple(points), min_ttc, source, diag)
+        dbg = PerceptionDebug(completed, ttc, rel) if keep_maps else None
+        return res, dbg

@@ -1,0 +1,187 @@
+"""Time to collision, min-pooling, the size filter, top-K and back-projection.
+
+T(i, j) = D(i, j) / (v . r(i, j)) with D the completed (optical-axis) depth and r the unit
+ray through the pixel, both in the camera frame; a pixel the vehicle does not approach
+(v . r <= 0) has T = inf, and below a minimum speed nothing approaches.
+
+Pooling: the TTC map is cut into P x P cells; partial cells at the right and bottom
+borders are kept (padded with inf), so no border pixel is ignored. In each cell the
+pixel of smallest TTC is kept.
+
+Size filter: a pooled pixel (u, v) is kept if it lies in the vehicle's projected footprint
+at its depth: |u - u_c| <= (Qx/2 + m) fx / D and |v - v_c| <= (Qy/2 + m) fy / D, with
+(u_c, v_c) the principal point (the paper) or the image of the velocity direction (the
+footprint the vehicle actually sweeps), and m a margin.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from app.core.geometry import cam_to_world, pixel_rays
+from app.core.types import CameraExtrinsics, CameraIntrinsics, FloatArray, RiskPoint
+
+
+@dataclass(frozen=True)
+class SelectorConfig:
+    pool_size_px: int = 17
+    max_points: int = 10
+    size_m: tuple[float, float] = (0.35, 0.35)
+    footprint_margin_m: float = 0.3
+    footprint_center: Literal["principal_point", "velocity"] = "velocity"
+    min_speed_m_s: float = 0.2
+    max_ttc_s: float = 10.0
+
+
+def ttc_map(depth_m: np.ndarray, rays: np.ndarray, v_cam_m_s: FloatArray, min_speed_m_s: float) -> np.ndarray:
+    """TTC (H, W) float32, s: ``depth / (v . ray)``, inf where not approaching.
+
+    Parameters
+    ----------
+    depth_m : (H, W) optical-axis depth, m (inf or 0 where unknown: both give inf).
+    rays : (H, W, 3) unit rays, camera frame.
+    v_cam_m_s : (3,) velocity in the camera frame, m/s.
+    """
+    H, W = depth_m.shape
+    out = np.full((H, W), np.inf, dtype=np.float32)
+    if float(np.linalg.norm(v_cam_m_s)) < min_speed_m_s:
+        return out
+    v = np.asarray(v_cam_m_s, dtype=np.float32)
+    closing = rays[..., 0] * v[0]
+    closing += rays[..., 1] * v[1]
+    closing += rays[..., 2] * v[2]
+    # Guard the division: a closing speed under 1 mm/s is "not approaching".
+    ok = (closing > 1e-3) & (depth_m > 0)
+    np.divide(depth_m, closing, out=out, where=ok)
+    return out
+
+
+def min_pool(ttc: np.ndarray, P: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per P x P cell, the smallest TTC and its pixel; partial border cells included.
+
+    Returns (ttc_min (Hc, Wc), u (Hc, Wc) columns, v (Hc, Wc) rows).
+    """
+    H, W = ttc.shape
+    Hc, Wc = -(-H // P), -(-W // P)
+    if Hc * P != H or Wc * P != W:
+        padded = np.full((Hc * P, Wc * P), np.inf, dtype=ttc.dtype)
+        padded[:H, :W] = ttc
+    else:
+        padded = ttc
+    cells = padded.reshape(Hc, P, Wc, P).transpose(0, 2, 1, 3).reshape(Hc, Wc, P * P)
+    k = np.argmin(cells, axis=2)
+    tmin = np.take_along_axis(cells, k[..., None], axis=2)[..., 0]
+    rows = np.arange(Hc)[:, None] * P + k // P
+    cols = np.arange(Wc)[None, :] * P + k % P
+    return tmin, cols, rows
+
+
+class RiskSelector:
+    """Selects the K highest-risk points of a frame (rays precomputed once per intrinsics).
+
+    Parameters
+    ----------
+    intr, extr : the camera.
+    cfg : pooling, size filter and top-K settings.
+    """
+
+    def __init__(self, intr: CameraIntrinsics, extr: CameraExtrinsics, cfg: SelectorConfig) -> None:
+        self.intr, self.extr, self.cfg = intr, extr, cfg
+        self.rays = pixel_rays(intr)
+
+    def footprint_center(self, v_cam: FloatArray) -> tuple[float, float]:
+        """(u_c, v_c): the velocity's image when moving forward enough, else the principal point."""
+        i = self.intr
+        if self.cfg.footprint_center == "velocity":
+            n = float(np.linalg.norm(v_cam))
+            if n > 1e-6 and v_cam[2] > 0.3 * n:  # within ~72 deg of the optical axis
+                return i.fx * v_cam[0] / v_cam[2] + i.cx, i.fy * v_cam[1] / v_cam[2] + i.cy
+        return i.cx, i.cy
+
+    def select(
+        self, depth_m: np.ndarray, v_cam_m_s: FloatArray, R_world_body: FloatArray, p_world_m: FloatArray
+    ) -> tuple[list[RiskPoint], np.ndarray]:
+        """Risk points (lowest TTC first, at most K) and the TTC map.
+
+        Parameters
+        ----------
+        depth_m : (H, W) completed depth, m.
+        v_cam_m_s : (3,) vehicle velocity in the camera frame.
+        R_world_body, p_world_m : the vehicle's attitude (3, 3) and position (3,) at the frame's time.
+        """
+        cfg, i = self.cfg, self.intr
+        ttc = ttc_map(depth_m, self.rays, v_cam_m_s, cfg.min_speed_m_s)
+        if cfg.max_points == 0 or not np.isfinite(ttc).any():
+            return [], ttc
+        tmin, us, vs = min_pool(ttc, cfg.pool_size_px)
+        keep = np.isfinite(tmin) & (tmin <= cfg.max_ttc_s)
+        if not keep.any():
+            return [], ttc
+        tk, uk, vk = tmin[keep], us[keep], vs[keep]
+        dk = depth_m[vk, uk].astype(np.float64)
+        uc, vc = self.footprint_center(np.asarray(v_cam_m_s, dtype=float))
+        half_x = (cfg.size_m[0] / 2 + cfg.footprint_margin_m) * i.fx / dk
+        half_y = (cfg.size_m[1] / 2 + cfg.footprint_margin_m) * i.fy / dk
+        inside = (np.abs(uk - uc) <= half_x) & (np.abs(vk - vc) <= half_y)
+        if not inside.any():
+            return [], ttc
+        tk, uk, vk, dk = tk[inside], uk[inside], vk[inside], dk[inside]
+        order = np.argsort(tk, kind="stable")[: cfg.max_points]
+        tk, uk, vk, dk = tk[order], uk[order], vk[order], dk[order]
+        s_cam = np.stack([(uk - i.cx) * dk / i.fx, (vk - i.cy) * dk / i.fy, dk], axis=1)
+        s_world = cam_to_world(s_cam, self.extr, R_world_body, p_world_m)
+        pts = [
+            RiskPoint(s_world[n], float(tk[n]), (int(uk[n]), int(vk[n])), float(dk[n])) for n in range(len(tk))
+        ]
+        return pts, ttc
+
+
+class RiskMemory:
+    """Keeps recent frames' risk points for ``memory_s`` and merges them with the newest.
+
+    A point the camera no longer sees (the vehicle swerved, or passed beside it) still
+    constrains the NMPC for a short time. Points are ranked by their current TTC (distance
+    over closing speed, recomputed from the vehicle's state); near-duplicates (closer than
+    ``merge_m``) are merged, keeping the newest.
+    """
+
+    def __init__(self, memory_s: float, max_points: int, merge_m: float = 0.15, capacity: int = 400) -> None:
+        self.memory_s, self.max_points, self.merge_m, self.capacity = memory_s, max_points, merge_m, capacity
+        self._t = np.zeros(0)
+        self._p = np.zeros((0, 3))
+
+    def clear(self) -> None:
+        self._t = np.zeros(0)
+        self._p = np.zeros((0, 3))
+
+    def add(self, t_s: float, points: list[RiskPoint] | tuple[RiskPoint, ...]) -> None:
+        """Add a frame's points (newest first in the store; the oldest beyond ``capacity`` are dropped)."""
+        if not points:
+            return
+        P = np.stack([p.p_world_m for p in points])
+        self._p = np.concatenate([P, self._p])[: self.capacity]
+        self._t = np.concatenate([np.full(len(P), t_s), self._t])[: self.capacity]
+
+    def current(self, t_s: float, p_world_m: FloatArray, v_world_m_s: FloatArray) -> tuple[FloatArray, float]:
+        """Points (n, 3) to constrain now and their smallest current TTC (inf if none)."""
+        keep = t_s - self._t <= self.memory_s
+        if not keep.all():
+            self._t, self._p = self._t[keep], self._p[keep]
+        if len(self._t) == 0:
+            return np.zeros((0, 3)), math.inf
+        P = self._p
+        d = P - p_world_m
+        dist = np.sqrt((d * d).sum(axis=1))
+        closing = (d @ v_world_m_s) / np.maximum(dist, 1e-6)
+        ttc = np.where(closing > 1e-3, dist / np.maximum(closing, 1e-3), np.inf)
+        # Rank by TTC, then by distance (points beside the vehicle matter more than far ones).
+        order = np.lexsort((dist, ttc))
+        # Merge near-duplicates on a grid of merge_m: the best-ranked point of each cell stays.
+        cells = np.floor(P[order] / self.merge_m).astype(np.int64)
+        _, first = np.unique(cells, axis=0, return_index=True)
+        chosen = order[np.sort(first)][: self.max_points]
+        return P[chosen], float(ttc[chosen].min())
