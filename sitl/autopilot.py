@@ -1,0 +1,347 @@
+"""A PX4-like autopilot on the simulated plant, shared by the in-process mock drone and the
+MAVLink mock autopilot (``rnav mock-px4``).
+
+What it reproduces of PX4 (the parts rnav depends on; see ../shared/METHOD.md):
+- modes HOLD (position hold), TAKEOFF (climb, then HOLD), LAND (descend, disarm on the
+  ground), OFFBOARD, and what a pilot can switch to (POSITION);
+- offboard accepts body rates + thrust, attitude + thrust, position, and motor commands;
+  switching to OFFBOARD is refused unless setpoints have been streaming; when they stop for
+  longer than ``offboard_loss_timeout_s`` (COM_OF_LOSS_T) it leaves offboard for HOLD and,
+  after ``failsafe_hold_s``, LANDs;
+- normalised thrust maps linearly to motor thrust (``thrust * 4 * T_max``); hover at
+  ``m g / (4 T_max)`` (MPC_THR_HOVER for a linear thrust curve);
+- cascaded position (50 Hz) -> attitude (250 Hz) -> body-rate (physics rate) control.
+Every mode change is logged in :attr:`SimAutopilot.events`.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from app.core.control.quad_model import GRAVITY_M_S2
+from app.core.geometry import quat_mul, quat_to_euler, rot_to_quat
+from app.core.types import FlightMode, FloatArray, VehicleState
+from sitl.physics import MODE_MOTORS, MODE_RATES, Plant
+
+
+class CommandResult(enum.Enum):
+    """MAV_RESULT-like outcome of a command."""
+
+    ACCEPTED = "accepted"
+    TEMPORARILY_REJECTED = "temporarily_rejected"
+    DENIED = "denied"
+    UNSUPPORTED = "unsupported"
+    FAILED = "failed"
+
+
+@dataclass
+class AutopilotConfig:
+    offboard_loss_timeout_s: float = 1.0
+    failsafe_hold_s: float = 2.0
+    offboard_stream_min_s: float = 0.1
+    takeoff_speed_m_s: float = 1.5
+    land_speed_m_s: float = 0.7
+    tilt_max_deg: float = 35.0
+    pos_gain_1_s: float = 1.2
+    vel_gain_1_s: float = 3.0
+    att_gain_1_s: tuple[float, float, float] = (6.5, 6.5, 2.8)
+    auto_disarm_s: float = 1.0
+    outer_period_s: float = 0.004
+    position_period_s: float = 0.02
+
+
+@dataclass
+class Event:
+    t_s: float
+    kind: str
+    detail: str = ""
+
+
+@dataclass
+class _Offboard:
+    kind: str = "none"  # rates | attitude | position | motors
+    rates: FloatArray = field(default_factory=lambda: np.zeros(3))
+    thrust_norm: float = 0.0
+    q_wxyz: FloatArray = field(default_factory=lambda: np.array([1.0, 0, 0, 0]))
+    position: FloatArray = field(default_factory=lambda: np.zeros(3))
+    yaw_rad: float = 0.0
+    motors_norm: FloatArray = field(default_factory=lambda: np.zeros(4))
+    last_t: float = -math.inf
+    stream_start_t: float = -math.inf
+    count: int = 0
+
+
+class SimAutopilot:
+    """A PX4-like autopilot driving :class:`~sitl.physics.Plant`.
+
+    All methods take the current simulated time ``t_s`` and first advance the plant to it,
+    so commands and setpoints take effect in time order.
+    """
+
+    def __init__(self, plant: Plant, cfg: AutopilotConfig | None = None, t0_s: float = 0.0) -> None:
+        self.plant = plant
+        self.cfg = cfg or AutopilotConfig()
+        self.t_s = t0_s
+        self.plant.t_s = t0_s
+        self.mode = FlightMode.HOLD
+        self.armed = False
+        self.events: list[Event] = []
+        self.off = _Offboard()
+        self._hold_pos = plant.x[0:3].copy()
+        self._hold_yaw = 0.0
+        self._target = plant.x[0:3].copy()
+        self._takeoff_alt = 2.5
+        self._failsafe_t: float | None = None
+        self._ground_since: float | None = None
+        self._next_pos_t = t0_s
+        self._q_sp = np.array([1.0, 0.0, 0.0, 0.0])
+        self._thrust_sp_N = 0.0
+        self.setpoints_received = 0
+
+    # ------------------------------------------------------------------ state
+    @property
+    def hover_thrust_norm(self) -> float:
+        p = self.plant.params
+        return p.mass_kg * GRAVITY_M_S2 / (4.0 * p.motor_thrust_max_N)
+
+    def state(self) -> VehicleState:
+        return VehicleState.from_vector(self.t_s, self.plant.x)
+
+    @property
+    def in_air(self) -> bool:
+        return self.armed and not (self.plant.on_ground and self._thrust_sp_N < 0.9 * self._weight)
+
+    @property
+    def _weight(self) -> float:
+        return self.plant.params.mass_kg * GRAVITY_M_S2
+
+    def _set_mode(self, mode: FlightMode, why: str = "") -> None:
+        if mode != self.mode:
+            self.events.append(Event(self.t_s, "mode", f"{self.mode.value}->{mode.value} {why}".strip()))
+            if mode == FlightMode.HOLD:
+                self._hold_pos = self.plant.x[0:3].copy()
+                self._hold_yaw = quat_to_euler(self.plant.x[6:10])[2]
+            self.mode = mode
+
+    # ------------------------------------------------------------------ commands
+    def arm(self, t_s: float) -> CommandResult:
+        self.advance_to(t_s)
+        if self.armed:
+            return CommandResult.ACCEPTED
+        if not self.plant.on_ground:
+            return CommandResult.DENIED
+        self.armed = True
+        self.plant.armed = True
+        self._ground_since = None
+        self._set_mode(FlightMode.HOLD)
+        self.events.append(Event(t_s, "armed"))
+        return CommandResult.ACCEPTED
+
+    def disarm(self, t_s: float, force: bool = False) -> CommandResult:
+        self.advance_to(t_s)
+        if not self.armed:
+            return CommandResult.ACCEPTED
+        if self.in_air and not force:
+            return CommandResult.DENIED
+        self._disarm("commanded")
+        return CommandResult.ACCEPTED
+
+    def _disarm(self, why: str) -> None:
+        self.armed = False
+        self.plant.armed = False
+        self.plant.mode = MODE_RATES
+        self._thrust_sp_N = 0.0
+        self.events.append(Event(self.t_s, "disarmed", why))
+
+    def takeoff(self, t_s: float, altitude_m: float) -> CommandResult:
+        self.advance_to(t_s)
+        if not self.armed:
+            return CommandResult.DENIED
+        self._takeoff_alt = altitude_m
+        self._target = self.plant.x[0:3].copy()
+        self._hold_yaw = quat_to_euler(self.plant.x[6:10])[2]
+        self._set_mode(FlightMode.TAKEOFF)
+        return CommandResult.ACCEPTED
+
+    def land(self, t_s: float) -> CommandResult:
+        self.advance_to(t_s)
+        if not self.armed:
+            return CommandResult.DENIED
+        self._target = self.plant.x[0:3].copy()
+        self._hold_yaw = quat_to_euler(self.plant.x[6:10])[2]
+        self._set_mode(FlightMode.LAND)
+        return CommandResult.ACCEPTED
+
+    def hold(self, t_s: float) -> CommandResult:
+        self.advance_to(t_s)
+        self._set_mode(FlightMode.HOLD, "commanded")
+        return CommandResult.ACCEPTED
+
+    def set_offboard(self, t_s: float) -> CommandResult:
+        """Request OFFBOARD: refused unless setpoints are streaming (as PX4)."""
+        self.advance_to(t_s)
+        o = self.off
+        fresh = t_s - o.last_t < 0.5 * self.cfg.offboard_loss_timeout_s
+        streamed = t_s - o.stream_start_t >= self.cfg.offboard_stream_min_s
+        if not (fresh and streamed) or o.kind == "none":
+            self.events.append(Event(t_s, "offboard_rejected", "no setpoint stream"))
+            return CommandResult.TEMPORARILY_REJECTED
+        if not self.armed:
+            return CommandResult.DENIED
+        self._failsafe_t = None
+        self._set_mode(FlightMode.OFFBOARD)
+        return CommandResult.ACCEPTED
+
+    def pilot_switch(self, t_s: float, mode: FlightMode = FlightMode.POSITION) -> None:
+        """A pilot (RC) takes over: the mode changes under rnav's feet."""
+        self.advance_to(t_s)
+        self._set_mode(mode, "pilot")
+        if mode == FlightMode.POSITION:
+            self._hold_pos = self.plant.x[0:3].copy()
+
+    # ------------------------------------------------------------------ offboard setpoints
+    def _note_setpoint(self, t_s: float, kind: str) -> None:
+        o = self.off
+        if t_s - o.last_t > 0.5 * self.cfg.offboard_loss_timeout_s or kind != o.kind:
+            o.stream_start_t = t_s
+        o.kind = kind
+        o.last_t = t_s
+        o.count += 1
+        self.setpoints_received += 1
+
+    def set_rates(self, t_s: float, rates_rad_s: FloatArray, thrust_norm: float) -> None:
+        self.advance_to(t_s)
+        self._note_setpoint(t_s, "rates")
+        self.off.rates = np.clip(np.nan_to_num(np.asarray(rates_rad_s, float)), -20.0, 20.0)
+        self.off.thrust_norm = float(np.clip(np.nan_to_num(thrust_norm), 0.0, 1.0))
+
+    def set_attitude(self, t_s: float, q_wxyz: FloatArray, thrust_norm: float) -> None:
+        self.advance_to(t_s)
+        q = np.nan_to_num(np.asarray(q_wxyz, float))
+        n = float(np.linalg.norm(q))
+        self._note_setpoint(t_s, "attitude")
+        self.off.q_wxyz = q / n if n > 1e-6 else np.array([1.0, 0, 0, 0])
+        self.off.thrust_norm = float(np.clip(np.nan_to_num(thrust_norm), 0.0, 1.0))
+
+    def set_position(self, t_s: float, p_ned_m: FloatArray, yaw_rad: float) -> None:
+        self.advance_to(t_s)
+        self._note_setpoint(t_s, "position")
+        self.off.position = np.clip(np.nan_to_num(np.asarray(p_ned_m, float)), -1e4, 1e4)
+        self.off.yaw_rad = float(np.nan_to_num(yaw_rad))
+
+    def set_motors(self, t_s: float, motors_norm: FloatArray) -> None:
+        self.advance_to(t_s)
+        self._note_setpoint(t_s, "motors")
+        self.off.motors_norm = np.clip(np.nan_to_num(np.asarray(motors_norm, float)), 0.0, 1.0)
+
+    # ------------------------------------------------------------------ simulation
+    def advance_to(self, t_s: float) -> None:
+        """Run the controllers and the plant up to ``t_s``."""
+        period = self.cfg.outer_period_s
+        while self.t_s + 1e-9 < t_s:
+            dt = min(period, t_s - self.t_s)
+            if dt < self.plant.dt_s * 0.5:
+                break
+            self._control_step()
+            self.plant.advance(dt)
+            self.t_s = self.plant.t_s
+
+    def _control_step(self) -> None:
+        t = self.t_s
+        cfg = self.cfg
+        x = self.plant.x
+        if not self.armed:
+            return
+        if self.mode == FlightMode.OFFBOARD and t - self.off.last_t > cfg.offboard_loss_timeout_s:
+            self.events.append(Event(t, "failsafe", "offboard setpoints lost"))
+            self._set_mode(FlightMode.HOLD, "offboard loss")
+            self._failsafe_t = t
+        if self._failsafe_t is not None and self.mode == FlightMode.HOLD and t - self._failsafe_t > cfg.failsafe_hold_s:
+            self._failsafe_t = None
+            self.land(t)
+        on_ground = self.plant.on_ground
+        if self.mode == FlightMode.LAND and on_ground:
+            self._ground_since = t if self._ground_since is None else self._ground_since
+            if t - self._ground_since > cfg.auto_disarm_s:
+                self._disarm("landed")
+                self._set_mode(FlightMode.HOLD, "landed")
+                return
+        else:
+            self._ground_since = None
+
+        if self.mode == FlightMode.OFFBOARD and self.off.kind == "rates":
+            self.plant.mode = MODE_RATES
+            self.plant.rate_sp[:] = self.off.rates
+            self._thrust_sp_N = self.off.thrust_norm * 4.0 * self.plant.params.motor_thrust_max_N
+            self.plant.thrust_sp_N = self._thrust_sp_N
+            return
+        if self.mode == FlightMode.OFFBOARD and self.off.kind == "motors":
+            self.plant.mode = MODE_MOTORS
+            self.plant.motor_cmd_N[:] = self.off.motors_norm * self.plant.params.motor_thrust_max_N
+            self._thrust_sp_N = float(self.plant.motor_cmd_N.sum())
+            return
+        if self.mode == FlightMode.OFFBOARD and self.off.kind == "attitude":
+            self._q_sp = self.off.q_wxyz
+            self._thrust_sp_N = self.off.thrust_norm * 4.0 * self.plant.params.motor_thrust_max_N
+        elif t + 1e-9 >= self._next_pos_t:
+            self._next_pos_t = t + cfg.position_period_s
+            self._position_control(x)
+        self._attitude_control(x)
+
+    def _position_control(self, x: FloatArray) -> None:
+        cfg = self.cfg
+        dt = cfg.position_period_s
+        yaw = self._hold_yaw
+        vel_ff = np.zeros(3)
+        if self.mode == FlightMode.TAKEOFF:
+            goal = -self._takeoff_alt
+            self._target[2] = max(self._target[2] - cfg.takeoff_speed_m_s * dt, goal)
+            if self._target[2] > goal:
+                vel_ff[2] = -cfg.takeoff_speed_m_s
+            target = self._target
+            if abs(x[2] - goal) < 0.1:
+                self._set_mode(FlightMode.HOLD, "takeoff complete")
+                self._hold_pos = np.array([target[0], target[1], goal])
+        elif self.mode == FlightMode.LAND:
+            self._target[2] = min(self._target[2] + cfg.land_speed_m_s * dt, 0.5)
+            vel_ff[2] = cfg.land_speed_m_s
+            target = self._target
+        elif self.mode == FlightMode.OFFBOARD and self.off.kind == "position":
+            target, yaw = self.off.position, self.off.yaw_rad
+        else:  # HOLD, POSITION and anything else: hold where we were
+            target = self._hold_pos
+        acc = cfg.pos_gain_1_s * cfg.vel_gain_1_s * (target - x[0:3]) + cfg.vel_gain_1_s * (vel_ff - x[3:6])
+        acc_h = np.hypot(acc[0], acc[1])
+        max_h = GRAVITY_M_S2 * math.tan(math.radians(cfg.tilt_max_deg))
+        if acc_h > max_h:
+            acc[0:2] *= max_h / acc_h
+        acc[2] = float(np.clip(acc[2], -6.0, 4.0))
+        f = self.plant.params.mass_kg * (acc - np.array([0.0, 0.0, GRAVITY_M_S2]))
+        T = float(np.linalg.norm(f))
+        z_b = -f / max(T, 1e-6)
+        x_c = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+        y_b = np.cross(z_b, x_c)
+        y_b /= np.linalg.norm(y_b)
+        x_b = np.cross(y_b, z_b)
+        self._q_sp = rot_to_quat(np.column_stack([x_b, y_b, z_b]))
+        self._thrust_sp_N = T * float(z_b @ _body_z(x[6:10]))  # project on the current body axis
+
+    def _attitude_control(self, x: FloatArray) -> None:
+        q = x[6:10]
+        q_inv = np.array([q[0], -q[1], -q[2], -q[3]])
+        qe = quat_mul(q_inv, self._q_sp)
+        if qe[0] < 0:
+            qe = -qe
+        rates = 2.0 * np.asarray(self.cfg.att_gain_1_s) * qe[1:4]
+        self.plant.mode = MODE_RATES
+        self.plant.rate_sp[:] = np.clip(rates, -6.0, 6.0)
+        self.plant.thrust_sp_N = float(np.clip(self._thrust_sp_N, 0.0, 4.0 * self.plant.params.motor_thrust_max_N))
+
+
+def _body_z(q: FloatArray) -> FloatArray:
+    w, x, y, z = q
+    return np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])

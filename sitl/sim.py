@@ -1,0 +1,116 @@
+"""The simulated world in one object: plant, PX4-like autopilot, obstacles, camera model.
+
+Shared by the mock drone and the mock camera (in-process) and by the MAVLink mock
+autopilot. Everything is advanced lazily to the time it is asked about, in time order, so
+the simulation is deterministic for a given seed under the lock-step clock.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from app.core.geometry import quat_to_rot
+from app.core.types import CameraIntrinsics, FloatArray, RgbdFrame, VehicleState
+from app.settings import Settings
+from sitl.autopilot import AutopilotConfig, SimAutopilot
+from sitl.physics import Plant, WindModel
+from sitl.render import Renderer
+from sitl.sensor import D435iModel, SimulatedDepthNet
+from sitl.world import World
+
+
+@dataclass
+class CollisionMonitor:
+    """Ground-truth clearance between the body sphere and the obstacles."""
+
+    world: World
+    body_radius_m: float
+    min_clearance_m: float = math.inf
+    collided: bool = False
+    first_collision_t_s: float | None = None
+    samples: list[tuple[float, float]] = field(default_factory=list)
+
+    def check(self, t_s: float, p: FloatArray) -> float:
+        c = self.world.distance(p) - self.body_radius_m
+        if c < self.min_clearance_m:
+            self.min_clearance_m = c
+        if c < 0 and not self.collided:
+            self.collided = True
+            self.first_collision_t_s = t_s
+        return c
+
+
+class Simulation:
+    """Plant + autopilot + world + sensor models, seeded.
+
+    Parameters
+    ----------
+    settings : rnav's settings (vehicle, camera, sim sections).
+    world : the obstacles.
+    seed : fixes the sensor noise, the simulated network's distortion and the wind.
+    """
+
+    def __init__(self, settings: Settings, world: World, seed: int = 0) -> None:
+        self.settings = settings
+        self.world = world
+        sim = settings.sim
+        self.rng = np.random.default_rng(seed)
+        wind = None
+        if sim.wind_gust_std_m_s > 0 or any(sim.wind_mean_m_s):
+            wind = WindModel(np.asarray(sim.wind_mean_m_s, float), sim.wind_gust_std_m_s, sim.wind_gust_tau_s,
+                             np.random.default_rng(seed + 1))
+        self.plant = Plant(settings.plant_quad(), sim.physics_rate_hz, sim.motor_time_constant_s, wind=wind)
+        self.autopilot = SimAutopilot(self.plant, AutopilotConfig(offboard_loss_timeout_s=sim.offboard_loss_timeout_s))
+        self.intrinsics: CameraIntrinsics = settings.camera.camera_intrinsics()
+        self.extrinsics = settings.camera.camera_extrinsics()
+        self.renderer = Renderer(world, self.intrinsics)
+        self.sensor = D435iModel(sim.artifacts, np.random.default_rng(seed + 2))
+        self.depth_net = SimulatedDepthNet(sim.depth_net, np.random.default_rng(seed + 3))
+        self.collisions = CollisionMonitor(world, settings.vehicle.body_radius_m)
+        self._noise_rng = np.random.default_rng(seed + 4)
+        self.frames_rendered = 0
+        self.render_ms: list[float] = []
+
+    @property
+    def t_s(self) -> float:
+        return self.autopilot.t_s
+
+    def advance_to(self, t_s: float) -> None:
+        if t_s > self.autopilot.t_s:
+            self.autopilot.advance_to(t_s)
+            self.collisions.check(self.autopilot.t_s, self.plant.x[0:3])
+
+    def truth(self) -> VehicleState:
+        return self.autopilot.state()
+
+    def estimate(self, t_s: float) -> VehicleState:
+        """The autopilot's state estimate at ``t_s``: the truth plus configured noise."""
+        self.advance_to(t_s)
+        x = self.plant.x.copy()
+        s = self.settings.sim.state_noise_pos_m
+        if s > 0:
+            x[0:3] += s * self._noise_rng.standard_normal(3)
+        return VehicleState.from_vector(t_s, x)
+
+    def camera_pose(self) -> tuple[FloatArray, FloatArray]:
+        """(p_world_cam, R_world_cam) of the camera now."""
+        R_wb = quat_to_rot(self.plant.x[6:10])
+        p = self.plant.x[0:3] + R_wb @ self.extrinsics.t_body_cam_m
+        return p, R_wb @ self.extrinsics.R_body_cam
+
+    def capture(self, t_s: float, seq: int) -> RgbdFrame:
+        """Render and sense one frame at ``t_s``."""
+        import time
+
+        self.advance_to(t_s)
+        t0 = time.perf_counter()
+        p, R = self.camera_pose()
+        view = self.renderer.render(p, R)
+        self.render_ms.append((time.perf_counter() - t0) * 1e3)
+        depth = self.sensor.sense(view.depth_m)
+        self.frames_rendered += 1
+        return RgbdFrame(t_s=t_s, seq=seq, rgb=view.rgb, depth_m=depth, intrinsics=self.intrinsics,
+                         device_t_s=t_s, truth_depth_m=view.depth_m)

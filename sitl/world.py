@@ -1,0 +1,254 @@
+"""Obstacle worlds: the file schema, the generators, and the ground-truth geometry.
+
+A world file (sitl/worlds/*.yaml) lists obstacles in local NED (the take-off point is the
+origin, the ground is the plane down = 0):
+
+- ``{type: cylinder, north_m, east_m, radius_m, height_m}``: a vertical pole standing on the ground;
+- ``{type: box, north_m, east_m, down_m, size_m: [n, e, d], yaw_deg}``: centred at (north, east, down);
+- ``{type: sphere, north_m, east_m, down_m, radius_m}``;
+- ``{type: forest, seed, density_per_m2, radius_m: [min, max], region: {north_m: [a, b], east_m: [a, b]},
+  height_m, min_gap_m}``: random poles, at least ``min_gap_m`` apart (surface to surface).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from app.core.types import FloatArray
+from app.yamlio import read_yaml_file, validate_document
+
+WORLDS_DIR = Path(__file__).resolve().parent / "worlds"
+MAX_OBSTACLES = 5000
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class Cylinder(_Strict):
+    type: Literal["cylinder"]
+    north_m: float = Field(ge=-1e4, le=1e4)
+    east_m: float = Field(ge=-1e4, le=1e4)
+    radius_m: float = Field(gt=0, le=50)
+    height_m: float = Field(gt=0, le=500)
+    color: tuple[int, int, int] | None = None
+
+
+class Box(_Strict):
+    type: Literal["box"]
+    north_m: float = Field(ge=-1e4, le=1e4)
+    east_m: float = Field(ge=-1e4, le=1e4)
+    down_m: float = Field(ge=-500, le=10)
+    size_m: tuple[float, float, float]
+    yaw_deg: float = Field(0.0, ge=-360, le=360)
+    color: tuple[int, int, int] | None = None
+
+    @model_validator(mode="after")
+    def _size(self) -> Box:
+        if min(self.size_m) <= 0 or max(self.size_m) > 1000:
+            raise ValueError("size_m entries must be in (0, 1000] m")
+        return self
+
+
+class Sphere(_Strict):
+    type: Literal["sphere"]
+    north_m: float = Field(ge=-1e4, le=1e4)
+    east_m: float = Field(ge=-1e4, le=1e4)
+    down_m: float = Field(ge=-500, le=10)
+    radius_m: float = Field(gt=0, le=100)
+    color: tuple[int, int, int] | None = None
+
+
+class Region(_Strict):
+    north_m: tuple[float, float]
+    east_m: tuple[float, float]
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Region:
+        if self.north_m[1] <= self.north_m[0] or self.east_m[1] <= self.east_m[0]:
+            raise ValueError("region bounds must be [min, max] with min < max")
+        if (self.north_m[1] - self.north_m[0]) * (self.east_m[1] - self.east_m[0]) > 1e6:
+            raise ValueError("region larger than 1 km^2")
+        return self
+
+
+class Forest(_Strict):
+    type: Literal["forest"]
+    seed: int = Field(0, ge=0)
+    density_per_m2: float = Field(gt=0, le=1.0)
+    radius_m: tuple[float, float] = (0.1, 0.4)
+    region: Region
+    height_m: float = Field(6.0, gt=0, le=100)
+    min_gap_m: float = Field(1.2, ge=0, le=20, description="surface-to-surface distance between trees, m")
+    keep_clear: list[tuple[float, float, float]] = Field(
+        default_factory=lambda: [(0.0, 0.0, 2.0)], description="(north, east, radius) discs without trees"
+    )
+
+    @model_validator(mode="after")
+    def _radii(self) -> Forest:
+        if not 0 < self.radius_m[0] <= self.radius_m[1] <= 5:
+            raise ValueError("radius_m must be [min, max] with 0 < min <= max <= 5")
+        return self
+
+
+Obstacle = Annotated[Cylinder | Box | Sphere | Forest, Field(discriminator="type")]
+
+
+class WorldFile(_Strict):
+    name: str = Field("world", min_length=1, max_length=100)
+    description: str = ""
+    obstacles: list[Obstacle] = Field(default_factory=list, max_length=MAX_OBSTACLES)
+
+
+@dataclass(frozen=True, eq=False)
+class World:
+    """Ground-truth geometry, as arrays (NED, metres).
+
+    Attributes
+    ----------
+    cylinders : (n, 5) north, east, radius, down of the top (= -height), down of the bottom (0).
+    boxes : (n, 8) centre north/east/down, half sizes n/e/d, cos(yaw), sin(yaw).
+    spheres : (n, 4) centre north/east/down, radius.
+    colors : (n_cyl + n_box + n_sph, 3) uint8 base colours, cylinders first.
+    """
+
+    name: str
+    cylinders: FloatArray
+    boxes: FloatArray
+    spheres: FloatArray
+    colors: np.ndarray
+
+    @property
+    def n_obstacles(self) -> int:
+        return len(self.cylinders) + len(self.boxes) + len(self.spheres)
+
+    def distance(self, p: FloatArray) -> float:
+        """Signed distance (m) from point ``p`` (3,) NED to the nearest obstacle surface (not the ground)."""
+        d = math.inf
+        if len(self.cylinders):
+            c = self.cylinders
+            dr = np.hypot(p[0] - c[:, 0], p[1] - c[:, 1]) - c[:, 2]
+            dz = np.maximum(c[:, 3] - p[2], p[2] - c[:, 4])  # >0 above the top or below the bottom
+            outside = np.hypot(np.maximum(dr, 0), np.maximum(dz, 0))
+            inside = np.minimum(np.maximum(dr, dz), 0.0)
+            d = min(d, float((outside + inside).min()))
+        if len(self.boxes):
+            b = self.boxes
+            rel = p[None, :] - b[:, 0:3]
+            ln = b[:, 6] * rel[:, 0] + b[:, 7] * rel[:, 1]
+            le = -b[:, 7] * rel[:, 0] + b[:, 6] * rel[:, 1]
+            q = np.abs(np.stack([ln, le, rel[:, 2]], axis=1)) - b[:, 3:6]
+            outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+            inside = np.minimum(q.max(axis=1), 0.0)
+            d = min(d, float((outside + inside).min()))
+        if len(self.spheres):
+            s = self.spheres
+            d = min(d, float((np.linalg.norm(p[None, :] - s[:, 0:3], axis=1) - s[:, 3]).min()))
+        return d
+
+    def surface_points(self, spacing_m: float = 0.2) -> FloatArray:
+        """Points (n, 3) on the obstacle surfaces, for plots and tests."""
+        pts = []
+        for c in self.cylinders:
+            n = max(8, int(2 * math.pi * c[2] / spacing_m))
+            a = np.linspace(0, 2 * math.pi, n, endpoint=False)
+            for z in np.arange(c[4], c[3], -spacing_m):
+                pts.append(np.stack([c[0] + c[2] * np.cos(a), c[1] + c[2] * np.sin(a), np.full(n, z)], 1))
+        return np.concatenate(pts) if pts else np.zeros((0, 3))
+
+
+_PALETTE = np.array(
+    [[139, 90, 43], [120, 72, 40], [160, 110, 60], [200, 60, 50], [60, 90, 180], [220, 200, 60], [90, 90, 90]],
+    dtype=np.uint8,
+)
+
+
+def _forest_cylinders(f: Forest) -> list[tuple[float, float, float, float]]:
+    """Random poles by dart throwing with a surface gap; deterministic for the seed."""
+    rng = np.random.default_rng(f.seed)
+    area = (f.region.north_m[1] - f.region.north_m[0]) * (f.region.east_m[1] - f.region.east_m[0])
+    target = int(round(f.density_per_m2 * area))
+    trees: list[tuple[float, float, float, float]] = []
+    attempts = 0
+    while len(trees) < target and attempts < target * 200:
+        attempts += 1
+        n = rng.uniform(*f.region.north_m)
+        e = rng.uniform(*f.region.east_m)
+        r = rng.uniform(*f.radius_m)
+        if any(math.hypot(n - kn, e - ke) < kr + r for kn, ke, kr in f.keep_clear):
+            continue
+        if any(math.hypot(n - tn, e - te) < tr + r + f.min_gap_m for tn, te, tr, _ in trees):
+            continue
+        trees.append((n, e, r, f.height_m))
+    return trees
+
+
+def build_world(wf: WorldFile, seed_override: int | None = None) -> World:
+    """Expand generators and pack the geometry into arrays.
+
+    ``seed_override`` replaces every forest generator's seed (benchmarks draw worlds this way).
+    """
+    cyl: list[list[float]] = []
+    box: list[list[float]] = []
+    sph: list[list[float]] = []
+    cyl_col: list[tuple[int, int, int]] = []
+    box_col: list[tuple[int, int, int]] = []
+    sph_col: list[tuple[int, int, int]] = []
+    k = 0
+    for ob in wf.obstacles:
+        if isinstance(ob, Forest):
+            f = ob if seed_override is None else ob.model_copy(update={"seed": seed_override})
+            for n, e, r, h in _forest_cylinders(f):
+                cyl.append([n, e, r, -h, 0.0])
+                cyl_col.append(tuple(int(x) for x in _PALETTE[k % 3]))  # type: ignore[arg-type]
+                k += 1
+        elif isinstance(ob, Cylinder):
+            cyl.append([ob.north_m, ob.east_m, ob.radius_m, -ob.height_m, 0.0])
+            cyl_col.append(ob.color or tuple(int(x) for x in _PALETTE[k % len(_PALETTE)]))  # type: ignore[arg-type]
+            k += 1
+        elif isinstance(ob, Box):
+            yaw = math.radians(ob.yaw_deg)
+            half = [s / 2 for s in ob.size_m]
+            box.append([ob.north_m, ob.east_m, ob.down_m, *half, math.cos(yaw), math.sin(yaw)])
+            box_col.append(ob.color or tuple(int(x) for x in _PALETTE[3 + k % 4]))  # type: ignore[arg-type]
+            k += 1
+        elif isinstance(ob, Sphere):
+            sph.append([ob.north_m, ob.east_m, ob.down_m, ob.radius_m])
+            sph_col.append(ob.color or tuple(int(x) for x in _PALETTE[3 + k % 4]))  # type: ignore[arg-type]
+            k += 1
+    colors = np.array(cyl_col + box_col + sph_col, dtype=np.uint8).reshape(-1, 3)
+    return World(
+        name=wf.name,
+        cylinders=np.array(cyl, dtype=float).reshape(-1, 5),
+        boxes=np.array(box, dtype=float).reshape(-1, 8),
+        spheres=np.array(sph, dtype=float).reshape(-1, 4),
+        colors=colors,
+    )
+
+
+def resolve_world(name_or_path: str | Path) -> Path:
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml") or p.exists():
+        return p
+    return WORLDS_DIR / f"{name_or_path}.yaml"
+
+
+def load_world_file(name_or_path: str | Path) -> WorldFile:
+    """Read and validate a world file; raises :class:`app.yamlio.InputError`."""
+    path = resolve_world(name_or_path)
+    wf: WorldFile = validate_document(WorldFile, read_yaml_file(path, "world"), str(path), "world")
+    return wf
+
+
+def load_world(name_or_path: str | Path, seed_override: int | None = None) -> World:
+    return build_world(load_world_file(name_or_path), seed_override)
+
+
+def shipped_worlds() -> list[str]:
+    return sorted(p.stem for p in WORLDS_DIR.glob("*.yaml"))

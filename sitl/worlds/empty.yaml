@@ -1,0 +1,4 @@
+# Nothing but the ground: the tracking baseline.
+name: empty
+description: no obstacles
+obstacles: []
