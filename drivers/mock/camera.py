@@ -1,0 +1,77 @@
+"""The mock camera: renders the simulated world at the camera rate, through the D435i model.
+
+Frames are stamped with their exposure time and delivered ``latency_s`` later into a
+newest-only slot, like the RealSense driver does.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+
+from app.clock import Clock
+from app.core.types import CameraIntrinsics, RgbdFrame
+from drivers.slot import LatestSlot
+from sitl.sim import Simulation
+
+
+class MockCamera:
+    """RgbdCamera over :class:`sitl.sim.Simulation`.
+
+    Parameters
+    ----------
+    sim : the simulation (shared with the mock drone).
+    clock : the runtime's clock.
+    rate_hz : frame rate, Hz.
+    latency_s : exposure-to-delivery delay, s.
+    """
+
+    def __init__(self, sim: Simulation, clock: Clock, rate_hz: float = 60.0, latency_s: float = 0.01) -> None:
+        self.sim, self.clock = sim, clock
+        self.period_s = 1.0 / rate_hz
+        self.latency_s = latency_s
+        self._slot: LatestSlot[RgbdFrame] = LatestSlot()
+        self._task: asyncio.Task[None] | None = None
+        self._seq = 0
+        # Fault hooks: frames stop (paused) or are held back and released together (burst).
+        self.paused = False
+        self.extra_delay_s = 0.0
+        self.transform = None  # optional callable(frame) -> frame, for corrupted-data faults
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self.sim.intrinsics
+
+    async def start(self) -> None:
+        if self._task is None:
+            self._task = asyncio.create_task(self._run(), name="mock-camera")
+
+    async def _run(self) -> None:
+        t_next = self.clock.now()
+        while True:
+            t_next += self.period_s
+            await self.clock.sleep_until(t_next)
+            if self.paused:
+                continue
+            self._seq += 1
+            frame = self.sim.capture(t_next, self._seq)
+            if self.transform is not None:
+                frame = self.transform(frame)
+            delay = self.latency_s + self.extra_delay_s
+            if delay > 0:
+                asyncio.get_running_loop().call_later(delay, self._slot.put, frame)
+            else:
+                self._slot.put(frame)
+
+    def latest(self) -> RgbdFrame | None:
+        return self._slot.latest()
+
+    async def wait_frame(self, after_seq: int, timeout_s: float) -> RgbdFrame | None:
+        return await self._slot.wait_newer(after_seq, timeout_s, key=lambda f: f.seq)
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
