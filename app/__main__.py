@@ -1,0 +1,159 @@
+"""rnav's command line: ``rnav sim | report | ...`` (``rnav --help``)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from app import __version__
+from app.yamlio import FieldError, InputError
+
+log = logging.getLogger("rnav")
+
+
+def _setup_logging(verbose: int) -> None:
+    level = logging.WARNING if verbose == 0 else (logging.INFO if verbose == 1 else logging.DEBUG)
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+def _print_summary(s: dict[str, Any], folder: Path) -> None:
+    def f(x: Any, fmt: str = ".2f") -> str:
+        return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, fmt)
+
+    verdict = "COLLIDED" if s["collided"] else ("reached the goal" if s["reached_goal"] else "did NOT reach the goal")
+    print(f"\n{s['world']} / {s['mission']} at {s['cruise_speed_m_s']:g} m/s, seed {s['seed']}: {verdict}")
+    print(f"  mission end      {s['mission_state']} {s.get('mission_reason', '')}".rstrip())
+    print(f"  min clearance    {f(s['min_clearance_m'])} m (body sphere to obstacle surfaces, ground truth)")
+    print(f"  min CBF h        {f(s['min_cbf'])} m^2")
+    print(f"  flight           {f(s['flight_time_s'], '.1f')} s, {f(s['path_length_m'], '.1f')} m, "
+          f"max {f(s['max_speed_m_s'])} m/s, mean {f(s['mean_speed_m_s'])} m/s")
+    n, p = s["nmpc_ms"], s["perception_ms"]
+    print(f"  NMPC step        median {f(n['median'], '.3f')} ms, p95 {f(n['p95'], '.3f')} ms, max {f(n['max'], '.3f')} ms")
+    print(f"  perception       median {f(p['median'], '.3f')} ms, p95 {f(p['p95'], '.3f')} ms")
+    if s.get("wall_over_sim") is not None:
+        print(f"  wall / sim time  {f(s['wall_time_s'], '.1f')} s / {f(s['sim_time_s'], '.1f')} s = {f(s['wall_over_sim'])}")
+    if s.get("faults"):
+        print(f"  faults           {', '.join(s['faults'])}")
+    print(f"  wrote            {folder}/summary.json, flight.csv, record.json, report.png")
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from app.mission import load_mission
+    from app.settings import load_settings
+    from app.simulate import fly_simulated, save
+    from sitl.world import load_world
+
+    settings = load_settings(args.config)
+    mission = load_mission(args.mission)
+    if args.speed is not None:
+        if not 0 < args.speed <= 15:
+            raise InputError("--speed", "argument", [FieldError("speed", "must be in (0, 15] m/s")])
+        mission = mission.with_speed(args.speed)
+    world = load_world(args.world, seed_override=args.world_seed)
+    if args.autopilot == "mavlink":
+        from app.fly import sim_via_mavlink
+
+        return sim_via_mavlink(args, settings, mission)
+    total = float(sum(
+        math.dist(a, b) for a, b in zip(mission.path_m()[:-1], mission.path_m()[1:], strict=False)
+    ))
+    bar = tqdm(total=round(total, 1), unit="m", desc="flying", disable=args.quiet, file=sys.stderr,
+               bar_format="{desc} {percentage:3.0f}%|{bar:20}| {n:.1f}/{total:.1f} m {postfix}")
+
+    def progress(p: Any) -> None:
+        done = max(0.0, min(total, total - p.dist_to_goal_m))
+        bar.n = round(done, 1)
+        ttc = "inf" if not math.isfinite(p.min_ttc_s) else f"{p.min_ttc_s:.1f}s"
+        bar.set_postfix_str(f"t={p.t_s:5.1f}s {p.state.value:<9} v={p.speed_m_s:4.1f}m/s ttc={ttc} pts={p.n_points}")
+        if args.quiet:
+            return
+
+    label_world = Path(args.world).stem
+    label_mission = Path(args.mission).stem
+    res = fly_simulated(settings, mission, world, seed=args.seed, realtime=args.realtime, progress=progress,
+                        mission_label=label_mission, world_label=label_world)
+    bar.close()
+    run_name = args.run_name or f"{time.strftime('%Y%m%d-%H%M%S')}-{label_world}-{mission.cruise_speed_m_s:g}ms-s{args.seed}"
+    folder = Path(args.out) / run_name
+    save(res, folder, report=not args.no_report)
+    latest = Path(args.out) / "latest"
+    try:
+        if latest.is_symlink() or latest.exists():
+            latest.unlink()
+        latest.symlink_to(run_name)
+    except OSError:
+        pass
+    _print_summary(res.summary, folder)
+    ok = res.summary["reached_goal"] and not res.summary["collided"]
+    return 0 if ok else 3
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from app.report import load_record, render_report
+
+    folder = Path(args.record)
+    if not (folder / "flight.csv").exists():
+        print(f"rnav report: {folder} has no flight.csv (expected a flight record folder)", file=sys.stderr)
+        return 2
+    cols, record, summary = load_record(folder)
+    out = render_report(cols, record, summary, Path(args.out) if args.out else folder / "report.png")
+    if summary:
+        _print_summary(summary, folder)
+    print(f"wrote {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rnav", description="Reactive collision avoidance for PX4 quadrotors (CBF-NMPC).")
+    p.add_argument("--version", action="version", version=f"rnav {__version__}")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-v info, -vv debug)")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("sim", help="fly a mission in the built-in simulator")
+    s.add_argument("--world", default="forest", help="world file or shipped name (forest, poles, soccer_goal, indoor, empty)")
+    s.add_argument("--mission", default="default", help="mission file or name in config/missions")
+    s.add_argument("--config", default="sim", help="settings file or profile name in config/ (default: sim)")
+    s.add_argument("--seed", type=int, default=0, help="sensor noise, network distortion and wind")
+    s.add_argument("--world-seed", type=int, default=None, help="replace the forest generators' seed")
+    s.add_argument("--out", default="out", help="parent folder of the run folder (default: out)")
+    s.add_argument("--run-name", default=None, help="name of the run folder (default: time-world-speed-seed)")
+    s.add_argument("--speed", type=float, default=None, help="cruise speed override, m/s")
+    s.add_argument("--realtime", action="store_true", help="wall-clock pace instead of lock-step")
+    s.add_argument("--autopilot", choices=["builtin", "mavlink"], default="builtin",
+                   help="builtin: in-process mock drone; mavlink: MAVSDK against `rnav mock-px4`")
+    s.add_argument("--no-report", action="store_true", help="skip report.png")
+    s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_sim)
+
+    r = sub.add_parser("report", help="render a flight record's plots and summary")
+    r.add_argument("record", help="a run folder (with flight.csv and record.json)")
+    r.add_argument("--out", default=None, help="PNG to write (default: RECORD/report.png)")
+    r.set_defaults(func=cmd_report)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _setup_logging(args.verbose)
+    try:
+        return int(args.func(args))
+    except InputError as e:
+        print(f"rnav: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("rnav: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+

@@ -1,0 +1,157 @@
+"""Flight records: one row per control step, the risk points, the events, and the summary.
+
+Every flight, real or simulated, writes a folder:
+
+- ``flight.csv``: one row per control step (columns in :data:`COLUMNS`; the pose columns are
+  the simulator's ground truth in simulation, the autopilot's estimate otherwise);
+- ``record.json``: settings, mission, world, events and faults, risk points per frame,
+  perception timings;
+- ``summary.json``: the figures of the flight (see :func:`summarize`);
+- ``report.png``: the plots (:mod:`app.report`).
+
+Files are written to a temporary name and renamed, so a reader never sees half a file.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+COLUMNS = [
+    "t_s", "north_m", "east_m", "down_m", "vn_m_s", "ve_m_s", "vd_m_s", "qw", "qx", "qy", "qz",
+    "min_cbf", "min_ttc_s", "nu", "nmpc_ms", "nmpc_status", "qp_iter", "slack", "n_points",
+    "action", "mission_state", "sp_roll_rate_rad_s", "sp_pitch_rate_rad_s", "sp_yaw_rate_rad_s",
+    "sp_thrust", "ref_north_m", "ref_east_m", "ref_down_m", "est_north_m", "est_east_m", "est_down_m",
+    "clearance_m",
+]
+
+
+def write_atomic(path: Path, data: str | bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    mode = "wb" if isinstance(data, bytes) else "w"
+    with open(tmp, mode) as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _stats(xs: list[float]) -> dict[str, float]:
+    a = np.asarray([x for x in xs if math.isfinite(x)], dtype=float)
+    if a.size == 0:
+        return {"median": math.nan, "p95": math.nan, "max": math.nan}
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(a.max())}
+
+
+def _json_safe(x: Any) -> Any:
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, np.floating):
+        return _json_safe(float(x))
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.ndarray):
+        return _json_safe(x.tolist())
+    return x
+
+
+@dataclass
+class FlightRecorder:
+    """Collects a flight as it happens (appends only; cheap per control step)."""
+
+    rows: list[list[Any]] = field(default_factory=list)
+    risk_points: list[tuple[float, list[list[float]], str]] = field(default_factory=list)
+    events: list[dict[str, Any]] = field(default_factory=list)
+    perception_ms: list[float] = field(default_factory=list)
+    network_ms: list[float] = field(default_factory=list)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def row(self, **values: Any) -> None:
+        self.rows.append([values.get(c, math.nan) for c in COLUMNS])
+
+    def points(self, t_s: float, pts: np.ndarray, source: str) -> None:
+        self.risk_points.append((t_s, np.round(pts, 3).tolist(), source))
+
+    def event(self, t_s: float, kind: str, detail: str = "", **extra: Any) -> None:
+        self.events.append({"t_s": round(t_s, 4), "kind": kind, "detail": detail, **extra})
+
+    def column(self, name: str) -> np.ndarray:
+        i = COLUMNS.index(name)
+        vals = [r[i] for r in self.rows]
+        try:
+            return np.asarray(vals, dtype=float)
+        except (TypeError, ValueError):
+            return np.asarray(vals, dtype=object)
+
+    def csv_text(self) -> str:
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(COLUMNS)
+        for r in self.rows:
+            w.writerow([f"{v:.6g}" if isinstance(v, float) else v for v in r])
+        return buf.getvalue()
+
+    def save(self, folder: Path, summary: dict[str, Any]) -> None:
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        write_atomic(folder / "flight.csv", self.csv_text())
+        rec = {
+            "meta": self.meta,
+            "events": self.events,
+            "risk_points": [{"t_s": t, "points": p, "source": s} for t, p, s in self.risk_points],
+            "perception_ms": self.perception_ms,
+            "network_ms": self.network_ms,
+        }
+        write_atomic(folder / "record.json", json.dumps(_json_safe(rec)))
+        write_atomic(folder / "summary.json", json.dumps(_json_safe(summary), indent=2))
+
+
+def summarize(rec: FlightRecorder, extra: dict[str, Any]) -> dict[str, Any]:
+    """The flight's figures from its rows; ``extra`` adds what only the caller knows
+    (``reached_goal``, ``collided``, ``min_clearance_m``, ``world``...)."""
+    t = rec.column("t_s")
+    flying = np.array([r[COLUMNS.index("mission_state")] in ("flying", "holding", "braking") for r in rec.rows])
+    p = np.stack([rec.column("north_m"), rec.column("east_m"), rec.column("down_m")], axis=1) if rec.rows else np.zeros((0, 3))
+    v = np.stack([rec.column("vn_m_s"), rec.column("ve_m_s"), rec.column("vd_m_s")], axis=1) if rec.rows else np.zeros((0, 3))
+    speed = np.linalg.norm(v, axis=1) if len(v) else np.zeros(0)
+    fly_t = t[flying] if len(t) else t
+    min_cbf = rec.column("min_cbf") if rec.rows else np.zeros(0)
+    finite_cbf = min_cbf[np.isfinite(min_cbf)] if len(min_cbf) else min_cbf
+    status = [r[COLUMNS.index("nmpc_status")] for r in rec.rows]
+    path = float(np.linalg.norm(np.diff(p[flying], axis=0), axis=1).sum()) if flying.sum() > 1 else 0.0
+    flight_time = float(fly_t[-1] - fly_t[0]) if len(fly_t) > 1 else 0.0
+    summary: dict[str, Any] = {
+        "reached_goal": False,
+        "collided": False,
+        "min_clearance_m": math.nan,
+        "min_cbf": float(finite_cbf.min()) if len(finite_cbf) else math.inf,
+        "flight_time_s": flight_time,
+        "max_speed_m_s": float(speed[flying].max()) if flying.any() else 0.0,
+        "mean_speed_m_s": path / flight_time if flight_time > 0 else 0.0,
+        "path_length_m": path,
+        "nmpc_ms": _stats(list(rec.column("nmpc_ms")) if rec.rows else []),
+        "perception_ms": _stats(rec.perception_ms),
+        "network_ms": _stats(rec.network_ms),
+        "cbf_negative_fraction": float((finite_cbf < 0).mean()) if len(finite_cbf) else 0.0,
+        "nmpc_failed_steps": int(sum(1 for s in status if s not in ("OK", "SOFTENED", "", "none"))),
+        "nmpc_softened_steps": int(sum(1 for s in status if s == "SOFTENED")),
+        "control_steps": len(rec.rows),
+        "events": len(rec.events),
+    }
+    summary.update(extra)
+    return summary

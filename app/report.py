@@ -1,0 +1,131 @@
+"""Flight report figure: top-down path with obstacles and risk points, minimum CBF value,
+speed and NMPC solve time over time. Also ``rnav report RECORD`` (re-renders a saved record)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Circle, Polygon  # noqa: E402
+
+
+def load_record(folder: Path) -> tuple[dict[str, np.ndarray], dict[str, Any], dict[str, Any]]:
+    """(columns of flight.csv, record.json, summary.json) of a saved flight."""
+    folder = Path(folder)
+    with open(folder / "flight.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    header, data = rows[0], rows[1:]
+    cols: dict[str, np.ndarray] = {}
+    for i, name in enumerate(header):
+        vals = [r[i] for r in data]
+        try:
+            cols[name] = np.array([float(v) if v not in ("", "nan") else math.nan for v in vals])
+        except ValueError:
+            cols[name] = np.array(vals, dtype=object)
+    record = json.loads((folder / "record.json").read_text())
+    summary = json.loads((folder / "summary.json").read_text()) if (folder / "summary.json").exists() else {}
+    return cols, record, summary
+
+
+def _draw_world(ax: Any, world: dict[str, Any]) -> None:
+    for c in world.get("cylinders", []):
+        ax.add_patch(Circle((c[1], c[0]), c[2], color="saddlebrown", alpha=0.8, lw=0))
+    for b in world.get("boxes", []):
+        n, e, _d, hn, he, _hd, cy, sy = b
+        corners = []
+        for sn, se in ((1, 1), (1, -1), (-1, -1), (-1, 1)):
+            ln, le = sn * hn, se * he
+            corners.append((e + sy * ln + cy * le, n + cy * ln - sy * le))
+        ax.add_patch(Polygon(corners, color="slategray", alpha=0.7, lw=0))
+    for s in world.get("spheres", []):
+        ax.add_patch(Circle((s[1], s[0]), s[3], color="steelblue", alpha=0.7, lw=0))
+
+
+def render_report(cols: dict[str, np.ndarray], record: dict[str, Any], summary: dict[str, Any], out_png: Path) -> Path:
+    """Write the four-panel report figure."""
+    t = cols["t_s"]
+    t0 = t[0] if len(t) else 0.0
+    tt = t - t0
+    fig = plt.figure(figsize=(13, 8.5), constrained_layout=True)
+    gs = fig.add_gridspec(3, 2, width_ratios=[1.15, 1])
+    ax_map = fig.add_subplot(gs[:, 0])
+    ax_cbf = fig.add_subplot(gs[0, 1])
+    ax_v = fig.add_subplot(gs[1, 1], sharex=ax_cbf)
+    ax_ms = fig.add_subplot(gs[2, 1], sharex=ax_cbf)
+
+    meta = record.get("meta", {})
+    _draw_world(ax_map, meta.get("world_geometry", {}))
+    pts = [p for r in record.get("risk_points", []) for p in r["points"]]
+    if pts:
+        P = np.array(pts)
+        ax_map.scatter(P[:, 1], P[:, 0], s=3, c="red", alpha=0.25, label="risk points", lw=0)
+    ax_map.plot(cols["ref_east_m"], cols["ref_north_m"], "--", color="gray", lw=1, label="reference")
+    sc = ax_map.scatter(cols["east_m"], cols["north_m"], c=np.hypot(np.hypot(cols["vn_m_s"], cols["ve_m_s"]), cols["vd_m_s"]),
+                        s=2, cmap="viridis", label="path (colour: speed)")
+    fig.colorbar(sc, ax=ax_map, label="speed [m/s]", shrink=0.6)
+    goal = meta.get("goal_ned_m")
+    if goal:
+        ax_map.plot(goal[1], goal[0], "*", color="gold", ms=16, mec="k", label="goal")
+    ax_map.plot(0, 0, "s", color="k", ms=6, label="take-off")
+    ax_map.set_aspect("equal")
+    ax_map.set_xlabel("east [m]")
+    ax_map.set_ylabel("north [m]")
+    n = cols["north_m"][np.isfinite(cols["north_m"])]
+    e = cols["east_m"][np.isfinite(cols["east_m"])]
+    if len(n):
+        ax_map.set_ylim(min(n.min(), 0) - 2, max(n.max(), goal[0] if goal else 0) + 2)
+        half = max(6.0, float(np.abs(e).max()) + 3)
+        ax_map.set_xlim(-half, half)
+    ax_map.legend(loc="lower right", fontsize=8)
+    verdict = "COLLIDED" if summary.get("collided") else ("goal reached" if summary.get("reached_goal") else "goal NOT reached")
+    ax_map.set_title(
+        f"{meta.get('world', '?')} / {meta.get('mission', '?')} @ {meta.get('cruise_speed_m_s', '?')} m/s: {verdict}\n"
+        f"min clearance {summary.get('min_clearance_m', float('nan')):.2f} m, min h {summary.get('min_cbf', float('nan')):.2f} m^2"
+    )
+
+    cbf = cols["min_cbf"]
+    ax_cbf.plot(tt, cbf, lw=1, color="tab:blue", label="min h_k (risk points)")
+    if "clearance_m" in cols and np.isfinite(cols["clearance_m"]).any():
+        ax_cbf2 = ax_cbf.twinx()
+        ax_cbf2.plot(tt, cols["clearance_m"], lw=1, color="tab:green", alpha=0.7)
+        ax_cbf2.set_ylabel("true clearance [m]", color="tab:green")
+    ax_cbf.axhline(0.0, color="red", lw=0.8)
+    ax_cbf.set_ylabel("min CBF h [m^2]")
+    finite = cbf[np.isfinite(cbf)]
+    if len(finite):
+        ax_cbf.set_ylim(min(-0.5, finite.min() - 0.5), min(30.0, finite.max() + 1))
+    ax_cbf.legend(loc="upper right", fontsize=8)
+
+    speed = np.hypot(np.hypot(cols["vn_m_s"], cols["ve_m_s"]), cols["vd_m_s"])
+    ax_v.plot(tt, speed, lw=1, color="tab:purple", label="speed")
+    if "nu" in cols:
+        ax_nu = ax_v.twinx()
+        ax_nu.plot(tt, cols["nu"], lw=0.8, color="tab:orange", alpha=0.8)
+        ax_nu.set_ylabel("nu", color="tab:orange")
+        ax_nu.set_ylim(0, 1.05)
+    ax_v.set_ylabel("speed [m/s]")
+
+    ax_ms.plot(tt, cols["nmpc_ms"], lw=0.6, color="tab:gray")
+    ax_ms.set_ylabel("NMPC step [ms]")
+    ax_ms.set_xlabel("time [s]")
+    ms = cols["nmpc_ms"][np.isfinite(cols["nmpc_ms"])]
+    if len(ms):
+        ax_ms.set_ylim(0, float(np.percentile(ms, 99.5)) * 1.3 + 0.1)
+    fig.suptitle("rnav flight report", fontsize=12)
+    out_png = Path(out_png)
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
+def report_folder(folder: Path) -> Path:
+    cols, record, summary = load_record(folder)
+    return render_report(cols, record, summary, Path(folder) / "report.png")

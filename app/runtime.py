@@ -1,0 +1,625 @@
+"""The concurrent loops that fly a mission: perception, control, setpoint stream, watchdog.
+
+One :class:`Runtime` flies one mission through whatever drivers it is given (mock or
+real) on whatever clock (wall or lock-step simulated): the same code in every case.
+
+Loops (each sleeps to absolute deadlines, each input carries its time stamp):
+
+- ``raw perception``: every camera frame, risk points from the sensed depth alone
+  (short range, camera rate);
+- ``network perception``: whenever the depth network is free, the newest frame through
+  the network, depth completion and risk selection (long range, at the network's own
+  rate: a network slower than the camera costs range, not safety); the points of both
+  feed one short-term memory;
+- ``control`` (``control_rate_hz``): state, risk points, reference -> NMPC -> setpoint, with
+  the supervisor's decision applied (bridge, brake, land, stop);
+- ``setpoint stream`` (``setpoint_rate_hz``): sends the newest setpoint; one older than
+  ``setpoint_max_age_s`` stops offboard instead (MAVSDK would resend it forever);
+- the mission sequence itself: connect, arm, take off, offboard, fly, hold, land.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from app.clock import Clock
+from app.core.control.fallback import BrakeController
+from app.core.control.nmpc import Nmpc, NmpcReference
+from app.core.control.output import attitude_thrust_setpoint, motor_setpoint, rate_thrust_setpoint
+from app.core.control.trajectory import MinJerkTrajectory, ReferenceTable
+from app.core.control.weights import sigmoid_nu
+from app.core.perception.completion import CompletionConfig
+from app.core.perception.depth_net import DepthNet
+from app.core.perception.pipeline import Perception, PerceptionConfig
+from app.core.perception.ttc import RiskMemory, SelectorConfig
+from app.core.state_history import StateHistory
+from app.core.types import FlightMode, NmpcResult, NmpcStatus, RgbdFrame, Setpoint, VehicleState
+from app.mission import Mission, MissionState
+from app.record import FlightRecorder
+from app.settings import Settings
+from app.supervisor import Action, Inputs, Limits, decide
+from drivers.aio import Timeout, wait_timeout
+from drivers.base import FlightController, FlightControllerError, RgbdCamera
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Progress:
+    """What the progress display shows, once per simulated second or so."""
+
+    t_s: float
+    state: MissionState
+    p_world_m: np.ndarray
+    speed_m_s: float
+    dist_to_goal_m: float
+    min_ttc_s: float
+    n_points: int
+    action: str
+
+
+@dataclass
+class Outcome:
+    """How the mission ended, from rnav's point of view."""
+
+    state: MissionState
+    reason: str = ""
+    reached_goal: bool = False
+    t_start_s: float = math.nan
+    t_end_s: float = math.nan
+    faults: list[str] = field(default_factory=list)
+
+
+def build_perception(settings: Settings, intr: Any, extr: Any, seed: int = 0) -> Perception:
+    p = settings.perception
+    c = p.completion
+    cfg = PerceptionConfig(
+        selector=SelectorConfig(
+            pool_size_px=p.pool_size_px,
+            max_points=p.max_points,
+            size_m=settings.vehicle.size_m,
+            footprint_margin_m=p.footprint_margin_m,
+            footprint_center=p.footprint_center,
+            min_speed_m_s=p.min_speed_m_s,
+            max_ttc_s=p.max_ttc_s,
+        ),
+        completion=CompletionConfig(
+            order=c.order, space=c.space, ema_alpha=c.ema_alpha, robust=c.robust, depth_min_m=c.depth_min_m,
+            depth_max_m=c.depth_max_m, min_valid_px=c.min_valid_px, max_fit_px=c.max_fit_px,
+            max_condition=c.max_condition, keep_sensed=c.keep_sensed,
+        ),
+        raw_depth_max_m=p.raw_depth_max_m,
+    )
+    return Perception(intr, extr, cfg, seed)
+
+
+def build_nmpc(settings: Settings) -> Nmpc:
+    return Nmpc(settings.controller_quad(), settings.nmpc_config(), codegen=settings.nmpc.codegen,
+                cache_dir=settings.nmpc.cache_dir)
+
+
+class Runtime:
+    """Flies one mission.
+
+    Parameters
+    ----------
+    settings, mission : what to fly and how.
+    fc, camera : the drivers.
+    net : the depth network (None: sensed depth only).
+    clock : wall or lock-step.
+    recorder : where the flight is recorded.
+    truth : the simulator's ground-truth state (None on a real drone: the estimate is recorded).
+    progress : called about once per second with a :class:`Progress`.
+    nmpc : a prebuilt solver (benchmarks reuse one); built from the settings otherwise.
+    controller : "nmpc" (rnav), or a baseline's factory (see bench).
+    """
+
+    def __init__(
+        self,
+        settings: Settings,
+        mission: Mission,
+        fc: FlightController,
+        camera: RgbdCamera,
+        net: DepthNet | None,
+        clock: Clock,
+        recorder: FlightRecorder,
+        truth: Callable[[], VehicleState] | None = None,
+        truth_clearance: Callable[[], float] | None = None,
+        progress: Callable[[Progress], None] | None = None,
+        nmpc: Nmpc | None = None,
+    ) -> None:
+        self.s, self.mission, self.fc, self.camera, self.net, self.clock = settings, mission, fc, camera, net, clock
+        self.rec, self.truth, self.truth_clearance, self.progress = recorder, truth, truth_clearance, progress
+        rt = settings.runtime
+        self.quad = settings.controller_quad()
+        self.nmpc = nmpc if nmpc is not None else build_nmpc(settings)
+        self.cfg = settings.nmpc_config()
+        self.perception_raw = build_perception(settings, camera.intrinsics, settings.camera.camera_extrinsics())
+        self.perception_net = build_perception(settings, camera.intrinsics, settings.camera.camera_extrinsics())
+        self.memory = RiskMemory(settings.perception.point_memory_s, self.cfg.max_points)
+        self.history = StateHistory(1.0)
+        self.brake = BrakeController(self.quad, settings.vehicle.hover_thrust)
+        self.limits = Limits(
+            state_max_age_s=rt.state_max_age_s,
+            perception_hover_age_s=rt.perception_hover_age_s,
+            perception_land_age_s=rt.perception_land_age_s,
+            nmpc_fail_steps=rt.nmpc_fail_steps,
+        )
+        self.state = MissionState.IDLE
+        self.outcome = Outcome(MissionState.IDLE)
+        self._setpoint: Setpoint | None = None
+        self._setpoint_t = -math.inf
+        self._perception_t: float | None = None
+        self._last_frame_seq = 0
+        self._table: ReferenceTable | None = None
+        self._hold_point: np.ndarray | None = None
+        self._hold_yaw = 0.0
+        self._tau = 0.0
+        self._last_result: NmpcResult | None = None
+        self._last_result_t = -math.inf
+        self._fail_streak = 0
+        self._action = Action.NORMAL
+        self._stop_reason: str | None = None
+        self._land_requested: str | None = None
+        self._brake_requested = False
+        self._in_offboard = False
+        self._tasks: list[asyncio.Task[Any]] = []
+        self._min_ttc = math.inf
+        self._n_points = 0
+        self._net_busy = False
+        self._prev_state: VehicleState | None = None
+        self._goal = mission.path_m()[-1]
+        self._best_goal_dist = math.inf
+        self._best_goal_t = 0.0
+        self.reached_goal = False
+
+    # ------------------------------------------------------------------ helpers
+    def _set_state(self, st: MissionState, detail: str = "") -> None:
+        if st != self.state:
+            log.info("mission: %s -> %s %s", self.state.value, st.value, detail)
+            self.rec.event(self.clock.now(), "mission", f"{self.state.value}->{st.value} {detail}".strip())
+            self.state = st
+
+    def _fault(self, kind: str, detail: str) -> None:
+        if kind not in self.outcome.faults:
+            self.outcome.faults.append(kind)
+        log.warning("fault %s: %s", kind, detail)
+        self.rec.event(self.clock.now(), "fault", detail, fault=kind)
+
+    def _spawn(self, coro: Any, name: str) -> None:
+        self._tasks.append(asyncio.create_task(coro, name=name))
+
+    # ------------------------------------------------------------------ perception
+    def _publish(self, frame: RgbdFrame, pts: np.ndarray, source: str) -> None:
+        self.rec.points(frame.t_s, pts, source)
+
+    async def _raw_perception_loop(self) -> None:
+        """Every frame: risk points from the sensed depth (near field)."""
+        seq = 0
+        while True:
+            frame = await self.camera.wait_frame(seq, timeout_s=0.5)
+            if frame is None:
+                continue
+            seq = frame.seq
+            state = self.history.at(frame.t_s)
+            if state is None:
+                continue
+            res, _ = await self.clock.offload(self.perception_raw.process, frame, state, None)
+            self.memory.add(frame.t_s, res.points)
+            self.rec.perception_ms.append(float(res.diagnostics.get("perception_ms", math.nan)))
+            if res.points:
+                self._publish(frame, res.points_world(), "raw")
+            self._perception_t = frame.t_s if self._perception_t is None else max(self._perception_t, frame.t_s)
+
+    async def _net_perception_loop(self) -> None:
+        """Whenever the network is free: the newest frame, completed, for long-range points."""
+        assert self.net is not None
+        net = self.net
+        seq = 0
+        deadline_s = self.s.perception.depth_net.deadline_ms / 1e3
+        latency = self.s.perception.depth_net.simulated_latency_ms / 1e3 if net.name == "simulated" else 0.0
+        while True:
+            frame = await self.camera.wait_frame(seq, timeout_s=0.5)
+            if frame is None:
+                continue
+            seq = frame.seq
+            t0 = self.clock.now()
+            try:
+                rel = await wait_timeout(
+                    self.clock.offload(net.relative_depth_for, frame, sim_latency_s=latency), deadline_s
+                )
+            except Timeout:
+                self._fault("depth_net_deadline", f"inference over {deadline_s * 1e3:.0f} ms: sensed depth only")
+                continue
+            except Exception as e:  # a network failure must not stop the flight
+                self._fault("depth_net_error", f"{type(e).__name__}: {e}")
+                await self.clock.sleep(0.1)
+                continue
+            self.rec.network_ms.append((self.clock.now() - t0) * 1e3 if self.clock.lockstep is False else latency * 1e3)
+            state = self.history.at(frame.t_s)
+            if state is None:
+                continue
+            res, _ = await self.clock.offload(self.perception_net.process, frame, state, rel)
+            self.memory.add(frame.t_s, res.points)
+            self.rec.perception_ms.append(float(res.diagnostics.get("perception_ms", math.nan)))
+            if res.points:
+                self._publish(frame, res.points_world(), "completed")
+            self._perception_t = frame.t_s if self._perception_t is None else max(self._perception_t, frame.t_s)
+
+    # ------------------------------------------------------------------ reference
+    def _reference(self, now: float, state: VehicleState, dt_ctrl: float) -> tuple[NmpcReference, np.ndarray]:
+        N, dt = self.cfg.horizon_steps, self.cfg.dt_s
+        if self._table is not None and self.state == MissionState.FLYING:
+            # Governor: the reference waits for the vehicle when it falls behind (avoidance).
+            x_now, _ = self._table.lookup(np.array([self._tau]))
+            lag = float(np.linalg.norm(x_now[0, 0:3] - state.p_world_m))
+            rate = float(np.clip(1.0 - (lag - 1.0) / 2.0, 0.0, 1.0))
+            self._tau += rate * dt_ctrl
+            ts = self._tau + dt * np.arange(1, N + 1)
+            xr, _ = self._table.lookup(ts)
+            _, ur = self._table.lookup(ts - dt)
+            return NmpcReference(xr, ur), xr[0, 0:3]
+        hold = self._hold_point if self._hold_point is not None else state.p_world_m
+        xr = np.zeros((N, 13))
+        xr[:, 0:3] = hold
+        cy, sy = math.cos(self._hold_yaw / 2), math.sin(self._hold_yaw / 2)
+        xr[:, 6] = cy
+        xr[:, 9] = sy
+        ur = np.full((N, 4), self.quad.hover_thrust_per_motor_N)
+        return NmpcReference(xr, ur), hold
+
+    def _begin_hold(self, state: VehicleState, point: np.ndarray | None = None) -> None:
+        from app.core.geometry import quat_to_euler
+
+        self._hold_point = state.p_world_m.copy() if point is None else np.asarray(point, float).copy()
+        self._hold_yaw = quat_to_euler(state.q_wxyz)[2]
+
+    # ------------------------------------------------------------------ control
+    def _to_setpoint(self, now: float, res: NmpcResult) -> Setpoint:
+        mode = self.s.drivers.mavsdk.setpoint_mode
+        ht = self.s.vehicle.hover_thrust
+        look = self.s.nmpc.horizon_s / self.s.nmpc.horizon_steps * 0.5
+        if mode == "attitude":
+            return attitude_thrust_setpoint(now, res, self.quad, ht, self.cfg.dt_s, look)
+        if mode == "motors":
+            return motor_setpoint(now, res, self.quad)
+        return rate_thrust_setpoint(now, res, self.quad, ht, self.cfg.dt_s, look)
+
+    async def _control_loop(self) -> None:
+        period = 1.0 / self.s.runtime.control_rate_hz
+        t_next = self.clock.now()
+        last_progress = -math.inf
+        while True:
+            t_next += period
+            await self.clock.sleep_until(t_next)
+            now = self.clock.now()
+            if now - t_next > period:  # overran: do not try to catch up
+                t_next = now
+            await self._control_step(now, period)
+            if self.progress is not None and now - last_progress >= 1.0:
+                last_progress = now
+                self._report_progress(now)
+
+    def _report_progress(self, now: float) -> None:
+        st = self.fc.state()
+        if st is None or self.progress is None:
+            return
+        self.progress(
+            Progress(now, self.state, st.p_world_m.copy(), float(np.linalg.norm(st.v_world_m_s)),
+                     float(np.linalg.norm(st.p_world_m - self._goal)), self._min_ttc, self._n_points,
+                     self._action.value)
+        )
+
+    async def _control_step(self, now: float, period: float) -> None:
+        state = self.fc.state()
+        status = self.fc.status()
+        jump = 0.0
+        if state is not None:
+            self.history.add(state)
+            if self._prev_state is not None and state.t_s > self._prev_state.t_s:
+                predicted = self._prev_state.p_world_m + self._prev_state.v_world_m_s * (state.t_s - self._prev_state.t_s)
+                jump = float(np.linalg.norm(state.p_world_m - predicted))
+            self._prev_state = state
+        pilot = self._in_offboard and status.mode not in (FlightMode.OFFBOARD,) and self._stop_reason is None
+        res: NmpcResult | None = None
+        pts = np.zeros((0, 3))
+        if state is not None and state.is_finite():
+            frozen = self._action in (Action.BRAKE, Action.BRAKE_FALLBACK)
+            # While braking on stale perception the last obstacles stay constrained.
+            pts, min_ttc = self.memory.current(
+                now if not frozen else min(now, (self._perception_t or now) + self.s.perception.point_memory_s),
+                state.p_world_m, state.v_world_m_s,
+            )
+            self._min_ttc, self._n_points = min_ttc, len(pts)
+            nu = 1.0
+            if self.s.nmpc.adaptive_weights:
+                nu = sigmoid_nu(min_ttc, self.s.nmpc.sigmoid_a, self.s.nmpc.sigmoid_b, self.s.nmpc.nu_min)
+            ref, p_ref = self._reference(now, state, period)
+            res = await self.clock.offload(self.nmpc.step, state.t_s, state.as_vector(), ref, nu, pts)
+            if res.ok and res.solve_ms > self.s.nmpc.budget_ms and not self.clock.lockstep:
+                res = NmpcResult(NmpcStatus.QP_FAILED, res.u_motor_N, res.x_pred, res.u_pred, res.slack,
+                                 res.min_cbf_pred, res.solve_ms, res.qp_iter, res.nu)
+        else:
+            p_ref = np.full(3, math.nan)
+        ok = res is not None and res.ok
+        self._fail_streak = 0 if ok else self._fail_streak + 1
+        decision = decide(
+            Inputs(
+                now_s=now,
+                state_t_s=None if state is None else state.t_s,
+                state_finite=state is not None and state.is_finite(),
+                state_jump_m=jump,
+                perception_t_s=self._perception_t,
+                nmpc_ok=ok,
+                nmpc_fail_streak=self._fail_streak,
+                link_ok=status.connected,
+                pilot_override=pilot,
+                brake_requested=self._brake_requested,
+            ),
+            self.limits,
+        )
+        if decision.action != self._action:
+            self.rec.event(now, "action", f"{self._action.value}->{decision.action.value}", reasons=list(decision.reasons))
+            if decision.action in (Action.BRAKE, Action.BRAKE_FALLBACK) and state is not None:
+                self.brake.reset()
+                self._begin_hold(state, self._stop_point(state))
+            self._action = decision.action
+        sp: Setpoint | None = None
+        if decision.action == Action.STOP:
+            if self._stop_reason is None and self._in_offboard:
+                self._stop_reason = "; ".join(decision.reasons)
+                self._fault("stop", self._stop_reason)
+        elif decision.action == Action.LAND:
+            if self._land_requested is None and self._in_offboard:
+                self._land_requested = "; ".join(decision.reasons)
+                self._fault("land", self._land_requested)
+        elif decision.action == Action.BRAKE_FALLBACK and state is not None:
+            sp = self.brake.step(now, state)
+        elif decision.action == Action.BRIDGE:
+            if self._last_result is not None and now - self._last_result_t < 0.5:
+                sp = self._bridge(now)
+            elif state is not None:
+                sp = self.brake.step(now, state)
+        elif res is not None and res.ok:
+            sp = self._to_setpoint(now, res)
+            self._last_result, self._last_result_t = res, now
+        if sp is not None and self._stop_reason is None:
+            self._setpoint, self._setpoint_t = sp, now
+        self._record(now, state, res, decision.action, sp, p_ref, pts)
+        if state is not None:
+            self._track_goal(now, state)
+
+    def _stop_point(self, state: VehicleState) -> np.ndarray:
+        v = state.v_world_m_s
+        speed = float(np.linalg.norm(v))
+        decel = 5.0
+        return state.p_world_m + (v / speed * speed * speed / (2 * decel) if speed > 1e-3 else 0.0)
+
+    def _bridge(self, now: float) -> Setpoint:
+        """The previous solution, shifted by the time since it was computed."""
+        res = self._last_result
+        assert res is not None
+        k = int((now - self._last_result_t) / self.cfg.dt_s)
+        k = min(k, len(res.u_pred) - 1)
+        shifted = NmpcResult(res.status, res.u_pred[k], res.x_pred[k:], res.u_pred[k:], res.slack, res.min_cbf_pred,
+                             0.0, 0, res.nu)
+        if len(shifted.x_pred) < 2:
+            shifted = NmpcResult(res.status, res.u_pred[-1], res.x_pred[-2:], res.u_pred[-1:], res.slack,
+                                 res.min_cbf_pred, 0.0, 0, res.nu)
+        return self._to_setpoint(now, shifted)
+
+    def _record(self, now: float, state: VehicleState | None, res: NmpcResult | None, action: Action,
+                sp: Setpoint | None, p_ref: np.ndarray, pts: np.ndarray) -> None:
+        truth = self.truth() if self.truth is not None else state
+        if truth is None:
+            return
+        min_cbf = math.nan
+        if state is not None and len(pts):
+            d2 = ((pts - state.p_world_m) ** 2).sum(axis=1)
+            min_cbf = float(d2.min() - self.cfg.r_safe_m**2)
+        vals: dict[str, Any] = {
+            "t_s": now, "north_m": truth.p_world_m[0], "east_m": truth.p_world_m[1], "down_m": truth.p_world_m[2],
+            "vn_m_s": truth.v_world_m_s[0], "ve_m_s": truth.v_world_m_s[1], "vd_m_s": truth.v_world_m_s[2],
+            "qw": truth.q_wxyz[0], "qx": truth.q_wxyz[1], "qy": truth.q_wxyz[2], "qz": truth.q_wxyz[3],
+            "min_cbf": min_cbf, "min_ttc_s": self._min_ttc, "n_points": len(pts), "action": action.value,
+            "mission_state": self.state.value, "ref_north_m": p_ref[0], "ref_east_m": p_ref[1], "ref_down_m": p_ref[2],
+        }
+        if state is not None:
+            vals.update(est_north_m=state.p_world_m[0], est_east_m=state.p_world_m[1], est_down_m=state.p_world_m[2])
+        if res is not None:
+            vals.update(nu=res.nu, nmpc_ms=res.solve_ms, nmpc_status=res.status.name, qp_iter=res.qp_iter,
+                        slack=res.slack)
+        else:
+            vals.update(nmpc_status="none")
+        if sp is not None and hasattr(sp, "thrust_norm"):
+            vals["sp_thrust"] = sp.thrust_norm
+            if hasattr(sp, "roll_rate_rad_s"):
+                vals.update(sp_roll_rate_rad_s=sp.roll_rate_rad_s, sp_pitch_rate_rad_s=sp.pitch_rate_rad_s,
+                            sp_yaw_rate_rad_s=sp.yaw_rate_rad_s)
+        if self.truth_clearance is not None:
+            vals["clearance_m"] = self.truth_clearance()
+        self.rec.row(**vals)
+
+    def _track_goal(self, now: float, state: VehicleState) -> None:
+        d = float(np.linalg.norm(state.p_world_m - self._goal))
+        if d < self._best_goal_dist - 0.5:
+            self._best_goal_dist, self._best_goal_t = d, now
+        if self.state == MissionState.FLYING and d < self.mission.goal_radius_m:
+            self.reached_goal = True
+
+    # ------------------------------------------------------------------ setpoint stream
+    async def _stream_loop(self) -> None:
+        period = 1.0 / self.s.runtime.setpoint_rate_hz
+        t_next = self.clock.now()
+        while True:
+            t_next += period
+            await self.clock.sleep_until(t_next)
+            now = self.clock.now()
+            if self._stop_reason is not None:
+                return
+            if self._setpoint is None:
+                continue
+            if now - self._setpoint_t > self.s.runtime.setpoint_max_age_s:
+                if self._in_offboard:
+                    self._stop_reason = f"setpoint {1e3 * (now - self._setpoint_t):.0f} ms old"
+                    self._fault("setpoint_stale", self._stop_reason)
+                    return
+                continue
+            try:
+                await self.fc.send(self._setpoint)
+            except FlightControllerError as e:
+                self._fault("send_failed", str(e))
+
+    # ------------------------------------------------------------------ the mission
+    async def _wait(self, cond: Callable[[], bool], timeout_s: float, what: str, poll_s: float = 0.02) -> None:
+        t_end = self.clock.now() + timeout_s
+        while not cond():
+            if self.clock.now() > t_end:
+                raise FlightControllerError(what, "timeout", f"not done within {timeout_s:.0f} s")
+            await self.clock.sleep(poll_s)
+
+    async def run(self) -> Outcome:
+        """Fly the mission; always ends with the drivers closed and offboard stopped."""
+        try:
+            await self._run()
+        except FlightControllerError as e:
+            self._fault("flight_controller", str(e))
+            self.outcome.state, self.outcome.reason = MissionState.FAILED, str(e)
+            await self._safe_exit(str(e))
+        except asyncio.CancelledError:
+            self.outcome.state, self.outcome.reason = MissionState.ABORTED, "cancelled"
+            await self._safe_exit("cancelled")
+            raise
+        finally:
+            for t in self._tasks:
+                t.cancel()
+            for t in self._tasks:
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await t
+            self._tasks.clear()
+            self.outcome.reached_goal = self.reached_goal
+            self.outcome.t_end_s = self.clock.now()
+            self._set_state(self.outcome.state)
+        return self.outcome
+
+    async def _safe_exit(self, why: str) -> None:
+        """Hand the vehicle to the autopilot: hold (it was in offboard), never leave it streaming."""
+        with contextlib.suppress(Exception):
+            if self._in_offboard and self.fc.status().mode == FlightMode.OFFBOARD:
+                await self.fc.stop_offboard()
+        self.rec.event(self.clock.now(), "safe_exit", why)
+
+    async def _run(self) -> None:
+        rt = self.s.runtime
+        m = self.mission
+        self.outcome.t_start_s = self.clock.now()
+        self._set_state(MissionState.CONNECTING)
+        await self.fc.connect(rt.connect_timeout_s)
+        await self.camera.start()
+        self._spawn(self._state_feed(), "state-feed")
+        self._spawn(self._raw_perception_loop(), "perception-raw")
+        if self.net is not None:
+            self._spawn(self._net_perception_loop(), "perception-net")
+        await self._wait(lambda: self.camera.latest() is not None, rt.connect_timeout_s, "camera")
+
+        self._set_state(MissionState.ARMING)
+        await self.fc.arm()
+        self._set_state(MissionState.TAKING_OFF)
+        await self.fc.takeoff(m.takeoff_altitude_m)
+
+        def at_altitude() -> bool:
+            st = self.fc.state()
+            return st is not None and abs(-st.p_world_m[2] - m.takeoff_altitude_m) < 0.15 and self.fc.status().mode == FlightMode.HOLD
+
+        await self._wait(at_altitude, rt.takeoff_timeout_s, "takeoff")
+
+        self._set_state(MissionState.STARTING_OFFBOARD)
+        state = self.fc.state()
+        assert state is not None
+        self._begin_hold(state)
+        path = m.path_m()
+        path[0] = state.p_world_m
+        traj = MinJerkTrajectory(path, m.cruise_speed_m_s, m.accel_max_m_s2, m.yaw_rad())
+        self._table = ReferenceTable(traj, self.quad)
+        self.nmpc.reset()
+        self._spawn(self._control_loop(), "control")
+        self._spawn(self._stream_loop(), "setpoints")
+        await self._wait(lambda: self._setpoint is not None, 1.0, "first setpoint")
+        await self.clock.sleep(0.3)  # PX4 wants a setpoint stream before the switch
+        await self.fc.start_offboard()
+        self._in_offboard = True
+        self.rec.event(self.clock.now(), "offboard", "started")
+
+        self._set_state(MissionState.FLYING)
+        t_fly = self.clock.now()
+        self._best_goal_t = t_fly
+        limit = m.time_limit_s or self.s.sim.time_limit_s
+        while True:
+            await self.clock.sleep(0.02)
+            now = self.clock.now()
+            if self._stop_reason is not None:
+                self.outcome.state, self.outcome.reason = MissionState.ABORTED, self._stop_reason
+                await self._safe_exit(self._stop_reason)
+                return
+            if self._land_requested is not None:
+                await self._land(self._land_requested)
+                self.outcome.state, self.outcome.reason = MissionState.ABORTED, self._land_requested
+                return
+            if self.reached_goal:
+                break
+            if now - self._best_goal_t > rt.no_progress_s:
+                self._fault("no_progress", f"no progress towards the goal for {rt.no_progress_s:.0f} s")
+                await self._abort_brake_land("no progress")
+                return
+            if now - t_fly > limit:
+                self._fault("time_limit", f"mission time limit {limit:.0f} s")
+                await self._abort_brake_land("time limit")
+                return
+
+        st = self.fc.state()
+        assert st is not None
+        self._begin_hold(st, self._goal)
+        self._set_state(MissionState.HOLDING)
+        await self.clock.sleep(rt.hold_before_land_s)
+        if m.end == "hold":
+            await self.fc.stop_offboard()
+            self._in_offboard = False
+            self.outcome.state = MissionState.DONE
+            return
+        await self._land("mission complete")
+        self.outcome.state = MissionState.DONE if self.outcome.state != MissionState.FAILED else self.outcome.state
+
+    async def _abort_brake_land(self, why: str) -> None:
+        self._brake_requested = True
+        self._set_state(MissionState.BRAKING, why)
+        await self.clock.sleep(2.0)
+        await self._land(why)
+        self.outcome.state, self.outcome.reason = MissionState.ABORTED, why
+
+    async def _land(self, why: str) -> None:
+        self._set_state(MissionState.LANDING, why)
+        # Stop streaming first, so the mode change is not mistaken for a pilot's.
+        self._stop_reason = self._stop_reason or "landing"
+        self._in_offboard = False
+        await self.fc.land()  # the autopilot leaves offboard and lands
+        with contextlib.suppress(FlightControllerError):
+            await self._wait(lambda: not self.fc.status().armed, self.s.runtime.landed_timeout_s, "land")
+
+    async def _state_feed(self) -> None:
+        """Keeps the state history current for frame alignment between control steps."""
+        period = 1.0 / 200.0
+        t_next = self.clock.now()
+        while True:
+            t_next += period
+            await self.clock.sleep_until(t_next)
+            st = self.fc.state()
+            if st is not None:
+                self.history.add(st)

@@ -1,0 +1,350 @@
+"""The typed settings schema and its loader.
+
+Every field has a unit in its name or description and a default; a settings file
+(config/*.yaml) overrides the defaults it names and nothing else. Unknown keys are
+errors, choices are Literals whose error lists the allowed values, and the loaded object
+is frozen. ``load_settings`` raises :class:`app.yamlio.InputError` naming the file, the
+field and the reason.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from app.core.control.nmpc import NmpcConfig
+from app.core.control.quad_model import GRAVITY_M_S2, QuadParams
+from app.core.geometry import camera_extrinsics
+from app.core.types import CameraExtrinsics, CameraIntrinsics
+from app.yamlio import read_yaml_file, validate_document
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+CONFIG_DIR = REPO_ROOT / "config"
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, validate_default=True)
+
+
+# --------------------------------------------------------------------------- camera
+class IntrinsicsSettings(_Strict):
+    """Pinhole intrinsics at the configured resolution (the real driver reads them from the device)."""
+
+    fx: float = Field(307.0, gt=0, description="focal length, px")
+    fy: float = Field(307.0, gt=0, description="focal length, px")
+    cx: float = Field(159.5, description="principal point column, px")
+    cy: float = Field(119.5, description="principal point row, px")
+
+
+class ExtrinsicsSettings(_Strict):
+    pitch_up_deg: float = Field(0.0, ge=-45, le=45, description="camera tilt above the body's forward axis, deg")
+    t_body_cam_m: tuple[float, float, float] = Field((0.08, 0.0, 0.0), description="camera origin in body FRD, m")
+
+
+class CameraSettings(_Strict):
+    width: int = Field(320, ge=32, le=1920, description="image width, px")
+    height: int = Field(240, ge=24, le=1080, description="image height, px")
+    rate_hz: float = Field(60.0, gt=0, le=120, description="frame rate, Hz")
+    intrinsics: IntrinsicsSettings = IntrinsicsSettings()
+    extrinsics: ExtrinsicsSettings = ExtrinsicsSettings()
+
+    def camera_intrinsics(self) -> CameraIntrinsics:
+        i = self.intrinsics
+        return CameraIntrinsics(self.width, self.height, i.fx, i.fy, i.cx, i.cy)
+
+    def camera_extrinsics(self) -> CameraExtrinsics:
+        return camera_extrinsics(self.extrinsics.pitch_up_deg, self.extrinsics.t_body_cam_m)
+
+
+# --------------------------------------------------------------------------- perception
+class DepthNetSettings(_Strict):
+    backend: Literal["simulated", "depth_anything_v2", "onnx", "none"] = Field(
+        "simulated", description="relative-depth source; 'none' uses the sensed depth only"
+    )
+    weights: Path | None = Field(None, description="checkpoint folder or file (depth_anything_v2) or .onnx file")
+    encoder: Literal["vits", "vitb", "vitl"] = Field("vits", description="Depth Anything V2 encoder size")
+    device: Literal["auto", "cpu", "cuda"] = Field("auto", description="torch device; auto = CUDA when available")
+    half: bool = Field(False, description="run the network in float16 (CUDA only)")
+    input_width: int = Field(322, ge=14, description="network input width, px (rounded to a multiple of 14)")
+    input_height: int = Field(238, ge=14, description="network input height, px (rounded to a multiple of 14)")
+    onnx_providers: tuple[str, ...] = Field(
+        ("CPUExecutionProvider",), description="onnxruntime execution providers, in order of preference"
+    )
+    deadline_ms: float = Field(150.0, gt=0, description="inference slower than this is a fault; raw depth is used")
+    simulated_latency_ms: float = Field(
+        19.0, ge=0, description="latency charged to simulated time per inference (the paper's Jetson figure)"
+    )
+
+
+class CompletionSettings(_Strict):
+    order: Literal[1, 2, 3] = Field(2, description="polynomial order of the fit")
+    space: Literal["depth", "disparity"] = Field("depth", description="fit in depth (paper) or 1/depth (authors' code)")
+    ema_alpha: float | None = Field(0.1, gt=0, le=1, description="EMA weight of new coefficients; null = off")
+    robust: Literal["none", "irls", "ransac"] = Field("none", description="robust fit option")
+    depth_min_m: float = Field(0.1, gt=0, description="completed depth is clamped to at least this, m")
+    depth_max_m: float = Field(20.0, gt=0, description="completed depth is clamped to at most this, m")
+    min_valid_px: int = Field(300, ge=10, description="fewer valid pixels: keep the previous coefficients")
+    max_fit_px: int = Field(4000, ge=100, description="valid pixels subsampled to at most this many for the fit")
+    max_condition: float = Field(1e10, gt=1, description="ill-conditioned normal equations: keep the previous fit")
+    keep_sensed: bool = Field(True, description="keep the sensed depth where valid; false = the fit everywhere (paper)")
+
+    @model_validator(mode="after")
+    def _range(self) -> CompletionSettings:
+        if self.depth_max_m <= self.depth_min_m:
+            raise ValueError("depth_max_m must be greater than depth_min_m")
+        return self
+
+
+class PerceptionSettings(_Strict):
+    pool_size_px: int = Field(17, ge=1, le=64, description="min-pooling cell size P, px")
+    max_points: int = Field(10, ge=0, le=200, description="K, risk points kept per frame")
+    footprint_center: Literal["principal_point", "velocity"] = Field(
+        "velocity", description="centre of the size filter: paper (principal point) or the velocity's image"
+    )
+    footprint_margin_m: float = Field(0.3, ge=0, description="added to the robot's size in the size filter, m")
+    min_speed_m_s: float = Field(0.2, ge=0, description="below this speed no pixel is approaching, m/s")
+    max_ttc_s: float = Field(10.0, gt=0, description="points with a larger TTC are not threats, s")
+    point_memory_s: float = Field(
+        0.5, ge=0, description="risk points of recent frames stay constrained this long, s (0 = last frame only)"
+    )
+    raw_depth_max_m: float = Field(3.0, gt=0, description="sensed depth beyond this is ignored, m (D435i: ~3 m)")
+    depth_net: DepthNetSettings = DepthNetSettings()
+    completion: CompletionSettings = CompletionSettings()
+
+
+# --------------------------------------------------------------------------- vehicle
+class VehicleSettings(_Strict):
+    mass_kg: float = Field(1.2, gt=0, le=50)
+    inertia_kg_m2: tuple[float, float, float] = Field((0.0060, 0.0060, 0.0105), description="Jxx, Jyy, Jzz, kg m^2")
+    arm_length_m: float = Field(0.125, gt=0, le=2, description="centre to motor (half the 25 cm motor span), m")
+    yaw_coeff_m: float = Field(0.016, gt=0, le=1, description="yaw torque per newton of thrust, m")
+    thrust_to_weight: float = Field(4.0, gt=1.0, le=15, description="all motors at full command / weight")
+    size_m: tuple[float, float] = Field((0.35, 0.35), description="(Qx, Qy) robot dimensions with propellers, m")
+    psi_m: float = Field(0.15, ge=0, le=5, description="safety margin psi for estimation error, m")
+    body_radius_m: float = Field(0.2, gt=0, description="collision sphere radius used by the simulator, m")
+    hover_thrust: float = Field(
+        0.25, gt=0, lt=1, description="PX4 normalised thrust that hovers (MPC_THR_HOVER); linear thrust map"
+    )
+
+    @field_validator("inertia_kg_m2")
+    @classmethod
+    def _positive(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if min(v) <= 0:
+            raise ValueError("inertia must be positive")
+        return v
+
+    @property
+    def r_safe_m(self) -> float:
+        return max(self.size_m) + self.psi_m
+
+    def quad_params(self, mass_scale: float = 1.0, drag_coeff_1_s: float = 0.0) -> QuadParams:
+        m = self.mass_kg * mass_scale
+        return QuadParams(
+            mass_kg=m,
+            inertia_kg_m2=self.inertia_kg_m2,
+            arm_length_m=self.arm_length_m,
+            yaw_coeff_m=self.yaw_coeff_m,
+            motor_thrust_max_N=self.thrust_to_weight * self.mass_kg * GRAVITY_M_S2 / 4.0,
+            drag_coeff_1_s=drag_coeff_1_s,
+        )
+
+
+# --------------------------------------------------------------------------- NMPC
+class NmpcSettings(_Strict):
+    horizon_steps: int = Field(10, ge=2, le=50, description="N shooting intervals")
+    horizon_s: float = Field(1.0, gt=0, le=5, description="prediction horizon, s")
+    rk4_substeps: int = Field(1, ge=1, le=8)
+    q_pos: tuple[float, float, float] = (60.0, 60.0, 80.0)
+    q_vel: tuple[float, float, float] = (8.0, 8.0, 8.0)
+    q_att: tuple[float, float, float, float] = (0.0, 20.0, 20.0, 40.0)
+    q_rate: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    terminal_scale: float = Field(2.0, gt=0)
+    r_thrust: float = Field(0.05, gt=0, description="input weight per motor, N^-2")
+    cbf_lambda: float = Field(2.0, gt=0, description="lambda of the second-order CBF, 1/s")
+    sigmoid_a: float = Field(3.0, gt=0, description="slope of nu = 1/(1+exp(-a (T* - b))), 1/s")
+    sigmoid_b: float = Field(1.0, ge=0, description="TTC at which nu = 0.5, s")
+    adaptive_weights: bool = Field(True, description="scale Q by nu (the paper's heuristic); false = nu = 1")
+    nu_min: float = Field(0.05, gt=0, le=1, description="lower bound on nu, keeps the Hessian well conditioned")
+    tilt_max_deg: float = Field(60.0, gt=0, lt=90)
+    rate_max_rad_s: tuple[float, float, float] = (8.0, 8.0, 3.0)
+    speed_max_m_s: float = Field(15.0, gt=0)
+    cbf_penalty: float = Field(1e4, gt=0, description="L1 weight on CBF violation when the QP must be softened")
+    bound_penalty: float = Field(1e3, gt=0, description="L1 weight on state-bound violation")
+    lm_regularisation: float = Field(1e-6, ge=0)
+    qp_iter_limit: int = Field(200, ge=10)
+    max_points: int | None = Field(None, ge=0, description="CBF slots compiled in; null = perception.max_points")
+    codegen: bool = Field(True, description="compile the linearisation to C (cached under cache_dir)")
+    cache_dir: Path | None = Field(None, description="compiled artefacts; null = $XDG_CACHE_HOME/rnav")
+    budget_ms: float = Field(4.0, gt=0, description="a step slower than this counts as a failed step, ms")
+
+
+# --------------------------------------------------------------------------- runtime
+class RuntimeSettings(_Strict):
+    control_rate_hz: float = Field(200.0, gt=0, le=1000, description="NMPC rate, Hz")
+    setpoint_rate_hz: float = Field(100.0, gt=2, le=1000, description="setpoint stream to the autopilot, Hz")
+    state_max_age_s: float = Field(0.05, gt=0, description="older state estimates are stale: stop commanding")
+    perception_hover_age_s: float = Field(0.25, gt=0, description="risk points older than this: brake to hover")
+    perception_land_age_s: float = Field(2.0, gt=0, description="risk points older than this: land")
+    setpoint_max_age_s: float = Field(0.05, gt=0, description="the streamer stops offboard on older setpoints")
+    nmpc_fail_steps: int = Field(10, ge=1, description="failed NMPC steps bridged by the previous solution")
+    takeoff_timeout_s: float = Field(20.0, gt=0)
+    connect_timeout_s: float = Field(30.0, gt=0)
+    hold_before_land_s: float = Field(1.0, ge=0, description="hover at the goal before landing, s")
+    no_progress_s: float = Field(15.0, gt=0, description="no progress towards the goal this long: abort")
+    landed_timeout_s: float = Field(30.0, gt=0)
+    watchdog_rate_hz: float = Field(20.0, gt=0)
+
+
+# --------------------------------------------------------------------------- drivers
+class MavsdkSettings(_Strict):
+    address: str = Field("udpin://0.0.0.0:14540", description="MAVSDK connection URL (udpin://, serial://...)")
+    setpoint_mode: Literal["rates", "attitude", "motors"] = Field(
+        "rates", description="what is streamed: body rates + thrust (PX4 >= 1.14), attitude + thrust, motors"
+    )
+    telemetry_rate_hz: float = Field(100.0, gt=0)
+
+
+class RealsenseSettings(_Strict):
+    serial: str | None = Field(None, description="device serial; null = the first D435i found")
+    preset: str = Field("high_accuracy", description="'high_accuracy', 'default', or a path to a JSON preset")
+    playback_file: Path | None = Field(None, description="play a .bag recording instead of a device")
+    reconnect_s: float = Field(1.0, gt=0, description="retry period after a USB drop, s")
+
+
+class DriverSettings(_Strict):
+    flight_controller: Literal["mock", "mavsdk"] = "mock"
+    camera: Literal["mock", "realsense"] = "mock"
+    mavsdk: MavsdkSettings = MavsdkSettings()
+    realsense: RealsenseSettings = RealsenseSettings()
+
+
+# --------------------------------------------------------------------------- simulator
+class SensorArtifacts(_Strict):
+    enabled: bool = True
+    depth_min_m: float = Field(0.2, ge=0)
+    depth_max_m: float = Field(3.0, gt=0, description="D435i range limit, m; beyond it depth is invalid")
+    noise_coeff_1_m: float = Field(0.01, ge=0, description="depth noise std = coeff * z^2, 1/m")
+    invalid_fraction: float = Field(0.02, ge=0, le=1, description="random invalid pixels")
+    edge_threshold_m: float = Field(0.3, ge=0, description="depth jumps larger than this invalidate both sides")
+    edge_width_px: int = Field(1, ge=0, le=5)
+
+
+class SimDepthNet(_Strict):
+    """The simulated depth network: affine-invariant inverse depth with the errors such networks have."""
+
+    scale_range: tuple[float, float] = (0.5, 2.0)
+    shift_range: tuple[float, float] = (-0.05, 0.05)
+    drift_per_s: float = Field(0.05, ge=0, description="random walk of scale and shift, fraction per sqrt(s)")
+    noise_std: float = Field(0.01, ge=0, description="relative noise on the inverse depth")
+    gamma: float = Field(0.9, gt=0, description="output = (scale/z)^gamma + shift: a mild non-affinity")
+    far_m: float = Field(80.0, gt=0, description="depth given to the sky, m")
+
+
+class SimSettings(_Strict):
+    physics_rate_hz: float = Field(1000.0, ge=500, le=10000, description="plant integration rate, Hz")
+    motor_time_constant_s: float = Field(0.02, ge=0, description="first-order motor lag, s (0 = none)")
+    drag_coeff_1_s: float = Field(0.1, ge=0, description="linear drag on the plant, 1/s")
+    wind_mean_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    wind_gust_std_m_s: float = Field(0.0, ge=0, description="gust strength (Ornstein-Uhlenbeck), m/s")
+    wind_gust_tau_s: float = Field(2.0, gt=0)
+    controller_mass_scale: float = Field(1.0, gt=0.5, lt=1.5, description="controller's mass / true mass")
+    state_noise_pos_m: float = Field(0.0, ge=0, description="noise on the reported position, m")
+    telemetry_rate_hz: float = Field(200.0, gt=0, description="state estimates from the mock autopilot, Hz")
+    artifacts: SensorArtifacts = SensorArtifacts()
+    depth_net: SimDepthNet = SimDepthNet()
+    offboard_loss_timeout_s: float = Field(1.0, gt=0, description="COM_OF_LOSS_T of the mock autopilot, s")
+    time_limit_s: float = Field(120.0, gt=0, description="simulated flights end after this, s")
+
+
+class Settings(_Strict):
+    """All of rnav's settings (see config/*.yaml for the shipped profiles)."""
+
+    camera: CameraSettings = CameraSettings()
+    perception: PerceptionSettings = PerceptionSettings()
+    vehicle: VehicleSettings = VehicleSettings()
+    nmpc: NmpcSettings = NmpcSettings()
+    runtime: RuntimeSettings = RuntimeSettings()
+    drivers: DriverSettings = DriverSettings()
+    sim: SimSettings = SimSettings()
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Settings:
+        if self.nmpc.max_points is not None and self.nmpc.max_points < self.perception.max_points:
+            raise ValueError("nmpc.max_points must be at least perception.max_points")
+        if self.runtime.perception_land_age_s <= self.runtime.perception_hover_age_s:
+            raise ValueError("runtime.perception_land_age_s must exceed runtime.perception_hover_age_s")
+        return self
+
+    def nmpc_config(self) -> NmpcConfig:
+        n = self.nmpc
+        return NmpcConfig(
+            horizon_steps=n.horizon_steps,
+            horizon_s=n.horizon_s,
+            max_points=self.perception.max_points if n.max_points is None else n.max_points,
+            rk4_substeps=n.rk4_substeps,
+            q_pos=n.q_pos,
+            q_vel=n.q_vel,
+            q_att=n.q_att,
+            q_rate=n.q_rate,
+            terminal_scale=n.terminal_scale,
+            r_thrust=n.r_thrust,
+            cbf_lambda=n.cbf_lambda,
+            r_safe_m=self.vehicle.r_safe_m,
+            tilt_max_deg=n.tilt_max_deg,
+            rate_max_rad_s=n.rate_max_rad_s,
+            speed_max_m_s=n.speed_max_m_s,
+            cbf_penalty=n.cbf_penalty,
+            bound_penalty=n.bound_penalty,
+            lm_regularisation=n.lm_regularisation,
+            qp_iter_limit=n.qp_iter_limit,
+        )
+
+    def controller_quad(self) -> QuadParams:
+        """The controller's vehicle model (with the simulator's mass error, if any)."""
+        return self.vehicle.quad_params(mass_scale=self.sim.controller_mass_scale)
+
+    def plant_quad(self) -> QuadParams:
+        """The simulated plant's true parameters."""
+        return self.vehicle.quad_params(drag_coeff_1_s=self.sim.drag_coeff_1_s)
+
+    def digest(self) -> str:
+        return hashlib.sha256(self.model_dump_json().encode()).hexdigest()[:12]
+
+    def with_overrides(self, overrides: dict[str, Any]) -> Settings:
+        """A copy with nested overrides applied and validated again."""
+        data = _deep_merge(self.model_dump(mode="json"), overrides)
+        return Settings.model_validate(data)
+
+
+def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def resolve_profile(name_or_path: str | Path) -> Path:
+    """A settings file path, or the name of a shipped profile in config/ (``sim``, ``default``...)."""
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml") or p.exists():
+        return p
+    return CONFIG_DIR / f"{name_or_path}.yaml"
+
+
+def load_settings(name_or_path: str | Path) -> Settings:
+    """Load a settings file over the defaults; raises :class:`app.yamlio.InputError`."""
+    path = resolve_profile(name_or_path)
+    doc = read_yaml_file(path, "settings")
+    settings: Settings = validate_document(Settings, doc, str(path), "settings")
+    return settings
+
+
+def settings_json(settings: Settings) -> str:
+    return json.dumps(settings.model_dump(mode="json"), indent=2, sort_keys=True)

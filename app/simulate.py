@@ -1,0 +1,148 @@
+"""Fly a mission in the built-in simulator (the composition root of ``rnav sim``).
+
+The mock drone and the mock camera stand in for MAVSDK and the RealSense behind the same
+contracts; everything else is the runtime the drone runs. Lock-step (default): a
+simulated clock, as fast as the computer allows. ``realtime``: wall-clock pace.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from app import __version__
+from app.clock import Clock, run
+from app.core.control.nmpc import Nmpc
+from app.core.perception.depth_net import DepthNet, SimulatedNet
+from app.depth_backends import build_depth_net
+from app.mission import Mission
+from app.record import FlightRecorder, summarize
+from app.runtime import Outcome, Progress, Runtime
+from app.settings import Settings
+from drivers.mock.camera import MockCamera
+from drivers.mock.drone import MockDrone
+from sitl.sim import Simulation
+from sitl.world import World
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SimResult:
+    summary: dict[str, Any]
+    outcome: Outcome
+    recorder: FlightRecorder
+    sim: Simulation
+
+
+def make_net(settings: Settings, sim: Simulation) -> DepthNet | None:
+    """The depth network for a simulated flight: the simulated backend, or a real one from the settings."""
+    backend = settings.perception.depth_net.backend
+    if backend == "none":
+        return None
+    if backend == "simulated":
+        return SimulatedNet(sim.depth_net.relative_depth)
+    return build_depth_net(settings)
+
+
+def fly_simulated(
+    settings: Settings,
+    mission: Mission,
+    world: World,
+    seed: int = 0,
+    realtime: bool = False,
+    progress: Callable[[Progress], None] | None = None,
+    nmpc: Nmpc | None = None,
+    mission_label: str = "",
+    world_label: str = "",
+    setup: Callable[[Simulation, MockDrone, MockCamera, Runtime, Clock], Any] | None = None,
+) -> SimResult:
+    """Fly ``mission`` in ``world``; returns the summary (not written to disk: see :func:`save`).
+
+    ``setup`` runs once the drivers and the runtime exist, before the flight (fault
+    injection uses it to schedule its faults).
+    """
+    sim = Simulation(settings, world, seed)
+    rec = FlightRecorder()
+    wall0 = time.perf_counter()
+
+    async def main(clock: Clock) -> Outcome:
+        drone = MockDrone(sim, clock, settings.sim.telemetry_rate_hz)
+        camera = MockCamera(sim, clock, settings.camera.rate_hz)
+        net = make_net(settings, sim)
+        rt = Runtime(settings, mission, drone, camera, net, clock, rec, truth=sim.truth,
+                     truth_clearance=lambda: sim.collisions.world.distance(sim.plant.x[0:3]) - sim.collisions.body_radius_m,
+                     progress=progress, nmpc=nmpc)
+        if setup is not None:
+            setup(sim, drone, camera, rt, clock)
+        try:
+            return await rt.run()
+        finally:
+            await camera.stop()
+            await drone.close()
+
+    outcome = run(main, lockstep=not realtime)
+    wall = time.perf_counter() - wall0
+    goal = mission.path_m()[-1]
+    rec.meta.update(
+        rnav_version=__version__,
+        world=world_label or world.name,
+        mission=mission_label or mission.name,
+        seed=seed,
+        cruise_speed_m_s=mission.cruise_speed_m_s,
+        goal_ned_m=goal.tolist(),
+        settings=settings.model_dump(mode="json"),
+        mission_doc=mission.model_dump(mode="json"),
+        world_geometry={
+            "cylinders": world.cylinders.tolist(),
+            "boxes": world.boxes.tolist(),
+            "spheres": world.spheres.tolist(),
+        },
+        autopilot_events=[{"t_s": e.t_s, "kind": e.kind, "detail": e.detail} for e in sim.autopilot.events],
+        outcome={"state": outcome.state.value, "reason": outcome.reason, "faults": outcome.faults},
+    )
+    sim_time = outcome.t_end_s - outcome.t_start_s
+    summary = summarize(
+        rec,
+        {
+            "reached_goal": bool(outcome.reached_goal and not sim.collisions.collided),
+            "collided": sim.collisions.collided,
+            "first_collision_t_s": sim.collisions.first_collision_t_s,
+            "min_clearance_m": sim.collisions.min_clearance_m,
+            "mission_state": outcome.state.value,
+            "mission_reason": outcome.reason,
+            "faults": outcome.faults,
+            "sim_time_s": sim_time,
+            "wall_time_s": wall,
+            "wall_over_sim": wall / sim_time if sim_time > 0 else None,
+            "render_ms": _stats(sim.render_ms),
+            "world": world_label or world.name,
+            "mission": mission_label or mission.name,
+            "cruise_speed_m_s": mission.cruise_speed_m_s,
+            "seed": seed,
+            "lockstep": not realtime,
+            "rnav_version": __version__,
+        },
+    )
+    return SimResult(summary, outcome, rec, sim)
+
+
+def _stats(xs: list[float]) -> dict[str, float]:
+    from app.record import _stats as s
+
+    return s(xs)
+
+
+def save(result: SimResult, folder: Path, report: bool = True) -> Path:
+    """Write flight.csv, record.json, summary.json and (optionally) report.png into ``folder``."""
+    folder = Path(folder)
+    result.recorder.save(folder, result.summary)
+    if report:
+        from app.report import report_folder
+
+        report_folder(folder)
+    return folder

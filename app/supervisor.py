@@ -1,0 +1,116 @@
+"""Staleness and fallback policy, as pure functions (the clock is passed in).
+
+Every control step the runtime asks :func:`decide` what to do with the inputs it has. The
+answer is one of:
+
+- ``NORMAL``: fly the NMPC's solution.
+- ``BRIDGE``: the NMPC failed this step; fly the previous solution, shifted in time, for at
+  most ``nmpc_fail_steps`` steps.
+- ``BRAKE``: brake to a hover where the vehicle can stop, still under the NMPC with the
+  last known obstacles constrained (perception stale past ``perception_hover_age_s``, or the
+  mission asked for it); if the NMPC itself keeps failing, the optimiser-free
+  :class:`~app.core.control.fallback.BrakeController` brakes instead (``BRAKE_FALLBACK``).
+- ``LAND``: perception stale past ``perception_land_age_s``: hand over to the autopilot's
+  landing.
+- ``STOP``: stop commanding at once, because rnav cannot command safely (state estimate
+  stale or not finite, autopilot link lost) or must not (the pilot switched mode): the
+  autopilot's own logic (hold, its offboard-loss failsafe, the pilot) takes over.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+
+class Action(str, enum.Enum):
+    NORMAL = "normal"
+    BRIDGE = "bridge"
+    BRAKE = "brake"
+    BRAKE_FALLBACK = "brake_fallback"
+    LAND = "land"
+    STOP = "stop"
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Thresholds (s or steps), from :class:`app.settings.RuntimeSettings`."""
+
+    state_max_age_s: float = 0.05
+    perception_hover_age_s: float = 0.25
+    perception_land_age_s: float = 2.0
+    nmpc_fail_steps: int = 10
+    max_state_jump_m: float = 2.0
+
+
+@dataclass(frozen=True)
+class Inputs:
+    """What the runtime knows at time ``now_s``.
+
+    Attributes
+    ----------
+    now_s : current time, s.
+    state_t_s : time stamp of the newest state estimate (None: never received).
+    state_finite : the newest estimate has no NaN or inf.
+    state_jump_m : distance between the newest estimate and the prediction from the previous one, m.
+    perception_t_s : time stamp of the frame behind the newest risk points (None: never).
+    nmpc_ok : the NMPC's latest step succeeded.
+    nmpc_fail_streak : consecutive failed NMPC steps, including this one.
+    link_ok : the autopilot's heartbeat is current.
+    pilot_override : the flight mode was changed by someone else while rnav was in control.
+    brake_requested : the mission (abort, no progress) asks to brake.
+    """
+
+    now_s: float
+    state_t_s: float | None
+    state_finite: bool
+    state_jump_m: float
+    perception_t_s: float | None
+    nmpc_ok: bool
+    nmpc_fail_streak: int
+    link_ok: bool = True
+    pilot_override: bool = False
+    brake_requested: bool = False
+
+
+@dataclass(frozen=True)
+class Decision:
+    action: Action
+    reasons: tuple[str, ...] = ()
+
+
+def age(now_s: float, t_s: float | None) -> float:
+    return math.inf if t_s is None else now_s - t_s
+
+
+def decide(inp: Inputs, lim: Limits) -> Decision:
+    """The action for this control step and why (most severe first)."""
+    if inp.pilot_override:
+        return Decision(Action.STOP, ("flight mode changed by the pilot",))
+    if not inp.link_ok:
+        return Decision(Action.STOP, ("autopilot link lost",))
+    s_age = age(inp.now_s, inp.state_t_s)
+    if s_age > lim.state_max_age_s:
+        return Decision(Action.STOP, (f"state estimate {s_age * 1e3:.0f} ms old",))
+    if not inp.state_finite:
+        return Decision(Action.STOP, ("state estimate not finite",))
+    if inp.state_jump_m > lim.max_state_jump_m:
+        return Decision(Action.STOP, (f"state estimate jumped {inp.state_jump_m:.1f} m",))
+    p_age = age(inp.now_s, inp.perception_t_s)
+    if p_age > lim.perception_land_age_s:
+        return Decision(Action.LAND, (f"no perception for {p_age:.1f} s",))
+    reasons: list[str] = []
+    brake = inp.brake_requested
+    if inp.brake_requested:
+        reasons.append("mission asked to brake")
+    if p_age > lim.perception_hover_age_s:
+        brake = True
+        reasons.append(f"perception {p_age * 1e3:.0f} ms old")
+    if not inp.nmpc_ok:
+        if inp.nmpc_fail_streak > lim.nmpc_fail_steps:
+            return Decision(Action.BRAKE_FALLBACK, (*reasons, f"NMPC failed {inp.nmpc_fail_streak} steps"))
+        return Decision(Action.BRIDGE, (*reasons, "NMPC step failed"))
+    if brake:
+        return Decision(Action.BRAKE, tuple(reasons))
+    return Decision(Action.NORMAL)
