@@ -31,13 +31,21 @@ def _print_summary(s: dict[str, Any], folder: Path) -> None:
     print(f"  mission end      {s['mission_state']} {s.get('mission_reason', '')}".rstrip())
     print(f"  min clearance    {f(s['min_clearance_m'])} m (body sphere to obstacle surfaces, ground truth)")
     print(f"  min CBF h        {f(s['min_cbf'])} m^2")
-    print(f"  flight           {f(s['flight_time_s'], '.1f')} s, {f(s['path_length_m'], '.1f')} m, "
-          f"max {f(s['max_speed_m_s'])} m/s, mean {f(s['mean_speed_m_s'])} m/s")
+    print(
+        f"  flight           {f(s['flight_time_s'], '.1f')} s, {f(s['path_length_m'], '.1f')} m, "
+        f"max {f(s['max_speed_m_s'])} m/s, mean {f(s['mean_speed_m_s'])} m/s"
+    )
     n, p = s["nmpc_ms"], s["perception_ms"]
-    print(f"  NMPC step        median {f(n['median'], '.3f')} ms, p95 {f(n['p95'], '.3f')} ms, max {f(n['max'], '.3f')} ms")
+    print(
+        f"  NMPC step        median {f(n['median'], '.3f')} ms, p95 {f(n['p95'], '.3f')} ms, "
+        f"max {f(n['max'], '.3f')} ms"
+    )
     print(f"  perception       median {f(p['median'], '.3f')} ms, p95 {f(p['p95'], '.3f')} ms")
     if s.get("wall_over_sim") is not None:
-        print(f"  wall / sim time  {f(s['wall_time_s'], '.1f')} s / {f(s['sim_time_s'], '.1f')} s = {f(s['wall_over_sim'])}")
+        print(
+            f"  wall / sim time  {f(s['wall_time_s'], '.1f')} s / {f(s['sim_time_s'], '.1f')} s "
+            f"= {f(s['wall_over_sim'])}"
+        )
     if s.get("faults"):
         print(f"  faults           {', '.join(s['faults'])}")
     print(f"  wrote            {folder}/summary.json, flight.csv, record.json, report.png")
@@ -62,11 +70,15 @@ def cmd_sim(args: argparse.Namespace) -> int:
         from app.fly import sim_via_mavlink
 
         return sim_via_mavlink(args, settings, mission)
-    total = float(sum(
-        math.dist(a, b) for a, b in zip(mission.path_m()[:-1], mission.path_m()[1:], strict=False)
-    ))
-    bar = tqdm(total=round(total, 1), unit="m", desc="flying", disable=args.quiet, file=sys.stderr,
-               bar_format="{desc} {percentage:3.0f}%|{bar:20}| {n:.1f}/{total:.1f} m {postfix}")
+    total = float(sum(math.dist(a, b) for a, b in zip(mission.path_m()[:-1], mission.path_m()[1:], strict=False)))
+    bar = tqdm(
+        total=round(total, 1),
+        unit="m",
+        desc="flying",
+        disable=args.quiet,
+        file=sys.stderr,
+        bar_format="{desc} {percentage:3.0f}%|{bar:20}| {n:.1f}/{total:.1f} m {postfix}",
+    )
 
     def progress(p: Any) -> None:
         done = max(0.0, min(total, total - p.dist_to_goal_m))
@@ -78,10 +90,20 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     label_world = Path(args.world).stem
     label_mission = Path(args.mission).stem
-    res = fly_simulated(settings, mission, world, seed=args.seed, realtime=args.realtime, progress=progress,
-                        mission_label=label_mission, world_label=label_world)
+    res = fly_simulated(
+        settings,
+        mission,
+        world,
+        seed=args.seed,
+        realtime=args.realtime,
+        progress=progress,
+        mission_label=label_mission,
+        world_label=label_world,
+    )
     bar.close()
-    run_name = args.run_name or f"{time.strftime('%Y%m%d-%H%M%S')}-{label_world}-{mission.cruise_speed_m_s:g}ms-s{args.seed}"
+    run_name = (
+        args.run_name or f"{time.strftime('%Y%m%d-%H%M%S')}-{label_world}-{mission.cruise_speed_m_s:g}ms-s{args.seed}"
+    )
     folder = Path(args.out) / run_name
     save(res, folder, report=not args.no_report)
     latest = Path(args.out) / "latest"
@@ -118,7 +140,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("sim", help="fly a mission in the built-in simulator")
-    s.add_argument("--world", default="forest", help="world file or shipped name (forest, poles, soccer_goal, indoor, empty)")
+    s.add_argument(
+        "--world",
+        default="forest",
+        help="world file or shipped name (forest, poles, soccer_goal, indoor, empty)",
+    )
     s.add_argument("--mission", default="default", help="mission file or name in config/missions")
     s.add_argument("--config", default="sim", help="settings file or profile name in config/ (default: sim)")
     s.add_argument("--seed", type=int, default=0, help="sensor noise, network distortion and wind")
@@ -127,8 +153,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--run-name", default=None, help="name of the run folder (default: time-world-speed-seed)")
     s.add_argument("--speed", type=float, default=None, help="cruise speed override, m/s")
     s.add_argument("--realtime", action="store_true", help="wall-clock pace instead of lock-step")
-    s.add_argument("--autopilot", choices=["builtin", "mavlink"], default="builtin",
-                   help="builtin: in-process mock drone; mavlink: MAVSDK against `rnav mock-px4`")
+    s.add_argument(
+        "--autopilot",
+        choices=["builtin", "mavlink"],
+        default="builtin",
+        help="builtin: in-process mock drone; mavlink: MAVSDK against `rnav mock-px4`",
+    )
     s.add_argument("--no-report", action="store_true", help="skip report.png")
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_sim)
@@ -156,4 +186,3 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
-

@@ -26,10 +26,37 @@ from typing import Any
 import numpy as np
 
 COLUMNS = [
-    "t_s", "north_m", "east_m", "down_m", "vn_m_s", "ve_m_s", "vd_m_s", "qw", "qx", "qy", "qz",
-    "min_cbf", "min_ttc_s", "nu", "nmpc_ms", "nmpc_status", "qp_iter", "slack", "n_points",
-    "action", "mission_state", "sp_roll_rate_rad_s", "sp_pitch_rate_rad_s", "sp_yaw_rate_rad_s",
-    "sp_thrust", "ref_north_m", "ref_east_m", "ref_down_m", "est_north_m", "est_east_m", "est_down_m",
+    "t_s",
+    "north_m",
+    "east_m",
+    "down_m",
+    "vn_m_s",
+    "ve_m_s",
+    "vd_m_s",
+    "qw",
+    "qx",
+    "qy",
+    "qz",
+    "min_cbf",
+    "min_ttc_s",
+    "nu",
+    "nmpc_ms",
+    "nmpc_status",
+    "qp_iter",
+    "slack",
+    "n_points",
+    "action",
+    "mission_state",
+    "sp_roll_rate_rad_s",
+    "sp_pitch_rate_rad_s",
+    "sp_yaw_rate_rad_s",
+    "sp_thrust",
+    "ref_north_m",
+    "ref_east_m",
+    "ref_down_m",
+    "est_north_m",
+    "est_east_m",
+    "est_down_m",
     "clearance_m",
 ]
 
@@ -125,12 +152,28 @@ def summarize(rec: FlightRecorder, extra: dict[str, Any]) -> dict[str, Any]:
     """The flight's figures from its rows; ``extra`` adds what only the caller knows
     (``reached_goal``, ``collided``, ``min_clearance_m``, ``world``...)."""
     t = rec.column("t_s")
-    flying = np.array([r[COLUMNS.index("mission_state")] in ("flying", "holding", "braking") for r in rec.rows])
-    p = np.stack([rec.column("north_m"), rec.column("east_m"), rec.column("down_m")], axis=1) if rec.rows else np.zeros((0, 3))
-    v = np.stack([rec.column("vn_m_s"), rec.column("ve_m_s"), rec.column("vd_m_s")], axis=1) if rec.rows else np.zeros((0, 3))
+    # Rows where rnav commands the vehicle (not the take-off, not the autopilot's landing).
+    in_control = ("flying", "holding", "braking")
+    flying = np.array(
+        [
+            r[COLUMNS.index("mission_state")] in in_control and r[COLUMNS.index("action")] not in ("stop", "land")
+            for r in rec.rows
+        ],
+        dtype=bool,
+    )
+    p = (
+        np.stack([rec.column("north_m"), rec.column("east_m"), rec.column("down_m")], axis=1)
+        if rec.rows
+        else np.zeros((0, 3))
+    )
+    v = (
+        np.stack([rec.column("vn_m_s"), rec.column("ve_m_s"), rec.column("vd_m_s")], axis=1)
+        if rec.rows
+        else np.zeros((0, 3))
+    )
     speed = np.linalg.norm(v, axis=1) if len(v) else np.zeros(0)
     fly_t = t[flying] if len(t) else t
-    min_cbf = rec.column("min_cbf") if rec.rows else np.zeros(0)
+    min_cbf = rec.column("min_cbf")[flying] if rec.rows else np.zeros(0)
     finite_cbf = min_cbf[np.isfinite(min_cbf)] if len(min_cbf) else min_cbf
     status = [r[COLUMNS.index("nmpc_status")] for r in rec.rows]
     path = float(np.linalg.norm(np.diff(p[flying], axis=0), axis=1).sum()) if flying.sum() > 1 else 0.0

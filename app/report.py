@@ -12,9 +12,9 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Circle, Polygon  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Circle, Polygon
 
 
 def load_record(folder: Path) -> tuple[dict[str, np.ndarray], dict[str, Any], dict[str, Any]]:
@@ -68,8 +68,14 @@ def render_report(cols: dict[str, np.ndarray], record: dict[str, Any], summary: 
         P = np.array(pts)
         ax_map.scatter(P[:, 1], P[:, 0], s=3, c="red", alpha=0.25, label="risk points", lw=0)
     ax_map.plot(cols["ref_east_m"], cols["ref_north_m"], "--", color="gray", lw=1, label="reference")
-    sc = ax_map.scatter(cols["east_m"], cols["north_m"], c=np.hypot(np.hypot(cols["vn_m_s"], cols["ve_m_s"]), cols["vd_m_s"]),
-                        s=2, cmap="viridis", label="path (colour: speed)")
+    sc = ax_map.scatter(
+        cols["east_m"],
+        cols["north_m"],
+        c=np.hypot(np.hypot(cols["vn_m_s"], cols["ve_m_s"]), cols["vd_m_s"]),
+        s=2,
+        cmap="viridis",
+        label="path (colour: speed)",
+    )
     fig.colorbar(sc, ax=ax_map, label="speed [m/s]", shrink=0.6)
     goal = meta.get("goal_ned_m")
     if goal:
@@ -85,10 +91,15 @@ def render_report(cols: dict[str, np.ndarray], record: dict[str, Any], summary: 
         half = max(6.0, float(np.abs(e).max()) + 3)
         ax_map.set_xlim(-half, half)
     ax_map.legend(loc="lower right", fontsize=8)
-    verdict = "COLLIDED" if summary.get("collided") else ("goal reached" if summary.get("reached_goal") else "goal NOT reached")
+    verdict = (
+        "COLLIDED"
+        if summary.get("collided")
+        else ("goal reached" if summary.get("reached_goal") else "goal NOT reached")
+    )
     ax_map.set_title(
         f"{meta.get('world', '?')} / {meta.get('mission', '?')} @ {meta.get('cruise_speed_m_s', '?')} m/s: {verdict}\n"
-        f"min clearance {summary.get('min_clearance_m', float('nan')):.2f} m, min h {summary.get('min_cbf', float('nan')):.2f} m^2"
+        f"min clearance {summary.get('min_clearance_m', float('nan')):.2f} m, "
+        f"min h {summary.get('min_cbf', float('nan')):.2f} m^2"
     )
 
     cbf = cols["min_cbf"]

@@ -92,9 +92,16 @@ def build_perception(settings: Settings, intr: Any, extr: Any, seed: int = 0) ->
             max_ttc_s=p.max_ttc_s,
         ),
         completion=CompletionConfig(
-            order=c.order, space=c.space, ema_alpha=c.ema_alpha, robust=c.robust, depth_min_m=c.depth_min_m,
-            depth_max_m=c.depth_max_m, min_valid_px=c.min_valid_px, max_fit_px=c.max_fit_px,
-            max_condition=c.max_condition, keep_sensed=c.keep_sensed,
+            order=c.order,
+            space=c.space,
+            ema_alpha=c.ema_alpha,
+            robust=c.robust,
+            depth_min_m=c.depth_min_m,
+            depth_max_m=c.depth_max_m,
+            min_valid_px=c.min_valid_px,
+            max_fit_px=c.max_fit_px,
+            max_condition=c.max_condition,
+            keep_sensed=c.keep_sensed,
         ),
         raw_depth_max_m=p.raw_depth_max_m,
     )
@@ -102,8 +109,12 @@ def build_perception(settings: Settings, intr: Any, extr: Any, seed: int = 0) ->
 
 
 def build_nmpc(settings: Settings) -> Nmpc:
-    return Nmpc(settings.controller_quad(), settings.nmpc_config(), codegen=settings.nmpc.codegen,
-                cache_dir=settings.nmpc.cache_dir)
+    return Nmpc(
+        settings.controller_quad(),
+        settings.nmpc_config(),
+        codegen=settings.nmpc.codegen,
+        cache_dir=settings.nmpc.cache_dir,
+    )
 
 
 class Runtime:
@@ -136,7 +147,14 @@ class Runtime:
         progress: Callable[[Progress], None] | None = None,
         nmpc: Nmpc | None = None,
     ) -> None:
-        self.s, self.mission, self.fc, self.camera, self.net, self.clock = settings, mission, fc, camera, net, clock
+        self.s, self.mission, self.fc, self.camera, self.net, self.clock = (
+            settings,
+            mission,
+            fc,
+            camera,
+            net,
+            clock,
+        )
         self.rec, self.truth, self.truth_clearance, self.progress = recorder, truth, truth_clearance, progress
         rt = settings.runtime
         self.quad = settings.controller_quad()
@@ -144,7 +162,12 @@ class Runtime:
         self.cfg = settings.nmpc_config()
         self.perception_raw = build_perception(settings, camera.intrinsics, settings.camera.camera_extrinsics())
         self.perception_net = build_perception(settings, camera.intrinsics, settings.camera.camera_extrinsics())
-        self.memory = RiskMemory(settings.perception.point_memory_s, self.cfg.max_points)
+        self.memory = RiskMemory(
+            settings.perception.point_memory_s,
+            self.cfg.max_points,
+            self.cfg.r_safe_m,
+            merge_m=settings.perception.point_merge_m,
+        )
         self.history = StateHistory(1.0)
         self.brake = BrakeController(self.quad, settings.vehicle.hover_thrust)
         self.limits = Limits(
@@ -286,7 +309,7 @@ class Runtime:
     def _to_setpoint(self, now: float, res: NmpcResult) -> Setpoint:
         mode = self.s.drivers.mavsdk.setpoint_mode
         ht = self.s.vehicle.hover_thrust
-        look = self.s.nmpc.horizon_s / self.s.nmpc.horizon_steps * 0.5
+        look = self.s.nmpc.rate_lookahead_s
         if mode == "attitude":
             return attitude_thrust_setpoint(now, res, self.quad, ht, self.cfg.dt_s, look)
         if mode == "motors":
@@ -313,9 +336,16 @@ class Runtime:
         if st is None or self.progress is None:
             return
         self.progress(
-            Progress(now, self.state, st.p_world_m.copy(), float(np.linalg.norm(st.v_world_m_s)),
-                     float(np.linalg.norm(st.p_world_m - self._goal)), self._min_ttc, self._n_points,
-                     self._action.value)
+            Progress(
+                now,
+                self.state,
+                st.p_world_m.copy(),
+                float(np.linalg.norm(st.v_world_m_s)),
+                float(np.linalg.norm(st.p_world_m - self._goal)),
+                self._min_ttc,
+                self._n_points,
+                self._action.value,
+            )
         )
 
     async def _control_step(self, now: float, period: float) -> None:
@@ -325,7 +355,9 @@ class Runtime:
         if state is not None:
             self.history.add(state)
             if self._prev_state is not None and state.t_s > self._prev_state.t_s:
-                predicted = self._prev_state.p_world_m + self._prev_state.v_world_m_s * (state.t_s - self._prev_state.t_s)
+                predicted = self._prev_state.p_world_m + self._prev_state.v_world_m_s * (
+                    state.t_s - self._prev_state.t_s
+                )
                 jump = float(np.linalg.norm(state.p_world_m - predicted))
             self._prev_state = state
         pilot = self._in_offboard and status.mode not in (FlightMode.OFFBOARD,) and self._stop_reason is None
@@ -336,7 +368,8 @@ class Runtime:
             # While braking on stale perception the last obstacles stay constrained.
             pts, min_ttc = self.memory.current(
                 now if not frozen else min(now, (self._perception_t or now) + self.s.perception.point_memory_s),
-                state.p_world_m, state.v_world_m_s,
+                state.p_world_m,
+                state.v_world_m_s,
             )
             self._min_ttc, self._n_points = min_ttc, len(pts)
             nu = 1.0
@@ -345,8 +378,17 @@ class Runtime:
             ref, p_ref = self._reference(now, state, period)
             res = await self.clock.offload(self.nmpc.step, state.t_s, state.as_vector(), ref, nu, pts)
             if res.ok and res.solve_ms > self.s.nmpc.budget_ms and not self.clock.lockstep:
-                res = NmpcResult(NmpcStatus.QP_FAILED, res.u_motor_N, res.x_pred, res.u_pred, res.slack,
-                                 res.min_cbf_pred, res.solve_ms, res.qp_iter, res.nu)
+                res = NmpcResult(
+                    NmpcStatus.QP_FAILED,
+                    res.u_motor_N,
+                    res.x_pred,
+                    res.u_pred,
+                    res.slack,
+                    res.min_cbf_pred,
+                    res.solve_ms,
+                    res.qp_iter,
+                    res.nu,
+                )
         else:
             p_ref = np.full(3, math.nan)
         ok = res is not None and res.ok
@@ -367,7 +409,12 @@ class Runtime:
             self.limits,
         )
         if decision.action != self._action:
-            self.rec.event(now, "action", f"{self._action.value}->{decision.action.value}", reasons=list(decision.reasons))
+            self.rec.event(
+                now,
+                "action",
+                f"{self._action.value}->{decision.action.value}",
+                reasons=list(decision.reasons),
+            )
             if decision.action in (Action.BRAKE, Action.BRAKE_FALLBACK) and state is not None:
                 self.brake.reset()
                 self._begin_hold(state, self._stop_point(state))
@@ -409,15 +456,41 @@ class Runtime:
         assert res is not None
         k = int((now - self._last_result_t) / self.cfg.dt_s)
         k = min(k, len(res.u_pred) - 1)
-        shifted = NmpcResult(res.status, res.u_pred[k], res.x_pred[k:], res.u_pred[k:], res.slack, res.min_cbf_pred,
-                             0.0, 0, res.nu)
+        shifted = NmpcResult(
+            res.status,
+            res.u_pred[k],
+            res.x_pred[k:],
+            res.u_pred[k:],
+            res.slack,
+            res.min_cbf_pred,
+            0.0,
+            0,
+            res.nu,
+        )
         if len(shifted.x_pred) < 2:
-            shifted = NmpcResult(res.status, res.u_pred[-1], res.x_pred[-2:], res.u_pred[-1:], res.slack,
-                                 res.min_cbf_pred, 0.0, 0, res.nu)
+            shifted = NmpcResult(
+                res.status,
+                res.u_pred[-1],
+                res.x_pred[-2:],
+                res.u_pred[-1:],
+                res.slack,
+                res.min_cbf_pred,
+                0.0,
+                0,
+                res.nu,
+            )
         return self._to_setpoint(now, shifted)
 
-    def _record(self, now: float, state: VehicleState | None, res: NmpcResult | None, action: Action,
-                sp: Setpoint | None, p_ref: np.ndarray, pts: np.ndarray) -> None:
+    def _record(
+        self,
+        now: float,
+        state: VehicleState | None,
+        res: NmpcResult | None,
+        action: Action,
+        sp: Setpoint | None,
+        p_ref: np.ndarray,
+        pts: np.ndarray,
+    ) -> None:
         truth = self.truth() if self.truth is not None else state
         if truth is None:
             return
@@ -426,24 +499,46 @@ class Runtime:
             d2 = ((pts - state.p_world_m) ** 2).sum(axis=1)
             min_cbf = float(d2.min() - self.cfg.r_safe_m**2)
         vals: dict[str, Any] = {
-            "t_s": now, "north_m": truth.p_world_m[0], "east_m": truth.p_world_m[1], "down_m": truth.p_world_m[2],
-            "vn_m_s": truth.v_world_m_s[0], "ve_m_s": truth.v_world_m_s[1], "vd_m_s": truth.v_world_m_s[2],
-            "qw": truth.q_wxyz[0], "qx": truth.q_wxyz[1], "qy": truth.q_wxyz[2], "qz": truth.q_wxyz[3],
-            "min_cbf": min_cbf, "min_ttc_s": self._min_ttc, "n_points": len(pts), "action": action.value,
-            "mission_state": self.state.value, "ref_north_m": p_ref[0], "ref_east_m": p_ref[1], "ref_down_m": p_ref[2],
+            "t_s": now,
+            "north_m": truth.p_world_m[0],
+            "east_m": truth.p_world_m[1],
+            "down_m": truth.p_world_m[2],
+            "vn_m_s": truth.v_world_m_s[0],
+            "ve_m_s": truth.v_world_m_s[1],
+            "vd_m_s": truth.v_world_m_s[2],
+            "qw": truth.q_wxyz[0],
+            "qx": truth.q_wxyz[1],
+            "qy": truth.q_wxyz[2],
+            "qz": truth.q_wxyz[3],
+            "min_cbf": min_cbf,
+            "min_ttc_s": self._min_ttc,
+            "n_points": len(pts),
+            "action": action.value,
+            "mission_state": self.state.value,
+            "ref_north_m": p_ref[0],
+            "ref_east_m": p_ref[1],
+            "ref_down_m": p_ref[2],
         }
         if state is not None:
             vals.update(est_north_m=state.p_world_m[0], est_east_m=state.p_world_m[1], est_down_m=state.p_world_m[2])
         if res is not None:
-            vals.update(nu=res.nu, nmpc_ms=res.solve_ms, nmpc_status=res.status.name, qp_iter=res.qp_iter,
-                        slack=res.slack)
+            vals.update(
+                nu=res.nu,
+                nmpc_ms=res.solve_ms,
+                nmpc_status=res.status.name,
+                qp_iter=res.qp_iter,
+                slack=res.slack,
+            )
         else:
             vals.update(nmpc_status="none")
         if sp is not None and hasattr(sp, "thrust_norm"):
             vals["sp_thrust"] = sp.thrust_norm
             if hasattr(sp, "roll_rate_rad_s"):
-                vals.update(sp_roll_rate_rad_s=sp.roll_rate_rad_s, sp_pitch_rate_rad_s=sp.pitch_rate_rad_s,
-                            sp_yaw_rate_rad_s=sp.yaw_rate_rad_s)
+                vals.update(
+                    sp_roll_rate_rad_s=sp.roll_rate_rad_s,
+                    sp_pitch_rate_rad_s=sp.pitch_rate_rad_s,
+                    sp_yaw_rate_rad_s=sp.yaw_rate_rad_s,
+                )
         if self.truth_clearance is not None:
             vals["clearance_m"] = self.truth_clearance()
         self.rec.row(**vals)
@@ -537,7 +632,11 @@ class Runtime:
 
         def at_altitude() -> bool:
             st = self.fc.state()
-            return st is not None and abs(-st.p_world_m[2] - m.takeoff_altitude_m) < 0.15 and self.fc.status().mode == FlightMode.HOLD
+            return (
+                st is not None
+                and abs(-st.p_world_m[2] - m.takeoff_altitude_m) < 0.15
+                and self.fc.status().mode == FlightMode.HOLD
+            )
 
         await self._wait(at_altitude, rt.takeoff_timeout_s, "takeoff")
 

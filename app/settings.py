@@ -81,8 +81,10 @@ class DepthNetSettings(_Strict):
 
 
 class CompletionSettings(_Strict):
-    order: Literal[1, 2, 3] = Field(2, description="polynomial order of the fit")
-    space: Literal["depth", "disparity"] = Field("depth", description="fit in depth (paper) or 1/depth (authors' code)")
+    order: Literal[1, 2, 3] = Field(1, description="polynomial order of the fit")
+    space: Literal["depth", "disparity"] = Field(
+        "disparity", description="fit in depth (paper) or 1/depth (authors' code)"
+    )
     ema_alpha: float | None = Field(0.1, gt=0, le=1, description="EMA weight of new coefficients; null = off")
     robust: Literal["none", "irls", "ransac"] = Field("none", description="robust fit option")
     depth_min_m: float = Field(0.1, gt=0, description="completed depth is clamped to at least this, m")
@@ -105,12 +107,19 @@ class PerceptionSettings(_Strict):
     footprint_center: Literal["principal_point", "velocity"] = Field(
         "velocity", description="centre of the size filter: paper (principal point) or the velocity's image"
     )
-    footprint_margin_m: float = Field(0.3, ge=0, description="added to the robot's size in the size filter, m")
+    footprint_margin_m: float = Field(
+        1.0,
+        ge=0,
+        description="added to the robot's half size in the size filter, m (0 = the paper's footprint)",
+    )
     min_speed_m_s: float = Field(0.2, ge=0, description="below this speed no pixel is approaching, m/s")
     max_ttc_s: float = Field(10.0, gt=0, description="points with a larger TTC are not threats, s")
     point_memory_s: float = Field(
-        0.5, ge=0, description="risk points of recent frames stay constrained this long, s (0 = last frame only)"
+        1.0,
+        ge=0,
+        description="risk points of recent frames stay constrained this long, s (0 = last frame only)",
     )
+    point_merge_m: float = Field(0.15, gt=0, description="remembered points closer than this are merged, m")
     raw_depth_max_m: float = Field(3.0, gt=0, description="sensed depth beyond this is ignored, m (D435i: ~3 m)")
     depth_net: DepthNetSettings = DepthNetSettings()
     completion: CompletionSettings = CompletionSettings()
@@ -164,21 +173,36 @@ class NmpcSettings(_Strict):
     q_rate: tuple[float, float, float] = (1.0, 1.0, 1.0)
     terminal_scale: float = Field(2.0, gt=0)
     r_thrust: float = Field(0.05, gt=0, description="input weight per motor, N^-2")
-    cbf_lambda: float = Field(2.0, gt=0, description="lambda of the second-order CBF, 1/s")
+    cbf_lambda: float = Field(3.0, gt=0, description="lambda of the second-order CBF, 1/s (paper: 2)")
     sigmoid_a: float = Field(3.0, gt=0, description="slope of nu = 1/(1+exp(-a (T* - b))), 1/s")
     sigmoid_b: float = Field(1.0, ge=0, description="TTC at which nu = 0.5, s")
     adaptive_weights: bool = Field(True, description="scale Q by nu (the paper's heuristic); false = nu = 1")
+    nu_scales: Literal["all", "pos_vel"] = Field(
+        "pos_vel",
+        description="weights nu scales: all (paper) or position+velocity (keeps the camera heading)",
+    )
     nu_min: float = Field(0.05, gt=0, le=1, description="lower bound on nu, keeps the Hessian well conditioned")
     tilt_max_deg: float = Field(60.0, gt=0, lt=90)
     rate_max_rad_s: tuple[float, float, float] = (8.0, 8.0, 3.0)
     speed_max_m_s: float = Field(15.0, gt=0)
+    min_altitude_m: float = Field(0.5, ge=0, description="altitude floor above the take-off point, m")
+    first_order_rows: bool = Field(True, description="also constrain psi1 = hd + lambda h >= 0 at every node")
     cbf_penalty: float = Field(1e4, gt=0, description="L1 weight on CBF violation when the QP must be softened")
     bound_penalty: float = Field(1e3, gt=0, description="L1 weight on state-bound violation")
     lm_regularisation: float = Field(1e-6, ge=0)
     qp_iter_limit: int = Field(200, ge=10)
-    max_points: int | None = Field(None, ge=0, description="CBF slots compiled in; null = perception.max_points")
+    max_points: int | None = Field(
+        20,
+        ge=0,
+        description="CBF slots compiled in (filled from the point memory); null = perception.max_points",
+    )
     codegen: bool = Field(True, description="compile the linearisation to C (cached under cache_dir)")
     cache_dir: Path | None = Field(None, description="compiled artefacts; null = $XDG_CACHE_HOME/rnav")
+    rate_lookahead_s: float = Field(
+        0.05,
+        ge=0,
+        description="rates/attitude sent are the prediction's this far ahead, s (dt = 'next state')",
+    )
     budget_ms: float = Field(4.0, gt=0, description="a step slower than this counts as a failed step, ms")
 
 
@@ -297,6 +321,9 @@ class Settings(_Strict):
             tilt_max_deg=n.tilt_max_deg,
             rate_max_rad_s=n.rate_max_rad_s,
             speed_max_m_s=n.speed_max_m_s,
+            min_altitude_m=n.min_altitude_m,
+            first_order_rows=n.first_order_rows,
+            nu_scales=n.nu_scales,
             cbf_penalty=n.cbf_penalty,
             bound_penalty=n.bound_penalty,
             lm_regularisation=n.lm_regularisation,

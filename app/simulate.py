@@ -74,9 +74,19 @@ def fly_simulated(
         drone = MockDrone(sim, clock, settings.sim.telemetry_rate_hz)
         camera = MockCamera(sim, clock, settings.camera.rate_hz)
         net = make_net(settings, sim)
-        rt = Runtime(settings, mission, drone, camera, net, clock, rec, truth=sim.truth,
-                     truth_clearance=lambda: sim.collisions.world.distance(sim.plant.x[0:3]) - sim.collisions.body_radius_m,
-                     progress=progress, nmpc=nmpc)
+        rt = Runtime(
+            settings,
+            mission,
+            drone,
+            camera,
+            net,
+            clock,
+            rec,
+            truth=sim.truth,
+            truth_clearance=lambda: sim.collisions.world.distance(sim.plant.x[0:3]) - sim.collisions.body_radius_m,
+            progress=progress,
+            nmpc=nmpc,
+        )
         if setup is not None:
             setup(sim, drone, camera, rt, clock)
         try:

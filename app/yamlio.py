@@ -84,9 +84,7 @@ class _StrictLoader(yaml.SafeLoader):
                     None, None, f"unhashable key {key!r}", key_node.start_mark
                 ) from e
             if key in seen:
-                raise yaml.constructor.ConstructorError(
-                    None, None, f"duplicate key {key!r}", key_node.start_mark
-                )
+                raise yaml.constructor.ConstructorError(None, None, f"duplicate key {key!r}", key_node.start_mark)
             seen.add(key)
         return super().construct_mapping(node, deep=deep)
 
@@ -148,7 +146,9 @@ def validate_document(model: type[BaseModel], doc: Any, source: str, kind: str) 
     if doc is None:
         doc = {}
     if not isinstance(doc, dict):
-        raise InputError(source, kind, [FieldError("", f"expected a mapping at the top level, got {type(doc).__name__}")])
+        raise InputError(
+            source, kind, [FieldError("", f"expected a mapping at the top level, got {type(doc).__name__}")]
+        )
     try:
         return model.model_validate(doc)
     except ValidationError as e:

@@ -46,8 +46,25 @@ def _deriv(x, thrust, wind, m, J, arm_a, kyaw, drag, out):  # pragma: no cover -
 
 @nb.njit(cache=True, nogil=True)
 def advance_kernel(
-    x, motors, wind, n_steps, dt, mode, rate_sp, thrust_sp, motor_cmd,
-    m, J, arm_a, kyaw, drag, tmax, alloc_inv, k_rate, tau_motor, armed,
+    x,
+    motors,
+    wind,
+    n_steps,
+    dt,
+    mode,
+    rate_sp,
+    thrust_sp,
+    motor_cmd,
+    m,
+    J,
+    arm_a,
+    kyaw,
+    drag,
+    tmax,
+    alloc_inv,
+    k_rate,
+    tau_motor,
+    armed,
 ):  # pragma: no cover - compiled
     """Integrate ``n_steps`` of ``dt``; ``x`` (13,) and ``motors`` (4,) actual thrusts, in place.
 
@@ -194,16 +211,32 @@ class Plant:
 
     def advance(self, dt_s: float) -> None:
         """Integrate the current commands for ``dt_s`` (rounded to whole physics steps)."""
-        n = int(round(dt_s / self.dt_s))
+        n = round(dt_s / self.dt_s)
         if n <= 0:
             return
         if self.wind is not None:
             self._wind_now = self.wind.step(n * self.dt_s)
         p = self.params
         impact = advance_kernel(
-            self.x, self.motors_N, self._wind_now, n, self.dt_s, self.mode, self.rate_sp,
-            self.thrust_sp_N, self.motor_cmd_N, p.mass_kg, self._J, self._arm_a, p.yaw_coeff_m,
-            p.drag_coeff_1_s, p.motor_thrust_max_N, self._alloc_inv, self.k_rate, self.tau_motor, self.armed,
+            self.x,
+            self.motors_N,
+            self._wind_now,
+            n,
+            self.dt_s,
+            self.mode,
+            self.rate_sp,
+            self.thrust_sp_N,
+            self.motor_cmd_N,
+            p.mass_kg,
+            self._J,
+            self._arm_a,
+            p.yaw_coeff_m,
+            p.drag_coeff_1_s,
+            p.motor_thrust_max_N,
+            self._alloc_inv,
+            self.k_rate,
+            self.tau_motor,
+            self.armed,
         )
         self.max_impact_m_s = max(self.max_impact_m_s, impact)
         self.t_s += n * self.dt_s
@@ -215,5 +248,9 @@ class Plant:
         qw, qx, qy, qz = x[6:10]
         a = f.sum() / self.params.mass_kg
         return np.array(
-            [-a * 2 * (qx * qz + qw * qy), -a * 2 * (qy * qz - qw * qx), -a * (1 - 2 * (qx * qx + qy * qy)) + GRAVITY_M_S2]
+            [
+                -a * 2 * (qx * qz + qw * qy),
+                -a * 2 * (qy * qz - qw * qx),
+                -a * (1 - 2 * (qx * qx + qy * qy)) + GRAVITY_M_S2,
+            ]
         )

@@ -279,8 +279,20 @@ class Renderer:
         R = np.ascontiguousarray(R_world_cam, dtype=np.float64)
         oid = np.empty((i.height, i.width), dtype=np.int32)
         _render_kernel(
-            o, R, i.fx, i.fy, i.cx, i.cy, self.world.cylinders, self.world.boxes, self.world.spheres,
-            self.max_range_m, self._t, self._n, oid, self._dz,
+            o,
+            R,
+            i.fx,
+            i.fy,
+            i.cx,
+            i.cy,
+            self.world.cylinders,
+            self.world.boxes,
+            self.world.spheres,
+            self.max_range_m,
+            self._t,
+            self._n,
+            oid,
+            self._dz,
         )
         depth = np.empty((i.height, i.width), dtype=np.float32)
         rgb = np.empty((i.height, i.width, 3), dtype=np.uint8)

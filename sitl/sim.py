@@ -60,8 +60,12 @@ class Simulation:
         self.rng = np.random.default_rng(seed)
         wind = None
         if sim.wind_gust_std_m_s > 0 or any(sim.wind_mean_m_s):
-            wind = WindModel(np.asarray(sim.wind_mean_m_s, float), sim.wind_gust_std_m_s, sim.wind_gust_tau_s,
-                             np.random.default_rng(seed + 1))
+            wind = WindModel(
+                np.asarray(sim.wind_mean_m_s, float),
+                sim.wind_gust_std_m_s,
+                sim.wind_gust_tau_s,
+                np.random.default_rng(seed + 1),
+            )
         self.plant = Plant(settings.plant_quad(), sim.physics_rate_hz, sim.motor_time_constant_s, wind=wind)
         self.autopilot = SimAutopilot(self.plant, AutopilotConfig(offboard_loss_timeout_s=sim.offboard_loss_timeout_s))
         self.intrinsics: CameraIntrinsics = settings.camera.camera_intrinsics()
@@ -112,5 +116,12 @@ class Simulation:
         self.render_ms.append((time.perf_counter() - t0) * 1e3)
         depth = self.sensor.sense(view.depth_m)
         self.frames_rendered += 1
-        return RgbdFrame(t_s=t_s, seq=seq, rgb=view.rgb, depth_m=depth, intrinsics=self.intrinsics,
-                         device_t_s=t_s, truth_depth_m=view.depth_m)
+        return RgbdFrame(
+            t_s=t_s,
+            seq=seq,
+            rgb=view.rgb,
+            depth_m=depth,
+            intrinsics=self.intrinsics,
+            device_t_s=t_s,
+            truth_depth_m=view.depth_m,
+        )

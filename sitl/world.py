@@ -164,7 +164,15 @@ class World:
 
 
 _PALETTE = np.array(
-    [[139, 90, 43], [120, 72, 40], [160, 110, 60], [200, 60, 50], [60, 90, 180], [220, 200, 60], [90, 90, 90]],
+    [
+        [139, 90, 43],
+        [120, 72, 40],
+        [160, 110, 60],
+        [200, 60, 50],
+        [60, 90, 180],
+        [220, 200, 60],
+        [90, 90, 90],
+    ],
     dtype=np.uint8,
 )
 
@@ -173,7 +181,7 @@ def _forest_cylinders(f: Forest) -> list[tuple[float, float, float, float]]:
     """Random poles by dart throwing with a surface gap; deterministic for the seed."""
     rng = np.random.default_rng(f.seed)
     area = (f.region.north_m[1] - f.region.north_m[0]) * (f.region.east_m[1] - f.region.east_m[0])
-    target = int(round(f.density_per_m2 * area))
+    target = round(f.density_per_m2 * area)
     trees: list[tuple[float, float, float, float]] = []
     attempts = 0
     while len(trees) < target and attempts < target * 200:

@@ -113,7 +113,7 @@ def quat_to_euler(q: FloatArray) -> tuple[float, float, float]:
 
 def tilt_rad(q: FloatArray) -> float:
     """Angle between body down and world down, rad."""
-    w, x, y, z = q
+    _w, x, y, _z = q
     return math.acos(max(-1.0, min(1.0, 1 - 2 * (x * x + y * y))))
 
 

@@ -51,7 +51,7 @@ class MockDrone:
         self.link_lost = False
 
     @property
-    def autopilot(self):  # noqa: ANN201 - the simulator's autopilot, for tests
+    def autopilot(self):
         return self.sim.autopilot
 
     async def connect(self, timeout_s: float) -> None:

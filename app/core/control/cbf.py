@@ -36,9 +36,7 @@ def barrier_terms(q: FloatArray, p: FloatArray, v: FloatArray, a: FloatArray, r_
     return h, hd, hdd
 
 
-def cbf_value(
-    q: FloatArray, p: FloatArray, v: FloatArray, a: FloatArray, r_safe_m: float, lam: float
-) -> FloatArray:
+def cbf_value(q: FloatArray, p: FloatArray, v: FloatArray, a: FloatArray, r_safe_m: float, lam: float) -> FloatArray:
     """c = hdd + 2 lambda hd + lambda^2 h for points ``q`` (n, 3); shape (n,)."""
     h, hd, hdd = barrier_terms(q, p, v, a, r_safe_m)
     return hdd + 2.0 * lam * hd + lam**2 * h

@@ -58,7 +58,7 @@ def default_cache_dir() -> Path:
 def cache_key(name: str, source: str) -> str:
     """A short hash of what determines the compiled artefact: the C source itself, the flags, the CPU."""
     h = hashlib.sha256()
-    for part in (name, source, ca.__version__, " ".join(CFLAGS), platform.machine(), _cpu_model()):
+    for part in (name, source, str(ca.CasadiMeta.version()), " ".join(CFLAGS), platform.machine(), _cpu_model()):
         h.update(part.encode())
         h.update(b"\0")
     return h.hexdigest()[:16]

@@ -12,8 +12,9 @@ arrays) and as CasADi-generated C about as much (its generic sparse products).
 
 Array conventions: the linearisation's outputs arrive as CasADi wrote them (column-major):
 ``X`` (13, N+1), ``A`` (13, 13N), ``B`` (13, 4N), ``acc`` (3, N), ``dax`` (3, 13N),
-``dau`` (3, 4N). Rows of the constraint matrix (m = 5N + KN):
-[tilt_1..N, rate_x/y/z per node (3N), speed_1..N, CBF node-major (N x K)].
+``dau`` (3, 4N). Rows of the constraint matrix (m = 6N + KN):
+[tilt_1..N, rate_x/y/z per node (3N), speed_1..N, down_1..N, CBF node-major (N x K)], and with
+the first-order option the psi1 rows (N x K) after them.
 """
 
 from __future__ import annotations
@@ -27,18 +28,44 @@ BIG = 1e30
 
 @nb.njit(cache=True, nogil=True)
 def condense(
-    X, A, B, acc, dax, dau, xref, uref, u_guess, W, nu, r_diag,
-    pts, n_pts, lam, r2, cos_tilt, rmax, vmax2, tmax,
-    G, H, g, Amat, bl, bu,
+    X,
+    A,
+    B,
+    acc,
+    dax,
+    dau,
+    xref,
+    uref,
+    u_guess,
+    W,
+    nu_scale,
+    r_diag,
+    pts,
+    n_pts,
+    lam,
+    r2,
+    cos_tilt,
+    rmax,
+    vmax2,
+    down_max,
+    tmax,
+    G,
+    H,
+    g,
+    Amat,
+    bl,
+    bu,
 ):  # pragma: no cover - compiled
     """Fill ``G`` (N, 13, nz), ``H`` (nz, nz), ``g`` (nz), ``Amat`` (m, nz), ``bl``/``bu`` (nz + m).
 
-    ``xref`` (N, 13), ``uref`` (N*4,), ``W`` (N, 13) diagonal weights, ``pts`` (K, 3) with
+    ``xref`` (N, 13), ``uref`` (N*4,), ``W`` (N, 13) diagonal weights, ``nu_scale`` (13,) the
+    adaptive factor applied to each state's weight, ``pts`` (K, 3) with
     the first ``n_pts`` rows in use, ``rmax`` (3,). Returns nothing; outputs in place.
     """
     N = X.shape[1] - 1
     nz = NU * N
-    K = (Amat.shape[0] - 5 * N) // N
+    K = pts.shape[0]
+    first_order = Amat.shape[0] == 6 * N + 2 * K * N
 
     # --- sensitivities
     for j in range(N):
@@ -57,7 +84,7 @@ def condense(
             for c in range(NU):
                 G[j, r, lim + c] = B[r, NU * j + c]
 
-    # --- cost: H = nu G^T W G + r I, g = nu G^T W err + r (u - u_ref)
+    # --- cost: H = G^T (nu W) G + r I, g = G^T (nu W) err + r (u - u_ref)
     for a in range(nz):
         for b in range(nz):
             H[a, b] = 0.0
@@ -73,7 +100,7 @@ def condense(
             ref = xref[j, s] * sign if 6 <= s < 10 else xref[j, s]
             err[s] = X[s, j + 1] - ref
         for s in range(NX):
-            w = W[j, s] * nu
+            w = W[j, s] * nu_scale[s]
             if w == 0.0:
                 continue
             for a in range(lim):
@@ -94,7 +121,7 @@ def condense(
         bl[a] = -u_guess[a]
         bu[a] = tmax - u_guess[a]
 
-    # --- state bounds (rows 0 .. 5N-1)
+    # --- state bounds (rows 0 .. 6N-1)
     for j in range(N):
         qx, qy = X[7, j + 1], X[8, j + 1]
         row = j
@@ -120,9 +147,14 @@ def condense(
             Amat[row, c] = acc_c
         bl[nz + row] = -BIG
         bu[nz + row] = vmax2 - v2
+        row = 5 * N + j  # altitude floor: down <= down_max
+        for c in range(nz):
+            Amat[row, c] = G[j, 2, c]
+        bl[nz + row] = -BIG
+        bu[nz + row] = down_max - X[2, j + 1]
 
     # --- CBF rows: dc/du = (2a + 4 lam v)^T Gp + 4 v^T Gv + d_k^T (-2 lam^2 Gp - 4 lam Gv - 2 Ma)
-    base = 5 * N
+    base = 6 * N
     common = np.empty(nz)
     T = np.empty((3, nz))
     for j in range(N):
@@ -156,6 +188,12 @@ def condense(
                     Amat[row, c] = 0.0
                 bl[nz + row] = -BIG
                 bu[nz + row] = BIG
+                if first_order:
+                    row1 = base + K * N + j * K + k
+                    for c in range(nz):
+                        Amat[row1, c] = 0.0
+                    bl[nz + row1] = -BIG
+                    bu[nz + row1] = BIG
                 continue
             d0 = pts[k, 0] - X[0, j + 1]
             d1 = pts[k, 1] - X[1, j + 1]
@@ -167,6 +205,17 @@ def condense(
             hdd = 2.0 * v2 - 2.0 * (d0 * acc[0, j] + d1 * acc[1, j] + d2 * acc[2, j])
             bl[nz + row] = -(hdd + 2.0 * lam * hd + lam * lam * h)
             bu[nz + row] = BIG
+            if first_order:
+                # psi1 = hd + lam h >= 0: the HOCBF's safe set, as a state constraint.
+                row1 = base + K * N + j * K + k
+                for c in range(nz):
+                    acc_c = 0.0
+                    acc_c += (2.0 * X[3, j + 1] - 2.0 * lam * d0) * G[j, 0, c] - 2.0 * d0 * G[j, 3, c]
+                    acc_c += (2.0 * X[4, j + 1] - 2.0 * lam * d1) * G[j, 1, c] - 2.0 * d1 * G[j, 4, c]
+                    acc_c += (2.0 * X[5, j + 1] - 2.0 * lam * d2) * G[j, 2, c] - 2.0 * d2 * G[j, 5, c]
+                    Amat[row1, c] = acc_c
+                bl[nz + row1] = -(hd + lam * h)
+                bu[nz + row1] = BIG
 
 
 @nb.njit(cache=True, nogil=True)

@@ -77,15 +77,20 @@ def tracking_setpoint(
     ``acc_override`` replaces the computed acceleration (the CBF-QP filter uses it).
     """
     if acc_override is None:
-        acc = a_ref + gains.pos_1_s * gains.vel_1_s * (p_ref - state.p_world_m) + gains.vel_1_s * (
-            v_ref - state.v_world_m_s
+        acc = (
+            a_ref
+            + gains.pos_1_s * gains.vel_1_s * (p_ref - state.p_world_m)
+            + gains.vel_1_s * (v_ref - state.v_world_m_s)
         )
         acc = limit_accel(acc, gains)
     else:
         acc = limit_accel(acc_override, gains)
     q_sp, T = desired_attitude(acc, yaw_ref, params)
     rates = attitude_to_rates(state.q_wxyz, q_sp, gains)
-    return RateThrustSetpoint(t_s, *map(float, rates), thrust_to_norm(T, params, hover_thrust)), acc
+    sp = RateThrustSetpoint(
+        t_s, float(rates[0]), float(rates[1]), float(rates[2]), thrust_to_norm(T, params, hover_thrust)
+    )
+    return sp, acc
 
 
 class BrakeController:
@@ -95,8 +100,13 @@ class BrakeController:
     vehicle would stop under ``decel_m_s2`` (so it brakes, it does not fly back).
     """
 
-    def __init__(self, params: QuadParams, hover_thrust: float, decel_m_s2: float = 5.0,
-                 gains: TrackingGains = TrackingGains()) -> None:
+    def __init__(
+        self,
+        params: QuadParams,
+        hover_thrust: float,
+        decel_m_s2: float = 5.0,
+        gains: TrackingGains = TrackingGains(),
+    ) -> None:
         self.params, self.hover_thrust, self.decel, self.gains = params, hover_thrust, decel_m_s2, gains
         self._hold: FloatArray | None = None
         self._yaw = 0.0
@@ -114,6 +124,14 @@ class BrakeController:
             self._hold = state.p_world_m + (v / speed * stop if speed > 1e-3 else 0.0)
             self._yaw = quat_to_euler(state.q_wxyz)[2]
         sp, _ = tracking_setpoint(
-            t_s, state, self._hold, np.zeros(3), np.zeros(3), self._yaw, self.params, self.hover_thrust, self.gains
+            t_s,
+            state,
+            self._hold,
+            np.zeros(3),
+            np.zeros(3),
+            self._yaw,
+            self.params,
+            self.hover_thrust,
+            self.gains,
         )
         return sp

@@ -5,7 +5,8 @@ Formulation (../shared/METHOD.md, "CBF-NMPC"):
     min   sum_{j=1..N} nu ||x_j - x_ref_j||^2_Q  +  sum_{j=0..N-1} ||u_j - u_ref_j||^2_R
     s.t.  x_{j+1} = F(x_j, u_j)                       (RK4 of the 13-state model, dt = T/N)
           0 <= u_j <= T_max                           (hard)
-          tilt_j <= tilt_max, |omega_j| <= omega_max, ||v_j|| <= v_max      (soft, L1 penalty)
+          tilt_j <= tilt_max, |omega_j| <= omega_max, ||v_j|| <= v_max, -down_j >= alt_min
+                                                      (hard; soft with an L1 penalty if infeasible)
           hdd_k + 2 lambda hd_k + lambda^2 h_k >= 0   for every point k, nodes 1..N (soft, L1)
 
 Each step linearises about a forward rollout of the previous inputs (shifted by the
@@ -40,7 +41,7 @@ log = logging.getLogger(__name__)
 
 NX, NU = 13, 4
 BIG = 1e30  # DAQP's "no bound"
-_DAQP_ACTIVE, _DAQP_LOWER, _DAQP_SOFT = 1, 2, 8  # DAQP's constraint-sense flags
+_DAQP_ACTIVE, _DAQP_LOWER = 1, 2  # DAQP's constraint-sense flags
 
 
 @dataclass(frozen=True)
@@ -59,11 +60,16 @@ class NmpcConfig:
     r_thrust : input weight per motor, N^-2.
     cbf_lambda : lambda of the second-order CBF, 1/s.
     r_safe_m : safety radius around each point, m (max(Qx, Qy) + psi).
-    tilt_max_deg, rate_max_rad_s (roll, pitch, yaw), speed_max_m_s : soft state bounds.
+    tilt_max_deg, rate_max_rad_s (roll, pitch, yaw), speed_max_m_s, min_altitude_m : state bounds.
     cbf_penalty : L1 weight on CBF violation, per m^2/s^2.
     bound_penalty : L1 weight on state-bound violation (in each bound's unit).
     lm_regularisation : Levenberg-Marquardt term added to the Hessian diagonal.
     qp_iter_limit : DAQP iteration cap.
+    nu_scales : "all" scales every state weight by nu (the paper); "pos_vel" only the position
+        and velocity weights, so the attitude (the camera's heading) stays tracked while
+        the tracking of the path relaxes.
+    first_order_rows : also constrain psi1 = hd + lambda h >= 0 at every node and point (the
+        HOCBF's safe set as a state constraint), so that a plan never leaves it.
     """
 
     horizon_steps: int = 10
@@ -81,6 +87,9 @@ class NmpcConfig:
     tilt_max_deg: float = 60.0
     rate_max_rad_s: tuple[float, float, float] = (8.0, 8.0, 3.0)
     speed_max_m_s: float = 15.0
+    min_altitude_m: float = 0.5
+    first_order_rows: bool = True
+    nu_scales: str = "pos_vel"
     cbf_penalty: float = 1e4
     bound_penalty: float = 1e3
     lm_regularisation: float = 1e-6
@@ -137,7 +146,14 @@ def build_linearisation(quad: QuadParams, cfg: NmpcConfig) -> ca.Function:
         accs.append(a)
         dax.append(da_dx)
         dau.append(da_du)
-    outs = [ca.horzcat(*X), ca.horzcat(*As), ca.horzcat(*Bs), ca.horzcat(*accs), ca.horzcat(*dax), ca.horzcat(*dau)]
+    outs = [
+        ca.horzcat(*X),
+        ca.horzcat(*As),
+        ca.horzcat(*Bs),
+        ca.horzcat(*accs),
+        ca.horzcat(*dax),
+        ca.horzcat(*dau),
+    ]
     return ca.Function(
         "rnav_rti_lin",
         [x0, ubar],
@@ -148,9 +164,9 @@ def build_linearisation(quad: QuadParams, cfg: NmpcConfig) -> ca.Function:
 
 
 def constraint_rows(cfg: NmpcConfig) -> tuple[int, int]:
-    """(state-bound rows, CBF rows) of the QP: 5 per node, then K per node."""
+    """(state-bound rows, CBF rows) of the QP: 6 per node, then K per node."""
     N, K = cfg.horizon_steps, cfg.max_points
-    return 5 * N, K * N
+    return 6 * N, K * N * (2 if cfg.first_order_rows else 1)
 
 
 class Nmpc:
@@ -164,9 +180,7 @@ class Nmpc:
     cache_dir : where compiled artefacts live (default: :func:`codegen.default_cache_dir`).
     """
 
-    def __init__(
-        self, quad: QuadParams, cfg: NmpcConfig, codegen: bool = True, cache_dir: Path | None = None
-    ) -> None:
+    def __init__(self, quad: QuadParams, cfg: NmpcConfig, codegen: bool = True, cache_dir: Path | None = None) -> None:
         self.quad, self.cfg = quad, cfg
         N, K = cfg.horizon_steps, cfg.max_points
         self.N, self.K = N, K
@@ -202,18 +216,13 @@ class Nmpc:
         self._Abuf = np.zeros((self.m, nz))
         self._bu = np.zeros(nz + self.m)
         self._bl = np.zeros(nz + self.m)
-        self._pts = np.zeros((max(K, 1), 3))
+        self._pts = np.zeros((K, 3))
         self._r_diag = np.array([cfg.r_thrust + cfg.lm_regularisation, cfg.r_thrust])
         self._rmax = np.asarray(cfg.rate_max_rad_s, dtype=float)
         self._cos_tilt = math.cos(math.radians(cfg.tilt_max_deg))
         self._x_pred = np.zeros((N + 1, NX))
-        sense = np.zeros(nz + self.m, dtype=np.int32)
-        sense[nz:] = _DAQP_SOFT
-        self._sense = sense
-        # DAQP's one-shot interface takes one L1 weight (w_soft) for all soft rows; the
-        # state-bound rows get theirs by scaling: violation in scaled units = s x violation.
-        self._bound_scale = cfg.bound_penalty / cfg.cbf_penalty
-        self._daqp_settings = {"rho_soft": 1e8, "w_soft": cfg.cbf_penalty, "iter_limit": cfg.qp_iter_limit}
+        # Which state weights nu scales: all (the paper) or position and velocity only.
+        self._nu_mask = np.ones(NX) if cfg.nu_scales == "all" else np.r_[np.ones(6), np.zeros(7)]
         self._Az = np.zeros(self.m)
         self._warm = np.zeros(nz + self.m, dtype=np.int32)  # last active set: the next QP's start
         self._u_guess = np.tile(np.full(NU, quad.hover_thrust_per_motor_N), N)
@@ -287,24 +296,58 @@ class Nmpc:
             n_pts = min(len(points_world_m), K)
             self._pts[:n_pts] = points_world_m[:n_pts]
         condense(
-            X, A, B, acc, dax, dau, ref.x_ref, ref.u_ref.reshape(-1), self._u_guess, self._W, nu,
-            self._r_diag, self._pts, n_pts, cfg.cbf_lambda, cfg.r_safe_m**2, self._cos_tilt,
-            self._rmax, cfg.speed_max_m_s**2, self.quad.motor_thrust_max_N,
-            self._G, self._H, self._gvec, self._Abuf, self._bl, self._bu,
+            X,
+            A,
+            B,
+            acc,
+            dax,
+            dau,
+            ref.x_ref,
+            ref.u_ref.reshape(-1),
+            self._u_guess,
+            self._W,
+            self._nu_mask * nu + (1.0 - self._nu_mask),
+            self._r_diag,
+            self._pts,
+            n_pts,
+            cfg.cbf_lambda,
+            cfg.r_safe_m**2,
+            self._cos_tilt,
+            self._rmax,
+            cfg.speed_max_m_s**2,
+            -cfg.min_altitude_m,
+            self.quad.motor_thrust_max_N,
+            self._G,
+            self._H,
+            self._gvec,
+            self._Abuf,
+            self._bl,
+            self._bu,
         )
-        dz, exitflag, iters, softened = self._solve_qp(self._H, self._gvec)
+        dz, exitflag, iters, slack_used = self._solve_qp(self._H, self._gvec)
         if exitflag < 0 or not math.isfinite(float(np.sum(dz))):
             return self._fail(NmpcStatus.QP_FAILED, t0, nu, iters)
         u = np.empty(nz)
         x_pred = np.empty((N + 1, NX))
-        viol, min_h = expand(
-            X, self._G, dz, self._u_guess, self.quad.motor_thrust_max_N, self._pts, n_pts,
-            cfg.r_safe_m**2, self._Abuf, self._bl, self._bu, x_pred, u,
+        _viol, min_h = expand(
+            X,
+            self._G,
+            dz,
+            self._u_guess,
+            self.quad.motor_thrust_max_N,
+            self._pts,
+            n_pts,
+            cfg.r_safe_m**2,
+            self._Abuf,
+            self._bl,
+            self._bu,
+            x_pred,
+            u,
         )
         self._u_guess = u
-        slack = max(0.0, viol) if softened else 0.0
+        slack = 0.0 if slack_used is None else max(0.0, slack_used)
         return NmpcResult(
-            status=NmpcStatus.SOFTENED if slack > 1e-6 else NmpcStatus.OK,
+            status=NmpcStatus.OK if slack_used is None else NmpcStatus.SOFTENED,
             u_motor_N=u[:NU].copy(),
             x_pred=x_pred,
             u_pred=u.reshape(N, NU).copy(),
@@ -315,15 +358,19 @@ class Nmpc:
             nu=nu,
         )
 
-    def _solve_qp(self, H: FloatArray, g: FloatArray) -> tuple[FloatArray, int, int, bool]:
-        """Solve the condensed QP; returns (dz, DAQP exit flag, iterations, softened).
+    def _solve_qp(self, H: FloatArray, g: FloatArray) -> tuple[FloatArray, int, int, float | None]:
+        """Solve the condensed QP; returns (dz, DAQP exit flag, iterations, slack or None).
 
         First as a hard QP, warm-started from the previous active set (one or two
         iterations in steady flight). Only if that QP is infeasible is it solved again with
-        every state-bound and CBF row softened by an exact L1 penalty, which always has a
-        solution; when the hard QP is feasible the exact penalty would return the same point.
+        one slack per node shared by that node's CBF and state-bound rows, under an exact L1
+        penalty (``cbf_penalty`` per unit of CBF violation, ``bound_penalty`` per unit of
+        state-bound violation, through row scaling): that QP always has a solution, and
+        when the hard one is feasible the exact penalty returns the same point. (DAQP's
+        built-in soft constraints were measured at hundreds to thousands of iterations on
+        these QPs, 5 to 15 ms; explicit slacks take tens.)
         """
-        nz, ns = self.nz, 5 * self.N
+        nz = self.nz
         A, bl, bu = self._Abuf, self._bl, self._bu
         dz, _f, flag, info = daqp.solve(H, g, A, bu, bl, self._warm.copy(), iter_limit=self.cfg.qp_iter_limit)
         iters = int(info["iterations"])
@@ -334,19 +381,59 @@ class Nmpc:
             act = np.abs(lam) > 1e-12
             warm[act] = _DAQP_ACTIVE
             warm[act & (lam < 0)] |= _DAQP_LOWER
-            return dz, flag, iters, False
+            return dz, flag, iters, None
         self._warm[:] = 0
-        # Soft re-solve. DAQP's one-shot call takes one L1 weight for all soft rows; the
-        # state-bound rows get theirs by scaling (violation in scaled units = s x violation).
-        sc = self._bound_scale
-        A[:ns] *= sc
-        bl[nz : nz + ns] *= sc
-        bu[nz : nz + ns] *= sc
-        dz, _f, flag, info = daqp.solve(H, g, A, bu, bl, self._sense.copy(), **self._daqp_settings)
-        A[:ns] /= sc
-        bl[nz : nz + ns] /= sc
-        bu[nz : nz + ns] /= sc
-        return dz, flag, iters + int(info["iterations"]), True
+        z, flag, it2 = self._solve_soft(H, g)
+        if flag < 0:
+            return z, flag, iters + it2, None
+        return z[:nz], flag, iters + it2, float(z[nz:].max(initial=0.0))
+
+    def _solve_soft(self, H: FloatArray, g: FloatArray) -> tuple[FloatArray, int, int]:
+        """The slack QP: variables [dz (4N), s (N)], rows [tilt, rate lo, rate hi, speed, altitude, CBF]."""
+        N, K, nz = self.N, self.K, self.nz
+        n = nz + N
+        sc = self.cfg.bound_penalty / self.cfg.cbf_penalty
+        Hs = np.zeros((n, n))
+        Hs[:nz, :nz] = H
+        Hs[nz:, nz:] = np.eye(N) * 1e-3
+        gs = np.concatenate([g, np.full(N, self.cfg.cbf_penalty)])
+        nc = self.m - 6 * N
+        m = 9 * N + nc
+        As = np.zeros((m, n))
+        lo = np.full(n + m, -BIG)
+        hi = np.full(n + m, BIG)
+        lo[:nz], hi[:nz] = self._bl[:nz], self._bu[:nz]
+        lo[nz:n] = 0.0
+        A, bl, bu, o = self._Abuf, self._bl[nz:], self._bu[nz:], n
+        nodes = np.arange(N)
+        r = 0
+        # tilt (lower bound): sc a dz + s >= sc lb
+        As[r : r + N, :nz] = sc * A[0:N]
+        As[r + nodes, nz + nodes] = 1.0
+        lo[o + r : o + r + N] = sc * bl[0:N]
+        r += N
+        rate_node = np.repeat(nodes, 3)
+        for side in (1.0, -1.0):  # rates: lower bound with +s, upper bound with -s
+            As[r : r + 3 * N, :nz] = sc * A[N : 4 * N]
+            As[r + np.arange(3 * N), nz + rate_node] = side
+            if side > 0:
+                lo[o + r : o + r + 3 * N] = sc * bl[N : 4 * N]
+            else:
+                hi[o + r : o + r + 3 * N] = sc * bu[N : 4 * N]
+            r += 3 * N
+        for k in (4, 5):  # speed and altitude floor (upper bounds) with -s
+            As[r : r + N, :nz] = sc * A[k * N : (k + 1) * N]
+            As[r + nodes, nz + nodes] = -1.0
+            hi[o + r : o + r + N] = sc * bu[k * N : (k + 1) * N]
+            r += N
+        if nc:
+            As[r:, :nz] = A[6 * N :]
+            As[r + np.arange(nc), nz + np.tile(np.repeat(nodes, K), nc // (K * N))] = 1.0
+            lo[o + r :] = bl[6 * N :]
+        z, _f, flag, info = daqp.solve(
+            Hs, gs, As, hi, lo, np.zeros(n + m, dtype=np.int32), iter_limit=max(self.cfg.qp_iter_limit, 1000)
+        )
+        return z, flag, int(info["iterations"])
 
     def _fail(self, status: NmpcStatus, t0: float, nu: float, iters: int = 0) -> NmpcResult:
         N = self.N

@@ -46,7 +46,11 @@ def rate_thrust_setpoint(
     x = _interp_state(res.x_pred, dt_s, lookahead_s)
     w = x[10:13]
     return RateThrustSetpoint(
-        t_s, float(w[0]), float(w[1]), float(w[2]), thrust_to_norm(float(res.u_motor_N.sum()), params, hover_thrust)
+        t_s,
+        float(w[0]),
+        float(w[1]),
+        float(w[2]),
+        thrust_to_norm(float(res.u_motor_N.sum()), params, hover_thrust),
     )
 
 

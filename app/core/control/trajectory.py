@@ -86,8 +86,8 @@ def _quintic_spline(knots: FloatArray, times: FloatArray) -> FloatArray:
             Amat[row, 6 * (i + 1) : 6 * (i + 2)] = -deriv_row(0.0, order)
             row += 1
     assert row == n
-    coef = np.linalg.solve(Amat, rhs)
-    return coef.reshape(M, 6, 3)
+    coef: FloatArray = np.asarray(np.linalg.solve(Amat, rhs), dtype=np.float64).reshape(M, 6, 3)
+    return coef
 
 
 def _speed_profile(
@@ -280,7 +280,12 @@ def flat_to_reference(
 
 
 def flat_states(
-    p: FloatArray, v: FloatArray, a: FloatArray, j: FloatArray, yaw: FloatArray, yaw_rate: FloatArray,
+    p: FloatArray,
+    v: FloatArray,
+    a: FloatArray,
+    j: FloatArray,
+    yaw: FloatArray,
+    yaw_rate: FloatArray,
     params: QuadParams,
 ) -> tuple[FloatArray, FloatArray]:
     """Vectorised :func:`flat_to_state`: states (n, 13) and collective thrusts (n,), N."""
@@ -319,8 +324,8 @@ class ReferenceTable:
     def __init__(self, traj: MinJerkTrajectory, params: QuadParams, dt_s: float = 0.01) -> None:
         self.traj = traj
         self.dt_s = dt_s
-        n = int(math.ceil(traj.duration_s / dt_s)) + 2
-        self.t_s = np.arange(n) * dt_s
+        n = math.ceil(traj.duration_s / dt_s) + 2
+        self.t_s: FloatArray = np.arange(n, dtype=float) * dt_s
         p, v, a, j = traj.derivatives(self.t_s, 3)
         inside = (self.t_s > 0.0) & (self.t_s < traj.duration_s)
         v, a, j = (np.where(inside[:, None], d, 0.0) for d in (v, a, j))

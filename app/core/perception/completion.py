@@ -130,7 +130,7 @@ class DepthCompletion:
         n = cfg.order + 1
         best_inl: np.ndarray | None = None
         scale = float(np.median(np.abs(y - np.median(y)))) + 1e-9
-        thr = 0.05 * scale if cfg.space == "depth" else 0.05 * scale
+        thr = 0.05 * scale
         for _ in range(40):
             idx = self._rng.choice(len(x), size=n, replace=False)
             try:

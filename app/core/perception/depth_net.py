@@ -59,7 +59,7 @@ class DepthNet(Protocol):
 
 
 def _round14(n: int) -> int:
-    return max(14, int(round(n / 14)) * 14)
+    return max(14, round(n / 14) * 14)
 
 
 def preprocess(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -80,32 +80,33 @@ def depth_anything_config(encoder: Literal["vits", "vitb", "vitl"]) -> Any:
     """The transformers config of Depth Anything V2 for an encoder size."""
     from transformers import DepthAnythingConfig, Dinov2Config
 
-    sizes = {
-        "vits": dict(hidden=384, heads=6, layers=12, neck=[48, 96, 192, 384], fusion=64, idx=[3, 6, 9, 12]),
-        "vitb": dict(hidden=768, heads=12, layers=12, neck=[96, 192, 384, 768], fusion=128, idx=[3, 6, 9, 12]),
-        "vitl": dict(hidden=1024, heads=16, layers=24, neck=[256, 512, 1024, 1024], fusion=256, idx=[5, 12, 18, 24]),
-    }[encoder]
+    # hidden size, heads, layers, neck widths, fusion width, backbone layers tapped (1-based)
+    sizes: dict[str, tuple[int, int, int, list[int], int, list[int]]] = {
+        "vits": (384, 6, 12, [48, 96, 192, 384], 64, [3, 6, 9, 12]),
+        "vitb": (768, 12, 12, [96, 192, 384, 768], 128, [3, 6, 9, 12]),
+        "vitl": (1024, 16, 24, [256, 512, 1024, 1024], 256, [5, 12, 18, 24]),
+    }
+    hidden, heads, layers, neck, fusion, idx = sizes[encoder]
+    backbone_kwargs: dict[str, Any] = {"out_indices": idx}  # accepted through the backbone mixin
     backbone = Dinov2Config(
-        hidden_size=sizes["hidden"],
-        num_attention_heads=sizes["heads"],
-        num_hidden_layers=sizes["layers"],
-        out_indices=sizes["idx"],
+        hidden_size=hidden,
+        num_attention_heads=heads,
+        num_hidden_layers=layers,
         reshape_hidden_states=False,
         image_size=518,
         patch_size=14,
+        **backbone_kwargs,
     )
     return DepthAnythingConfig(
         backbone_config=backbone,
-        neck_hidden_sizes=sizes["neck"],
-        fusion_hidden_size=sizes["fusion"],
+        neck_hidden_sizes=neck,
+        fusion_hidden_size=fusion,
         head_hidden_size=32,
         depth_estimation_type="relative",
     )
 
 
-def load_depth_anything(
-    path: Path, encoder: Literal["vits", "vitb", "vitl"] = "vits"
-) -> Any:
+def load_depth_anything(path: Path, encoder: Literal["vits", "vitb", "vitl"] = "vits") -> Any:
     """Load ``DepthAnythingForDepthEstimation`` from a local folder or ``.safetensors`` file.
 
     Raises :class:`DepthNetError` naming the path and the expected format.
@@ -138,7 +139,9 @@ def load_depth_anything(
                     f"(e.g. {missing[:2]}), {len(unexpected)} unexpected (e.g. {unexpected[:2]})",
                 )
         else:
-            raise DepthNetError("depth_anything_v2", path, f"unsupported file type {path.suffix!r}; expected {expected}")
+            raise DepthNetError(
+                "depth_anything_v2", path, f"unsupported file type {path.suffix!r}; expected {expected}"
+            )
     except DepthNetError:
         raise
     except (OSError, ValueError, RuntimeError, KeyError) as e:
@@ -211,8 +214,13 @@ def export_onnx(model: Any, out_path: Path, input_size: tuple[int, int] = (322, 
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     torch.onnx.export(
-        _Wrap(model), (dummy,), str(out_path), input_names=["pixel_values"], output_names=["predicted_depth"],
-        opset_version=opset, dynamo=False,
+        _Wrap(model),
+        (dummy,),
+        str(out_path),
+        input_names=["pixel_values"],
+        output_names=["predicted_depth"],
+        opset_version=opset,
+        dynamo=False,
     )
     return out_path
 

@@ -69,9 +69,9 @@ class Perception:
             diag.update(comp.diagnostics)
             diag["completion"] = comp.status
         else:
-            completed = np.where(
-                (depth > 0) & (depth <= self.cfg.raw_depth_max_m), depth, np.float32(np.inf)
-            ).astype(np.float32)
+            completed = np.where((depth > 0) & (depth <= self.cfg.raw_depth_max_m), depth, np.float32(np.inf)).astype(
+                np.float32
+            )
             source = "raw"
             diag["completion"] = "off" if rel is None else "bad network output"
         if source == "raw" and not np.isfinite(completed).any():

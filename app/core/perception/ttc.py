@@ -134,54 +134,63 @@ class RiskSelector:
         tk, uk, vk, dk = tk[order], uk[order], vk[order], dk[order]
         s_cam = np.stack([(uk - i.cx) * dk / i.fx, (vk - i.cy) * dk / i.fy, dk], axis=1)
         s_world = cam_to_world(s_cam, self.extr, R_world_body, p_world_m)
-        pts = [
-            RiskPoint(s_world[n], float(tk[n]), (int(uk[n]), int(vk[n])), float(dk[n])) for n in range(len(tk))
-        ]
+        pts = [RiskPoint(s_world[n], float(tk[n]), (int(uk[n]), int(vk[n])), float(dk[n])) for n in range(len(tk))]
         return pts, ttc
 
 
 class RiskMemory:
-    """Keeps recent frames' risk points for ``memory_s`` and merges them with the newest.
+    """Keeps recent frames' risk points for ``memory_s`` and chooses the K to constrain now.
 
-    A point the camera no longer sees (the vehicle swerved, or passed beside it) still
-    constrains the NMPC for a short time. Points are ranked by their current TTC (distance
-    over closing speed, recomputed from the vehicle's state); near-duplicates (closer than
-    ``merge_m``) are merged, keeping the newest.
+    A point the camera no longer sees (the vehicle swerved, or is passing beside it) still
+    constrains the NMPC for a while: the size filter only keeps what lies ahead along the
+    velocity, so without memory a pole drops out of the constraints exactly when the
+    vehicle is beside it and the reference pulls it back.
+
+    Ranking: by the time until the safety margin would be reached at the current closing
+    speed, but at least ``v_floor_m_s``: ``(dist - r_safe) / max(closing, v_floor)``. A point
+    straight ahead at 5 m and 3 m/s scores 1.5 s; a pole 0.6 m beside the vehicle 0.2 s; a
+    receding point 2 m behind 3 s. Near-duplicates (same ``merge_m`` grid cell) are merged,
+    the best-ranked staying. The TTC reported (for the adaptive weights) is the true one,
+    distance over closing speed, of the chosen points.
     """
 
-    def __init__(self, memory_s: float, max_points: int, merge_m: float = 0.15, capacity: int = 400) -> None:
-        self.memory_s, self.max_points, self.merge_m, self.capacity = memory_s, max_points, merge_m, capacity
-        self._t = np.zeros(0)
-        self._p = np.zeros((0, 3))
+    def __init__(
+        self,
+        memory_s: float,
+        max_points: int,
+        r_safe_m: float = 0.5,
+        merge_m: float = 0.15,
+        v_floor_m_s: float = 0.5,
+    ) -> None:
+        self.memory_s, self.max_points, self.r_safe_m = memory_s, max_points, r_safe_m
+        self.merge_m, self.v_floor_m_s = merge_m, v_floor_m_s
+        # One point per merge_m grid cell, the newest: bounded by space, not by frame count.
+        self._cells: dict[tuple[int, int, int], tuple[float, FloatArray]] = {}
 
     def clear(self) -> None:
-        self._t = np.zeros(0)
-        self._p = np.zeros((0, 3))
+        self._cells.clear()
+
+    def __len__(self) -> int:
+        return len(self._cells)
 
     def add(self, t_s: float, points: list[RiskPoint] | tuple[RiskPoint, ...]) -> None:
-        """Add a frame's points (newest first in the store; the oldest beyond ``capacity`` are dropped)."""
-        if not points:
-            return
-        P = np.stack([p.p_world_m for p in points])
-        self._p = np.concatenate([P, self._p])[: self.capacity]
-        self._t = np.concatenate([np.full(len(P), t_s), self._t])[: self.capacity]
+        """Add a frame's points; a point replaces the older one of its grid cell."""
+        for p in points:
+            key = tuple(int(k) for k in np.floor(p.p_world_m / self.merge_m))
+            self._cells[key] = (t_s, p.p_world_m)  # type: ignore[index]
 
     def current(self, t_s: float, p_world_m: FloatArray, v_world_m_s: FloatArray) -> tuple[FloatArray, float]:
         """Points (n, 3) to constrain now and their smallest current TTC (inf if none)."""
-        keep = t_s - self._t <= self.memory_s
-        if not keep.all():
-            self._t, self._p = self._t[keep], self._p[keep]
-        if len(self._t) == 0:
+        old = [k for k, (t, _) in self._cells.items() if t_s - t > self.memory_s]
+        for k in old:
+            del self._cells[k]
+        if not self._cells or self.max_points == 0:
             return np.zeros((0, 3)), math.inf
-        P = self._p
+        P = np.array([p for _, p in self._cells.values()])
         d = P - p_world_m
         dist = np.sqrt((d * d).sum(axis=1))
         closing = (d @ v_world_m_s) / np.maximum(dist, 1e-6)
         ttc = np.where(closing > 1e-3, dist / np.maximum(closing, 1e-3), np.inf)
-        # Rank by TTC, then by distance (points beside the vehicle matter more than far ones).
-        order = np.lexsort((dist, ttc))
-        # Merge near-duplicates on a grid of merge_m: the best-ranked point of each cell stays.
-        cells = np.floor(P[order] / self.merge_m).astype(np.int64)
-        _, first = np.unique(cells, axis=0, return_index=True)
-        chosen = order[np.sort(first)][: self.max_points]
+        score = (dist - self.r_safe_m) / np.maximum(closing, self.v_floor_m_s)
+        chosen = np.argsort(score, kind="stable")[: self.max_points]
         return P[chosen], float(ttc[chosen].min())
