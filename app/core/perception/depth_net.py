@@ -99,6 +99,7 @@ def depth_anything_config(encoder: Literal["vits", "vitb", "vitl"]) -> Any:
     )
     return DepthAnythingConfig(
         backbone_config=backbone,
+        reassemble_hidden_size=hidden,
         neck_hidden_sizes=neck,
         fusion_hidden_size=fusion,
         head_hidden_size=32,
@@ -130,14 +131,22 @@ def load_depth_anything(path: Path, encoder: Literal["vits", "vitb", "vitl"] = "
 
             model = DepthAnythingForDepthEstimation(depth_anything_config(encoder))
             state = load_file(str(path))
-            missing, unexpected = model.load_state_dict(state, strict=False)
-            if missing or unexpected:
+            own = model.state_dict()
+            missing = [k for k in own if k not in state]
+            unexpected = [k for k in state if k not in own]
+            shaped = [k for k in own if k in state and tuple(state[k].shape) != tuple(own[k].shape)]
+            if missing or unexpected or shaped:
+                eg = ""
+                if shaped:
+                    k = shaped[0]
+                    eg = f", e.g. {k}: file {tuple(state[k].shape)}, model {tuple(own[k].shape)}"
                 raise DepthNetError(
                     "depth_anything_v2",
                     path,
-                    f"state dict does not match encoder {encoder!r}: {len(missing)} missing keys "
-                    f"(e.g. {missing[:2]}), {len(unexpected)} unexpected (e.g. {unexpected[:2]})",
+                    f"state dict does not match encoder {encoder!r}: {len(shaped)} tensors of another shape{eg}; "
+                    f"{len(missing)} missing, {len(unexpected)} unexpected keys",
                 )
+            model.load_state_dict(state, strict=True)
         else:
             raise DepthNetError(
                 "depth_anything_v2", path, f"unsupported file type {path.suffix!r}; expected {expected}"

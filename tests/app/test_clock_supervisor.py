@@ -1,0 +1,93 @@
+"""The lock-step clock and the supervisor's policy (pure, clock passed in)."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+
+import pytest
+
+from app.clock import Clock, LockstepDeadlock, run
+from app.supervisor import Action, Inputs, Limits, decide
+
+
+def test_lockstep_time_jumps_to_deadlines() -> None:
+    async def main(clock: Clock) -> list[float]:
+        seen = []
+        t_next = clock.now()
+        for _ in range(5):
+            t_next += 0.25
+            await clock.sleep_until(t_next)
+            seen.append(clock.now())
+        await clock.sleep(100.0)
+        seen.append(clock.now())
+        return seen
+
+    wall = time.perf_counter()
+    seen = run(main, lockstep=True)
+    assert seen == pytest.approx([0.25, 0.5, 0.75, 1.0, 1.25, 101.25])
+    assert time.perf_counter() - wall < 2.0
+
+
+def test_lockstep_offload_charges_the_modelled_latency() -> None:
+    async def main(clock: Clock) -> tuple[int, float]:
+        out = await clock.offload(lambda a, b: a + b, 2, 3, sim_latency_s=0.019)
+        return out, clock.now()
+
+    assert run(main, lockstep=True) == (5, pytest.approx(0.019))
+
+
+def test_lockstep_reports_a_deadlock_instead_of_hanging() -> None:
+    async def main(clock: Clock) -> None:
+        await asyncio.Event().wait()  # nothing will ever set it, and no timer is pending
+
+    with pytest.raises(LockstepDeadlock, match="no task waits on time"):
+        run(main, lockstep=True)
+
+
+LIM = Limits(state_max_age_s=0.05, perception_hover_age_s=0.25, perception_land_age_s=2.0, nmpc_fail_steps=3)
+
+
+def _inp(**kw: object) -> Inputs:
+    base: dict = dict(
+        now_s=10.0,
+        state_t_s=9.99,
+        state_finite=True,
+        state_jump_m=0.0,
+        perception_t_s=9.98,
+        nmpc_ok=True,
+        nmpc_fail_streak=0,
+    )
+    base.update(kw)
+    return Inputs(**base)
+
+
+@pytest.mark.parametrize(
+    ("kw", "action"),
+    [
+        ({}, Action.NORMAL),
+        ({"perception_t_s": 9.7}, Action.BRAKE),
+        ({"perception_t_s": 7.9}, Action.LAND),
+        ({"perception_t_s": None}, Action.LAND),
+        ({"nmpc_ok": False, "nmpc_fail_streak": 1}, Action.BRIDGE),
+        ({"nmpc_ok": False, "nmpc_fail_streak": 4}, Action.BRAKE_FALLBACK),
+        ({"state_t_s": 9.9}, Action.STOP),
+        ({"state_t_s": None}, Action.STOP),
+        ({"state_finite": False}, Action.STOP),
+        ({"state_jump_m": 5.0}, Action.STOP),
+        ({"link_ok": False}, Action.STOP),
+        ({"pilot_override": True, "perception_t_s": 0.0}, Action.STOP),
+        ({"brake_requested": True}, Action.BRAKE),
+    ],
+)
+def test_decide(kw: dict, action: Action) -> None:
+    d = decide(_inp(**kw), LIM)
+    assert d.action == action
+    assert (action == Action.NORMAL) == (not d.reasons)
+
+
+def test_the_most_severe_reason_wins() -> None:
+    d = decide(_inp(state_t_s=None, perception_t_s=None, nmpc_ok=False, nmpc_fail_streak=10), LIM)
+    assert d.action == Action.STOP
+    assert math.isinf(LIM.perception_land_age_s) is False

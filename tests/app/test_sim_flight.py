@@ -1,0 +1,99 @@
+"""End-to-end simulated flights through the same runtime the drone runs."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from app.__main__ import main
+from app.mission import Mission
+from app.record import COLUMNS
+from app.settings import Settings
+from app.simulate import fly_simulated, save
+from sitl.world import WorldFile, build_world
+
+REQUIRED_SUMMARY = {
+    "reached_goal",
+    "collided",
+    "min_clearance_m",
+    "min_cbf",
+    "flight_time_s",
+    "max_speed_m_s",
+    "mean_speed_m_s",
+    "path_length_m",
+    "nmpc_ms",
+    "perception_ms",
+    "sim_time_s",
+    "wall_time_s",
+    "world",
+    "mission",
+    "seed",
+    "rnav_version",
+}
+
+
+def test_short_flight_past_a_pole(sim_settings: Settings, tmp_path: Path) -> None:
+    world = build_world(
+        WorldFile.model_validate(
+            {
+                "name": "one_pole",
+                "obstacles": [{"type": "cylinder", "north_m": 6.0, "east_m": 0.1, "radius_m": 0.25, "height_m": 5}],
+            }
+        )
+    )
+    mission = Mission.model_validate(
+        {
+            "name": "short",
+            "takeoff_altitude_m": 1.5,
+            "cruise_speed_m_s": 3.0,
+            "waypoints": [{"north_m": 12.0, "east_m": 0.0, "down_m": -1.5}],
+        }
+    )
+    res = fly_simulated(sim_settings, mission, world, seed=3)
+    s = res.summary
+    assert set(s) >= REQUIRED_SUMMARY
+    assert s["reached_goal"] and not s["collided"]
+    assert s["min_clearance_m"] > 0.1
+    assert s["min_cbf"] >= 0.0
+    assert s["mission_state"] == "done"
+    assert 2.5 < s["max_speed_m_s"] < 5.0
+    assert s["nmpc_ms"]["median"] > 0
+    assert s["nmpc_failed_steps"] == 0
+    folder = save(res, tmp_path / "run", report=True)
+    for f in ("summary.json", "flight.csv", "record.json", "report.png"):
+        assert (folder / f).stat().st_size > 0
+    rows = list(csv.DictReader(open(folder / "flight.csv")))
+    assert set(COLUMNS) <= set(rows[0])
+    assert len(rows) > 200 * 6  # 200 Hz control for the whole flight
+    json.loads((folder / "summary.json").read_text())
+
+
+@pytest.mark.slow
+def test_default_mission_from_the_command_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`rnav sim` with no arguments: the default forest flight reaches the goal safely."""
+    rc = main(["sim", "--out", str(tmp_path), "--run-name", "default", "-q"])
+    out = capsys.readouterr().out
+    assert "reached the goal" in out
+    assert rc == 0
+    s = json.loads((tmp_path / "default" / "summary.json").read_text())
+    assert s["world"] == "forest" and s["mission"] == "default" and s["cruise_speed_m_s"] == 3.0
+    assert s["reached_goal"] and not s["collided"]
+    assert s["min_cbf"] >= 0.0
+    assert (tmp_path / "default" / "report.png").exists()
+    assert (tmp_path / "latest").resolve() == (tmp_path / "default").resolve()
+
+
+def test_cli_help_and_bad_input(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    with pytest.raises(SystemExit) as ei:
+        main(["--help"])
+    assert ei.value.code == 0
+    assert "sim" in capsys.readouterr().out
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("waypoints: []\n")
+    assert main(["sim", "--mission", str(bad), "-q", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and "waypoints" in err
+    assert not any(tmp_path.glob("*/summary.json"))  # nothing flew

@@ -1,0 +1,221 @@
+"""The CBF-NMPC: derivatives, condensed rows, tracking, avoidance, failure statuses."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from app.core.control.cbf import barrier_terms, cbf_gradients, cbf_value
+from app.core.control.condensing import condense
+from app.core.control.nmpc import Nmpc, NmpcReference
+from app.core.control.quad_model import export_casadi_model, rk4_numpy
+from app.core.control.weights import sigmoid_nu
+from app.core.types import NmpcStatus
+from app.settings import Settings
+
+
+def _hover_ref(N: int, p: np.ndarray, hover_N: float) -> NmpcReference:
+    xr = np.zeros((N, 13))
+    xr[:, 0:3] = p
+    xr[:, 6] = 1.0
+    return NmpcReference(xr, np.full((N, 4), hover_N))
+
+
+def _forward_ref(N: int, dt: float, t0: float, speed: float, hover_N: float, alt: float = 1.5) -> NmpcReference:
+    xr = np.zeros((N, 13))
+    xr[:, 0] = speed * (t0 + dt * np.arange(1, N + 1))
+    xr[:, 2] = -alt
+    xr[:, 3] = speed
+    xr[:, 6] = 1.0
+    return NmpcReference(xr, np.full((N, 4), hover_N))
+
+
+def test_cbf_derivatives_match_finite_differences(rng: np.random.Generator) -> None:
+    q = rng.normal(size=(5, 3)) * 3
+    p, v, a = rng.normal(size=3), rng.normal(size=3) * 2, rng.normal(size=3)
+    h, hd, hdd = barrier_terms(q, p, v, a, 0.5)
+    eps = 1e-6
+    # hd = d/dt h along (p, v); hdd = d/dt hd along (p, v, a)
+    h2, hd2, _ = barrier_terms(q, p + v * eps, v + a * eps, a, 0.5)
+    np.testing.assert_allclose((h2 - h) / eps, hd, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose((hd2 - hd) / eps, hdd, rtol=1e-4, atol=1e-4)
+    gp, gv, ga = cbf_gradients(q, p, v, a, 2.0)
+    c0 = cbf_value(q, p, v, a, 0.5, 2.0)
+    for i in range(3):
+        e = np.zeros(3)
+        e[i] = eps
+        np.testing.assert_allclose((cbf_value(q, p + e, v, a, 0.5, 2.0) - c0) / eps, gp[:, i], atol=1e-3)
+        np.testing.assert_allclose((cbf_value(q, p, v + e, a, 0.5, 2.0) - c0) / eps, gv[:, i], atol=1e-3)
+        np.testing.assert_allclose((cbf_value(q, p, v, a + e, 0.5, 2.0) - c0) / eps, ga[:, i], atol=1e-3)
+
+
+def test_condensed_cbf_rows_match_finite_differences(nmpc: Nmpc, settings: Settings, rng: np.random.Generator) -> None:
+    """The QP's CBF rows and bounds are the linearisation of c(x_j(u), u) at every node."""
+    cfg, quad = nmpc.cfg, nmpc.quad
+    N, K, nz = nmpc.N, nmpc.K, nmpc.nz
+    x0 = np.zeros(13)
+    x0[0:3] = [0, 0, -1.5]
+    x0[3:6] = [3.0, 0.5, -0.2]
+    x0[6:10] = [0.99, 0.05, -0.08, 0.02]
+    x0[6:10] /= np.linalg.norm(x0[6:10])
+    x0[10:13] = [0.3, -0.2, 0.1]
+    u = np.tile([2.9, 3.1, 3.0, 2.95], N) + rng.normal(0, 0.2, nz)
+    pts = rng.normal([4, 0.5, -1.5], 0.5, size=(K, 3))
+    model = export_casadi_model(quad, cfg.dt_s)
+
+    def cvals(uu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x, c, psi = x0.copy(), [], []
+        for j in range(N):
+            x = np.array(model.f_disc(x, uu[4 * j : 4 * j + 4])).ravel()
+            ju = min(j + 1, N - 1)
+            a = np.array(model.accel(x, uu[4 * ju : 4 * ju + 4])).ravel()
+            c.append(cbf_value(pts, x[0:3], x[3:6], a, cfg.r_safe_m, cfg.cbf_lambda))
+            h, hd, _ = barrier_terms(pts, x[0:3], x[3:6], a, cfg.r_safe_m)
+            psi.append(hd + cfg.cbf_lambda * h)
+        return np.array(c), np.array(psi)
+
+    nmpc._x0_in[:] = x0
+    nmpc._u_in[:] = u
+    assert nmpc._fn() == 0
+    X, A, B, acc, dax, dau = nmpc._lin_out
+    nmpc._pts[:] = pts
+    condense(
+        X, A, B, acc, dax, dau, np.tile(np.r_[np.zeros(6), 1.0, np.zeros(6)], (N, 1)), np.zeros(nz), u, nmpc._W,
+        np.ones(13), nmpc._r_diag, nmpc._pts, K, cfg.cbf_lambda, cfg.r_safe_m**2, nmpc._cos_tilt, nmpc._rmax,
+        cfg.speed_max_m_s**2, -cfg.min_altitude_m, quad.motor_thrust_max_N,
+        nmpc._G, nmpc._H, nmpc._gvec, nmpc._Abuf, nmpc._bl, nmpc._bu,
+    )  # fmt: skip
+    c0, psi0 = cvals(u)
+    base = 6 * N
+    np.testing.assert_allclose(-nmpc._bl[nz + base : nz + base + K * N].reshape(N, K), c0, rtol=1e-9, atol=1e-8)
+    np.testing.assert_allclose(-nmpc._bl[nz + base + K * N :].reshape(N, K), psi0, rtol=1e-9, atol=1e-8)
+    rows = nmpc._Abuf[base:]
+    eps = 1e-5
+    for i in range(0, nz, 3):
+        du = np.zeros(nz)
+        du[i] = eps
+        cp, pp = cvals(u + du)
+        cm, pm = cvals(u - du)
+        fd = np.concatenate([((cp - cm) / (2 * eps)).ravel(), ((pp - pm) / (2 * eps)).ravel()])
+        np.testing.assert_allclose(rows[:, i], fd, rtol=1e-5, atol=1e-5)
+
+
+def test_hover_stays_hover(nmpc: Nmpc) -> None:
+    nmpc.reset()
+    x0 = np.zeros(13)
+    x0[0:3] = [1, 2, -1.5]
+    x0[6] = 1
+    ref = _hover_ref(nmpc.N, x0[0:3], nmpc.quad.hover_thrust_per_motor_N)
+    for k in range(5):
+        r = nmpc.step(k * 0.005, x0, ref, 1.0)
+    assert r.status == NmpcStatus.OK
+    np.testing.assert_allclose(r.u_motor_N, nmpc.quad.hover_thrust_per_motor_N, rtol=1e-3)
+    np.testing.assert_allclose(r.x_pred[:, 0:3], np.tile(x0[0:3], (nmpc.N + 1, 1)), atol=1e-3)
+    assert math.isinf(r.min_cbf_pred)
+
+
+def test_without_points_it_tracks_the_reference(nmpc: Nmpc) -> None:
+    """Closed loop on the model: from hover at the origin to a reference 2 m away."""
+    nmpc.reset()
+    quad, dt = nmpc.quad, 0.005
+    x = np.zeros(13)
+    x[2] = -1.5
+    x[6] = 1
+    target = np.array([2.0, -1.0, -2.0])
+    ref = _hover_ref(nmpc.N, target, quad.hover_thrust_per_motor_N)
+    for k in range(800):  # 4 s
+        r = nmpc.step(k * dt, x, ref, 1.0)
+        assert r.ok
+        x = rk4_numpy(x, r.u_motor_N, dt, quad)
+    np.testing.assert_allclose(x[0:3], target, atol=0.05)
+    assert np.linalg.norm(x[3:6]) < 0.1
+
+
+def test_point_straight_ahead_keeps_h_nonnegative(nmpc: Nmpc) -> None:
+    """Flying at 3 m/s at a column of points 6 m ahead: h >= 0 along every prediction and the flight."""
+    nmpc.reset()
+    quad, cfg, dt = nmpc.quad, nmpc.cfg, 0.005
+    x = np.zeros(13)
+    x[2], x[3], x[6] = -1.5, 3.0, 1.0
+    pts = np.array([[6.0, 0.0, -1.5 + dz] for dz in np.linspace(-0.6, 0.6, 7)])
+    worst_pred = math.inf
+    worst = math.inf
+    for k in range(600):  # 3 s: without avoidance it would hit at 2 s
+        ref = _forward_ref(nmpc.N, cfg.dt_s, k * dt, 3.0, quad.hover_thrust_per_motor_N)
+        r = nmpc.step(k * dt, x, ref, sigmoid_nu(1.0, 3.0, 1.0, 0.05), pts)
+        assert r.ok, r.status
+        worst_pred = min(worst_pred, r.min_cbf_pred)
+        x = rk4_numpy(x, r.u_motor_N, dt, quad)
+        worst = min(worst, float((((pts - x[0:3]) ** 2).sum(1)).min() - cfg.r_safe_m**2))
+    assert worst_pred >= -1e-2
+    assert worst >= 0.0
+    assert x[0] > 6.5  # it went around the points and on, rather than stopping in front
+
+
+def test_unused_slots_change_nothing(nmpc: Nmpc) -> None:
+    nmpc.reset()
+    x0 = np.zeros(13)
+    x0[2], x0[3], x0[6] = -1.5, 2.0, 1.0
+    ref = _forward_ref(nmpc.N, nmpc.cfg.dt_s, 0.0, 2.0, nmpc.quad.hover_thrust_per_motor_N)
+    a = nmpc.step(0.0, x0, ref, 1.0, None)
+    nmpc.reset()
+    b = nmpc.step(0.0, x0, ref, 1.0, np.zeros((0, 3)))
+    np.testing.assert_allclose(a.u_pred, b.u_pred, atol=1e-9)
+
+
+def test_failures_are_statuses_not_exceptions(nmpc: Nmpc) -> None:
+    nmpc.reset()
+    x0 = np.zeros(13)
+    x0[6] = 1
+    x0[2] = np.nan
+    ref = _hover_ref(nmpc.N, np.zeros(3), nmpc.quad.hover_thrust_per_motor_N)
+    r = nmpc.step(0.0, x0, ref, 1.0)
+    assert r.status == NmpcStatus.NAN and not r.ok
+    assert np.all(np.isnan(r.u_motor_N))
+
+
+def test_infeasible_points_are_softened_and_reported(nmpc: Nmpc) -> None:
+    """A block of points 1 to 2.5 m ahead at 5 m/s cannot be avoided: the solve returns, with slack."""
+    nmpc.reset()
+    x0 = np.zeros(13)
+    x0[2], x0[3], x0[6] = -1.5, 5.0, 1.0
+    grid = [(x, y, z) for x in (1.0, 1.5, 2.0, 2.5) for y in (-0.5, 0.0, 0.5) for z in (-1.5,)]
+    grid += [(x, 0.0, z) for x in (1.0, 1.5, 2.0, 2.5) for z in (-2.0, -1.0)]
+    pts = np.array(grid[: nmpc.K])
+    ref = _forward_ref(nmpc.N, nmpc.cfg.dt_s, 0.0, 5.0, nmpc.quad.hover_thrust_per_motor_N)
+    r = nmpc.step(0.0, x0, ref, 0.1, pts)
+    assert r.status == NmpcStatus.SOFTENED
+    assert r.slack > 0
+    assert np.all(np.isfinite(r.u_motor_N))
+
+
+def test_compiled_and_interpreted_linearisations_agree(settings: Settings) -> None:
+    cfg = settings.nmpc_config()
+    from dataclasses import replace
+
+    cfg = replace(cfg, max_points=3)
+    quad = settings.controller_quad()
+    a = Nmpc(quad, cfg, codegen=True)
+    b = Nmpc(quad, cfg, codegen=False)
+    assert a.backend == "compiled" and b.backend == "interpreted"
+    x0 = np.zeros(13)
+    x0[2], x0[3], x0[6] = -1.5, 2.0, 1.0
+    pts = np.array([[4.0, 0.2, -1.5], [5.0, -0.3, -1.4], [6.0, 0.0, -1.6]])
+    ref = _forward_ref(cfg.horizon_steps, cfg.dt_s, 0.0, 2.0, quad.hover_thrust_per_motor_N)
+    ra, rb = a.step(0.0, x0, ref, 0.5, pts), b.step(0.0, x0, ref, 0.5, pts)
+    np.testing.assert_allclose(ra.u_pred, rb.u_pred, atol=1e-8)
+    np.testing.assert_allclose(ra.x_pred, rb.x_pred, atol=1e-8)
+
+
+@pytest.mark.parametrize(
+    ("ttc", "expected"),
+    [(math.inf, 1.0), (1.0, 0.5), (0.0, 1 / (1 + math.exp(3.0))), (3.0, 1 / (1 + math.exp(-6.0)))],
+)
+def test_nu_follows_the_sigmoid(ttc: float, expected: float) -> None:
+    assert sigmoid_nu(ttc, a=3.0, b=1.0) == pytest.approx(expected)
+
+
+def test_nu_floor() -> None:
+    assert sigmoid_nu(0.0, a=10.0, b=2.0, nu_min=0.05) == 0.05

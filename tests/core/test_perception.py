@@ -1,0 +1,218 @@
+"""Perception steps against hand-computed cases."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from app.core.geometry import (
+    R_BODY_CAM_FORWARD,
+    cam_to_world,
+    camera_extrinsics,
+    euler_to_quat,
+    pixel_rays,
+    quat_to_rot,
+    world_to_cam,
+)
+from app.core.perception.completion import CompletionConfig, DepthCompletion
+from app.core.perception.pipeline import Perception, PerceptionConfig
+from app.core.perception.ttc import RiskMemory, RiskSelector, SelectorConfig, min_pool, ttc_map
+from app.core.types import CameraIntrinsics, RgbdFrame, RiskPoint, VehicleState
+
+INTR = CameraIntrinsics(320, 240, 307.0, 307.0, 159.5, 119.5)
+
+
+# ----------------------------------------------------------------------------- completion
+def test_known_quadratic_relation_is_recovered_exactly(rng: np.random.Generator) -> None:
+    rel = rng.uniform(0.2, 2.0, (60, 80)).astype(np.float32)
+    true = 0.7 * rel**2 - 0.4 * rel + 1.3
+    sensed = np.where(true < 2.2, true, 0.0).astype(np.float32)  # a range limit
+    comp = DepthCompletion(
+        CompletionConfig(order=2, space="depth", ema_alpha=None, keep_sensed=False, depth_max_m=50.0, min_valid_px=50)
+    )
+    res = comp.complete(sensed, rel)
+    np.testing.assert_allclose(res.coeffs, [1.3, -0.4, 0.7], atol=1e-6)
+    np.testing.assert_allclose(res.depth_m, true, rtol=1e-5)
+
+
+def test_affine_inverse_depth_is_exact_in_disparity_space(rng: np.random.Generator) -> None:
+    depth = rng.uniform(0.5, 20.0, (60, 80)).astype(np.float32)
+    rel = (2.0 / depth + 0.05).astype(np.float32)  # what a depth network gives, up to an affine map
+    sensed = np.where(depth < 3.0, depth, 0.0).astype(np.float32)
+    comp = DepthCompletion(
+        CompletionConfig(
+            order=1, space="disparity", ema_alpha=None, keep_sensed=False, depth_max_m=50.0, min_valid_px=50
+        )
+    )
+    res = comp.complete(sensed, rel)
+    np.testing.assert_allclose(res.depth_m, depth, rtol=1e-4)
+
+
+def test_masked_pixels_do_not_influence_the_fit(rng: np.random.Generator) -> None:
+    rel = rng.uniform(0.2, 2.0, (60, 80)).astype(np.float32)
+    true = (1.5 * rel + 0.5).astype(np.float32)
+    sensed = true.copy()
+    sensed[::2] = 0.0  # invalid rows
+    cfg = CompletionConfig(order=1, space="depth", ema_alpha=None, keep_sensed=False, depth_max_m=50.0)
+    a = DepthCompletion(cfg).complete(sensed, rel)
+    rel2 = rel.copy()
+    rel2[::2] = 1e3  # garbage where the sensor had nothing
+    b = DepthCompletion(cfg).complete(sensed, rel2)
+    np.testing.assert_allclose(a.coeffs, b.coeffs, atol=1e-9)
+    np.testing.assert_allclose(a.coeffs, [0.5, 1.5], atol=1e-6)
+
+
+def test_too_few_valid_pixels_keep_the_previous_fit(rng: np.random.Generator) -> None:
+    cfg = CompletionConfig(order=1, space="depth", ema_alpha=None, min_valid_px=300, depth_max_m=50.0)
+    comp = DepthCompletion(cfg)
+    rel = rng.uniform(0.2, 2.0, (60, 80)).astype(np.float32)
+    first = comp.complete((2.0 * rel + 1).astype(np.float32), rel)
+    assert first.status == "ok"
+    sparse = np.zeros_like(rel)
+    sparse[0, :10] = 5.0
+    second = comp.complete(sparse, rel)
+    assert second.status == "previous"
+    assert "fallback" in second.diagnostics
+    np.testing.assert_allclose(second.coeffs, first.coeffs)
+    none = DepthCompletion(cfg).complete(sparse, rel)
+    assert none.status == "none" and none.coeffs is None
+    assert np.isinf(none.depth_m[5, 5]) and none.depth_m[0, 0] == 5.0
+
+
+def test_ema_smooths_the_coefficients(rng: np.random.Generator) -> None:
+    comp = DepthCompletion(CompletionConfig(order=1, space="depth", ema_alpha=0.25, depth_max_m=50.0))
+    rel = rng.uniform(0.2, 2.0, (60, 80)).astype(np.float32)
+    comp.complete((1.0 * rel + 1).astype(np.float32), rel)
+    res = comp.complete((3.0 * rel + 1).astype(np.float32), rel)
+    np.testing.assert_allclose(res.coeffs, [1.0, 0.25 * 3 + 0.75 * 1], atol=1e-6)
+
+
+@pytest.mark.parametrize("robust", ["irls", "ransac"])
+def test_robust_fits_ignore_outliers(robust: str, rng: np.random.Generator) -> None:
+    rel = rng.uniform(0.2, 2.0, (60, 80)).astype(np.float32)
+    sensed = (2.0 * rel + 1.0).astype(np.float32)
+    bad = rng.random(rel.shape) < 0.15
+    sensed[bad] = rng.uniform(5, 10, bad.sum())
+    plain = DepthCompletion(CompletionConfig(order=1, space="depth", ema_alpha=None, depth_max_m=50.0)).complete(
+        sensed, rel
+    )
+    rob = DepthCompletion(
+        CompletionConfig(
+            order=1,
+            space="depth",
+            ema_alpha=None,
+            robust=robust,  # type: ignore[arg-type]
+            depth_max_m=50.0,
+        )
+    ).complete(sensed, rel)
+    assert np.abs(rob.coeffs - [1.0, 2.0]).max() < 0.1
+    assert np.abs(plain.coeffs - [1.0, 2.0]).max() > np.abs(rob.coeffs - [1.0, 2.0]).max()
+
+
+# ----------------------------------------------------------------------------- TTC, pooling
+def test_fronto_parallel_wall_ttc_is_depth_over_closing_speed() -> None:
+    rays = pixel_rays(INTR)
+    depth = np.full((240, 320), 5.0, dtype=np.float32)
+    v = np.array([0.3, -0.2, 2.0])
+    ttc = ttc_map(depth, rays, v, 0.1)
+    expected = 5.0 / (rays @ v)
+    np.testing.assert_allclose(ttc, expected, rtol=1e-5)
+    assert ttc[120, 160] == pytest.approx(5.0 / 2.0, rel=1e-3)
+
+
+def test_receding_and_slow_pixels_are_not_threats() -> None:
+    rays = pixel_rays(INTR)
+    depth = np.full((240, 320), 5.0, dtype=np.float32)
+    assert np.isinf(ttc_map(depth, rays, np.array([0.0, 0.0, -2.0]), 0.1)).all()
+    assert np.isinf(ttc_map(depth, rays, np.array([0.0, 0.0, 0.05]), 0.1)).all()
+    sideways = ttc_map(depth, rays, np.array([2.0, 0.0, 0.0]), 0.1)
+    assert np.isfinite(sideways[:, 200:]).all() and np.isinf(sideways[:, :150]).all()
+
+
+def test_min_pool_keeps_partial_border_cells() -> None:
+    t = np.full((20, 30), 9.0, dtype=np.float32)
+    t[19, 29] = 1.0  # bottom-right pixel, in a partial cell
+    t[3, 4] = 2.0
+    tmin, us, vs = min_pool(t, 17)
+    assert tmin.shape == (2, 2)
+    assert tmin[1, 1] == 1.0 and (us[1, 1], vs[1, 1]) == (29, 19)
+    assert tmin[0, 0] == 2.0 and (us[0, 0], vs[0, 0]) == (4, 3)
+
+
+def test_size_filter_keeps_only_the_footprint() -> None:
+    extr = camera_extrinsics()
+    sel = RiskSelector(
+        INTR,
+        extr,
+        SelectorConfig(max_points=50, size_m=(0.4, 0.4), footprint_margin_m=0.0, footprint_center="principal_point"),
+    )
+    depth = np.full((240, 320), 4.0, dtype=np.float32)
+    pts, _ = sel.select(depth, np.array([0.0, 0.0, 2.0]), np.eye(3), np.zeros(3))
+    half = 0.2 * 307.0 / 4.0  # Qx fx / (2 D) = 15.35 px
+    assert pts
+    for p in pts:
+        assert abs(p.pixel_uv[0] - 159.5) <= half and abs(p.pixel_uv[1] - 119.5) <= half
+
+
+def test_velocity_centred_footprint_follows_the_velocity() -> None:
+    extr = camera_extrinsics()
+    cfg = SelectorConfig(max_points=50, size_m=(0.4, 0.4), footprint_margin_m=0.0, footprint_center="velocity")
+    sel = RiskSelector(INTR, extr, cfg)
+    v_cam = np.array([1.0, 0.0, 2.0])  # 26.6 deg to the right
+    uc, vc = sel.footprint_center(v_cam)
+    assert uc == pytest.approx(159.5 + 307.0 * 0.5) and vc == pytest.approx(119.5)
+
+
+def test_back_projection_with_extrinsics_and_attitude(rng: np.random.Generator) -> None:
+    extr = camera_extrinsics(pitch_up_deg=12.0, t_body_cam_m=np.array([0.1, 0.02, -0.05]))
+    R_wb = quat_to_rot(euler_to_quat(0.1, -0.2, 1.0))
+    p_w = np.array([3.0, -2.0, -1.5])
+    s_cam = rng.normal(size=(10, 3)) + [0, 0, 5]
+    s_w = cam_to_world(s_cam, extr, R_wb, p_w)
+    np.testing.assert_allclose(world_to_cam(s_w, extr, R_wb, p_w), s_cam, atol=1e-12)
+    # A point straight ahead of a level, untilted camera is ahead of the vehicle along body x.
+    s = cam_to_world(np.array([[0.0, 0.0, 2.0]]), camera_extrinsics(), np.eye(3), np.zeros(3))
+    np.testing.assert_allclose(s, [[2.0, 0.0, 0.0]])
+    np.testing.assert_allclose(R_BODY_CAM_FORWARD @ [0, 0, 1], [1, 0, 0])
+
+
+def test_selected_points_lie_on_the_pole(sim_settings) -> None:
+    """A rendered pole 5 m ahead: every risk point is on its surface, lowest TTC first."""
+    from sitl.render import Renderer
+    from sitl.world import WorldFile, build_world
+
+    world = build_world(
+        WorldFile.model_validate(
+            {"obstacles": [{"type": "cylinder", "north_m": 5.0, "east_m": 0.1, "radius_m": 0.25, "height_m": 5.0}]}
+        )
+    )
+    extr = camera_extrinsics()
+    state = VehicleState(
+        0.0, np.array([0.0, 0.0, -1.5]), np.array([3.0, 0.0, 0.0]), np.array([1.0, 0, 0, 0]), np.zeros(3)
+    )
+    view = Renderer(world, INTR).render(state.p_world_m, R_BODY_CAM_FORWARD)
+    frame = RgbdFrame(0.0, 1, view.rgb, np.where(np.isfinite(view.depth_m), view.depth_m, 0).astype(np.float32), INTR)
+    perc = Perception(INTR, extr, PerceptionConfig(selector=SelectorConfig(max_points=10), raw_depth_max_m=20.0))
+    res, _ = perc.process(frame, state, None)
+    assert len(res.points) == 10
+    ttcs = [p.ttc_s for p in res.points]
+    assert ttcs == sorted(ttcs)
+    for p in res.points:
+        r = math.hypot(p.p_world_m[0] - 5.0, p.p_world_m[1] - 0.1)
+        assert r == pytest.approx(0.25, abs=0.02)
+    assert res.min_ttc_s == pytest.approx((5.0 - 0.25) / 3.0, rel=0.05)
+
+
+def test_risk_memory_keeps_the_pole_beside_the_vehicle() -> None:
+    mem = RiskMemory(memory_s=1.0, max_points=2, r_safe_m=0.5)
+    ahead = RiskPoint(np.array([5.0, 0.0, -1.5]), 1.5, (160, 120), 5.0)
+    beside = RiskPoint(np.array([0.0, 0.7, -1.5]), math.inf, (300, 120), 0.1)
+    far = RiskPoint(np.array([9.0, 3.0, -1.5]), 3.0, (200, 120), 9.0)
+    mem.add(0.0, [ahead, beside, far])
+    pts, ttc = mem.current(0.1, np.zeros(3) + [0, 0, -1.5], np.array([3.0, 0.0, 0.0]))
+    assert len(pts) == 2
+    assert any(np.allclose(p, beside.p_world_m) for p in pts)  # 0.2 m from the margin, not approaching
+    assert ttc == pytest.approx(5.0 / 3.0)
+    assert len(mem.current(1.5, np.zeros(3), np.zeros(3))[0]) == 0  # forgotten after memory_s

@@ -1,0 +1,89 @@
+"""The PX4-like autopilot on the plant: take-off, hold, land, offboard rules and its failsafe."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.core.types import FlightMode
+from app.settings import Settings
+from sitl.autopilot import AutopilotConfig, CommandResult, SimAutopilot
+from sitl.physics import Plant
+
+
+@pytest.fixture()
+def ap() -> SimAutopilot:
+    s = Settings()
+    return SimAutopilot(Plant(s.plant_quad(), 1000.0, 0.02), AutopilotConfig(offboard_loss_timeout_s=1.0))
+
+
+def _fly(ap: SimAutopilot, t0: float, t1: float, dt: float = 0.01, rates: tuple | None = None) -> float:
+    t = t0
+    while t < t1 - 1e-9:
+        t += dt
+        if rates is not None:
+            ap.set_rates(t, np.array(rates[:3]), rates[3])
+        ap.advance_to(t)
+    return t
+
+
+def test_takeoff_hold_and_land_with_auto_disarm(ap: SimAutopilot) -> None:
+    assert ap.arm(0.0) == CommandResult.ACCEPTED
+    assert ap.takeoff(0.0, 2.0) == CommandResult.ACCEPTED
+    t = _fly(ap, 0.0, 6.0)
+    assert ap.mode == FlightMode.HOLD
+    assert -ap.plant.x[2] == pytest.approx(2.0, abs=0.05)
+    assert np.linalg.norm(ap.plant.x[3:6]) < 0.05
+    assert ap.land(t) == CommandResult.ACCEPTED
+    t = _fly(ap, t, t + 8.0)
+    assert ap.plant.on_ground and not ap.armed
+    assert ap.plant.max_impact_m_s < 1.0
+
+
+def test_commands_are_refused_when_they_should_be(ap: SimAutopilot) -> None:
+    assert ap.takeoff(0.0, 2.0) == CommandResult.DENIED  # not armed
+    assert ap.set_offboard(0.0) == CommandResult.TEMPORARILY_REJECTED  # no setpoint stream
+
+
+def test_offboard_needs_a_stream_and_hover_thrust_holds_altitude(ap: SimAutopilot) -> None:
+    ap.arm(0.0)
+    ap.takeoff(0.0, 1.5)
+    t = _fly(ap, 0.0, 4.0)
+    hover = (0.0, 0.0, 0.0, ap.hover_thrust_norm)
+    ap.set_rates(t, np.zeros(3), ap.hover_thrust_norm)
+    assert ap.set_offboard(t) == CommandResult.TEMPORARILY_REJECTED  # one setpoint is not a stream
+    t = _fly(ap, t, t + 0.3, rates=hover)
+    assert ap.set_offboard(t) == CommandResult.ACCEPTED
+    assert ap.mode == FlightMode.OFFBOARD
+    z0 = ap.plant.x[2]
+    t = _fly(ap, t, t + 2.0, rates=hover)
+    assert ap.plant.x[2] == pytest.approx(z0, abs=0.05)
+
+
+def test_offboard_loss_holds_then_lands(ap: SimAutopilot) -> None:
+    ap.arm(0.0)
+    ap.takeoff(0.0, 1.5)
+    t = _fly(ap, 0.0, 4.0)
+    hover = (0.0, 0.0, 0.0, ap.hover_thrust_norm)
+    t = _fly(ap, t, t + 0.3, rates=hover)
+    assert ap.set_offboard(t) == CommandResult.ACCEPTED
+    t_last = t
+    t = _fly(ap, t, t + 0.9)  # silence shorter than COM_OF_LOSS_T
+    assert ap.mode == FlightMode.OFFBOARD
+    t = _fly(ap, t, t + 0.3)
+    assert ap.mode == FlightMode.HOLD
+    loss = [e for e in ap.events if e.kind == "failsafe"]
+    assert loss and loss[0].t_s - t_last == pytest.approx(1.0, abs=0.02)
+    t = _fly(ap, t, t + 2.5)
+    assert ap.mode == FlightMode.LAND
+    _fly(ap, t, t + 6.0)
+    assert not ap.armed
+
+
+def test_malformed_setpoints_do_not_break_it(ap: SimAutopilot) -> None:
+    ap.arm(0.0)
+    ap.set_rates(0.1, np.array([np.nan, np.inf, -1e9]), float("nan"))
+    ap.set_attitude(0.2, np.zeros(4), 7.0)
+    ap.set_motors(0.3, np.array([np.nan, 2.0, -3.0, 0.5]))
+    ap.advance_to(1.0)
+    assert np.isfinite(ap.plant.x).all()
