@@ -65,7 +65,8 @@ def test_short_flight_past_a_pole(sim_settings: Settings, tmp_path: Path) -> Non
     folder = save(res, tmp_path / "run", report=True)
     for f in ("summary.json", "flight.csv", "record.json", "report.png"):
         assert (folder / f).stat().st_size > 0
-    rows = list(csv.DictReader(open(folder / "flight.csv")))
+    with open(folder / "flight.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
     assert set(COLUMNS) <= set(rows[0])
     assert len(rows) > 200 * 6  # 200 Hz control for the whole flight
     json.loads((folder / "summary.json").read_text())

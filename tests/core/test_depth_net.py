@@ -89,7 +89,7 @@ def test_missing_or_wrong_checkpoints_are_clear_errors(tmp_path: Path, tiny_fold
         load_depth_anything(tmp_path / "nope")
     empty = tmp_path / "empty"
     empty.mkdir()
-    with pytest.raises(DepthNetError, match="config.json"):
+    with pytest.raises(DepthNetError, match=r"config\.json"):
         load_depth_anything(empty)
     pth = tmp_path / "depth_anything_v2_vits.pth"
     pth.write_bytes(b"\0" * 16)

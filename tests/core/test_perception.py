@@ -169,7 +169,7 @@ def test_back_projection_with_extrinsics_and_attitude(rng: np.random.Generator) 
     extr = camera_extrinsics(pitch_up_deg=12.0, t_body_cam_m=np.array([0.1, 0.02, -0.05]))
     R_wb = quat_to_rot(euler_to_quat(0.1, -0.2, 1.0))
     p_w = np.array([3.0, -2.0, -1.5])
-    s_cam = rng.normal(size=(10, 3)) + [0, 0, 5]
+    s_cam = rng.normal(size=(10, 3)) + np.array([0.0, 0.0, 5.0])
     s_w = cam_to_world(s_cam, extr, R_wb, p_w)
     np.testing.assert_allclose(world_to_cam(s_w, extr, R_wb, p_w), s_cam, atol=1e-12)
     # A point straight ahead of a level, untilted camera is ahead of the vehicle along body x.
@@ -211,7 +211,7 @@ def test_risk_memory_keeps_the_pole_beside_the_vehicle() -> None:
     beside = RiskPoint(np.array([0.0, 0.7, -1.5]), math.inf, (300, 120), 0.1)
     far = RiskPoint(np.array([9.0, 3.0, -1.5]), 3.0, (200, 120), 9.0)
     mem.add(0.0, [ahead, beside, far])
-    pts, ttc = mem.current(0.1, np.zeros(3) + [0, 0, -1.5], np.array([3.0, 0.0, 0.0]))
+    pts, ttc = mem.current(0.1, np.array([0.0, 0.0, -1.5]), np.array([3.0, 0.0, 0.0]))
     assert len(pts) == 2
     assert any(np.allclose(p, beside.p_world_m) for p in pts)  # 0.2 m from the margin, not approaching
     assert ttc == pytest.approx(5.0 / 3.0)
