@@ -133,6 +133,29 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_perception(args: argparse.Namespace) -> int:
+    from app.perception_debug import run_debug
+    from app.settings import load_settings
+
+    settings = load_settings(args.config)
+    pose = tuple(float(x) for x in args.pose.split(","))
+    if len(pose) not in (4, 5):
+        raise InputError("--pose", "argument", [FieldError("pose", "expected north,east,down,yaw_deg[,pitch_deg]")])
+    frame = Path(args.frame) if args.frame else None
+    for p in run_debug(settings, Path(args.out), args.world, pose, frame, args.seed):
+        print(f"wrote {p}")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    if args.what == "render":
+        from app.bench.render import run
+
+        run(args.json, frames=args.frames)
+        return 0
+    raise SystemExit(f"rnav bench: unknown benchmark {args.what!r}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rnav", description="Reactive collision avoidance for PX4 quadrotors (CBF-NMPC).")
     p.add_argument("--version", action="version", version=f"rnav {__version__}")
@@ -162,6 +185,21 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-report", action="store_true", help="skip report.png")
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_sim)
+
+    pd = sub.add_parser("perception", help="the pipeline's intermediate images for one frame (like the paper's Fig. 2)")
+    pd.add_argument("--world", default="forest", help="world to render the frame in")
+    pd.add_argument("--pose", default="0,0,-1.5,0", help="north,east,down,yaw_deg[,pitch_deg] of the vehicle")
+    pd.add_argument("--frame", default=None, help="a saved frame (.npz with rgb, depth_m[, rel]) instead")
+    pd.add_argument("--config", default="sim", help="settings file or profile name")
+    pd.add_argument("--seed", type=int, default=0)
+    pd.add_argument("--out", default="out/perception", help="folder for perception.png and frame.npz")
+    pd.set_defaults(func=cmd_perception)
+
+    b = sub.add_parser("bench", help="benchmarks (print a table, write JSON)")
+    b.add_argument("what", choices=["render"], help="which benchmark")
+    b.add_argument("--json", default=None, help="write the figures to this JSON file")
+    b.add_argument("--frames", type=int, default=300, help="render: frames per world")
+    b.set_defaults(func=cmd_bench)
 
     r = sub.add_parser("report", help="render a flight record's plots and summary")
     r.add_argument("record", help="a run folder (with flight.csv and record.json)")

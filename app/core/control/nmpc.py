@@ -227,7 +227,19 @@ class Nmpc:
         self._warm = np.zeros(nz + self.m, dtype=np.int32)  # last active set: the next QP's start
         self._u_guess = np.tile(np.full(NU, quad.hover_thrust_per_motor_N), N)
         self._u_next = np.zeros(nz)
+        self._warmup()
         self._last_t: float | None = None
+
+    def _warmup(self) -> None:
+        """One throw-away step (hard and slack QPs) so the first real step pays no JIT or load cost."""
+        x0 = np.zeros(NX)
+        x0[2], x0[3], x0[6] = -1.5, 3.0, 1.0
+        xr = np.zeros((self.N, NX))
+        xr[:, 6] = 1.0
+        ref = NmpcReference(xr, np.full((self.N, NU), self.quad.hover_thrust_per_motor_N))
+        pts = np.array([[0.5, 0.0, -1.5]] * min(self.K, 1)).reshape(-1, 3)
+        self.step(0.0, x0, ref, 1.0, pts)
+        self.reset()
 
     # ------------------------------------------------------------------ warm start
     def reset(self, u_guess_N: FloatArray | None = None) -> None:
