@@ -227,8 +227,8 @@ class Nmpc:
         self._warm = np.zeros(nz + self.m, dtype=np.int32)  # last active set: the next QP's start
         self._u_guess = np.tile(np.full(NU, quad.hover_thrust_per_motor_N), N)
         self._u_next = np.zeros(nz)
-        self._warmup()
         self._last_t: float | None = None
+        self._warmup()
 
     def _warmup(self) -> None:
         """One throw-away step (hard and slack QPs) so the first real step pays no JIT or load cost."""
