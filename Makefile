@@ -22,6 +22,7 @@ sim: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	$(BIN)/mypy app/core
 
 test: $(STAMP) lint

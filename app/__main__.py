@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from app import __version__
+from app.core.perception.depth_net import DepthNetError
 from app.yamlio import FieldError, InputError
 
 log = logging.getLogger("rnav")
@@ -153,7 +154,27 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         run(args.json, frames=args.frames)
         return 0
+    if args.what == "nmpc":
+        from app.bench.nmpc import run as run_n
+
+        run_n(args.json, quick=args.quick)
+        return 0
+    if args.what == "perception":
+        from app.bench.perception import run as run_p
+
+        run_p(args.json, quick=args.quick, network=not args.no_network)
+        return 0
     raise SystemExit(f"rnav bench: unknown benchmark {args.what!r}")
+
+
+def cmd_export_onnx(args: argparse.Namespace) -> int:
+    from app.core.perception.depth_net import export_onnx, load_depth_anything
+
+    w, h = (int(x) for x in args.input.lower().split("x"))
+    model = load_depth_anything(Path(args.weights), args.encoder)
+    out = export_onnx(model, Path(args.out), input_size=(w, h))
+    print(f"wrote {out} (input {w}x{h} rounded to multiples of 14); use it with perception.depth_net.backend: onnx")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -196,10 +217,19 @@ def build_parser() -> argparse.ArgumentParser:
     pd.set_defaults(func=cmd_perception)
 
     b = sub.add_parser("bench", help="benchmarks (print a table, write JSON)")
-    b.add_argument("what", choices=["render"], help="which benchmark")
+    b.add_argument("what", choices=["render", "perception", "nmpc"], help="which benchmark")
+    b.add_argument("--quick", action="store_true", help="a small subset (CI smoke test)")
+    b.add_argument("--no-network", action="store_true", help="perception: skip the depth-network timings")
     b.add_argument("--json", default=None, help="write the figures to this JSON file")
     b.add_argument("--frames", type=int, default=300, help="render: frames per world")
     b.set_defaults(func=cmd_bench)
+
+    ex = sub.add_parser("export-onnx", help="export a local Depth Anything V2 checkpoint to ONNX")
+    ex.add_argument("--weights", required=True, help="checkpoint folder (save_pretrained) or .safetensors")
+    ex.add_argument("--encoder", choices=["vits", "vitb", "vitl"], default="vits")
+    ex.add_argument("--input", default="322x238", help="network input WxH (multiples of 14)")
+    ex.add_argument("--out", required=True, help="the .onnx file to write")
+    ex.set_defaults(func=cmd_export_onnx)
 
     r = sub.add_parser("report", help="render a flight record's plots and summary")
     r.add_argument("record", help="a run folder (with flight.csv and record.json)")
@@ -216,6 +246,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args))
     except InputError as e:
         print(f"rnav: {e}", file=sys.stderr)
+        return 2
+    except DepthNetError as e:
+        print(f"rnav: depth network: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("rnav: interrupted", file=sys.stderr)

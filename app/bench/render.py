@@ -19,12 +19,19 @@ from sitl.sensor import D435iModel, SimulatedDepthNet
 from sitl.world import load_world
 
 
-def run(json_path: str | None, frames: int = 300, worlds: tuple[str, ...] = ("forest", "poles", "indoor")) -> dict[str, Any]:
+def run(
+    json_path: str | None, frames: int = 300, worlds: tuple[str, ...] = ("forest", "poles", "indoor")
+) -> dict[str, Any]:
     core = pin_one_core()
     s = Settings()
     intr = s.camera.camera_intrinsics()
-    out: dict[str, Any] = {"machine": machine(), "pinned_core": core, "resolution": f"{intr.width}x{intr.height}",
-                           "frames": frames, "worlds": {}}
+    out: dict[str, Any] = {
+        "machine": machine(),
+        "pinned_core": core,
+        "resolution": f"{intr.width}x{intr.height}",
+        "frames": frames,
+        "worlds": {},
+    }
     rows = []
     for name in worlds:
         world = load_world(name)
@@ -45,11 +52,23 @@ def run(json_path: str | None, frames: int = 300, worlds: tuple[str, ...] = ("fo
             t_render.append(t1 - t0)
             t_sense.append(t2 - t1)
             t_net.append(t3 - t2)
-        res = {"render": stats_ms(t_render), "d435i_model": stats_ms(t_sense), "simulated_net": stats_ms(t_net),
-               "obstacles": world.n_obstacles}
+        res = {
+            "render": stats_ms(t_render),
+            "d435i_model": stats_ms(t_sense),
+            "simulated_net": stats_ms(t_net),
+            "obstacles": world.n_obstacles,
+        }
         out["worlds"][name] = res
-        rows.append([name, world.n_obstacles, res["render"]["median_ms"], res["render"]["p95_ms"],
-                     res["d435i_model"]["median_ms"], res["simulated_net"]["median_ms"]])
+        rows.append(
+            [
+                name,
+                world.n_obstacles,
+                res["render"]["median_ms"],
+                res["render"]["p95_ms"],
+                res["d435i_model"]["median_ms"],
+                res["simulated_net"]["median_ms"],
+            ]
+        )
     print(f"RGB-D rendering at {out['resolution']}, {frames} frames per world along the default path, one core")
     print(table(rows, ["world", "obstacles", "render med ms", "render p95 ms", "D435i model ms", "sim. network ms"]))
     write_json(json_path, out)

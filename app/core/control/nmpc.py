@@ -42,6 +42,7 @@ log = logging.getLogger(__name__)
 NX, NU = 13, 4
 BIG = 1e30  # DAQP's "no bound"
 _DAQP_ACTIVE, _DAQP_LOWER = 1, 2  # DAQP's constraint-sense flags
+_TRANSFORM_ROWS = 600  # above this many rows the QP is handed to DAQP in Cholesky coordinates (measured)
 
 
 @dataclass(frozen=True)
@@ -214,6 +215,8 @@ class Nmpc:
         self._H = np.zeros((nz, nz))
         self._gvec = np.zeros(nz)
         self._Abuf = np.zeros((self.m, nz))
+        self._At_y = np.zeros((nz + self.m, nz)) if self.m > _TRANSFORM_ROWS else np.zeros((0, nz))
+        self._eye = np.eye(nz)
         self._bu = np.zeros(nz + self.m)
         self._bl = np.zeros(nz + self.m)
         self._pts = np.zeros((K, 3))
@@ -384,7 +387,25 @@ class Nmpc:
         """
         nz = self.nz
         A, bl, bu = self._Abuf, self._bl, self._bu
-        dz, _f, flag, info = daqp.solve(H, g, A, bu, bl, self._warm.copy(), iter_limit=self.cfg.qp_iter_limit)
+        if self.m > _TRANSFORM_ROWS:
+            # DAQP's setup forms A R^-1 with R the Cholesky factor of H: O(m nz^2) in plain C
+            # loops, most of a solve at K = 100. Doing that product here with BLAS and handing
+            # DAQP the problem in y = L^T dz (Hessian I) halves the time there; the box on dz
+            # becomes the first nz general rows, so the warm-start flags keep their meaning.
+            try:
+                L = np.linalg.cholesky(H)
+            except np.linalg.LinAlgError:
+                return np.full(nz, np.nan), -1, 0, None
+            LiT = np.linalg.inv(L).T
+            At = self._At_y
+            At[:nz] = LiT
+            np.matmul(A, LiT, out=At[nz:])
+            y, _f, flag, info = daqp.solve(
+                self._eye, LiT.T @ g, At, bu, bl, self._warm.copy(), iter_limit=self.cfg.qp_iter_limit
+            )
+            dz = LiT @ y
+        else:
+            dz, _f, flag, info = daqp.solve(H, g, A, bu, bl, self._warm.copy(), iter_limit=self.cfg.qp_iter_limit)
         iters = int(info["iterations"])
         if flag >= 0:
             lam = info["lam"]
