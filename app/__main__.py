@@ -14,6 +14,7 @@ from typing import Any
 from app import __version__
 from app.core.perception.depth_net import DepthNetError
 from app.yamlio import FieldError, InputError
+from drivers.base import CameraError, FlightControllerError
 
 log = logging.getLogger("rnav")
 
@@ -67,10 +68,23 @@ def cmd_sim(args: argparse.Namespace) -> int:
             raise InputError("--speed", "argument", [FieldError("speed", "must be in (0, 15] m/s")])
         mission = mission.with_speed(args.speed)
     world = load_world(args.world, seed_override=args.world_seed)
+    label_world = Path(args.world).stem
+    label_mission = Path(args.mission).stem
+    run_name = (
+        args.run_name or f"{time.strftime('%Y%m%d-%H%M%S')}-{label_world}-{mission.cruise_speed_m_s:g}ms-s{args.seed}"
+    )
     if args.autopilot == "mavlink":
-        from app.fly import sim_via_mavlink
+        from app.fly import fly_against_mock_px4
+        from app.report import report_folder
 
-        return sim_via_mavlink(args, settings, mission)
+        folder = Path(args.out) / run_name
+        summary = fly_against_mock_px4(
+            settings, mission, args.world, folder, seed=args.seed, config=args.config, mission_label=label_mission
+        )
+        if not args.no_report:
+            report_folder(folder)
+        _print_summary(summary, folder)
+        return 0 if summary["reached_goal"] and not summary["collided"] else 3
     total = float(sum(math.dist(a, b) for a, b in zip(mission.path_m()[:-1], mission.path_m()[1:], strict=False)))
     bar = tqdm(
         total=round(total, 1),
@@ -89,8 +103,6 @@ def cmd_sim(args: argparse.Namespace) -> int:
         if args.quiet:
             return
 
-    label_world = Path(args.world).stem
-    label_mission = Path(args.mission).stem
     res = fly_simulated(
         settings,
         mission,
@@ -117,6 +129,43 @@ def cmd_sim(args: argparse.Namespace) -> int:
     _print_summary(res.summary, folder)
     ok = res.summary["reached_goal"] and not res.summary["collided"]
     return 0 if ok else 3
+
+
+def cmd_fly(args: argparse.Namespace) -> int:
+    from app.fly import fly
+    from app.mission import load_mission
+    from app.report import report_folder
+    from app.settings import load_settings
+
+    settings = load_settings(args.config)
+    mission = load_mission(args.mission)
+    if args.camera == "mock":
+        settings = settings.with_overrides({"perception": {"depth_net": {"backend": "simulated"}}})
+    folder = Path(args.out) / (args.run_name or time.strftime("%Y%m%d-%H%M%S"))
+
+    def progress(p: Any) -> None:
+        if not args.quiet:
+            print(
+                f"t={p.t_s:7.1f}s {p.state.value:<17} pos=({p.p_world_m[0]:6.1f},{p.p_world_m[1]:6.1f},"
+                f"{p.p_world_m[2]:6.1f}) v={p.speed_m_s:4.1f} m/s to goal {p.dist_to_goal_m:5.1f} m "
+                f"points {p.n_points} {p.action}",
+                flush=True,
+            )
+
+    _summary, outcome = fly(
+        settings,
+        mission,
+        folder,
+        camera=args.camera,
+        world=args.world,
+        camera_file=Path(args.camera_file) if args.camera_file else None,
+        progress=progress,
+        mission_label=Path(args.mission).stem,
+    )
+    if not args.no_report:
+        report_folder(folder)
+    print(f"mission {outcome.state.value} {outcome.reason}; record in {folder}")
+    return 0 if outcome.state.value == "done" else 3
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -177,6 +226,26 @@ def cmd_export_onnx(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_mock_px4(args: argparse.Namespace) -> int:
+    from app.settings import load_settings
+    from sitl.mock_px4 import serve
+    from sitl.world import load_world
+
+    settings = load_settings(args.config)
+    world = load_world(args.world, seed_override=args.world_seed)
+    serve(
+        settings,
+        world,
+        args.seed,
+        args.target,
+        args.listen_port,
+        Path(args.truth_log) if args.truth_log else None,
+        args.duration,
+        args.actuator_control,
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rnav", description="Reactive collision avoidance for PX4 quadrotors (CBF-NMPC).")
     p.add_argument("--version", action="version", version=f"rnav {__version__}")
@@ -207,6 +276,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_sim)
 
+    f = sub.add_parser("fly", help="fly a mission on the real drivers (MAVSDK + RealSense)")
+    f.add_argument("--mission", required=True, help="mission file or name in config/missions")
+    f.add_argument("--config", default="default", help="settings file or profile (default, jetson, ...)")
+    f.add_argument(
+        "--camera",
+        choices=["realsense", "mock"],
+        default="realsense",
+        help="mock: render --world at the autopilot's pose (PX4 SITL, rnav mock-px4)",
+    )
+    f.add_argument("--world", default=None, help="with --camera mock: the world the autopilot simulates")
+    f.add_argument("--camera-file", default=None, help="play a RealSense recording (.db3/.bag) instead of the camera")
+    f.add_argument("--out", default="out/flights", help="parent folder of the flight record")
+    f.add_argument("--run-name", default=None)
+    f.add_argument("--no-report", action="store_true")
+    f.add_argument("-q", "--quiet", action="store_true")
+    f.set_defaults(func=cmd_fly)
+
     pd = sub.add_parser("perception", help="the pipeline's intermediate images for one frame (like the paper's Fig. 2)")
     pd.add_argument("--world", default="forest", help="world to render the frame in")
     pd.add_argument("--pose", default="0,0,-1.5,0", help="north,east,down,yaw_deg[,pitch_deg] of the vehicle")
@@ -223,6 +309,23 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", default=None, help="write the figures to this JSON file")
     b.add_argument("--frames", type=int, default=300, help="render: frames per world")
     b.set_defaults(func=cmd_bench)
+
+    mp = sub.add_parser("mock-px4", help="a mock PX4 autopilot on MAVLink/UDP driving the simulator")
+    mp.add_argument("--world", default="forest", help="world file or shipped name")
+    mp.add_argument("--world-seed", type=int, default=None)
+    mp.add_argument("--config", default="sim", help="settings (vehicle, simulator) file or profile")
+    mp.add_argument("--seed", type=int, default=0)
+    mp.add_argument("--target", default="127.0.0.1:14540", help="where to send MAVLink (PX4 SITL: 127.0.0.1:14540)")
+    mp.add_argument("--listen-port", type=int, default=14580, help="local UDP port (PX4 SITL: 14580)")
+    mp.add_argument("--truth-log", default=None, help="write the ground truth (JSON) here")
+    mp.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    mp.add_argument(
+        "--actuator-control",
+        choices=["apply", "ignore"],
+        default="apply",
+        help="SET_ACTUATOR_CONTROL_TARGET: apply (mock) or ignore (as PX4 >= 1.14)",
+    )
+    mp.set_defaults(func=cmd_mock_px4)
 
     ex = sub.add_parser("export-onnx", help="export a local Depth Anything V2 checkpoint to ONNX")
     ex.add_argument("--weights", required=True, help="checkpoint folder (save_pretrained) or .safetensors")
@@ -250,6 +353,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except DepthNetError as e:
         print(f"rnav: depth network: {e}", file=sys.stderr)
         return 2
+    except (FlightControllerError, CameraError) as e:
+        print(f"rnav: {e}", file=sys.stderr)
+        return 4
     except KeyboardInterrupt:
         print("rnav: interrupted", file=sys.stderr)
         return 130

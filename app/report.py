@@ -35,6 +35,15 @@ def load_record(folder: Path) -> tuple[dict[str, np.ndarray], dict[str, Any], di
     return cols, record, summary
 
 
+def _num(x: Any, spec: str = ".2f") -> str:
+    """A summary number for a title; n/a when it is missing (a real flight has no ground truth)."""
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return "n/a"
+    return format(v, spec) if math.isfinite(v) else "n/a"
+
+
 def _draw_world(ax: Any, world: dict[str, Any]) -> None:
     for c in world.get("cylinders", []):
         ax.add_patch(Circle((c[1], c[0]), c[2], color="saddlebrown", alpha=0.8, lw=0))
@@ -98,8 +107,7 @@ def render_report(cols: dict[str, np.ndarray], record: dict[str, Any], summary: 
     )
     ax_map.set_title(
         f"{meta.get('world', '?')} / {meta.get('mission', '?')} @ {meta.get('cruise_speed_m_s', '?')} m/s: {verdict}\n"
-        f"min clearance {summary.get('min_clearance_m', float('nan')):.2f} m, "
-        f"min h {summary.get('min_cbf', float('nan')):.2f} m^2"
+        f"min clearance {_num(summary.get('min_clearance_m'))} m, min h {_num(summary.get('min_cbf'))} m^2"
     )
 
     cbf = cols["min_cbf"]

@@ -75,3 +75,82 @@ class MockCamera:
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
             self._task = None
+
+
+class PoseCamera:
+    """A mock camera for a vehicle simulated elsewhere (``rnav mock-px4``, PX4 SITL).
+
+    It renders ``world`` at the camera rate from the pose ``pose_source()`` returns (the
+    flight controller's state estimate), through the same D435i model as the in-process
+    mock camera, so rnav can fly against a separate autopilot process with simulated
+    vision. Rendering runs off the event loop (:meth:`Clock.offload`).
+
+    Parameters
+    ----------
+    world : the obstacles (the same world the autopilot process simulates).
+    settings : camera and sensor-model settings.
+    clock : the runtime's clock.
+    pose_source : returns the newest vehicle state, or None.
+    seed : sensor noise.
+    """
+
+    def __init__(self, world, settings, clock: Clock, pose_source, seed: int = 0) -> None:
+        import numpy as np
+
+        from sitl.render import Renderer
+        from sitl.sensor import D435iModel, SimulatedDepthNet
+
+        self.clock = clock
+        self.settings = settings
+        self._intr = settings.camera.camera_intrinsics()
+        self._extr = settings.camera.camera_extrinsics()
+        self.renderer = Renderer(world, self._intr)
+        self.sensor = D435iModel(settings.sim.artifacts, np.random.default_rng(seed + 2))
+        self.depth_net = SimulatedDepthNet(settings.sim.depth_net, np.random.default_rng(seed + 3))
+        self.pose_source = pose_source
+        self.period_s = 1.0 / settings.camera.rate_hz
+        self._slot: LatestSlot[RgbdFrame] = LatestSlot()
+        self._task: asyncio.Task[None] | None = None
+        self._seq = 0
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self._intr
+
+    def _capture(self, state, seq: int) -> RgbdFrame:
+        from app.core.geometry import quat_to_rot
+
+        R_wb = quat_to_rot(state.q_wxyz)
+        p = state.p_world_m + R_wb @ self._extr.t_body_cam_m
+        view = self.renderer.render(p, R_wb @ self._extr.R_body_cam)
+        depth = self.sensor.sense(view.depth_m)
+        return RgbdFrame(state.t_s, seq, view.rgb, depth, self._intr, device_t_s=state.t_s, truth_depth_m=view.depth_m)
+
+    async def start(self) -> None:
+        if self._task is None:
+            self._task = asyncio.create_task(self._run(), name="pose-camera")
+
+    async def _run(self) -> None:
+        t_next = self.clock.now()
+        while True:
+            t_next += self.period_s
+            await self.clock.sleep_until(t_next)
+            state = self.pose_source()
+            if state is None:
+                continue
+            self._seq += 1
+            frame = await self.clock.offload(self._capture, state, self._seq)
+            self._slot.put(frame)
+
+    def latest(self) -> RgbdFrame | None:
+        return self._slot.latest()
+
+    async def wait_frame(self, after_seq: int, timeout_s: float) -> RgbdFrame | None:
+        return await self._slot.wait_newer(after_seq, timeout_s, key=lambda f: f.seq)
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None

@@ -1,0 +1,267 @@
+"""The real-drone composition root (``rnav fly``) and the MAVLink simulation (``rnav sim --autopilot mavlink``).
+
+``rnav fly`` builds the drivers the settings name (MAVSDK + RealSense on the drone; the
+pose-rendering mock camera with ``--camera mock --world W`` when the autopilot is PX4 SITL
+or ``rnav mock-px4``), runs the same :class:`~app.runtime.Runtime` as the simulator on the
+wall clock, and writes the flight record. SIGTERM and SIGINT cancel the mission: the
+runtime stops offboard (the autopilot holds) before the drivers close.
+
+``rnav sim --autopilot mavlink`` starts ``rnav mock-px4`` as a separate process (its own
+interpreter, so its physics never compete with rnav's loops for the GIL), flies through
+MAVSDK over UDP on loopback with the pose-rendering camera, stops the mock and merges its
+ground truth (collisions, clearance) into the summary.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from app import __version__
+from app.clock import Clock, run
+from app.depth_backends import build_depth_net
+from app.mission import Mission
+from app.record import FlightRecorder, summarize
+from app.runtime import Outcome, Progress, Runtime
+from app.settings import Settings
+from drivers.base import FlightController, RgbdCamera
+
+log = logging.getLogger(__name__)
+
+
+def build_flight_controller(settings: Settings, clock: Clock) -> FlightController:
+    if settings.drivers.flight_controller != "mavsdk":
+        raise ValueError("rnav fly flies through MAVSDK: set drivers.flight_controller: mavsdk")
+    from drivers.mavsdk_fc import MavsdkFlightController
+
+    m = settings.drivers.mavsdk
+    return MavsdkFlightController(
+        m.address,
+        clock,
+        m.setpoint_mode,
+        m.telemetry_rate_hz,
+        setpoint_max_age_s=max(0.1, 2 * settings.runtime.setpoint_max_age_s),
+    )
+
+
+def build_camera(
+    settings: Settings, clock: Clock, fc: FlightController, camera: str, world: str | None, camera_file: Path | None
+) -> RgbdCamera:
+    if camera == "mock":
+        from drivers.mock.camera import PoseCamera
+        from sitl.world import load_world
+
+        if world is None:
+            raise ValueError("--camera mock needs --world (the world the autopilot simulates)")
+        return PoseCamera(load_world(world), settings, clock, fc.state)
+    from drivers.realsense import RealSenseCamera
+
+    rs_cfg = settings.drivers.realsense
+    c = settings.camera
+    return RealSenseCamera(
+        c.width,
+        c.height,
+        int(c.rate_hz),
+        serial=rs_cfg.serial,
+        preset=rs_cfg.preset,
+        playback_file=camera_file or rs_cfg.playback_file,
+        reconnect_s=rs_cfg.reconnect_s,
+    )
+
+
+def fly(
+    settings: Settings,
+    mission: Mission,
+    out_dir: Path,
+    camera: str = "realsense",
+    world: str | None = None,
+    camera_file: Path | None = None,
+    progress: Callable[[Progress], None] | None = None,
+    mission_label: str = "",
+    extra_meta: dict[str, Any] | None = None,
+    setup: Callable[[Runtime, FlightController, RgbdCamera, Clock], Any] | None = None,
+) -> tuple[dict[str, Any], Outcome]:
+    """Fly ``mission`` on the configured drivers; writes the record to ``out_dir``; returns (summary, outcome)."""
+    rec = FlightRecorder()
+    wall0 = time.perf_counter()
+    # A depth network is built (and its checkpoint checked) before anything connects.
+    net = None
+    if settings.perception.depth_net.backend != "none":
+        if settings.perception.depth_net.backend == "simulated":
+            if camera != "mock":
+                raise ValueError("the simulated depth network needs the mock camera")
+        else:
+            net = build_depth_net(settings)
+
+    async def main(clock: Clock) -> Outcome:
+        fc = build_flight_controller(settings, clock)
+        cam = build_camera(settings, clock, fc, camera, world, camera_file)
+        sim_net = None
+        if settings.perception.depth_net.backend == "simulated":
+            from app.core.perception.depth_net import SimulatedNet
+
+            sim_net = SimulatedNet(cam.depth_net.relative_depth)  # type: ignore[attr-defined]
+        rt = Runtime(settings, mission, fc, cam, net or sim_net, clock, rec, progress=progress)
+        if setup is not None:
+            setup(rt, fc, cam, clock)
+        task = asyncio.current_task()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(
+                    sig,
+                    lambda s=sig: (
+                        log.warning("signal %s: holding and handing over", s.name),
+                        task.cancel() if task else None,
+                    ),
+                )
+        try:
+            return await rt.run()
+        except asyncio.CancelledError:
+            return rt.outcome
+        finally:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                with contextlib.suppress(NotImplementedError, RuntimeError):
+                    loop.remove_signal_handler(sig)
+            with contextlib.suppress(Exception):
+                await cam.stop()
+            await fc.close()
+
+    outcome = run(main, lockstep=False)
+    wall = time.perf_counter() - wall0
+    rec.meta.update(
+        rnav_version=__version__,
+        mission=mission_label or mission.name,
+        world=world or "real",
+        cruise_speed_m_s=mission.cruise_speed_m_s,
+        goal_ned_m=mission.path_m()[-1].tolist(),
+        settings=settings.model_dump(mode="json"),
+        mission_doc=mission.model_dump(mode="json"),
+        outcome={"state": outcome.state.value, "reason": outcome.reason, "faults": outcome.faults},
+        **(extra_meta or {}),
+    )
+    summary = summarize(
+        rec,
+        {
+            "reached_goal": outcome.reached_goal,
+            "collided": None,
+            "min_clearance_m": None,
+            "mission_state": outcome.state.value,
+            "mission_reason": outcome.reason,
+            "faults": outcome.faults,
+            "sim_time_s": outcome.t_end_s - outcome.t_start_s,
+            "wall_time_s": wall,
+            "wall_over_sim": None,
+            "world": world or "real",
+            "mission": mission_label or mission.name,
+            "cruise_speed_m_s": mission.cruise_speed_m_s,
+            "seed": None,
+            "lockstep": False,
+            "rnav_version": __version__,
+        },
+    )
+    rec.save(out_dir, summary)
+    return summary, outcome
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def fly_against_mock_px4(
+    settings: Settings,
+    mission: Mission,
+    world: str,
+    out_dir: Path,
+    seed: int = 0,
+    config: str = "sim",
+    progress: Callable[[Progress], None] | None = None,
+    mission_label: str = "",
+    port: int | None = None,
+    setup: Callable[[Runtime, FlightController, RgbdCamera, Clock], Any] | None = None,
+) -> dict[str, Any]:
+    """``rnav sim --autopilot mavlink``: rnav through MAVSDK against ``rnav mock-px4`` in another process."""
+    port = port or free_udp_port()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    truth_path = out_dir / "mock_px4_truth.json"
+    s = settings.with_overrides(
+        {
+            "drivers": {
+                "flight_controller": "mavsdk",
+                "camera": "mock",
+                "mavsdk": {"address": f"udpin://127.0.0.1:{port}"},
+            }
+        }
+    )
+    cmd = [
+        sys.executable,
+        "-m",
+        "app",
+        "mock-px4",
+        "--world",
+        world,
+        "--config",
+        config,
+        "--seed",
+        str(seed),
+        "--target",
+        f"127.0.0.1:{port}",
+        "--listen-port",
+        "0",
+        "--truth-log",
+        str(truth_path),
+    ]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        summary, _outcome = fly(
+            s,
+            mission,
+            out_dir,
+            camera="mock",
+            world=world,
+            progress=progress,
+            mission_label=mission_label,
+            extra_meta={"autopilot": "mock-px4 over MAVLink", "port": port},
+            setup=setup,
+        )
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    truth: dict[str, Any] = {}
+    if truth_path.exists():
+        truth = json.loads(truth_path.read_text())
+    summary.update(
+        collided=bool(truth.get("collided", False)),
+        min_clearance_m=truth.get("min_clearance_m") if truth.get("min_clearance_m") is not None else math.inf,
+        reached_goal=bool(summary["reached_goal"] and not truth.get("collided", False)),
+        autopilot="mock-px4 (MAVLink/UDP)",
+        seed=seed,
+        mock_px4={
+            "setpoints_received": len(truth.get("setpoint_t_s", [])),
+            "modes": truth.get("modes", []),
+            "malformed": truth.get("malformed", 0),
+            "events": truth.get("events", []),
+            "setpoint_t_s": truth.get("setpoint_t_s", []),
+        },
+    )
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    return summary

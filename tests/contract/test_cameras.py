@@ -1,0 +1,93 @@
+"""The camera contract on the mock cameras (the RealSense driver's own tests use pyrealsense2)."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+
+from app.clock import Clock, run
+from app.core.types import VehicleState
+from app.settings import load_settings
+from drivers.base import RgbdCamera
+
+
+async def _exercise(cam: RgbdCamera, clock: Clock, n: int = 12) -> list:
+    await cam.start()
+    frames, seq = [], 0
+    while len(frames) < n:
+        f = await cam.wait_frame(seq, timeout_s=1.0)
+        assert f is not None
+        assert f.seq > seq
+        seq = f.seq
+        frames.append((f, clock.now()))
+    # A slow consumer: sleep several frame periods, then the newest frame comes, not the next one.
+    await clock.sleep(0.1)
+    f = await cam.wait_frame(seq, timeout_s=1.0)
+    assert f is not None and f.seq >= seq + 4
+    assert cam.latest() is not None
+    await cam.stop()
+    return frames
+
+
+def _check(frames: list, rate_hz: float) -> None:
+    i = frames[0][0].intrinsics
+    for f, t_recv in frames:
+        assert f.depth_m.shape == (i.height, i.width) and f.depth_m.dtype == np.float32
+        assert f.rgb is not None and f.rgb.shape == (i.height, i.width, 3)
+        assert f.t_s <= t_recv + 1e-9
+    ts = np.array([f.t_s for f, _ in frames])
+    assert np.median(np.diff(ts)) == np.float64(1.0 / rate_hz) or abs(np.median(np.diff(ts)) - 1 / rate_hz) < 2e-3
+
+
+def test_mock_camera_contract() -> None:
+    from drivers.mock.camera import MockCamera
+    from sitl.sim import Simulation
+    from sitl.world import load_world
+
+    s = load_settings("sim")
+
+    async def main(clock: Clock) -> list:
+        sim = Simulation(s, load_world("forest"), 0)
+        sim.plant.x[2] = -1.5
+        return await _exercise(MockCamera(sim, clock, s.camera.rate_hz), clock)
+
+    _check(run(main, lockstep=True), 60.0)
+
+
+def test_pose_camera_renders_at_the_reported_pose() -> None:
+    from drivers.mock.camera import PoseCamera
+    from sitl.world import load_world
+
+    s = load_settings("sim")
+
+    async def main(clock: Clock) -> list:
+        pose = VehicleState.hover(0.0, np.array([0.0, 0.0, -1.5]))
+        cam = PoseCamera(
+            load_world("forest"),
+            s,
+            clock,
+            lambda: VehicleState(clock.now(), pose.p_world_m, pose.v_world_m_s, pose.q_wxyz, pose.omega_body_rad_s),
+        )
+        frames = await _exercise(cam, clock)
+        from app.core.geometry import R_BODY_CAM_FORWARD
+        from sitl.render import Renderer
+
+        ext = s.camera.camera_extrinsics()
+        expected = Renderer(load_world("forest"), s.camera.camera_intrinsics()).render(
+            pose.p_world_m + ext.t_body_cam_m, R_BODY_CAM_FORWARD
+        )
+        np.testing.assert_array_equal(frames[-1][0].truth_depth_m, expected.depth_m)  # rendered at that pose
+        return frames
+
+    _check(run(main, lockstep=True), 60.0)
+
+
+def test_cameras_meet_the_protocol() -> None:
+    from drivers.mock.camera import MockCamera, PoseCamera
+    from drivers.realsense import RealSenseCamera
+
+    for cls in (MockCamera, PoseCamera, RealSenseCamera):
+        for name in ("start", "stop", "latest", "wait_frame", "intrinsics"):
+            assert hasattr(cls, name), (cls, name)
+    assert asyncio.iscoroutinefunction(RealSenseCamera.wait_frame)

@@ -1,0 +1,117 @@
+"""One contract, two drivers: the in-process mock drone and MAVSDK against ``rnav mock-px4``.
+
+Both must behave like MAVSDK over PX4 does where rnav can tell: telemetry with time stamps,
+commands acknowledged or refused with a result, offboard refused without a setpoint and
+confirmed from the flight mode, stop_offboard leaves the vehicle holding.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from app.clock import Clock, run
+from app.core.types import FlightMode, RateThrustSetpoint
+from app.settings import load_settings
+from drivers.base import FlightController, FlightControllerError
+from tests.contract.mavlink_helpers import mock_px4
+
+
+async def _wait(cond: Callable[[], bool], clock: Clock, timeout_s: float) -> bool:
+    t_end = clock.now() + timeout_s
+    while not cond():
+        if clock.now() > t_end:
+            return False
+        await asyncio.sleep(0.02)
+    return True
+
+
+async def exercise(fc: FlightController, clock: Clock) -> dict[str, Any]:
+    seen: dict[str, Any] = {}
+    await fc.connect(10.0)
+    st = fc.state()
+    assert st is not None and st.is_finite()
+    assert clock.now() - st.t_s < 0.5
+    assert not fc.status().armed
+    with pytest.raises(FlightControllerError) as ei:
+        await fc.start_offboard()
+    seen["no_setpoint"] = ei.value.result
+    await fc.arm()
+    assert fc.status().armed
+    await fc.takeoff(1.5)
+
+    def at_alt() -> bool:
+        s = fc.state()
+        return s is not None and abs(-s.p_world_m[2] - 1.5) < 0.15 and fc.status().mode == FlightMode.HOLD
+
+    seen["takeoff"] = await _wait(at_alt, clock, 12.0)
+    hover = RateThrustSetpoint(0.0, 0.0, 0.0, 0.0, 0.25)
+    for _ in range(30):
+        await fc.send(hover)
+        await asyncio.sleep(0.01)
+    await fc.start_offboard()
+    seen["offboard_mode"] = fc.status().mode
+    for _ in range(50):
+        await fc.send(hover)
+        await asyncio.sleep(0.01)
+    await fc.stop_offboard()
+    seen["after_stop"] = await _wait(lambda: fc.status().mode == FlightMode.HOLD, clock, 2.5)
+    await fc.land()
+    seen["landed"] = await _wait(lambda: not fc.status().armed, clock, 20.0)
+    s = fc.state()
+    seen["final_down"] = None if s is None else float(s.p_world_m[2])
+    await fc.close()
+    return seen
+
+
+def _check(seen: dict[str, Any]) -> None:
+    assert seen["no_setpoint"] == "no_setpoint_set"
+    assert seen["takeoff"]
+    assert seen["offboard_mode"] == FlightMode.OFFBOARD
+    assert seen["after_stop"]
+    assert seen["landed"]
+    assert seen["final_down"] == pytest.approx(0.0, abs=0.05)
+
+
+def test_mock_drone_meets_the_contract() -> None:
+    from drivers.mock.drone import MockDrone
+    from sitl.sim import Simulation
+    from sitl.world import load_world
+
+    s = load_settings("sim")
+
+    async def main(clock: Clock) -> dict[str, Any]:
+        sim = Simulation(s, load_world("empty"), 0)
+        return await exercise(MockDrone(sim, clock), clock)
+
+    _check(run(main, lockstep=True))
+
+
+def test_mavsdk_driver_meets_the_contract(tmp_path: Path) -> None:
+    from drivers.mavsdk_fc import MavsdkFlightController
+
+    with mock_px4(tmp_path) as (port, _truth):
+
+        async def main(clock: Clock) -> dict[str, Any]:
+            return await exercise(MavsdkFlightController(f"udpin://127.0.0.1:{port}", clock), clock)
+
+        _check(run(main, lockstep=False))
+
+
+def test_mavsdk_errors_are_typed(tmp_path: Path) -> None:
+    from drivers.mavsdk_fc import MavsdkFlightController
+
+    async def main(clock: Clock) -> None:
+        fc = MavsdkFlightController(f"udpin://127.0.0.1:{np.random.default_rng().integers(20000, 30000)}", clock)
+        try:
+            await fc.connect(1.0)
+        finally:
+            await fc.close()
+
+    with pytest.raises(FlightControllerError, match="connect failed: timeout"):
+        run(main, lockstep=False)

@@ -1,0 +1,138 @@
+"""Full missions through MAVSDK against the MAVLink mock autopilot, and PX4's offboard-loss behaviour."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.fly import fly_against_mock_px4
+from app.mission import Mission
+from app.settings import load_settings
+from tests.contract.mavlink_helpers import mock_px4, read_truth
+
+SHORT = Mission.model_validate(
+    {
+        "name": "short",
+        "takeoff_altitude_m": 1.5,
+        "cruise_speed_m_s": 3.0,
+        "waypoints": [{"north_m": 14.0, "east_m": 0.0, "down_m": -1.5}],
+    }
+)
+
+
+def _modes(summary: dict) -> list[str]:
+    out: list[str] = []
+    for _t, m in summary["mock_px4"]["modes"]:
+        if not out or out[-1] != m:
+            out.append(m)
+    return out
+
+
+def test_full_mission_through_mavsdk_against_the_mock(tmp_path: Path) -> None:
+    """Connect, arm, take off, offboard, avoid the poles, land, disarm; check what the autopilot received."""
+    s = load_settings("sim")
+    summary = fly_against_mock_px4(s, SHORT, "poles", tmp_path / "run", seed=1, mission_label="short")
+    assert summary["mission_state"] == "done", summary.get("mission_reason")
+    assert summary["reached_goal"] and not summary["collided"]
+    assert summary["min_clearance_m"] > 0.05
+    modes = _modes(summary)
+    assert modes[:4] == ["hold", "takeoff", "hold", "offboard"]
+    assert "land" in modes[modes.index("offboard") :]
+    t = np.array(summary["mock_px4"]["setpoint_t_s"])
+    offboard_t = next(tt for tt, m in summary["mock_px4"]["modes"] if m == "offboard")
+    land_t = [tt for tt, m in summary["mock_px4"]["modes"] if m == "land"][-1]
+    inside = t[(t > offboard_t) & (t < land_t - 0.1)]
+    gaps = np.diff(inside)
+    rate = len(inside) / (inside[-1] - inside[0])
+    assert rate > 0.8 * s.runtime.setpoint_rate_hz  # the stream kept its rate
+    assert gaps.max() < s.runtime.setpoint_max_age_s + 0.03  # no gap longer than the limit (plus scheduling slack)
+    assert summary["mock_px4"]["malformed"] == 0
+
+
+def test_control_loop_death_is_noticed_and_the_autopilot_holds(tmp_path: Path) -> None:
+    """rnav's control loop dies in flight: setpoints go stale, offboard is stopped, the mock holds."""
+    s = load_settings("sim")
+    killed: dict[str, float] = {}
+
+    def setup(rt, fc, cam, clock):
+        async def assassin() -> None:
+            while rt.state.value != "flying":  # noqa: ASYNC110 - polling the runtime's public state
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(1.0)
+            for t in rt._tasks:
+                if t.get_name() == "control":
+                    t.cancel()
+                    killed["t"] = clock.now()
+
+        asyncio.get_running_loop().create_task(assassin())
+
+    summary = fly_against_mock_px4(s, SHORT, "empty", tmp_path / "run", setup=setup)
+    assert killed
+    assert summary["mission_state"] == "aborted"
+    assert "setpoint_stale" in summary["faults"]
+    modes = _modes(summary)
+    i = modes.index("offboard")
+    assert modes[i + 1] == "hold"  # rnav (driver or streamer) stopped offboard; the autopilot holds
+    assert not summary["collided"]
+
+
+@pytest.mark.slow
+def test_sigkill_leaves_the_autopilot_to_its_offboard_loss_failsafe(tmp_path: Path) -> None:
+    """rnav killed mid-flight: the mock autopilot's own COM_OF_LOSS_T failsafe holds, then lands."""
+    cfg = tmp_path / "cfg.yaml"
+    with mock_px4(tmp_path) as (port, truth_path):
+        cfg.write_text(
+            "drivers: {flight_controller: mavsdk, camera: mock, "
+            f"mavsdk: {{address: 'udpin://127.0.0.1:{port}'}}}}\n"
+            "perception: {depth_net: {backend: simulated}}\n"
+        )
+        mission = tmp_path / "m.yaml"
+        mission.write_text("name: long\ncruise_speed_m_s: 1.0\nwaypoints: [{north_m: 30, east_m: 0, down_m: -1.5}]\n")
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "app",
+                "fly",
+                "--mission",
+                str(mission),
+                "--config",
+                str(cfg),
+                "--camera",
+                "mock",
+                "--world",
+                "empty",
+                "--out",
+                str(tmp_path / "flights"),
+                "-q",
+                "--no-report",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            env=dict(os.environ),
+        )
+        t_end = time.monotonic() + 60
+        while time.monotonic() < t_end:
+            time.sleep(0.2)
+            if truth_path.exists() and any(m == "offboard" for _t, m in read_truth(truth_path)["modes"]):
+                break
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(5)
+        time.sleep(7.0)  # COM_OF_LOSS_T (1 s), hold (2 s), then the landing
+        truth = read_truth(truth_path)
+    modes = [m for _t, m in truth["modes"]]
+    i = modes.index("offboard")
+    assert modes[i + 1 : i + 3] == ["hold", "land"]
+    fs = [e for e in truth["events"] if e["kind"] == "failsafe"]
+    assert fs, truth["events"]
+    last_sp = truth["setpoint_t_s"][-1]
+    assert fs[0]["t_s"] - last_sp == pytest.approx(1.0, abs=0.1)
