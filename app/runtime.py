@@ -24,6 +24,7 @@ import asyncio
 import contextlib
 import logging
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -31,11 +32,13 @@ from typing import Any
 import numpy as np
 
 from app.clock import Clock
-from app.core.control.fallback import BrakeController
+from app.core.control.baselines import CbfQpFilter
+from app.core.control.fallback import BrakeController, tracking_setpoint
 from app.core.control.nmpc import Nmpc, NmpcReference
 from app.core.control.output import attitude_thrust_setpoint, motor_setpoint, rate_thrust_setpoint
 from app.core.control.trajectory import MinJerkTrajectory, ReferenceTable
 from app.core.control.weights import sigmoid_nu
+from app.core.geometry import quat_to_euler
 from app.core.perception.completion import CompletionConfig
 from app.core.perception.depth_net import DepthNet
 from app.core.perception.pipeline import Perception, PerceptionConfig
@@ -170,6 +173,7 @@ class Runtime:
         )
         self.history = StateHistory(1.0)
         self.brake = BrakeController(self.quad, settings.vehicle.hover_thrust)
+        self._cbf_filter = CbfQpFilter(self.cfg.r_safe_m, self.cfg.cbf_lambda)
         self.limits = Limits(
             state_max_age_s=rt.state_max_age_s,
             perception_hover_age_s=rt.perception_hover_age_s,
@@ -300,8 +304,6 @@ class Runtime:
         return NmpcReference(xr, ur), hold
 
     def _begin_hold(self, state: VehicleState, point: np.ndarray | None = None) -> None:
-        from app.core.geometry import quat_to_euler
-
         self._hold_point = state.p_world_m.copy() if point is None else np.asarray(point, float).copy()
         self._hold_yaw = quat_to_euler(state.q_wxyz)[2]
 
@@ -376,6 +378,9 @@ class Runtime:
             if self.s.nmpc.adaptive_weights:
                 nu = sigmoid_nu(min_ttc, self.s.nmpc.sigmoid_a, self.s.nmpc.sigmoid_b, self.s.nmpc.nu_min)
             ref, p_ref = self._reference(now, state, period)
+            if self.s.runtime.controller != "nmpc":
+                await self._baseline_step(now, state, pts, p_ref, nu)
+                return
             res = await self.clock.offload(self.nmpc.step, state.t_s, state.as_vector(), ref, nu, pts)
             if res.ok and res.solve_ms > self.s.nmpc.budget_ms and not self.clock.lockstep:
                 res = NmpcResult(
@@ -443,6 +448,40 @@ class Runtime:
         self._record(now, state, res, decision.action, sp, p_ref, pts)
         if state is not None:
             self._track_goal(now, state)
+
+    async def _baseline_step(
+        self, now: float, state: VehicleState, pts: np.ndarray, p_ref: np.ndarray, nu: float
+    ) -> None:
+        """The benchmark's baselines: tracking only, or tracking through a CBF-QP filter."""
+        t0 = time.perf_counter()
+        if self._table is not None and self.state == MissionState.FLYING:
+            xr, _ = self._table.lookup(np.array([self._tau]))
+            v_ref, a_ref = xr[0, 3:6], self._table.accel(self._tau)
+            yaw = quat_to_euler(xr[0, 6:10])[2]
+        else:
+            v_ref, a_ref, yaw = np.zeros(3), np.zeros(3), self._hold_yaw
+        g = self.brake.gains
+        acc = a_ref + g.pos_1_s * g.vel_1_s * (p_ref - state.p_world_m) + g.vel_1_s * (v_ref - state.v_world_m_s)
+        if self.s.runtime.controller == "cbf_qp" and len(pts):
+            acc = self._cbf_filter.filter(state.p_world_m, state.v_world_m_s, acc, pts)
+        sp, _ = tracking_setpoint(
+            now, state, p_ref, v_ref, a_ref, yaw, self.quad, self.s.vehicle.hover_thrust, g, acc_override=acc
+        )
+        self._setpoint, self._setpoint_t = sp, now
+        ms = (time.perf_counter() - t0) * 1e3
+        fake = NmpcResult(
+            NmpcStatus.OK,
+            np.zeros(4),
+            np.zeros((2, 13)),
+            np.zeros((1, 4)),
+            self._cbf_filter.last_slack,
+            math.nan,
+            ms,
+            0,
+            nu,
+        )
+        self._record(now, state, fake, Action.NORMAL, sp, p_ref, pts)
+        self._track_goal(now, state)
 
     def _stop_point(self, state: VehicleState) -> np.ndarray:
         v = state.v_world_m_s

@@ -208,6 +208,9 @@ class NmpcSettings(_Strict):
 
 # --------------------------------------------------------------------------- runtime
 class RuntimeSettings(_Strict):
+    controller: Literal["nmpc", "cbf_qp", "tracking"] = Field(
+        "nmpc", description="nmpc (rnav); cbf_qp / tracking: the benchmark's baselines (filter, no avoidance)"
+    )
     control_rate_hz: float = Field(200.0, gt=0, le=1000, description="NMPC rate, Hz")
     setpoint_rate_hz: float = Field(100.0, gt=2, le=1000, description="setpoint stream to the autopilot, Hz")
     state_max_age_s: float = Field(0.05, gt=0, description="older state estimates are stale: stop commanding")

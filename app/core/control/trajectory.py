@@ -334,6 +334,7 @@ class ReferenceTable:
         for i, t in enumerate(self.t_s):
             yaw[i], yaw_rate[i] = traj._yaw(float(t))
         self.x, T = flat_states(p, v, a, j, yaw, yaw_rate, params)
+        self.a: FloatArray = np.asarray(a, dtype=float)
         # Keep consecutive quaternions on the same hemisphere so interpolation is smooth.
         sign = np.ones(n)
         for i in range(1, n):
@@ -352,6 +353,13 @@ class ReferenceTable:
     @property
     def duration_s(self) -> float:
         return self.traj.duration_s
+
+    def accel(self, t_s: float) -> FloatArray:
+        """Desired acceleration (3,), NED, at ``t_s`` (linear interpolation, held at the ends)."""
+        f = float(np.clip(t_s / self.dt_s, 0.0, len(self.t_s) - 1.0))
+        i0 = min(int(f), len(self.t_s) - 2)
+        w = f - i0
+        return (1 - w) * self.a[i0] + w * self.a[i0 + 1]
 
     def lookup(self, t_s: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Desired states (n, 13) and motor thrusts (n, 4) at times ``t_s`` (n,), held at the ends."""
