@@ -216,3 +216,55 @@ def test_risk_memory_keeps_the_pole_beside_the_vehicle() -> None:
     assert any(np.allclose(p, beside.p_world_m) for p in pts)  # 0.2 m from the margin, not approaching
     assert ttc == pytest.approx(5.0 / 3.0)
     assert len(mem.current(1.5, np.zeros(3), np.zeros(3))[0]) == 0  # forgotten after memory_s
+
+
+def test_kernels_match_the_array_formulation(rng: np.random.Generator) -> None:
+    from app.core.perception.kernels import ttc_pool
+
+    rays = pixel_rays(INTR)
+    depth = rng.uniform(0.5, 12.0, (240, 320)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.1] = 0.0
+    v = np.array([0.4, -0.3, 2.5])
+    ref = ttc_map(depth, rays, v, 0.1)
+    out = np.empty_like(ref)
+    ct = np.empty((15, 19), np.float32)
+    cu = np.empty((15, 19), np.int64)
+    cv = np.empty((15, 19), np.int64)
+    ttc_pool(depth, np.ascontiguousarray(np.moveaxis(rays, -1, 0)), *v, 17, out, ct, cu, cv)
+    np.testing.assert_array_equal(out, ref)  # same float32 operations in the same order
+    tmin, us, vs = min_pool(ref, 17)
+    np.testing.assert_array_equal(ct, tmin)
+    np.testing.assert_array_equal(cu, us)
+    np.testing.assert_array_equal(cv, vs)
+
+
+def test_broken_network_output_falls_back_to_sensed_depth(rng: np.random.Generator) -> None:
+    comp = DepthCompletion(CompletionConfig(order=1, space="disparity", ema_alpha=None))
+    sensed = rng.uniform(0.5, 3.0, (60, 80)).astype(np.float32)
+    rel = np.full((60, 80), np.nan, dtype=np.float32)
+    res = comp.complete(sensed, rel)
+    assert res.status == "none" and "non-finite" in str(res.diagnostics["fallback"])
+    np.testing.assert_array_equal(res.depth_m, sensed)
+
+
+@pytest.mark.parametrize("space", ["depth", "disparity"])
+@pytest.mark.parametrize("order", [1, 2, 3])
+def test_compiled_fit_and_completion_match_numpy(space: str, order: int, rng: np.random.Generator) -> None:
+    from app.core.perception.completion import _fit_poly
+
+    comp = DepthCompletion(CompletionConfig(order=order, space=space, ema_alpha=None, min_valid_px=50))  # type: ignore[arg-type]
+    rel = rng.uniform(0.1, 1.0, (48, 64)).astype(np.float32)
+    sensed = rng.uniform(0.5, 8.0, (48, 64)).astype(np.float32)
+    sensed[rng.random(sensed.shape) < 0.5] = 0.0
+    res = comp.complete(sensed, rel)
+    valid = sensed > 0
+    x, y = rel[valid].astype(np.float64), sensed[valid].astype(np.float64)
+    ref, _ = _fit_poly(x, 1.0 / y if space == "disparity" else y, order)
+    np.testing.assert_allclose(res.coeffs, ref, rtol=1e-6, atol=1e-9)
+    # Where the sensor did not measure: the polynomial, inverted in disparity space, clamped.
+    p = np.polyval(ref[::-1], rel.astype(np.float64))
+    with np.errstate(divide="ignore"):
+        d = np.where(p > 1 / 20.0, 1.0 / p, 20.0) if space == "disparity" else p
+    d = np.clip(d, 0.1, 20.0)
+    np.testing.assert_allclose(res.depth_m[~valid], d[~valid], rtol=1e-5)
+    np.testing.assert_array_equal(res.depth_m[valid], sensed[valid])

@@ -20,6 +20,7 @@ from typing import Literal
 
 import numpy as np
 
+from app.core.perception.kernels import apply_completion, fit_rmse, gather_valid, normal_equations
 from app.core.types import FloatArray
 
 
@@ -50,6 +51,27 @@ class CompletionResult:
     diagnostics: dict[str, float | str] = field(default_factory=dict)
 
 
+def _to_raw(cs: FloatArray, mu: float, sd: float) -> FloatArray:
+    """Coefficients of ``sum_k cs_k ((x - mu) / sd)^k`` in raw powers of x."""
+    raw = np.zeros(len(cs))
+    for k, ck in enumerate(cs):
+        # ((x - mu)/sd)^k = sum_j C(k, j) x^j (-mu)^(k-j) / sd^k
+        for j in range(k + 1):
+            raw[j] += ck * math.comb(k, j) * (-mu) ** (k - j) / sd**k
+    return raw
+
+
+def _solve_normal(A: FloatArray, b: FloatArray) -> tuple[FloatArray, float]:
+    """Solve the (symmetric) normal equations; returns (solution, 2-norm condition number of A)."""
+    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(b))):
+        return np.full(len(b), np.nan), math.inf
+    ev = np.linalg.eigvalsh(A)
+    cond = math.inf if ev[0] <= 0.0 else float(ev[-1] / ev[0])
+    if not math.isfinite(cond):
+        return np.full(len(b), np.nan), math.inf
+    return np.asarray(np.linalg.solve(A, b), dtype=np.float64), cond
+
+
 def _fit_poly(x: FloatArray, y: FloatArray, order: int, w: FloatArray | None = None) -> tuple[FloatArray, float]:
     """Weighted least squares ``y ~ sum c_k x^k``; returns (c in powers of x, condition number).
 
@@ -63,18 +85,8 @@ def _fit_poly(x: FloatArray, y: FloatArray, order: int, w: FloatArray | None = N
         sw = np.sqrt(w)
         V = V * sw[:, None]
         y = y * sw
-    A = V.T @ V
-    cond = float(np.linalg.cond(A))
-    if not math.isfinite(cond):
-        return np.full(order + 1, np.nan), math.inf
-    cs = np.linalg.solve(A, V.T @ y)
-    # Back to raw powers: sum_k cs_k ((x - mu)/sd)^k.
-    raw = np.zeros(order + 1)
-    for k, ck in enumerate(cs):
-        # ((x - mu)/sd)^k = sum_j C(k, j) x^j (-mu)^(k-j) / sd^k
-        for j in range(k + 1):
-            raw[j] += ck * math.comb(k, j) * (-mu) ** (k - j) / sd**k
-    return raw, cond
+    cs, cond = _solve_normal(V.T @ V, V.T @ y)
+    return _to_raw(cs, mu, sd), cond
 
 
 def _polyval(c: FloatArray, x: np.ndarray) -> np.ndarray:
@@ -95,9 +107,13 @@ class DepthCompletion:
     """
 
     def __init__(self, cfg: CompletionConfig, seed: int = 0) -> None:
+        if cfg.order not in (1, 2, 3):
+            raise ValueError(f"completion order must be 1, 2 or 3, got {cfg.order}")
         self.cfg = cfg
         self._coeffs: FloatArray | None = None
         self._rng = np.random.default_rng(seed)
+        self._x = np.empty(cfg.max_fit_px, dtype=np.float32)
+        self._y = np.empty(cfg.max_fit_px, dtype=np.float32)
 
     def reset(self) -> None:
         self._coeffs = None
@@ -109,12 +125,14 @@ class DepthCompletion:
     def _target(self, depth: FloatArray) -> FloatArray:
         return 1.0 / depth if self.cfg.space == "disparity" else depth
 
-    def fit(self, x: FloatArray, y_depth: FloatArray) -> tuple[FloatArray | None, float, str]:
+    def fit(self, x: np.ndarray, y_depth: np.ndarray) -> tuple[FloatArray | None, float, str]:
         """Fit on samples (relative depth ``x``, sensed depth ``y_depth``); returns (coeffs, cond, note)."""
         cfg = self.cfg
         y = self._target(y_depth)
         if cfg.robust == "ransac":
             return self._ransac(x, y)
+        if cfg.robust == "none":
+            return self._fit_plain(x, y_depth)
         c, cond = _fit_poly(x, y, cfg.order)
         if cfg.robust == "irls" and math.isfinite(cond):
             for _ in range(3):
@@ -124,6 +142,15 @@ class DepthCompletion:
                 w = np.where(np.abs(r) <= k, 1.0, k / np.maximum(np.abs(r), 1e-12))
                 c, cond = _fit_poly(x, y, cfg.order, w)
         return c, cond, "irls" if cfg.robust == "irls" else "ls"
+
+    def _fit_plain(self, x: np.ndarray, y_depth: np.ndarray) -> tuple[FloatArray | None, float, str]:
+        """The plain least-squares fit, its normal equations accumulated in one compiled pass."""
+        m = self.cfg.order + 1
+        A = np.empty((m, m))
+        b = np.empty(m)
+        mu, sd = normal_equations(x, y_depth, self.cfg.space == "disparity", self.cfg.order, A, b)
+        cs, cond = _solve_normal(A, b)
+        return _to_raw(cs, mu, sd), cond, "ls"
 
     def _ransac(self, x: FloatArray, y: FloatArray) -> tuple[FloatArray | None, float, str]:
         cfg = self.cfg
@@ -150,21 +177,24 @@ class DepthCompletion:
 
         Parameters
         ----------
-        depth_sensed_m : (H, W) float32, metres, 0 = invalid.
-        rel : (H, W) float32 relative depth from the network (same resolution).
+        depth_sensed_m : (H, W) float32, metres, 0 = invalid (already sanitised: no NaN or inf).
+        rel : (H, W) float32 relative depth from the network (same resolution; non-finite = unknown).
         """
         cfg = self.cfg
-        valid = (depth_sensed_m > 0) & np.isfinite(rel) & np.isfinite(depth_sensed_m)
-        n_valid = int(np.count_nonzero(valid))
+        rel32 = np.ascontiguousarray(rel, dtype=np.float32)
+        n_valid, n_taken, n_rel = gather_valid(depth_sensed_m, rel32, cfg.max_fit_px, self._x, self._y)
         diag: dict[str, float | str] = {"valid_px": float(n_valid)}
         status = "ok"
         coeffs: FloatArray | None = None
+        if n_rel < 0.5 * rel32.size:  # a broken network output: sensed depth only, no extrapolation
+            diag["fallback"] = f"network output non-finite at {rel32.size - n_rel} pixels"
+            out = np.where(depth_sensed_m > 0, depth_sensed_m, np.float32(np.inf)).astype(np.float32)
+            return CompletionResult(out, "none", None, n_valid, diag)
         if n_valid >= cfg.min_valid_px:
-            idx = np.flatnonzero(valid.ravel())
-            if len(idx) > cfg.max_fit_px:
-                idx = idx[:: len(idx) // cfg.max_fit_px + 1]
-            x = rel.ravel()[idx].astype(np.float64)
-            y = depth_sensed_m.ravel()[idx].astype(np.float64)
+            x = self._x[:n_taken]
+            y = self._y[:n_taken]
+            if cfg.robust != "none":
+                x, y = x.astype(np.float64), y.astype(np.float64)
             c, cond, how = self.fit(x, y)
             diag["condition"] = cond
             diag["fit"] = how
@@ -175,8 +205,7 @@ class DepthCompletion:
                 if cfg.ema_alpha is not None and self._coeffs is not None:
                     c = cfg.ema_alpha * c + (1 - cfg.ema_alpha) * self._coeffs
                 coeffs = c
-                resid = self._target(y) - _polyval(c, x)
-                diag["fit_rmse"] = float(np.sqrt(np.mean(resid * resid)))
+                diag["fit_rmse"] = float(fit_rmse(x, y, np.asarray(c, dtype=np.float64), cfg.space == "disparity"))
         else:
             status = "previous"
             diag["fallback"] = f"{n_valid} valid pixels < {cfg.min_valid_px}"
@@ -186,16 +215,18 @@ class DepthCompletion:
                 status = "none"
         else:
             self._coeffs = coeffs
+        out = np.empty(depth_sensed_m.shape, dtype=np.float32)
         if coeffs is None:
-            out = np.where(valid, depth_sensed_m, np.float32(np.inf)).astype(np.float32)
+            out[...] = np.where(depth_sensed_m > 0, depth_sensed_m, np.float32(np.inf))
             return CompletionResult(out, status, None, n_valid, diag)
-        pred = _polyval(coeffs.astype(np.float32), rel.astype(np.float32, copy=False))
-        if cfg.space == "disparity":
-            # Non-positive disparity means "beyond any range": the far clamp.
-            with np.errstate(divide="ignore", invalid="ignore"):
-                pred = np.where(pred > 1.0 / cfg.depth_max_m, 1.0 / pred, cfg.depth_max_m)
-        np.clip(pred, cfg.depth_min_m, cfg.depth_max_m, out=pred)
-        pred = np.nan_to_num(pred, nan=cfg.depth_max_m).astype(np.float32, copy=False)
-        if cfg.keep_sensed:
-            np.copyto(pred, depth_sensed_m, where=valid)
-        return CompletionResult(pred, status, coeffs, n_valid, diag)
+        apply_completion(
+            depth_sensed_m,
+            rel32,
+            np.asarray(coeffs, dtype=np.float64),
+            cfg.space == "disparity",
+            cfg.depth_min_m,
+            cfg.depth_max_m,
+            cfg.keep_sensed,
+            out,
+        )
+        return CompletionResult(out, status, coeffs, n_valid, diag)

@@ -16,6 +16,7 @@ import numpy as np
 
 from app.core.geometry import quat_to_rot
 from app.core.perception.completion import CompletionConfig, DepthCompletion
+from app.core.perception.kernels import sanitize_depth
 from app.core.perception.ttc import RiskSelector, SelectorConfig
 from app.core.types import CameraExtrinsics, CameraIntrinsics, PerceptionResult, RgbdFrame, VehicleState
 
@@ -44,14 +45,26 @@ class Perception:
         self.completion = DepthCompletion(cfg.completion, seed)
         self.selector = RiskSelector(intr, extr, cfg.selector)
 
+    def warmup(self) -> None:
+        """Run every compiled kernel once on a synthetic frame (a wall 2 m ahead, moving towards it).
+
+        numba compiles (or loads from its cache) on first use; that must happen before a
+        flight, not in the control path. The completion's state is reset afterwards.
+        """
+        H, W = self.intr.height, self.intr.width
+        depth = np.full((H, W), 2.0, dtype=np.float32)
+        depth[: H // 2] = 0.0  # half invalid: the fit has something to extrapolate
+        rel = np.full((H, W), 0.5, dtype=np.float32) + np.linspace(0, 0.1, W, dtype=np.float32)
+        state = VehicleState(0.0, np.zeros(3), np.array([1.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3))
+        self.process(RgbdFrame(0.0, 0, None, depth, self.intr), state, rel)
+        self.completion.reset()
+
     def sanitize(self, depth_m: np.ndarray) -> tuple[np.ndarray, int]:
-        """Sensed depth with NaN, inf, negative and saturated values marked invalid (0); returns (depth, n_bad)."""
-        d = np.asarray(depth_m, dtype=np.float32)
-        bad = ~np.isfinite(d) | (d < 0) | (d > 65.0)
-        n_bad = int(np.count_nonzero(bad & (d != 0)))
-        if n_bad or bad.any():
-            d = np.where(bad, np.float32(0.0), d)
-        return d, n_bad
+        """Sensed depth with NaN, inf, negative and saturated (> 65 m) values invalid (0); (depth, n_bad)."""
+        d = np.ascontiguousarray(depth_m, dtype=np.float32)
+        out = np.empty_like(d)
+        n_bad = sanitize_depth(d, out, 65.0)
+        return out, int(n_bad)
 
     def process(
         self, frame: RgbdFrame, state: VehicleState, rel: np.ndarray | None, keep_maps: bool = False
@@ -62,10 +75,13 @@ class Perception:
         diag: dict[str, float | str] = {}
         if n_bad:
             diag["bad_depth_px"] = float(n_bad)
-        if rel is not None and rel.shape == depth.shape and np.isfinite(rel).mean() > 0.5:
+        if rel is not None and rel.shape == depth.shape:
             comp = self.completion.complete(depth, rel)
             completed = comp.depth_m
             source = "completed" if comp.status != "none" else "raw"
+            if comp.status == "none":
+                # Sensed depth only, within the sensor's trusted range.
+                completed = np.where((depth > 0) & (depth <= self.cfg.raw_depth_max_m), depth, np.float32(np.inf))
             diag.update(comp.diagnostics)
             diag["completion"] = comp.status
         else:
@@ -73,7 +89,7 @@ class Perception:
                 np.float32
             )
             source = "raw"
-            diag["completion"] = "off" if rel is None else "bad network output"
+            diag["completion"] = "off" if rel is None else "network output of another shape"
         if source == "raw" and not np.isfinite(completed).any():
             source = "none"
         R_wb = quat_to_rot(state.q_wxyz)
@@ -82,5 +98,5 @@ class Perception:
         min_ttc = min((p.ttc_s for p in points), default=math.inf)
         diag["perception_ms"] = (time.perf_counter() - t0) * 1e3
         res = PerceptionResult(frame.t_s, tuple(points), min_ttc, source, diag)
-        dbg = PerceptionDebug(completed, ttc, rel) if keep_maps else None
+        dbg = PerceptionDebug(completed, ttc.copy(), rel) if keep_maps else None
         return res, dbg

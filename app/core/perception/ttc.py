@@ -23,6 +23,7 @@ from typing import Literal
 import numpy as np
 
 from app.core.geometry import cam_to_world, pixel_rays
+from app.core.perception.kernels import ttc_pool
 from app.core.types import CameraExtrinsics, CameraIntrinsics, FloatArray, RiskPoint
 
 
@@ -92,6 +93,13 @@ class RiskSelector:
     def __init__(self, intr: CameraIntrinsics, extr: CameraExtrinsics, cfg: SelectorConfig) -> None:
         self.intr, self.extr, self.cfg = intr, extr, cfg
         self.rays = pixel_rays(intr)
+        self._rays_planar = np.ascontiguousarray(np.moveaxis(self.rays, -1, 0), dtype=np.float32)
+        P = cfg.pool_size_px
+        Hc, Wc = -(-intr.height // P), -(-intr.width // P)
+        self._ttc = np.empty((intr.height, intr.width), dtype=np.float32)
+        self._cell_t = np.empty((Hc, Wc), dtype=np.float32)
+        self._cell_u = np.empty((Hc, Wc), dtype=np.int64)
+        self._cell_v = np.empty((Hc, Wc), dtype=np.int64)
 
     def footprint_center(self, v_cam: FloatArray) -> tuple[float, float]:
         """(u_c, v_c): the velocity's image when moving forward enough, else the principal point."""
@@ -105,7 +113,7 @@ class RiskSelector:
     def select(
         self, depth_m: np.ndarray, v_cam_m_s: FloatArray, R_world_body: FloatArray, p_world_m: FloatArray
     ) -> tuple[list[RiskPoint], np.ndarray]:
-        """Risk points (lowest TTC first, at most K) and the TTC map.
+        """Risk points (lowest TTC first, at most K) and the TTC map (a buffer reused by the next call).
 
         Parameters
         ----------
@@ -114,10 +122,27 @@ class RiskSelector:
         R_world_body, p_world_m : the vehicle's attitude (3, 3) and position (3,) at the frame's time.
         """
         cfg, i = self.cfg, self.intr
-        ttc = ttc_map(depth_m, self.rays, v_cam_m_s, cfg.min_speed_m_s)
-        if cfg.max_points == 0 or not np.isfinite(ttc).any():
+        ttc = self._ttc
+        v = np.asarray(v_cam_m_s, dtype=float)
+        if float(np.linalg.norm(v)) < cfg.min_speed_m_s:
+            ttc.fill(np.inf)
             return [], ttc
-        tmin, us, vs = min_pool(ttc, cfg.pool_size_px)
+        depth = np.ascontiguousarray(depth_m, dtype=np.float32)
+        ttc_pool(
+            depth,
+            self._rays_planar,
+            float(v[0]),
+            float(v[1]),
+            float(v[2]),
+            cfg.pool_size_px,
+            ttc,
+            self._cell_t,
+            self._cell_u,
+            self._cell_v,
+        )
+        if cfg.max_points == 0:
+            return [], ttc
+        tmin, us, vs = self._cell_t, self._cell_u, self._cell_v
         keep = np.isfinite(tmin) & (tmin <= cfg.max_ttc_s)
         if not keep.any():
             return [], ttc

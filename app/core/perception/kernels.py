@@ -1,0 +1,213 @@
+"""Per-pixel passes of the perception pipeline, compiled with numba (cached on disk).
+
+Each function is one pass over the image where the numpy formulation needs ten to twenty
+(masks, temporaries, divisions, pads, transposes). The loops are written so that LLVM
+vectorises them: ``error_model="numpy"`` (no Python zero-division check in the loop),
+float32 arithmetic, planar (3, H, W) rays, branch-free selects, and no fast-math, so
+the results are bit-identical to the numpy formulation in :mod:`app.core.perception.ttc`
+(the tests check the kernels against it).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+_jit = nb.njit(cache=True, nogil=True, error_model="numpy")
+
+
+@_jit
+def sanitize_depth(d_in, d_out, max_m):  # pragma: no cover - compiled
+    """Copy sensed depth, marking NaN, inf, negative and > max_m as invalid (0); returns the count fixed."""
+    H, W = d_in.shape
+    bad = 0
+    zero = np.float32(0.0)
+    for v in range(H):
+        src = d_in[v]
+        dst = d_out[v]
+        for u in range(W):
+            x = src[u]
+            ok = (x >= 0.0) & (x <= max_m)
+            dst[u] = x if ok else zero
+            bad += (not ok) & (x != 0.0)
+    return bad
+
+
+@_jit
+def gather_valid(depth, rel, max_n, x_out, y_out):  # pragma: no cover - compiled
+    """Samples for the fit: every k-th pixel with valid depth and a finite relative depth.
+
+    ``k = n_valid // max_n + 1``, so at most ``max_n`` samples spread over the image.
+    Returns (valid pixels, samples written, finite relative-depth pixels).
+    """
+    H, W = depth.shape
+    n_valid = 0
+    n_rel = 0
+    for v in range(H):
+        drow = depth[v]
+        rrow = rel[v]
+        for u in range(W):
+            fin = math.isfinite(rrow[u])
+            n_rel += fin
+            n_valid += fin & (drow[u] > 0.0)
+    if n_valid == 0:
+        return 0, 0, n_rel
+    k = n_valid // max_n + 1
+    skip = 0
+    n = 0
+    for v in range(H):
+        drow = depth[v]
+        rrow = rel[v]
+        for u in range(W):
+            r = rrow[u]
+            if drow[u] > 0.0 and math.isfinite(r):
+                if skip == 0 and n < max_n:
+                    x_out[n] = r
+                    y_out[n] = drow[u]
+                    n += 1
+                skip += 1
+                if skip == k:
+                    skip = 0
+    return n_valid, n, n_rel
+
+
+@_jit
+def normal_equations(x, y, disparity, order, A, b):  # pragma: no cover - compiled
+    """Least-squares normal equations of ``t ~ sum_k c_k xs^k`` on standardised ``xs = (x - mu) / sd``.
+
+    ``t`` is ``y`` (depth space) or ``1 / y`` (disparity space). Fills ``A`` (order+1, order+1)
+    and ``b`` (order+1,) in float64; returns (mu, sd).
+    """
+    n = x.shape[0]
+    s = 0.0
+    for i in range(n):
+        s += x[i]
+    mu = s / n
+    s = 0.0
+    for i in range(n):
+        d = x[i] - mu
+        s += d * d
+    sd = math.sqrt(s / n)
+    if sd == 0.0:
+        sd = 1.0
+    m = order + 1
+    # Power sums S_j = sum xs^j (j <= 2 order) and T_k = sum xs^k t.
+    S = np.zeros(2 * m - 1)
+    T = np.zeros(m)
+    for i in range(n):
+        xs = (x[i] - mu) / sd
+        t = 1.0 / y[i] if disparity else float(y[i])
+        p = 1.0
+        for j in range(2 * m - 1):
+            S[j] += p
+            if j < m:
+                T[j] += p * t
+            p *= xs
+    for i in range(m):
+        b[i] = T[i]
+        for j in range(m):
+            A[i, j] = S[i + j]
+    return mu, sd
+
+
+@_jit
+def fit_rmse(x, y, coeffs, disparity):  # pragma: no cover - compiled
+    """Root-mean-square residual of the fit on the samples, in the fit's space."""
+    n = x.shape[0]
+    m = coeffs.shape[0]
+    s = 0.0
+    for i in range(n):
+        p = coeffs[m - 1]
+        for k in range(m - 2, -1, -1):
+            p = p * x[i] + coeffs[k]
+        t = 1.0 / y[i] if disparity else float(y[i])
+        s += (t - p) * (t - p)
+    return math.sqrt(s / max(n, 1))
+
+
+@_jit
+def apply_completion(depth, rel, coeffs, disparity, dmin, dmax, keep_sensed, out):  # pragma: no cover
+    """Completed depth: the polynomial (order <= 3) of ``rel`` (inverted in disparity space),
+    clamped to [dmin, dmax]; the sensed depth where it is valid when ``keep_sensed``.
+    Non-finite relative depth -> dmax."""
+    H, W = depth.shape
+    c = np.zeros(4, np.float32)
+    for k in range(coeffs.shape[0]):
+        c[k] = coeffs[k]
+    c0, c1, c2, c3 = c[0], c[1], c[2], c[3]
+    lo = np.float32(dmin)
+    hi = np.float32(dmax)
+    inv_far = np.float32(1.0) / hi
+    one = np.float32(1.0)
+    for v in range(H):
+        drow = depth[v]
+        rrow = rel[v]
+        orow = out[v]
+        for u in range(W):
+            r = rrow[u]
+            p = c0 + r * (c1 + r * (c2 + r * c3))
+            if disparity:
+                p = one / p if p > inv_far else hi
+            p = min(max(p, lo), hi)  # NaN -> lo -> clamped
+            p = p if math.isfinite(r) else hi
+            d = drow[u]
+            orow[u] = d if (keep_sensed & (d > 0.0)) else p
+
+
+@_jit
+def ttc_pool(depth, rays, vx, vy, vz, P, ttc_out, cell_t, cell_u, cell_v):  # pragma: no cover - compiled
+    """TTC map (depth / (v . ray), inf where not approaching) and its P x P cell minima.
+
+    ``rays`` is planar (3, H, W) float32. Partial cells at the right and bottom borders are
+    included. ``cell_*`` have shape (ceil(H/P), ceil(W/P)); a cell with no finite TTC keeps
+    inf and pixel (-1, -1). Ties go to the first pixel in row-major order within the cell.
+    """
+    H, W = depth.shape
+    Hc, Wc = cell_t.shape
+    fx = np.float32(vx)
+    fy = np.float32(vy)
+    fz = np.float32(vz)
+    inf = np.float32(np.inf)
+    eps = np.float32(1e-3)
+    colmin = np.empty(W, np.float32)
+    for ci in range(Hc):
+        v0 = ci * P
+        v1 = min(v0 + P, H)
+        for u in range(W):
+            colmin[u] = inf
+        for v in range(v0, v1):
+            row = ttc_out[v]
+            drow = depth[v]
+            ax = rays[0, v]
+            ay = rays[1, v]
+            az = rays[2, v]
+            for u in range(W):
+                closing = ax[u] * fx
+                closing += ay[u] * fy
+                closing += az[u] * fz
+                d = drow[u]
+                t = d / closing
+                t = t if (closing > eps) & (d > 0.0) else inf
+                row[u] = t
+                colmin[u] = min(colmin[u], t)
+        for cj in range(Wc):
+            u0 = cj * P
+            u1 = min(u0 + P, W)
+            m = inf
+            for u in range(u0, u1):
+                m = min(m, colmin[u])
+            cell_t[ci, cj] = m
+            bu = -1
+            bv = v1
+            if m < inf:
+                for u in range(u0, u1):
+                    if colmin[u] == m:
+                        for v in range(v0, bv):
+                            if ttc_out[v, u] == m:
+                                bv = v
+                                bu = u
+                                break
+            cell_u[ci, cj] = bu
+            cell_v[ci, cj] = bv if bu >= 0 else -1
