@@ -315,8 +315,8 @@ def run(json_path: str | None, quick: bool = False, ks: tuple[int, ...] = (0, 1,
         )
     )
     print(
-        "  anchors: paper (Jetson Orin NX, acados) 1.8 / 2.0 / 7.0 ms at K = 1 / 10 / 100; acados v0.6 here, "
-        "full condensing + DAQP, 0.15 / 0.20 / 0.68 ms"
+        "  anchors: paper (Jetson Orin NX, acados) 1.8 / 2.0 / 7.0 ms at K = 1 / 10 / 100; acados v0.6 "
+        "on this kind of machine (full condensing + DAQP, as measured for issue #4) 0.15 / 0.20 / 0.68 ms"
     )
     write_json(json_path, res)
     return res
