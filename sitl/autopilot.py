@@ -128,6 +128,12 @@ class SimAutopilot:
             self.mode = mode
 
     # ------------------------------------------------------------------ commands
+    def start_clock(self, t_s: float) -> None:
+        """Move the time origin to ``t_s`` if nothing has run yet (no integration of the gap)."""
+        if self.t_s == 0.0 and not self.events and t_s > 0.0:
+            self.t_s = self.plant.t_s = t_s
+            self._next_pos_t = t_s
+
     def arm(self, t_s: float) -> CommandResult:
         self.advance_to(t_s)
         if self.armed:

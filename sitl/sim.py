@@ -82,6 +82,14 @@ class Simulation:
     def t_s(self) -> float:
         return self.autopilot.t_s
 
+    def start_clock(self, t_s: float) -> None:
+        """Put the simulation's time origin at ``t_s`` (e.g. a wall clock's now), before anything ran.
+
+        Without it, a simulation started against the monotonic wall clock (``--realtime``,
+        ``rnav serve`` with the mock drivers) would first integrate the machine's uptime.
+        """
+        self.autopilot.start_clock(t_s)
+
     def advance_to(self, t_s: float) -> None:
         if t_s > self.autopilot.t_s:
             self.autopilot.advance_to(t_s)

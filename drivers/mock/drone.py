@@ -56,6 +56,7 @@ class MockDrone:
 
     async def connect(self, timeout_s: float) -> None:
         if self._task is None:
+            self.sim.start_clock(self.clock.now())
             self._task = asyncio.create_task(self._telemetry(), name="mock-telemetry")
         t_end = self.clock.now() + timeout_s
         while self._state is None:

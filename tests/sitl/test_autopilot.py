@@ -87,3 +87,17 @@ def test_malformed_setpoints_do_not_break_it(ap: SimAutopilot) -> None:
     ap.set_motors(0.3, np.array([np.nan, 2.0, -3.0, 0.5]))
     ap.advance_to(1.0)
     assert np.isfinite(ap.plant.x).all()
+
+
+def test_start_clock_moves_the_time_origin_without_integrating_the_gap(ap: SimAutopilot) -> None:
+    """Against a monotonic wall clock (uptime ~1e5 s) the simulation starts at that time."""
+    ap.start_clock(1e5)
+    assert ap.t_s == ap.plant.t_s == 1e5
+    ap.advance_to(1e5 + 0.5)
+    assert ap.t_s == pytest.approx(1e5 + 0.5)
+    assert ap.arm(1e5 + 0.5) == CommandResult.ACCEPTED
+    assert ap.takeoff(1e5 + 0.5, 2.0) == CommandResult.ACCEPTED
+    _fly(ap, 1e5 + 0.5, 1e5 + 6.5)
+    assert -ap.plant.x[2] == pytest.approx(2.0, abs=0.05)
+    ap.start_clock(2e5)  # once something ran, the origin stays
+    assert ap.t_s == pytest.approx(1e5 + 6.5)
