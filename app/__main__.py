@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -168,6 +169,72 @@ def cmd_fly(args: argparse.Namespace) -> int:
     return 0 if outcome.state.value == "done" else 3
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    from app.clock import run
+    from app.service import ServiceConfigError, serve
+    from app.settings import load_settings
+
+    settings = load_settings(args.config)
+    over: dict[str, Any] = {}
+    if args.host:
+        over["bind_host"] = args.host
+    if args.port:
+        over["port"] = args.port
+    if args.data_dir:
+        over["data_dir"] = args.data_dir
+    if over:
+        settings = settings.with_overrides({"service": over})
+    try:
+        run(lambda clock: serve(settings, clock), lockstep=False)
+    except ServiceConfigError as e:
+        print(f"rnav serve: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def cmd_mission(args: argparse.Namespace) -> int:
+    import ssl
+
+    import httpx
+
+    path = Path(args.file)
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        print(f"rnav mission upload: {path}: {e.strerror}", file=sys.stderr)
+        return 2
+    headers = {"content-type": "application/x-yaml"}
+    token = args.token or os.environ.get("RNAV_TOKEN")
+    if token:
+        headers["authorization"] = f"Bearer {token}"
+    tls = ssl.create_default_context(cafile=args.ca)
+    if args.cert:
+        tls.load_cert_chain(args.cert, args.key)  # mutual TLS
+    base = args.to.rstrip("/")
+    with httpx.Client(headers=headers, timeout=10.0, verify=tls) as client:
+        try:
+            r = client.post(base + "/missions", content=data)
+        except httpx.HTTPError as e:
+            print(f"rnav mission upload: {args.to}: {e}", file=sys.stderr)
+            return 4
+        if r.status_code == 201:
+            body = r.json()
+            print(f"uploaded {path} as mission {body['id']} ({body['name']}, {body['waypoints']} waypoints)")
+            if args.start:
+                s = client.post(f"{base}/missions/{body['id']}/start")
+                print(f"start: HTTP {s.status_code} {s.text}")
+                return 0 if s.status_code == 202 else 3
+            return 0
+    try:
+        detail = r.json()
+    except ValueError:
+        detail = {"error": r.text}
+    print(f"rnav mission upload: HTTP {r.status_code}: {detail.get('error', detail)}", file=sys.stderr)
+    for e in detail.get("errors", []) if isinstance(detail, dict) else []:
+        print(f"  - {e.get('field')}: {e.get('reason')}", file=sys.stderr)
+    return 3
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from app.report import load_record, render_report
 
@@ -292,6 +359,25 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--no-report", action="store_true")
     f.add_argument("-q", "--quiet", action="store_true")
     f.set_defaults(func=cmd_fly)
+
+    sv = sub.add_parser("serve", help="the companion-computer service: drivers, HTTP API, missions on command")
+    sv.add_argument("--config", default="default", help="settings file or profile (jetson on the drone)")
+    sv.add_argument("--host", default=None, help="override service.bind_host")
+    sv.add_argument("--port", type=int, default=None, help="override service.port")
+    sv.add_argument("--data-dir", default=None, help="override service.data_dir")
+    sv.set_defaults(func=cmd_serve)
+
+    mi = sub.add_parser("mission", help="mission files on a running service")
+    misub = mi.add_subparsers(dest="mission_command", required=True)
+    up = misub.add_parser("upload", help="upload a mission YAML to `rnav serve`")
+    up.add_argument("file", help="the mission file")
+    up.add_argument("--to", default="http://127.0.0.1:8750", help="the service's URL")
+    up.add_argument("--token", default=None, help="bearer token (or $RNAV_TOKEN)")
+    up.add_argument("--start", action="store_true", help="start it right after the upload")
+    up.add_argument("--ca", default=None, help="CA bundle for an HTTPS service")
+    up.add_argument("--cert", default=None, help="client certificate (mutual TLS)")
+    up.add_argument("--key", default=None, help="client key (mutual TLS)")
+    up.set_defaults(func=cmd_mission)
 
     pd = sub.add_parser("perception", help="the pipeline's intermediate images for one frame (like the paper's Fig. 2)")
     pd.add_argument("--world", default="forest", help="world to render the frame in")

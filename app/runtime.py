@@ -133,7 +133,8 @@ class Runtime:
     truth : the simulator's ground-truth state (None on a real drone: the estimate is recorded).
     progress : called about once per second with a :class:`Progress`.
     nmpc : a prebuilt solver (benchmarks reuse one); built from the settings otherwise.
-    controller : "nmpc" (rnav), or a baseline's factory (see bench).
+    connect_drivers : connect the flight controller and start the camera first (False when
+        a long-running service keeps them connected between missions).
     """
 
     def __init__(
@@ -149,6 +150,7 @@ class Runtime:
         truth_clearance: Callable[[], float] | None = None,
         progress: Callable[[Progress], None] | None = None,
         nmpc: Nmpc | None = None,
+        connect_drivers: bool = True,
     ) -> None:
         self.s, self.mission, self.fc, self.camera, self.net, self.clock = (
             settings,
@@ -159,12 +161,14 @@ class Runtime:
             clock,
         )
         self.rec, self.truth, self.truth_clearance, self.progress = recorder, truth, truth_clearance, progress
+        self.connect_drivers = connect_drivers
         rt = settings.runtime
         self.quad = settings.controller_quad()
         self.nmpc = nmpc if nmpc is not None else build_nmpc(settings)
         self.cfg = settings.nmpc_config()
         self.perception_raw = build_perception(settings, camera.intrinsics, settings.camera.camera_extrinsics())
         self.perception_net = build_perception(settings, camera.intrinsics, settings.camera.camera_extrinsics())
+        self.perception_raw.warmup()  # compile (or load) the kernels now, not in the first control steps
         self.memory = RiskMemory(
             settings.perception.point_memory_s,
             self.cfg.max_points,
@@ -207,6 +211,7 @@ class Runtime:
         self._best_goal_dist = math.inf
         self._best_goal_t = 0.0
         self.reached_goal = False
+        self.last_control_t: float | None = None
 
     # ------------------------------------------------------------------ helpers
     def _set_state(self, st: MissionState, detail: str = "") -> None:
@@ -350,7 +355,28 @@ class Runtime:
             )
         )
 
+    def snapshot(self) -> dict[str, Any]:
+        """What ``GET /status`` shows of a running mission (JSON-ready)."""
+        res = self._last_result
+
+        def num(x: float) -> float | None:
+            return round(float(x), 4) if x is not None and math.isfinite(x) else None
+
+        return {
+            "state": self.state.value,
+            "action": self._action.value,
+            "reached_goal": self.reached_goal,
+            "min_ttc_s": num(self._min_ttc),
+            "risk_points": self._n_points,
+            "nmpc_ms": None if res is None else num(res.solve_ms),
+            "nmpc_status": None if res is None else res.status.name,
+            "perception_ms": num(self.rec.perception_ms[-1]) if self.rec.perception_ms else None,
+            "faults": list(self.outcome.faults),
+            "last_control_age_s": None if self.last_control_t is None else num(self.clock.now() - self.last_control_t),
+        }
+
     async def _control_step(self, now: float, period: float) -> None:
+        self.last_control_t = now
         state = self.fc.state()
         status = self.fc.status()
         jump = 0.0
@@ -656,8 +682,9 @@ class Runtime:
         m = self.mission
         self.outcome.t_start_s = self.clock.now()
         self._set_state(MissionState.CONNECTING)
-        await self.fc.connect(rt.connect_timeout_s)
-        await self.camera.start()
+        if self.connect_drivers:
+            await self.fc.connect(rt.connect_timeout_s)
+            await self.camera.start()
         self._spawn(self._state_feed(), "state-feed")
         self._spawn(self._raw_perception_loop(), "perception-raw")
         if self.net is not None:

@@ -287,6 +287,35 @@ class SimSettings(_Strict):
     time_limit_s: float = Field(120.0, gt=0, description="simulated flights end after this, s")
 
 
+class GeofenceSettings(_Strict):
+    """The site's geofence: every uploaded mission must stay inside it."""
+
+    max_distance_m: float = Field(200.0, gt=0, description="horizontal distance from take-off, m")
+    max_altitude_m: float = Field(30.0, gt=0, description="altitude above take-off, m")
+    min_altitude_m: float = Field(0.3, ge=0, description="lowest waypoint altitude, m")
+
+
+class ServiceSettings(_Strict):
+    """``rnav serve``: the HTTP API on the companion computer."""
+
+    bind_host: str = Field("127.0.0.1", description="listen address; not loopback needs a token or mutual TLS")
+    port: int = Field(8750, ge=1, le=65535)
+    token: str | None = Field(None, min_length=16, description="bearer token for every request (or token_file)")
+    token_file: Path | None = Field(None, description="file holding the bearer token")
+    tls_cert: Path | None = Field(None, description="server certificate (PEM) for HTTPS")
+    tls_key: Path | None = Field(None, description="server key (PEM)")
+    tls_client_ca: Path | None = Field(None, description="CA of the client certificates: mutual TLS")
+    data_dir: Path = Field(Path("~/.local/share/rnav"), description="stored missions and flight records")
+    max_upload_bytes: int = Field(65536, ge=256, le=1 << 20, description="largest mission upload, bytes")
+    abort_action: Literal["land", "hold"] = Field("land", description="after an abort: hold, then this")
+    require_confirmation: bool = Field(False, description="a start waits for POST /confirm (an operator's GCS)")
+    confirmation_timeout_s: float = Field(30.0, gt=0)
+    geofence: GeofenceSettings = GeofenceSettings()
+    sim_world: str = Field("forest", description="world of the mock drivers (drivers: mock)")
+    ready_timeout_s: float = Field(60.0, gt=0, description="drivers must be ready within this, s")
+    watchdog_period_s: float = Field(1.0, gt=0, description="systemd watchdog ping period when healthy, s")
+
+
 class Settings(_Strict):
     """All of rnav's settings (see config/*.yaml for the shipped profiles)."""
 
@@ -297,6 +326,7 @@ class Settings(_Strict):
     runtime: RuntimeSettings = RuntimeSettings()
     drivers: DriverSettings = DriverSettings()
     sim: SimSettings = SimSettings()
+    service: ServiceSettings = ServiceSettings()
 
     @model_validator(mode="after")
     def _consistent(self) -> Settings:

@@ -15,3 +15,8 @@ perception:
     deadline_ms: 40.0
 nmpc:
   cache_dir: /var/lib/rnav/cache
+service:
+  bind_host: 127.0.0.1
+  port: 8750
+  data_dir: /var/lib/rnav/data
+  abort_action: land
