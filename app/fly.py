@@ -25,7 +25,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -182,6 +182,48 @@ def free_udp_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _terminate(proc: subprocess.Popen[Any]) -> None:
+    """SIGTERM (the mock writes its truth log), then SIGKILL after 10 s."""
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+@contextlib.contextmanager
+def mock_px4_process(
+    tmp: Path, world: str = "empty", seed: int = 0, extra: tuple[str, ...] = ()
+) -> Iterator[tuple[int, Path]]:
+    """``rnav mock-px4`` as a separate process on a free UDP port; yields (port, truth log path).
+
+    The process gets SIGTERM (and writes its truth log) on exit.
+    """
+    port = free_udp_port()
+    truth = Path(tmp) / f"truth_{port}.json"
+    proc = subprocess.Popen(
+        [
+            *(sys.executable, "-m", "app", "mock-px4", "--world", world, "--seed", str(seed)),
+            *("--target", f"127.0.0.1:{port}", "--listen-port", "0", "--truth-log", str(truth)),
+            *("--duration", "300", *extra),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        yield port, truth
+    finally:
+        _terminate(proc)
+
+
+def read_truth(path: Path, wait_s: float = 3.0) -> dict[str, Any]:
+    """The mock autopilot's truth log (waits up to ``wait_s`` for it to appear)."""
+    t_end = time.monotonic() + wait_s
+    while not path.exists() and time.monotonic() < t_end:
+        time.sleep(0.1)
+    return dict(json.loads(path.read_text()))
+
+
 def fly_against_mock_px4(
     settings: Settings,
     mission: Mission,
@@ -241,11 +283,7 @@ def fly_against_mock_px4(
             setup=setup,
         )
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        _terminate(proc)
     truth: dict[str, Any] = {}
     if truth_path.exists():
         truth = json.loads(truth_path.read_text())

@@ -35,6 +35,7 @@ import logging
 import math
 import os
 import signal
+import struct
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -159,7 +160,7 @@ class MockPx4:
         self.conn = mavutil.mavlink_connection(
             f"udpout:{host}:{port}", source_system=sysid, source_component=1, dialect="common", input=False
         )
-        if listen_port:
+        if listen_port >= 0:  # 0: an ephemeral port, bound now so that it is known
             try:
                 self.conn.port.bind(("0.0.0.0", listen_port))
             except OSError as e:
@@ -299,7 +300,7 @@ class MockPx4:
         """Apply one received message; bad content is counted and ignored."""
         try:
             self._handle(msg)
-        except (ValueError, TypeError, OverflowError, KeyError, AttributeError, IndexError) as e:
+        except (ValueError, TypeError, OverflowError, KeyError, AttributeError, IndexError, struct.error) as e:
             self.truth.malformed += 1
             log.debug("ignored malformed %s: %s", msg.get_type(), e)
 
@@ -423,30 +424,38 @@ class MockPx4:
     def stop(self, *_: Any) -> None:
         self._running = False
 
+    @property
+    def listen_port(self) -> int:
+        """The local UDP port this mock receives on."""
+        return int(self.conn.port.getsockname()[1])
+
+    def step(self) -> None:
+        """One tick: take every pending datagram, advance the simulation, send what is due."""
+        while True:
+            try:
+                msg = self.conn.recv_match(blocking=False)
+            except Exception as e:  # a broken datagram (pymavlink raises its own MAVError too)
+                self.truth.malformed += 1
+                log.debug("receive error: %s", e)
+                continue
+            if msg is None:
+                break
+            self.handle(msg)
+        self.sim.advance_to(self.now())
+        now = self.now()
+        self._truth_update(now)
+        self._send_due(now)
+        if now - self._last_truth_write > 1.0:
+            self._last_truth_write = now
+            self.write_truth()
+
     def run(self, duration_s: float | None = None, tick_s: float = 0.002) -> None:
         """Serve until stopped (SIGTERM/SIGINT or :meth:`stop`) or ``duration_s`` elapses."""
         self.truth.modes.append((0.0, self.ap.mode.value))
         while self._running:
-            now = self.now()
-            if duration_s is not None and now > duration_s:
+            if duration_s is not None and self.now() > duration_s:
                 break
-            while True:
-                try:
-                    msg = self.conn.recv_match(blocking=False)
-                except (OSError, ValueError, TypeError, IndexError, KeyError) as e:  # a broken datagram
-                    self.truth.malformed += 1
-                    log.debug("receive error: %s", e)
-                    continue
-                if msg is None:
-                    break
-                self.handle(msg)
-            self.sim.advance_to(self.now())
-            now = self.now()
-            self._truth_update(now)
-            self._send_due(now)
-            if now - self._last_truth_write > 1.0:
-                self._last_truth_write = now
-                self.write_truth()
+            self.step()
             time.sleep(tick_s)
         self.write_truth()
         self.conn.close()

@@ -85,8 +85,8 @@ def test_control_loop_death_is_noticed_and_the_autopilot_holds(tmp_path: Path) -
 
 
 @pytest.mark.slow
-def test_sigkill_leaves_the_autopilot_to_its_offboard_loss_failsafe(tmp_path: Path) -> None:
-    """rnav killed mid-flight: the mock autopilot's own COM_OF_LOSS_T failsafe holds, then lands."""
+def _fly_then_signal(tmp_path: Path, sig: signal.Signals) -> tuple[dict, int]:
+    """``rnav fly`` against ``rnav mock-px4``; ``sig`` 1 s into offboard. (truth log, exit code)."""
     cfg = tmp_path / "cfg.yaml"
     with mock_px4(tmp_path) as (port, truth_path):
         cfg.write_text(
@@ -98,22 +98,8 @@ def test_sigkill_leaves_the_autopilot_to_its_offboard_loss_failsafe(tmp_path: Pa
         mission.write_text("name: long\ncruise_speed_m_s: 1.0\nwaypoints: [{north_m: 30, east_m: 0, down_m: -1.5}]\n")
         proc = subprocess.Popen(
             [
-                sys.executable,
-                "-m",
-                "app",
-                "fly",
-                "--mission",
-                str(mission),
-                "--config",
-                str(cfg),
-                "--camera",
-                "mock",
-                "--world",
-                "empty",
-                "--out",
-                str(tmp_path / "flights"),
-                "-q",
-                "--no-report",
+                *(sys.executable, "-m", "app", "fly", "--mission", str(mission), "--config", str(cfg)),
+                *("--camera", "mock", "--world", "empty", "--out", str(tmp_path / "flights"), "-q", "--no-report"),
             ],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
@@ -125,10 +111,27 @@ def test_sigkill_leaves_the_autopilot_to_its_offboard_loss_failsafe(tmp_path: Pa
             if truth_path.exists() and any(m == "offboard" for _t, m in read_truth(truth_path)["modes"]):
                 break
         time.sleep(1.0)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(5)
+        proc.send_signal(sig)
+        rc = proc.wait(10)
         time.sleep(7.0)  # COM_OF_LOSS_T (1 s), hold (2 s), then the landing
         truth = read_truth(truth_path)
+    return truth, rc
+
+
+def test_sigterm_hands_over_to_hold_and_exits_cleanly(tmp_path: Path) -> None:
+    """systemd's stop mid-flight: rnav switches the autopilot to HOLD itself, writes its record, exits."""
+    truth, rc = _fly_then_signal(tmp_path, signal.SIGTERM)
+    assert rc == 3  # the mission did not finish: aborted, not a crash
+    modes = [m for _t, m in truth["modes"]]
+    i = modes.index("offboard")
+    assert modes[i + 1 :] == ["hold"]  # a clean hand-over: no failsafe, no landing
+    assert not [e for e in truth["events"] if e["kind"] == "failsafe"]
+    assert (tmp_path / "flights").exists() and list((tmp_path / "flights").rglob("summary.json"))
+
+
+def test_sigkill_leaves_the_autopilot_to_its_offboard_loss_failsafe(tmp_path: Path) -> None:
+    """rnav killed mid-flight: the mock autopilot's own COM_OF_LOSS_T failsafe holds, then lands."""
+    truth, _rc = _fly_then_signal(tmp_path, signal.SIGKILL)
     modes = [m for _t, m in truth["modes"]]
     i = modes.index("offboard")
     assert modes[i + 1 : i + 3] == ["hold", "land"]
