@@ -8,6 +8,7 @@ field and the reason; :class:`InputError` carries the file, the field and the re
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -104,7 +105,10 @@ def parse_yaml_text(data: bytes | str, source: str, kind: str) -> Any:
             raise InputError(source, kind, [FieldError("", f"larger than {MAX_FILE_BYTES} bytes")])
     if "\x00" in text:
         raise InputError(source, kind, [FieldError("", "contains a NUL character")])
-    loader = _StrictLoader(text)
+    try:
+        loader = _StrictLoader(text)  # the reader checks the characters here already
+    except yaml.YAMLError as e:
+        raise InputError(source, kind, [FieldError("", f"not valid YAML: {e}")]) from e
     try:
         doc = loader.get_single_data()
     except yaml.YAMLError as e:
@@ -113,7 +117,22 @@ def parse_yaml_text(data: bytes | str, source: str, kind: str) -> Any:
         raise InputError(source, kind, [FieldError("", "nested too deeply")]) from e
     finally:
         loader.dispose()
+    if _expanded_nodes(doc, MAX_NODES) > MAX_NODES:  # aliases are shared, not copied, until used
+        raise InputError(source, kind, [FieldError("", f"more than {MAX_NODES} values once aliases are expanded")])
     return doc
+
+
+def _expanded_nodes(doc: Any, limit: int) -> int:
+    """Values in ``doc`` counting every alias use (stops counting past ``limit``)."""
+    n, stack = 0, [doc]
+    while stack and n <= limit:
+        node = stack.pop()
+        n += 1
+        if isinstance(node, dict):
+            stack.extend(node.values())
+        elif isinstance(node, list):
+            stack.extend(node)
+    return n
 
 
 def read_yaml_file(path: Path, kind: str) -> Any:
@@ -149,7 +168,13 @@ def validate_document(model: type[BaseModel], doc: Any, source: str, kind: str) 
         raise InputError(
             source, kind, [FieldError("", f"expected a mapping at the top level, got {type(doc).__name__}")]
         )
+    # Strict validation in JSON mode: YAML's lists become tuples and its strings paths, but
+    # nothing is coerced across types (true is not 1.0, "3" is not 3, 1 is not true).
     try:
-        return model.model_validate(doc)
+        text = json.dumps(doc, allow_nan=True)
+    except (TypeError, ValueError) as e:
+        raise InputError(source, kind, [FieldError("", f"unsupported value: {e}")]) from e
+    try:
+        return model.model_validate_json(text, strict=True)
     except ValidationError as e:
         raise InputError(source, kind, pydantic_errors(e)) from e
