@@ -120,7 +120,21 @@ class PerceptionSettings(_Strict):
         description="risk points of recent frames stay constrained this long, s (0 = last frame only)",
     )
     point_merge_m: float = Field(0.15, gt=0, description="remembered points closer than this are merged, m")
+    ground_ignore_m: float | None = Field(
+        0.3,
+        ge=0,
+        description="points less than this above the take-off ground are not risk points (the NMPC's "
+        "altitude floor keeps the vehicle off the ground), m; null = every surface is an obstacle",
+    )
     raw_depth_max_m: float = Field(3.0, gt=0, description="sensed depth beyond this is ignored, m (D435i: ~3 m)")
+    max_corrupt_fraction: float = Field(
+        0.5,
+        gt=0,
+        le=1,
+        description="a frame with more than this fraction of corrupt depth pixels (NaN, inf, negative, "
+        "saturated) is blind: it does not count as fresh perception, so the vehicle brakes (zero, the "
+        "sensor's no-data value, is not corrupt: it reads nothing within range, as in open space)",
+    )
     depth_net: DepthNetSettings = DepthNetSettings()
     completion: CompletionSettings = CompletionSettings()
 
@@ -177,9 +191,10 @@ class NmpcSettings(_Strict):
     sigmoid_a: float = Field(3.0, gt=0, description="slope of nu = 1/(1+exp(-a (T* - b))), 1/s")
     sigmoid_b: float = Field(1.0, ge=0, description="TTC at which nu = 0.5, s")
     adaptive_weights: bool = Field(True, description="scale Q by nu (the paper's heuristic); false = nu = 1")
-    nu_scales: Literal["all", "pos_vel"] = Field(
+    nu_scales: Literal["all", "pos_vel", "horizontal"] = Field(
         "pos_vel",
-        description="weights nu scales: all (paper) or position+velocity (keeps the camera heading)",
+        description="weights nu scales: all (paper), position+velocity (keeps the camera heading), or "
+        "horizontal position+velocity only (altitude tracked firmly too)",
     )
     nu_min: float = Field(0.05, gt=0, le=1, description="lower bound on nu, keeps the Hessian well conditioned")
     tilt_max_deg: float = Field(60.0, gt=0, lt=90)

@@ -26,7 +26,7 @@ import casadi as ca
 import numpy as np
 
 from app.bench.common import machine, pin_one_core, stats_ms, table, write_json
-from app.core.control.nmpc import Nmpc, NmpcConfig, NmpcReference
+from app.core.control.nmpc import Nmpc, NmpcConfig, NmpcReference, nu_mask
 from app.core.control.quad_model import QuadParams, export_casadi_model, rk4_numpy
 from app.core.control.weights import sigmoid_nu
 from app.settings import Settings
@@ -88,7 +88,7 @@ class IpoptOcp:
         pts = ca.SX.sym("pts", 3, K)
         act = ca.SX.sym("act", K)
         Qd = np.concatenate([cfg.q_pos, cfg.q_vel, cfg.q_att, cfg.q_rate])
-        mask = np.r_[np.ones(6), np.zeros(7)] if cfg.nu_scales == "pos_vel" else np.ones(13)
+        mask = nu_mask(cfg.nu_scales)
         J = 0
         g, lbg, ubg = [X[:, 0] - x0], [0.0] * 13, [0.0] * 13
         lam, r2 = cfg.cbf_lambda, cfg.r_safe_m**2

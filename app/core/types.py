@@ -137,6 +137,9 @@ class PerceptionResult:
     min_ttc_s : smallest TTC over ``points`` (inf when none).
     source : which depth was used: "completed", "raw" or "none".
     diagnostics : free-form numbers for the flight record (fit residual, fallbacks...).
+    valid_fraction : fraction of the frame's pixels with valid sensed depth, 0..1.
+    corrupt_fraction : fraction with corrupt sensed depth (NaN, inf, negative, saturated),
+        0..1 (a frame that is mostly corrupt is blind, not perception: see the runtime).
     """
 
     t_s: float
@@ -144,6 +147,8 @@ class PerceptionResult:
     min_ttc_s: float
     source: str = "completed"
     diagnostics: dict[str, float | str] = field(default_factory=dict)
+    valid_fraction: float = 1.0
+    corrupt_fraction: float = 0.0
 
     def points_world(self) -> FloatArray:
         """(n, 3) array of the points' world positions."""

@@ -45,6 +45,17 @@ _DAQP_ACTIVE, _DAQP_LOWER = 1, 2  # DAQP's constraint-sense flags
 _TRANSFORM_ROWS = 600  # above this many rows the QP is handed to DAQP in Cholesky coordinates (measured)
 
 
+def nu_mask(nu_scales: str) -> FloatArray:
+    """(13,) 1 where nu scales the state weight, 0 where it does not (see ``NmpcConfig.nu_scales``)."""
+    if nu_scales == "all":
+        return np.ones(NX)
+    if nu_scales == "pos_vel":
+        return np.r_[np.ones(6), np.zeros(7)]
+    if nu_scales == "horizontal":
+        return np.r_[1.0, 1.0, 0.0, 1.0, 1.0, 0.0, np.zeros(7)]
+    raise ValueError(f"nu_scales must be all, pos_vel or horizontal, got {nu_scales!r}")
+
+
 @dataclass(frozen=True)
 class NmpcConfig:
     """Shape and tuning of the OCP.
@@ -68,7 +79,9 @@ class NmpcConfig:
     qp_iter_limit : DAQP iteration cap.
     nu_scales : "all" scales every state weight by nu (the paper); "pos_vel" only the position
         and velocity weights, so the attitude (the camera's heading) stays tracked while
-        the tracking of the path relaxes.
+        the tracking of the path relaxes; "horizontal" only the north/east position and
+        velocity weights, so the altitude stays tracked too (avoidance goes sideways unless
+        the CBFs demand otherwise).
     first_order_rows : also constrain psi1 = hd + lambda h >= 0 at every node and point (the
         HOCBF's safe set as a state constraint), so that a plan never leaves it.
     """
@@ -225,7 +238,7 @@ class Nmpc:
         self._cos_tilt = math.cos(math.radians(cfg.tilt_max_deg))
         self._x_pred = np.zeros((N + 1, NX))
         # Which state weights nu scales: all (the paper) or position and velocity only.
-        self._nu_mask = np.ones(NX) if cfg.nu_scales == "all" else np.r_[np.ones(6), np.zeros(7)]
+        self._nu_mask = nu_mask(cfg.nu_scales)
         self._Az = np.zeros(self.m)
         self._warm = np.zeros(nz + self.m, dtype=np.int32)  # last active set: the next QP's start
         self._u_guess = np.tile(np.full(NU, quad.hover_thrust_per_motor_N), N)

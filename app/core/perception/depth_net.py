@@ -296,6 +296,8 @@ class SimulatedNet:
     def relative_depth_for(self, frame: RgbdFrame) -> np.ndarray:
         if frame.truth_depth_m is None:
             raise DepthNetError(self.name, None, "the frame carries no simulator ground truth (not a simulated camera)")
+        if frame.rgb is None:
+            raise DepthNetError(self.name, None, "the frame has no RGB image (the network's input)")
         t0 = time.perf_counter()
         out = self._model(frame.truth_depth_m, frame.t_s)
         self.last_ms = (time.perf_counter() - t0) * 1e3

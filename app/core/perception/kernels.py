@@ -20,9 +20,13 @@ _jit = nb.njit(cache=True, nogil=True, error_model="numpy")
 
 @_jit
 def sanitize_depth(d_in, d_out, max_m):  # pragma: no cover - compiled
-    """Copy sensed depth, marking NaN, inf, negative and > max_m as invalid (0); returns the count fixed."""
+    """Copy sensed depth, marking NaN, inf, negative and > max_m as invalid (0).
+
+    Returns (pixels fixed, pixels valid afterwards).
+    """
     H, W = d_in.shape
     bad = 0
+    valid = 0
     zero = np.float32(0.0)
     for v in range(H):
         src = d_in[v]
@@ -32,7 +36,8 @@ def sanitize_depth(d_in, d_out, max_m):  # pragma: no cover - compiled
             ok = (x >= 0.0) & (x <= max_m)
             dst[u] = x if ok else zero
             bad += (not ok) & (x != 0.0)
-    return bad
+            valid += ok & (x > 0.0)
+    return bad, valid
 
 
 @_jit

@@ -59,19 +59,24 @@ class Perception:
         self.process(RgbdFrame(0.0, 0, None, depth, self.intr), state, rel)
         self.completion.reset()
 
-    def sanitize(self, depth_m: np.ndarray) -> tuple[np.ndarray, int]:
-        """Sensed depth with NaN, inf, negative and saturated (> 65 m) values invalid (0); (depth, n_bad)."""
+    def sanitize(self, depth_m: np.ndarray) -> tuple[np.ndarray, int, int]:
+        """Sensed depth with NaN, inf, negative and saturated (> 65 m) values invalid (0).
+
+        Returns (depth (H, W) float32, pixels fixed, pixels valid).
+        """
         d = np.ascontiguousarray(depth_m, dtype=np.float32)
         out = np.empty_like(d)
-        n_bad = sanitize_depth(d, out, 65.0)
-        return out, int(n_bad)
+        n_bad, n_valid = sanitize_depth(d, out, 65.0)
+        return out, int(n_bad), int(n_valid)
 
     def process(
         self, frame: RgbdFrame, state: VehicleState, rel: np.ndarray | None, keep_maps: bool = False
     ) -> tuple[PerceptionResult, PerceptionDebug | None]:
         """Risk points of ``frame`` seen from ``state`` (the vehicle's state at the frame's time)."""
         t0 = time.perf_counter()
-        depth, n_bad = self.sanitize(frame.depth_m)
+        depth, n_bad, n_valid = self.sanitize(frame.depth_m)
+        valid_fraction = n_valid / depth.size if depth.size else 0.0
+        corrupt_fraction = n_bad / depth.size if depth.size else 1.0
         diag: dict[str, float | str] = {}
         if n_bad:
             diag["bad_depth_px"] = float(n_bad)
@@ -97,6 +102,6 @@ class Perception:
         points, ttc = self.selector.select(completed, v_cam, R_wb, state.p_world_m)
         min_ttc = min((p.ttc_s for p in points), default=math.inf)
         diag["perception_ms"] = (time.perf_counter() - t0) * 1e3
-        res = PerceptionResult(frame.t_s, tuple(points), min_ttc, source, diag)
+        res = PerceptionResult(frame.t_s, tuple(points), min_ttc, source, diag, valid_fraction, corrupt_fraction)
         dbg = PerceptionDebug(completed, ttc.copy(), rel) if keep_maps else None
         return res, dbg

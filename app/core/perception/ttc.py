@@ -12,6 +12,10 @@ Size filter: a pooled pixel (u, v) is kept if it lies in the vehicle's projected
 at its depth: |u - u_c| <= (Qx/2 + m) fx / D and |v - v_c| <= (Qy/2 + m) fy / D, with
 (u_c, v_c) the principal point (the paper) or the image of the velocity direction (the
 footprint the vehicle actually sweeps), and m a margin.
+
+Ground (optional): points less than ``ground_ignore_m`` above the take-off ground (world
+down > -ground_ignore_m) are dropped before the top-K; the NMPC's altitude floor keeps the
+vehicle off the ground.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ class SelectorConfig:
     footprint_center: Literal["principal_point", "velocity"] = "velocity"
     min_speed_m_s: float = 0.2
     max_ttc_s: float = 10.0
+    ground_ignore_m: float | None = None
 
 
 def ttc_map(depth_m: np.ndarray, rays: np.ndarray, v_cam_m_s: FloatArray, min_speed_m_s: float) -> np.ndarray:
@@ -155,11 +160,15 @@ class RiskSelector:
         if not inside.any():
             return [], ttc
         tk, uk, vk, dk = tk[inside], uk[inside], vk[inside], dk[inside]
-        order = np.argsort(tk, kind="stable")[: cfg.max_points]
-        tk, uk, vk, dk = tk[order], uk[order], vk[order], dk[order]
         s_cam = np.stack([(uk - i.cx) * dk / i.fx, (vk - i.cy) * dk / i.fy, dk], axis=1)
         s_world = cam_to_world(s_cam, self.extr, R_world_body, p_world_m)
-        pts = [RiskPoint(s_world[n], float(tk[n]), (int(uk[n]), int(vk[n])), float(dk[n])) for n in range(len(tk))]
+        if cfg.ground_ignore_m is not None:
+            # The ground near the take-off altitude is the altitude floor's job; its cells
+            # would otherwise take the K slots whenever the camera pitches down.
+            above = s_world[:, 2] < -cfg.ground_ignore_m
+            tk, uk, vk, dk, s_world = tk[above], uk[above], vk[above], dk[above], s_world[above]
+        order = np.argsort(tk, kind="stable")[: cfg.max_points]
+        pts = [RiskPoint(s_world[n], float(tk[n]), (int(uk[n]), int(vk[n])), float(dk[n])) for n in order]
         return pts, ttc
 
 
