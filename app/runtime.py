@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import math
 import time
@@ -36,7 +37,7 @@ from app.core.control.baselines import CbfQpFilter
 from app.core.control.fallback import BrakeController, tracking_setpoint
 from app.core.control.nmpc import Nmpc, NmpcReference
 from app.core.control.output import attitude_thrust_setpoint, motor_setpoint, rate_thrust_setpoint
-from app.core.control.trajectory import MinJerkTrajectory, ReferenceTable
+from app.core.control.trajectory import MinJerkTrajectory, ReferenceTable, TrajectoryError
 from app.core.control.weights import sigmoid_nu
 from app.core.geometry import quat_to_euler
 from app.core.perception.completion import CompletionConfig
@@ -44,7 +45,15 @@ from app.core.perception.depth_net import DepthNet
 from app.core.perception.pipeline import Perception, PerceptionConfig
 from app.core.perception.ttc import RiskMemory, SelectorConfig
 from app.core.state_history import StateHistory
-from app.core.types import FlightMode, NmpcResult, NmpcStatus, RgbdFrame, Setpoint, VehicleState
+from app.core.types import (
+    FlightMode,
+    NmpcResult,
+    NmpcStatus,
+    PerceptionResult,
+    RgbdFrame,
+    Setpoint,
+    VehicleState,
+)
 from app.mission import Mission, MissionState
 from app.record import FlightRecorder
 from app.settings import Settings
@@ -79,6 +88,13 @@ class Outcome:
     t_start_s: float = math.nan
     t_end_s: float = math.nan
     faults: list[str] = field(default_factory=list)
+    t_offboard_s: float = math.nan
+    t_goal_s: float = math.nan
+
+    @property
+    def time_to_goal_s(self) -> float:
+        """From the start of offboard flight to the goal, s (NaN if never reached)."""
+        return self.t_goal_s - self.t_offboard_s
 
 
 def build_perception(settings: Settings, intr: Any, extr: Any, seed: int = 0) -> Perception:
@@ -93,6 +109,7 @@ def build_perception(settings: Settings, intr: Any, extr: Any, seed: int = 0) ->
             footprint_center=p.footprint_center,
             min_speed_m_s=p.min_speed_m_s,
             max_ttc_s=p.max_ttc_s,
+            ground_ignore_m=p.ground_ignore_m,
         ),
         completion=CompletionConfig(
             order=c.order,
@@ -206,6 +223,10 @@ class Runtime:
         self._min_ttc = math.inf
         self._n_points = 0
         self._net_busy = False
+        self._episodes: set[str] = set()
+        dn = settings.perception.depth_net
+        # Latency charged to the simulated clock for one inference (lock-step); faults change it.
+        self.net_latency_s = dn.simulated_latency_ms / 1e3 if net is not None and net.name == "simulated" else 0.0
         self._prev_state: VehicleState | None = None
         self._goal = mission.path_m()[-1]
         self._best_goal_dist = math.inf
@@ -225,6 +246,30 @@ class Runtime:
             self.outcome.faults.append(kind)
         log.warning("fault %s: %s", kind, detail)
         self.rec.event(self.clock.now(), "fault", detail, fault=kind)
+
+    def _episode(self, kind: str, active: bool, detail: str = "") -> None:
+        """A fault that lasts (per frame, per step): one fault line when it starts, one when it ends."""
+        if active and kind not in self._episodes:
+            self._episodes.add(kind)
+            self._fault(kind, detail)
+        elif not active and kind in self._episodes:
+            self._episodes.discard(kind)
+            log.info("fault %s cleared", kind)
+            self.rec.event(self.clock.now(), "fault_end", kind, fault=kind)
+
+    def _fresh(self, frame: RgbdFrame, res: PerceptionResult, source: str) -> None:
+        """Count ``res`` as perception unless the frame was blind (mostly corrupt depth)."""
+        limit = self.s.perception.max_corrupt_fraction
+        blind = res.corrupt_fraction > limit
+        if source == "raw":
+            self._episode(
+                "depth_corrupt",
+                blind,
+                f"{res.corrupt_fraction * 100:.0f} % corrupt depth pixels (> {limit * 100:.0f} %): blind",
+            )
+        if blind:
+            return
+        self._perception_t = frame.t_s if self._perception_t is None else max(self._perception_t, frame.t_s)
 
     def _spawn(self, coro: Any, name: str) -> None:
         self._tasks.append(asyncio.create_task(coro, name=name))
@@ -249,7 +294,7 @@ class Runtime:
             self.rec.perception_ms.append(float(res.diagnostics.get("perception_ms", math.nan)))
             if res.points:
                 self._publish(frame, res.points_world(), "raw")
-            self._perception_t = frame.t_s if self._perception_t is None else max(self._perception_t, frame.t_s)
+            self._fresh(frame, res, "raw")
 
     async def _net_perception_loop(self) -> None:
         """Whenever the network is free: the newest frame, completed, for long-range points."""
@@ -257,23 +302,35 @@ class Runtime:
         net = self.net
         seq = 0
         deadline_s = self.s.perception.depth_net.deadline_ms / 1e3
-        latency = self.s.perception.depth_net.simulated_latency_ms / 1e3 if net.name == "simulated" else 0.0
         while True:
             frame = await self.camera.wait_frame(seq, timeout_s=0.5)
             if frame is None:
                 continue
             seq = frame.seq
+            # No RGB, no network input: the sensed-depth loop goes on alone (near field).
+            self._episode("rgb_missing", frame.rgb is None, "frame without RGB: sensed depth only")
+            if frame.rgb is None:
+                continue
             t0 = self.clock.now()
+            latency = self.net_latency_s
             try:
                 rel = await wait_timeout(
                     self.clock.offload(net.relative_depth_for, frame, sim_latency_s=latency), deadline_s
                 )
             except Timeout:
-                self._fault("depth_net_deadline", f"inference over {deadline_s * 1e3:.0f} ms: sensed depth only")
+                self._episode(
+                    "depth_net_deadline", True, f"inference over {deadline_s * 1e3:.0f} ms: sensed depth only"
+                )
                 continue
             except Exception as e:  # a network failure must not stop the flight
-                self._fault("depth_net_error", f"{type(e).__name__}: {e}")
+                self._episode("depth_net_error", True, f"{type(e).__name__}: {e}: sensed depth only")
                 await self.clock.sleep(0.1)
+                continue
+            self._episode("depth_net_deadline", False)
+            self._episode("depth_net_error", False)
+            finite = bool(np.isfinite(rel).all())
+            self._episode("depth_net_output", not finite, "non-finite network output refused: sensed depth only")
+            if not finite:
                 continue
             self.rec.network_ms.append((self.clock.now() - t0) * 1e3 if self.clock.lockstep is False else latency * 1e3)
             state = self.history.at(frame.t_s)
@@ -284,17 +341,17 @@ class Runtime:
             self.rec.perception_ms.append(float(res.diagnostics.get("perception_ms", math.nan)))
             if res.points:
                 self._publish(frame, res.points_world(), "completed")
-            self._perception_t = frame.t_s if self._perception_t is None else max(self._perception_t, frame.t_s)
+            self._fresh(frame, res, "completed")
 
     # ------------------------------------------------------------------ reference
     def _reference(self, now: float, state: VehicleState, dt_ctrl: float) -> tuple[NmpcReference, np.ndarray]:
         N, dt = self.cfg.horizon_steps, self.cfg.dt_s
         if self._table is not None and self.state == MissionState.FLYING:
-            # Governor: the reference waits for the vehicle when it falls behind (avoidance).
+            # Governor: the reference waits for the vehicle when it falls behind (avoidance),
+            # and catches up when the vehicle is ahead of it (never holds it back: a frozen
+            # reference behind the vehicle is a deadlock).
             x_now, _ = self._table.lookup(np.array([self._tau]))
-            lag = float(np.linalg.norm(x_now[0, 0:3] - state.p_world_m))
-            rate = float(np.clip(1.0 - (lag - 1.0) / 2.0, 0.0, 1.0))
-            self._tau += rate * dt_ctrl
+            self._tau += self._governor_rate(x_now[0], state.p_world_m) * dt_ctrl
             ts = self._tau + dt * np.arange(1, N + 1)
             xr, _ = self._table.lookup(ts)
             _, ur = self._table.lookup(ts - dt)
@@ -307,6 +364,19 @@ class Runtime:
         xr[:, 9] = sy
         ur = np.full((N, 4), self.quad.hover_thrust_per_motor_N)
         return NmpcReference(xr, ur), hold
+
+    @staticmethod
+    def _governor_rate(x_ref: np.ndarray, p_world_m: np.ndarray) -> float:
+        """Rate of the reference's time: 1 on track; 0..1 when the vehicle is behind (>= 3 m: 0);
+        up to 2 when it is ahead along the path. ``x_ref`` (13,) the reference now."""
+        d = p_world_m - x_ref[0:3]
+        v = x_ref[3:6]
+        speed = float(np.linalg.norm(v))
+        along = float(d @ v) / speed if speed > 0.1 else 0.0
+        if along > 0.0:
+            return 1.0 + min(1.0, along)
+        lag = float(np.linalg.norm(d))
+        return float(np.clip(1.0 - (lag - 1.0) / 2.0, 0.0, 1.0))
 
     def _begin_hold(self, state: VehicleState, point: np.ndarray | None = None) -> None:
         self._hold_point = state.p_world_m.copy() if point is None else np.asarray(point, float).copy()
@@ -354,6 +424,12 @@ class Runtime:
                 self._action.value,
             )
         )
+
+    def stop(self, reason: str) -> None:
+        """Stop the mission from outside (a supervisor, a benchmark): offboard stops, the autopilot holds."""
+        if self._stop_reason is None:
+            self._stop_reason = reason
+            self._fault("stop", reason)
 
     def snapshot(self) -> dict[str, Any]:
         """What ``GET /status`` shows of a running mission (JSON-ready)."""
@@ -409,20 +485,14 @@ class Runtime:
                 return
             res = await self.clock.offload(self.nmpc.step, state.t_s, state.as_vector(), ref, nu, pts)
             if res.ok and res.solve_ms > self.s.nmpc.budget_ms and not self.clock.lockstep:
-                res = NmpcResult(
-                    NmpcStatus.QP_FAILED,
-                    res.u_motor_N,
-                    res.x_pred,
-                    res.u_pred,
-                    res.slack,
-                    res.min_cbf_pred,
-                    res.solve_ms,
-                    res.qp_iter,
-                    res.nu,
-                )
+                res = dataclasses.replace(res, status=NmpcStatus.QP_FAILED)  # over budget: too late to fly
         else:
             p_ref = np.full(3, math.nan)
+        if res is not None and res.ok and not (np.isfinite(res.u_motor_N).all() and np.isfinite(res.x_pred).all()):
+            res = dataclasses.replace(res, status=NmpcStatus.QP_FAILED)  # a non-finite solution is no solution
         ok = res is not None and res.ok
+        if res is not None:
+            self._episode("nmpc_failed", not ok, f"NMPC step failed ({res.status.name}, {res.solve_ms:.1f} ms)")
         self._fail_streak = 0 if ok else self._fail_streak + 1
         decision = decide(
             Inputs(
@@ -449,6 +519,12 @@ class Runtime:
             if decision.action in (Action.BRAKE, Action.BRAKE_FALLBACK) and state is not None:
                 self.brake.reset()
                 self._begin_hold(state, self._stop_point(state))
+            if (
+                self._action in (Action.BRAKE, Action.BRAKE_FALLBACK)
+                and decision.action == Action.NORMAL
+                and state is not None
+            ):
+                self._replan(state)
             self._action = decision.action
         sp: Setpoint | None = None
         if decision.action == Action.STOP:
@@ -508,6 +584,29 @@ class Runtime:
         )
         self._record(now, state, fake, Action.NORMAL, sp, p_ref, pts)
         self._track_goal(now, state)
+
+    def _replan(self, state: VehicleState) -> None:
+        """After a brake: a new min-jerk reference from where the vehicle is (near rest) along
+        the rest of the mission, so it accelerates smoothly instead of chasing the old one."""
+        if self._table is None or self.state != MissionState.FLYING:
+            return
+        m = self.mission
+        traj = self._table.traj
+        nxt = traj.waypoints_m[traj.leg_at(self._tau) + 1]
+        path = m.path_m()
+        j = next((k for k in range(1, len(path)) if np.allclose(path[k], nxt)), len(path) - 1)
+        yaw = m.yaw_rad()
+        try:
+            new = MinJerkTrajectory(
+                np.vstack([state.p_world_m, path[j:]]),
+                m.cruise_speed_m_s,
+                m.accel_max_m_s2,
+                None if yaw is None else np.concatenate([[yaw[j - 1]], yaw[j:]]),
+            )
+        except TrajectoryError:  # already at the last waypoint: the old reference holds there
+            return
+        self._table, self._tau = ReferenceTable(new, self.quad), 0.0
+        self.rec.event(self.clock.now(), "replan", f"from {np.round(state.p_world_m, 2).tolist()} to waypoint {j}")
 
     def _stop_point(self, state: VehicleState) -> np.ndarray:
         v = state.v_world_m_s
@@ -613,6 +712,8 @@ class Runtime:
         if d < self._best_goal_dist - 0.5:
             self._best_goal_dist, self._best_goal_t = d, now
         if self.state == MissionState.FLYING and d < self.mission.goal_radius_m:
+            if not self.reached_goal:
+                self.outcome.t_goal_s = now
             self.reached_goal = True
 
     # ------------------------------------------------------------------ setpoint stream
@@ -725,6 +826,7 @@ class Runtime:
 
         self._set_state(MissionState.FLYING)
         t_fly = self.clock.now()
+        self.outcome.t_offboard_s = t_fly
         self._best_goal_t = t_fly
         limit = m.time_limit_s or self.s.sim.time_limit_s
         while True:

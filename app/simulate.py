@@ -7,6 +7,7 @@ simulated clock, as fast as the computer allows. ``realtime``: wall-clock pace.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import time
 from collections.abc import Callable
@@ -19,7 +20,7 @@ from app.clock import Clock, run
 from app.core.control.nmpc import Nmpc
 from app.core.perception.depth_net import DepthNet, SimulatedNet
 from app.depth_backends import build_depth_net
-from app.mission import Mission
+from app.mission import Mission, MissionState
 from app.record import FlightRecorder, summarize
 from app.runtime import Outcome, Progress, Runtime
 from app.settings import Settings
@@ -60,11 +61,16 @@ def fly_simulated(
     mission_label: str = "",
     world_label: str = "",
     setup: Callable[[Simulation, MockDrone, MockCamera, Runtime, Clock], Any] | None = None,
+    stop_on_collision: bool = False,
+    after_abort_s: float = 8.0,
 ) -> SimResult:
     """Fly ``mission`` in ``world``; returns the summary (not written to disk: see :func:`save`).
 
     ``setup`` runs once the drivers and the runtime exist, before the flight (fault
-    injection uses it to schedule its faults).
+    injection uses it to schedule its faults). ``stop_on_collision`` ends the flight at
+    the first contact (benchmarks: a collided flight has failed, flying on only costs time).
+    After an aborted mission the simulation runs on up to ``after_abort_s`` (until the
+    autopilot disarms), so the autopilot's failsafe and any contact after the hand-over count.
     """
     sim = Simulation(settings, world, seed)
     rec = FlightRecorder()
@@ -89,9 +95,28 @@ def fly_simulated(
         )
         if setup is not None:
             setup(sim, drone, camera, rt, clock)
+        watcher = None
+        if stop_on_collision:
+
+            async def watch() -> None:
+                while not sim.collisions.collided:
+                    await clock.sleep(0.02)
+                rt.stop("collision (simulator)")
+
+            watcher = asyncio.get_running_loop().create_task(watch(), name="collision-watch")
         try:
-            return await rt.run()
+            out = await rt.run()
+            if out.state == MissionState.ABORTED and not sim.collisions.collided:
+                # rnav handed the vehicle over mid-flight: the world goes on. Fly the
+                # autopilot's own response (hold, its failsafe, the pilot) until it is
+                # down or settled, so what happens after the hand-over is measured too.
+                t_end = clock.now() + after_abort_s
+                while clock.now() < t_end and sim.autopilot.armed:
+                    await clock.sleep(0.05)
+            return out
         finally:
+            if watcher is not None:
+                watcher.cancel()
             await camera.stop()
             await drone.close()
 
@@ -127,6 +152,7 @@ def fly_simulated(
             "mission_reason": outcome.reason,
             "faults": outcome.faults,
             "sim_time_s": sim_time,
+            "time_to_goal_s": outcome.time_to_goal_s if outcome.reached_goal else None,
             "wall_time_s": wall,
             "wall_over_sim": wall / sim_time if sim_time > 0 else None,
             "render_ms": _stats(sim.render_ms),

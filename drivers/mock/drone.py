@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+from collections.abc import Callable
 
 from app.clock import Clock
 from app.core.types import (
@@ -49,6 +50,7 @@ class MockDrone:
         # Fault hooks (tests and `rnav bench faults` set these).
         self.telemetry_paused = False
         self.link_lost = False
+        self.state_transform: Callable[[VehicleState], VehicleState] | None = None  # corrupted estimates
 
     @property
     def autopilot(self):
@@ -73,7 +75,8 @@ class MockDrone:
             now = self.clock.now()
             self.sim.advance_to(now)
             if not (self.telemetry_paused or self.link_lost):
-                self._state = self.sim.estimate(now)
+                est = self.sim.estimate(now)
+                self._state = est if self.state_transform is None else self.state_transform(est)
 
     def state(self) -> VehicleState | None:
         return self._state

@@ -86,3 +86,12 @@ def test_reference_table_matches_direct_evaluation() -> None:
         np.testing.assert_allclose(x1[0:6], x2[0:6], atol=2e-3)
         np.testing.assert_allclose(x1[6:10], x2[6:10], atol=2e-3)
         np.testing.assert_allclose(u1, u2, atol=0.05)
+
+
+def test_leg_at_follows_the_waypoints() -> None:
+    wps = np.array([[0.0, 0.0, -1.5], [10.0, 0.0, -1.5], [10.0, 10.0, -1.5]])
+    traj = MinJerkTrajectory(wps, 3.0)
+    assert traj.leg_at(0.0) == 0 and traj.leg_at(-1.0) == 0
+    assert traj.leg_at(traj.duration_s) == 1 and traj.leg_at(traj.duration_s + 5.0) == 1
+    legs = [traj.leg_at(t) for t in np.linspace(0.0, traj.duration_s, 50)]
+    assert legs == sorted(legs) and set(legs) == {0, 1}

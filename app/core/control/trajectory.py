@@ -183,6 +183,12 @@ class MinJerkTrajectory:
             times = times * min(math.sqrt(amax / accel_max_m_s2), 1.25)
         self.duration_s = float(self._times[-1])
 
+    def leg_at(self, t_s: float) -> int:
+        """Index of the leg flown at ``t_s`` (leg i goes from ``waypoints_m[i]`` to ``[i + 1]``)."""
+        t = min(max(t_s, 0.0), self._times[-1])
+        i = int(np.searchsorted(self._times, t, side="right") - 1)
+        return int(self._knot_leg[min(max(i, 0), len(self._knot_leg) - 1)])
+
     def _peaks(self) -> tuple[float, float]:
         ts = np.linspace(0.0, self._times[-1], max(400, int(self._times[-1] * 100)))
         d = self.derivatives(ts, 2)

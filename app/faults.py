@@ -1,0 +1,478 @@
+"""Fault injection: each fault of the control path, its defined response, and how to inject it.
+
+A fault is injected into a simulated flight (``fly_simulated(setup=...)``) a fixed time
+after offboard flight starts, through the mock drivers' hooks or by wrapping the runtime's
+parts; it lasts ``duration_s`` (None: to the end). The flight record gets an ``inject``
+event, and the runtime's own events (``action`` changes, ``fault`` lines, the autopilot's
+mode changes) show the response. :func:`reaction_s` measures the time from the injection
+to the first sign of the defined safe response.
+
+The process-level faults (SIGKILL, SIGTERM) need a separate autopilot process: see
+:mod:`app.bench.faults` and the contract tests against ``rnav mock-px4``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from app.core.control.nmpc import NmpcResult, NmpcStatus
+from app.core.perception.depth_net import DepthNetError
+from app.core.types import FlightMode, RgbdFrame, VehicleState
+
+
+@dataclass
+class FaultContext:
+    """What an injection may touch: the simulation, the mock drivers, the runtime, the clock."""
+
+    sim: Any
+    drone: Any
+    camera: Any
+    rt: Any
+    clock: Any
+    saved: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One fault and its defined response.
+
+    Attributes
+    ----------
+    name : identifier (``rnav bench faults`` keys).
+    what : what goes wrong.
+    response : the defined, safe response.
+    safe : markers of that response, any of which ends the reaction time: ``action:<a>``
+        (the supervisor's action), ``fault:<kind>`` (a fault line of the runtime),
+        ``mode:<m>`` (the autopilot's mode); empty: no response is due (the data is legal,
+        the outcome is the test).
+    outcomes : mission end states that are acceptable (``done``: it recovered and reached
+        the goal; ``aborted``: it stopped safely).
+    duration_s : how long the fault lasts (None: to the end of the flight).
+    realtime : the fault only exists on a wall clock (time over budget): fly in real time.
+    max_reaction_s : the response must start within this, s (from the default settings:
+        e.g. risk points stale after perception_hover_age_s 0.25 s, plus a frame; the
+        state estimate stale after state_max_age_s 0.05 s, plus a control step).
+    """
+
+    name: str
+    what: str
+    response: str
+    safe: tuple[str, ...]
+    outcomes: tuple[str, ...]
+    apply: Callable[[FaultContext], None]
+    revert: Callable[[FaultContext], None] | None = None
+    duration_s: float | None = None
+    realtime: bool = False
+    max_reaction_s: float = 0.4
+
+
+# --------------------------------------------------------------------------- camera
+def _pause(ctx: FaultContext) -> None:
+    ctx.camera.paused = True
+
+
+def _unpause(ctx: FaultContext) -> None:
+    ctx.camera.paused = False
+
+
+def _late(ctx: FaultContext) -> None:
+    ctx.camera.extra_delay_s = 0.5
+
+
+def _on_time(ctx: FaultContext) -> None:
+    ctx.camera.extra_delay_s = 0.0
+
+
+def _set_transform(fn: Callable[[RgbdFrame], RgbdFrame]) -> Callable[[FaultContext], None]:
+    def apply(ctx: FaultContext) -> None:
+        ctx.camera.transform = fn
+
+    return apply
+
+
+def _clear_transform(ctx: FaultContext) -> None:
+    ctx.camera.transform = None
+
+
+def _depth(value: float) -> Callable[[RgbdFrame], RgbdFrame]:
+    def fn(f: RgbdFrame) -> RgbdFrame:
+        return dataclasses.replace(f, depth_m=np.full_like(f.depth_m, value))
+
+    return fn
+
+
+def _no_rgb(f: RgbdFrame) -> RgbdFrame:
+    return dataclasses.replace(f, rgb=None)
+
+
+# --------------------------------------------------------------------------- network
+def _wrap_net(kind: str) -> Callable[[FaultContext], None]:
+    def apply(ctx: FaultContext) -> None:
+        net = ctx.rt.net
+        if net is None:
+            return
+        ctx.saved["net_fn"] = net.relative_depth_for
+        inner = net.relative_depth_for
+
+        def broken(frame: RgbdFrame) -> np.ndarray:
+            if kind == "raise":
+                raise DepthNetError(net.name, None, "injected: inference failed (CUDA error)")
+            if kind == "slow":
+                deadline_s = ctx.rt.s.perception.depth_net.deadline_ms / 1e3
+                if not ctx.clock.lockstep:
+                    time.sleep(2.0 * deadline_s)
+                return inner(frame)
+            return np.full_like(inner(frame), np.nan)
+
+        net.relative_depth_for = broken
+        if kind == "slow":  # lock-step: the latency charged to simulated time is what counts
+            ctx.saved["latency"] = ctx.rt.net_latency_s
+            ctx.rt.net_latency_s = 2.0 * ctx.rt.s.perception.depth_net.deadline_ms / 1e3
+
+    return apply
+
+
+def _unwrap_net(ctx: FaultContext) -> None:
+    if "net_fn" in ctx.saved and ctx.rt.net is not None:
+        ctx.rt.net.relative_depth_for = ctx.saved.pop("net_fn")
+    if "latency" in ctx.saved:
+        ctx.rt.net_latency_s = ctx.saved.pop("latency")
+
+
+# --------------------------------------------------------------------------- NMPC
+def _wrap_nmpc(kind: str) -> Callable[[FaultContext], None]:
+    def apply(ctx: FaultContext) -> None:
+        nmpc = ctx.rt.nmpc
+        ctx.saved["step"] = nmpc.step
+        inner = nmpc.step
+
+        def broken(*args: Any, **kw: Any) -> NmpcResult:
+            res: NmpcResult = inner(*args, **kw)
+            if kind == "fail":
+                return dataclasses.replace(res, status=NmpcStatus.QP_FAILED)
+            if kind == "nan":
+                return dataclasses.replace(res, u_motor_N=np.full_like(res.u_motor_N, np.nan))
+            if kind == "slow":
+                time.sleep(2.5 * ctx.rt.s.nmpc.budget_ms / 1e3)
+                return dataclasses.replace(res, solve_ms=res.solve_ms + 2.5 * ctx.rt.s.nmpc.budget_ms)
+            return res
+
+        nmpc.step = broken
+
+    return apply
+
+
+def _unwrap_nmpc(ctx: FaultContext) -> None:
+    if "step" in ctx.saved:
+        ctx.rt.nmpc.step = ctx.saved.pop("step")
+
+
+# --------------------------------------------------------------------------- state, link, pilot
+def _state_transform(fn: Callable[[VehicleState], VehicleState]) -> Callable[[FaultContext], None]:
+    def apply(ctx: FaultContext) -> None:
+        ctx.drone.state_transform = fn
+
+    return apply
+
+
+def _jump(s: VehicleState) -> VehicleState:
+    return dataclasses.replace(s, p_world_m=s.p_world_m + np.array([0.0, 5.0, 0.0]))
+
+
+def _nan_state(s: VehicleState) -> VehicleState:
+    return dataclasses.replace(s, p_world_m=np.full(3, np.nan))
+
+
+def _stale(ctx: FaultContext) -> None:
+    ctx.drone.telemetry_paused = True
+
+
+def _link(ctx: FaultContext) -> None:
+    ctx.drone.link_lost = True
+
+
+def _pilot(ctx: FaultContext) -> None:
+    ctx.sim.autopilot.pilot_switch(ctx.clock.now(), FlightMode.POSITION)
+
+
+FAULTS: dict[str, Fault] = {
+    f.name: f
+    for f in [
+        Fault(
+            "camera_stop",
+            "camera frames stop for good (USB unplugged)",
+            "brake to a hover with the last obstacles constrained; land after perception_land_age_s",
+            ("action:brake",),
+            ("aborted",),
+            _pause,
+        ),
+        Fault(
+            "camera_stall",
+            "camera frames stop for 1 s (USB stall), then come back",
+            "brake to a hover; resume when fresh frames come back",
+            ("action:brake",),
+            ("done",),
+            _pause,
+            _unpause,
+            duration_s=1.0,
+        ),
+        Fault(
+            "camera_late",
+            "frames arrive 0.5 s late for 2 s",
+            "late risk points are stale: brake; resume when they are fresh",
+            ("action:brake",),
+            ("done",),
+            _late,
+            _on_time,
+            duration_s=2.0,
+        ),
+        Fault(
+            "camera_burst",
+            "frames held back 0.5 s, then delivered in a burst",
+            "brake while stale; take the newest of the burst, resume",
+            ("action:brake",),
+            ("done",),
+            _late,
+            _on_time,
+            duration_s=0.5,
+        ),
+        Fault(
+            "depth_empty",
+            "depth all zero (the sensor's no-data value) for 1.5 s",
+            "nothing within the sensor's range, as in open space (half the frames of a normal "
+            "flight): the far field from the network on the last fit; keep flying",
+            (),
+            ("done",),
+            _set_transform(_depth(0.0)),
+            _clear_transform,
+            duration_s=1.5,
+        ),
+        Fault(
+            "depth_nan",
+            "depth all NaN for 1.5 s",
+            "sanitised to invalid; a blind frame: brake; resume",
+            ("action:brake",),
+            ("done",),
+            _set_transform(_depth(float("nan"))),
+            _clear_transform,
+            duration_s=1.5,
+        ),
+        Fault(
+            "depth_inf",
+            "depth all +inf for 1.5 s",
+            "sanitised to invalid; a blind frame: brake; resume",
+            ("action:brake",),
+            ("done",),
+            _set_transform(_depth(float("inf"))),
+            _clear_transform,
+            duration_s=1.5,
+        ),
+        Fault(
+            "depth_saturated",
+            "depth saturated (65.535 m, the 16-bit maximum) for 1.5 s",
+            "beyond the sensor's range is invalid; a blind frame: brake; resume",
+            ("action:brake",),
+            ("done",),
+            _set_transform(_depth(65.535)),
+            _clear_transform,
+            duration_s=1.5,
+        ),
+        Fault(
+            "depth_blind",
+            "depth all NaN for good (a failed sensor)",
+            "brake to a hover, then land after perception_land_age_s",
+            ("action:brake",),
+            ("aborted",),
+            _set_transform(_depth(float("nan"))),
+        ),
+        Fault(
+            "rgb_missing",
+            "RGB image missing for 3 s",
+            "no network input: the sensed depth alone, near field; keep flying",
+            ("fault:rgb_missing",),
+            ("done",),
+            _set_transform(_no_rgb),
+            _clear_transform,
+            duration_s=3.0,
+            max_reaction_s=0.1,
+        ),
+        Fault(
+            "net_raises",
+            "the depth network raises for 3 s",
+            "the sensed depth alone; keep flying",
+            ("fault:depth_net_error",),
+            ("done",),
+            _wrap_net("raise"),
+            _unwrap_net,
+            duration_s=3.0,
+            max_reaction_s=0.1,
+        ),
+        Fault(
+            "net_slow",
+            "inference takes twice its deadline for 3 s",
+            "past the deadline: the sensed depth alone; keep flying",
+            ("fault:depth_net_deadline",),
+            ("done",),
+            _wrap_net("slow"),
+            _unwrap_net,
+            duration_s=3.0,
+            max_reaction_s=0.3,
+        ),
+        Fault(
+            "net_nan",
+            "the depth network outputs NaN for 3 s",
+            "completion refuses it: the sensed depth alone; keep flying",
+            ("fault:depth_net_output",),
+            ("done",),
+            _wrap_net("nan"),
+            _unwrap_net,
+            duration_s=3.0,
+            max_reaction_s=0.1,
+        ),
+        Fault(
+            "nmpc_fail_short",
+            "the NMPC fails 5 steps (25 ms)",
+            "fly the shifted previous solution (bridge); resume",
+            ("action:bridge",),
+            ("done",),
+            _wrap_nmpc("fail"),
+            _unwrap_nmpc,
+            duration_s=0.025,
+            max_reaction_s=0.02,
+        ),
+        Fault(
+            "nmpc_fail_long",
+            "the NMPC fails for 1 s",
+            "bridge for nmpc_fail_steps, then the optimiser-free braking controller; resume",
+            ("action:bridge",),
+            ("done",),
+            _wrap_nmpc("fail"),
+            _unwrap_nmpc,
+            duration_s=1.0,
+            max_reaction_s=0.02,
+        ),
+        Fault(
+            "nmpc_nan",
+            "the NMPC returns NaN thrusts for 1 s",
+            "a non-finite solution is a failed step: bridge, then brake; resume",
+            ("action:bridge",),
+            ("done",),
+            _wrap_nmpc("nan"),
+            _unwrap_nmpc,
+            duration_s=1.0,
+            max_reaction_s=0.02,
+        ),
+        Fault(
+            "nmpc_slow",
+            "every NMPC step takes 2.5x its budget for 0.5 s (real time)",
+            "a step over budget is a failed step: bridge, then brake; resume",
+            ("action:bridge",),
+            ("done",),
+            _wrap_nmpc("slow"),
+            _unwrap_nmpc,
+            duration_s=0.5,
+            realtime=True,
+            max_reaction_s=0.05,
+        ),
+        Fault(
+            "state_stale",
+            "the state estimate stops updating",
+            "stop commanding at once; the autopilot holds (offboard stopped, or its own failsafe)",
+            ("action:stop",),
+            ("aborted",),
+            _stale,
+            max_reaction_s=0.1,
+        ),
+        Fault(
+            "state_jump",
+            "the state estimate jumps 5 m sideways",
+            "stop commanding at once; the autopilot holds",
+            ("action:stop",),
+            ("aborted",),
+            _state_transform(_jump),
+            max_reaction_s=0.1,
+        ),
+        Fault(
+            "state_nan",
+            "the state estimate becomes NaN",
+            "stop commanding at once; the autopilot holds",
+            ("action:stop",),
+            ("aborted",),
+            _state_transform(_nan_state),
+            max_reaction_s=0.1,
+        ),
+        Fault(
+            "link_lost",
+            "the autopilot link is lost",
+            "stop commanding at once; the autopilot's offboard-loss failsafe holds, then lands",
+            ("action:stop",),
+            ("aborted",),
+            _link,
+            max_reaction_s=0.1,
+        ),
+        Fault(
+            "rc_takeover",
+            "the pilot switches to POSITION mode on the RC",
+            "stop commanding at once, never switch back: the pilot flies",
+            ("action:stop",),
+            ("aborted",),
+            _pilot,
+            max_reaction_s=0.1,
+        ),
+    ]
+}
+
+
+def injector(fault: Fault, after_s: float = 2.0) -> Callable[..., None]:
+    """A ``fly_simulated`` setup hook: inject ``fault`` ``after_s`` into the offboard flight."""
+
+    def setup(sim: Any, drone: Any, camera: Any, rt: Any, clock: Any) -> None:
+        ctx = FaultContext(sim, drone, camera, rt, clock)
+
+        async def run() -> None:
+            while rt.state.value != "flying":
+                await clock.sleep(0.01)
+            await clock.sleep(after_s)
+            rt.rec.event(clock.now(), "inject", fault.name, what=fault.what)
+            fault.apply(ctx)
+            if fault.duration_s is not None and fault.revert is not None:
+                await clock.sleep(fault.duration_s)
+                fault.revert(ctx)
+                rt.rec.event(clock.now(), "inject_end", fault.name)
+
+        rt.injection_task = asyncio.get_running_loop().create_task(run(), name=f"inject-{fault.name}")
+
+    return setup
+
+
+def markers(events: list[dict[str, Any]], autopilot_events: list[dict[str, Any]]) -> list[tuple[float, str]]:
+    """Time-ordered response markers of a flight record (``action:…``, ``fault:…``, ``mode:…``)."""
+    out: list[tuple[float, str]] = []
+    for e in events:
+        if e["kind"] == "action":
+            out.append((e["t_s"], "action:" + e["detail"].split("->")[-1]))
+        elif e["kind"] == "fault":
+            out.append((e["t_s"], "fault:" + str(e.get("fault", ""))))
+    for e in autopilot_events:
+        if e["kind"] == "mode":
+            out.append((e["t_s"], "mode:" + e["detail"].split("->")[-1].split()[0]))
+    return sorted(out)
+
+
+def reaction_s(fault: Fault, events: list[dict[str, Any]], autopilot_events: list[dict[str, Any]]) -> float:
+    """Seconds from the injection to the first safe-response marker (inf: none)."""
+    t_inj = next((e["t_s"] for e in events if e["kind"] == "inject"), None)
+    if t_inj is None:
+        return math.inf
+    for t, m in markers(events, autopilot_events):
+        if t >= t_inj - 1e-6 and m in fault.safe:  # the autopilot's clock: float sums
+            return float(t - t_inj)
+    return math.inf

@@ -1,0 +1,106 @@
+"""Every fault of the control path, injected into a simulated flight: the defined response, in time.
+
+The flight: the shipped ``poles`` world, 14 m north at 3 m/s; the fault 2 s into offboard
+flight (about 4 m in, poles ahead). Each test checks no collision, the defined safe response
+(its first marker in the flight record) within the fault's reaction limit, the mission's end
+state, and a line in the flight record; some check more (nothing commanded after a stop,
+never fighting the pilot, landed and disarmed after a land).
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from app.faults import FAULTS, Fault, injector, markers, reaction_s
+from app.mission import Mission
+from app.settings import Settings, load_settings
+from app.simulate import SimResult, fly_simulated
+from sitl.world import load_world
+
+SHORT = Mission.model_validate(
+    {
+        "name": "short",
+        "takeoff_altitude_m": 1.5,
+        "cruise_speed_m_s": 3.0,
+        "waypoints": [{"north_m": 14.0, "east_m": 0.0, "down_m": -1.5}],
+        "end": "hold",
+    }
+)
+
+
+def _fly(fault: Fault, settings: Settings | None = None) -> SimResult:
+    s = settings or load_settings("sim")
+    return fly_simulated(s, SHORT, load_world("poles"), seed=1, setup=injector(fault), realtime=fault.realtime)
+
+
+def _ap_events(res: SimResult) -> list[dict]:
+    return [{"t_s": e.t_s, "kind": e.kind, "detail": e.detail} for e in res.sim.autopilot.events]
+
+
+LOCKSTEP = [n for n, f in FAULTS.items() if not f.realtime]
+
+
+@pytest.mark.parametrize("name", LOCKSTEP)
+def test_fault_gets_its_defined_response(name: str) -> None:
+    fault = FAULTS[name]
+    res = _fly(fault)
+    s = res.summary
+    ev = res.recorder.events
+    assert not s["collided"], (name, s["min_clearance_m"])
+    assert s["mission_state"] in fault.outcomes, (name, s["mission_state"], s["mission_reason"])
+    assert any(e["kind"] == "inject" for e in ev)
+    t_inj = next(e["t_s"] for e in ev if e["kind"] == "inject")
+    if fault.safe:
+        react = reaction_s(fault, ev, _ap_events(res))
+        assert math.isfinite(react), (name, markers(ev, _ap_events(res)))
+        assert react <= fault.max_reaction_s, (name, react)
+        after = [e for e in ev if e["t_s"] >= t_inj and e["kind"] in ("fault", "action")]
+        assert after, "the flight record says nothing about the fault"
+    if "done" in fault.outcomes:
+        assert s["reached_goal"]
+        if any(m in ("action:brake", "action:bridge") for m in fault.safe) and any(
+            e["kind"] == "action" and e["detail"].startswith("brake") and e["detail"].endswith("->normal") for e in ev
+        ):
+            # Resumed from a brake: a fresh reference from where the vehicle stopped.
+            assert any(e["kind"] == "replan" for e in ev), name
+    if "action:stop" in fault.safe:
+        # rnav stopped commanding at once and never took control back.
+        modes_after = [e["detail"] for e in _ap_events(res) if e["kind"] == "mode" and e["t_s"] >= t_inj - 1e-6]
+        assert modes_after and not any(m.split("->")[1].startswith("offboard") for m in modes_after), modes_after
+    if name == "rc_takeover":
+        assert res.sim.autopilot.mode.value == "position"  # the pilot keeps the vehicle
+    if name in ("camera_stop", "depth_blind"):
+        assert not res.sim.autopilot.armed and res.sim.autopilot.plant.on_ground  # braked, then landed
+
+
+@pytest.mark.slow
+def test_nmpc_over_budget_in_real_time_is_bridged() -> None:
+    fault = FAULTS["nmpc_slow"]
+    res = _fly(fault)
+    s = res.summary
+    assert not s["collided"]
+    react = reaction_s(fault, res.recorder.events, _ap_events(res))
+    assert react <= fault.max_reaction_s, react
+    assert s["mission_state"] in fault.outcomes and s["reached_goal"]
+
+
+def test_no_fault_no_response() -> None:
+    """The same flight without a fault: no fault line, no fallback action (no false alarms)."""
+    res = fly_simulated(load_settings("sim"), SHORT, load_world("poles"), seed=1)
+    assert res.summary["reached_goal"] and not res.summary["collided"]
+    assert res.summary["faults"] == []
+    actions = [e["detail"] for e in res.recorder.events if e["kind"] == "action"]
+    assert actions == [], actions
+
+
+def test_goal_inside_an_obstacle_holds_then_lands(sim_settings: Settings) -> None:
+    """An unsafe mission: the goal is inside a pole. No progress: brake, hold, then land."""
+    wp = SHORT.waypoints[0].model_copy(update={"north_m": 6.0})
+    m = SHORT.model_copy(update={"waypoints": [wp], "goal_radius_m": 0.3})  # unreachable without contact
+    s = sim_settings.with_overrides({"runtime": {"no_progress_s": 4.0}})
+    res = fly_simulated(s, m, load_world("poles"), seed=1)  # a pole stands at (6, 0)
+    assert not res.summary["collided"]
+    assert res.summary["mission_state"] == "aborted" and "no_progress" in res.summary["faults"]
+    assert not res.sim.autopilot.armed and res.sim.autopilot.plant.on_ground
