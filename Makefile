@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup sim test lint bench clean
+.PHONY: setup sim test lint bench bench-smoke bench-flights bench-faults clean
 
 $(STAMP): pyproject.toml constraints/dev.txt scripts/ensure-libusb.sh
 	@scripts/ensure-libusb.sh
@@ -31,6 +31,18 @@ test: $(STAMP) lint
 bench: $(STAMP)
 	$(BIN)/rnav bench nmpc --json out/bench/nmpc.json
 	$(BIN)/rnav bench perception --json out/bench/perception.json
+
+# CI's smoke test of the closed-loop benchmarks (a few minutes): a few flights, a few faults.
+bench-smoke: $(STAMP)
+	$(BIN)/rnav bench flights --quick --workers 2 --out out/bench/flights-quick --json out/bench/flights-quick.json
+	$(BIN)/rnav bench faults --quick --out out/bench/faults-quick --json out/bench/faults-quick.json
+
+# The full benchmarks (README "Closed loop"): about 45 and 15 minutes on 2 cores.
+bench-flights: $(STAMP)
+	$(BIN)/rnav bench flights --json out/bench/flights/flights.json
+
+bench-faults: $(STAMP)
+	$(BIN)/rnav bench faults --json out/bench/faults/faults.json
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .ruff_cache .mypy_cache

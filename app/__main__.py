@@ -280,6 +280,31 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         run_p(args.json, quick=args.quick, network=not args.no_network)
         return 0
+    if args.what == "flights":
+        from app.bench.flights import run as run_f
+
+        only: dict[str, list[Any]] = {}
+        for item in args.only:
+            field, _, vals = item.partition("=")
+            if field not in ("world_types", "speeds", "controllers", "conditions") or not vals:
+                raise SystemExit(
+                    f"rnav bench flights: --only {item!r}: expected FIELD=A,B with FIELD one of "
+                    "world_types, speeds, controllers, conditions"
+                )
+            only[field] = [float(v) for v in vals.split(",")] if field == "speeds" else vals.split(",")
+        run_f(args.json, args.out, args.workers, quick=args.quick, seeds=args.seeds, only=only, base_config=args.config)
+        return 0
+    if args.what == "faults":
+        from app.bench.faults import run as run_faults
+
+        run_faults(
+            args.json,
+            quick=args.quick,
+            seeds=args.seeds,
+            out_dir=args.out if args.out != "out/bench/flights" else "out/bench/faults",
+            only=[x for item in args.only for x in item.split(",")] or None,
+        )
+        return 0
     raise SystemExit(f"rnav bench: unknown benchmark {args.what!r}")
 
 
@@ -389,11 +414,29 @@ def build_parser() -> argparse.ArgumentParser:
     pd.set_defaults(func=cmd_perception)
 
     b = sub.add_parser("bench", help="benchmarks (print a table, write JSON)")
-    b.add_argument("what", choices=["render", "perception", "nmpc"], help="which benchmark")
+    b.add_argument("what", choices=["render", "perception", "nmpc", "flights", "faults"], help="which benchmark")
     b.add_argument("--quick", action="store_true", help="a small subset (CI smoke test)")
     b.add_argument("--no-network", action="store_true", help="perception: skip the depth-network timings")
     b.add_argument("--json", default=None, help="write the figures to this JSON file")
     b.add_argument("--frames", type=int, default=300, help="render: frames per world")
+    b.add_argument("--workers", type=int, default=None, help="flights: worker processes (default: the core count)")
+    b.add_argument("--config", default="sim", help="flights: base settings file or profile (default sim)")
+    b.add_argument(
+        "--out",
+        default="out/bench/flights",
+        help="flights: results folder (flights.jsonl resumes); faults: default out/bench/faults",
+    )
+    b.add_argument(
+        "--seeds", type=int, default=None, help="flights: seeds per cell; faults: per fault (default 3; quick 1)"
+    )
+    b.add_argument(
+        "--only",
+        action="append",
+        default=[],
+        metavar="FIELD=A,B",
+        help="flights: restrict the grid, e.g. --only speeds=5,7 --only controllers=rnav (world_types, "
+        "speeds, controllers, conditions); faults: --only camera_stop,sigkill",
+    )
     b.set_defaults(func=cmd_bench)
 
     mp = sub.add_parser("mock-px4", help="a mock PX4 autopilot on MAVLink/UDP driving the simulator")

@@ -1,0 +1,319 @@
+"""``rnav bench faults``: every fault of :mod:`app.faults` over several seeds, and bad inputs.
+
+Each fault is injected 2 s into a flight through a medium-density forest at 3 m/s (the
+benchmark's ``forest_medium`` worlds), flown in lock-step (in real time for the faults that
+only exist on a wall clock). Per fault: flights, collisions, crashes (rnav raised), whether
+the defined safe response happened and how fast (injection to the first marker of it), and
+whether the mission ended as defined (recovered, or stopped safely). ``none`` is the same
+flights without a fault: the reference. The process faults (SIGKILL, SIGTERM) are flown
+against ``rnav mock-px4`` in real time. Bad inputs: generated invalid missions and settings
+(:mod:`app.badinput`) through the real loaders, and malformed MAVLink into the mock autopilot.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.bench.common import machine, table, write_json
+
+SPEED_M_S = 3.0
+WORLD = "forest_medium"
+
+
+def fly_with_fault(name: str, seed: int) -> dict[str, Any]:
+    """One flight with fault ``name`` (or ``none``); JSON-ready result."""
+    from app.bench.flights import FlightSpec, mission_for, scenario, settings_for
+    from app.faults import FAULTS, injector, reaction_s
+    from app.settings import load_settings
+    from app.simulate import fly_simulated
+
+    spec = FlightSpec(WORLD, SPEED_M_S, "rnav", "nominal", seed)
+    settings = settings_for(spec, load_settings("sim"))
+    world, goal = scenario(WORLD, seed)
+    mission = mission_for(spec, goal)
+    fault = FAULTS.get(name)
+    t0 = time.perf_counter()
+    try:
+        res = fly_simulated(
+            settings,
+            mission,
+            world,
+            seed=seed,
+            setup=injector(fault) if fault is not None else None,
+            stop_on_collision=True,
+            realtime=fault.realtime if fault is not None else False,
+        )
+    except Exception as e:  # rnav itself failed: the worst outcome, counted
+        return {"fault": name, "seed": seed, "crashed": True, "error": f"{type(e).__name__}: {e}", "collided": False}
+    s = res.summary
+    events = res.recorder.events
+    ap_events = [{"t_s": e.t_s, "kind": e.kind, "detail": e.detail} for e in res.sim.autopilot.events]
+    react = reaction_s(fault, events, ap_events) if fault is not None else math.nan
+    state = s["mission_state"]
+    return {
+        "fault": name,
+        "seed": seed,
+        "crashed": False,
+        "collided": bool(s["collided"]),
+        "min_clearance_m": float(s["min_clearance_m"]),
+        "mission_state": state,
+        "reached_goal": bool(s["reached_goal"]),
+        "outcome_as_defined": (state in fault.outcomes) if fault is not None else state == "done",
+        "safe_response": (math.isfinite(react) if fault.safe else None) if fault is not None else None,
+        "reaction_ms": react * 1e3 if math.isfinite(react) else None,
+        "faults_recorded": s["faults"],
+        "final_mode": res.sim.autopilot.mode.value,
+        "armed_at_end": bool(res.sim.autopilot.armed),
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+# --------------------------------------------------------------------------- process faults
+def fly_process_fault(sig: str, seed: int) -> dict[str, Any]:
+    """``rnav fly`` against ``rnav mock-px4`` (real time); SIGKILL or SIGTERM 2 s into offboard."""
+    import yaml
+
+    from app.bench.flights import FlightSpec, mission_for, scenario_file
+    from app.fly import mock_px4_process, read_truth
+
+    spec = FlightSpec(WORLD, SPEED_M_S, "rnav", "nominal", seed)
+    wf, goal = scenario_file(WORLD, seed)
+    mission = mission_for(spec, goal)
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="rnav-fault-") as tmp_s:
+        tmp = Path(tmp_s)
+        world_path = tmp / "world.yaml"
+        world_path.write_text(yaml.safe_dump(wf.model_dump(mode="json"), sort_keys=False))
+        mission_path = tmp / "mission.yaml"
+        mission_path.write_text(yaml.safe_dump(mission.model_dump(mode="json", exclude_none=True), sort_keys=False))
+        with mock_px4_process(tmp, world=str(world_path), seed=seed) as (port, truth_path):
+            cfg = tmp / "cfg.yaml"
+            cfg.write_text(
+                "drivers: {flight_controller: mavsdk, camera: mock, "
+                f"mavsdk: {{address: 'udpin://127.0.0.1:{port}'}}}}\n"
+                "perception: {depth_net: {backend: simulated}}\n"
+            )
+            proc = subprocess.Popen(
+                [
+                    *(sys.executable, "-m", "app", "fly", "--mission", str(mission_path), "--config", str(cfg)),
+                    *("--camera", "mock", "--world", str(world_path), "--seed", str(seed), "--out", str(tmp / "f")),
+                    *("-q", "--no-report"),
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+            t_end = time.monotonic() + 90
+            while time.monotonic() < t_end and proc.poll() is None:
+                time.sleep(0.1)
+                if truth_path.exists() and any(m == "offboard" for _t, m in read_truth(truth_path)["modes"]):
+                    break
+            if proc.poll() is not None:
+                return {"fault": sig, "seed": seed, "crashed": True, "error": "rnav fly ended before offboard"}
+            time.sleep(2.0)
+            t_sig_unix = time.time()
+            proc.send_signal(signal.SIGKILL if sig == "sigkill" else signal.SIGTERM)
+            try:
+                rc = proc.wait(20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                rc = -999
+            time.sleep(7.0)  # the autopilot's failsafe (COM_OF_LOSS_T), its hold and landing
+            truth = read_truth(truth_path)
+    # The mock's clock starts at its started_unix_s: the signal's time on that clock.
+    t_sig = t_sig_unix - truth["started_unix_s"]
+    modes: list[str] = []
+    for _t, m in truth["modes"]:
+        if not modes or modes[-1] != m:
+            modes.append(m)
+    after = modes[modes.index("offboard") + 1 :] if "offboard" in modes else []
+    leave = [t for t, m in truth["modes"] if t >= t_sig and m != "offboard"]
+    react = (leave[0] - t_sig) if leave else math.inf
+    expected = ["hold", "land"] if sig == "sigkill" else ["hold"]
+    return {
+        "fault": sig,
+        "seed": seed,
+        "crashed": sig == "sigterm" and rc != 0 and rc != 3,
+        "collided": bool(truth.get("collided")),
+        "min_clearance_m": truth.get("min_clearance_m"),
+        "modes_after_offboard": after,
+        "exit_code": rc,
+        "safe_response": bool(leave),
+        "outcome_as_defined": after[: len(expected)] == expected,
+        "reaction_ms": react * 1e3 if math.isfinite(react) else None,
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+# --------------------------------------------------------------------------- bad inputs
+def bad_inputs(seed: int = 0, n_random: int = 150, n_mavlink: int = 600) -> dict[str, Any]:
+    """Generated invalid documents through the real loaders; malformed MAVLink into the mock."""
+    from app.badinput import check_document, documents, mavlink_datagrams
+    from app.fly import free_udp_port
+    from app.settings import load_settings
+    from sitl.mock_px4 import MockPx4
+    from sitl.world import load_world
+
+    rng = np.random.default_rng(seed)
+    tried = rejected = crashed = accepted = 0
+    findings: list[str] = []
+    per_cat: dict[str, int] = {}
+    for kind in ("mission", "settings"):
+        for bad in documents(kind, rng, n_random):
+            tried += 1
+            per_cat[f"{kind}/{bad.category}"] = per_cat.get(f"{kind}/{bad.category}", 0) + 1
+            verdict = check_document(bad)
+            if verdict == "rejected":
+                rejected += 1
+            elif verdict == "accepted":
+                accepted += 1
+                findings.append(f"{kind}/{bad.category}: accepted {bad.data[:80]!r}")
+            else:
+                crashed += 1
+                findings.append(f"{kind}/{bad.category}: {verdict}")
+    px4 = MockPx4(load_settings("sim"), load_world("empty"), 0, target=f"127.0.0.1:{free_udp_port()}", listen_port=0)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    mav_tried = mav_crashed = 0
+    try:
+        for cat, data in mavlink_datagrams(rng, n_mavlink):
+            mav_tried += 1
+            per_cat[f"mavlink/{cat}"] = per_cat.get(f"mavlink/{cat}", 0) + 1
+            sock.sendto(data, ("127.0.0.1", px4.listen_port))
+            try:
+                px4.step()
+            except Exception as e:  # the mock must never die of its input
+                mav_crashed += 1
+                findings.append(f"mavlink/{cat}: {type(e).__name__}: {e}")
+        alive = bool(np.all(np.isfinite(px4.sim.plant.x)))
+    finally:
+        sock.close()
+        px4.conn.close()
+    return {
+        "tried": tried + mav_tried,
+        "rejected": rejected + (mav_tried - mav_crashed),
+        "crashed": crashed + mav_crashed,
+        "accepted_invalid": accepted,
+        "documents": {"tried": tried, "rejected": rejected, "crashed": crashed, "accepted": accepted},
+        "mavlink": {
+            "tried": mav_tried,
+            "ignored": mav_tried - mav_crashed,
+            "crashed": mav_crashed,
+            "malformed_counted": px4.truth.malformed,
+            "state_finite_after": alive,
+        },
+        "categories": per_cat,
+        "findings": findings[:50],
+    }
+
+
+# --------------------------------------------------------------------------- the run
+def _summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    react = [r["reaction_ms"] for r in rows if r.get("reaction_ms") is not None]
+    return {
+        "flights": len(rows),
+        "collisions": sum(bool(r.get("collided")) for r in rows),
+        "crashes": sum(bool(r.get("crashed")) for r in rows),
+        "safe_response": sum(bool(r.get("safe_response")) for r in rows),
+        "outcome_as_defined": sum(bool(r.get("outcome_as_defined")) for r in rows),
+        "reaction_ms_median": float(np.median(react)) if react else None,
+        "reaction_ms_max": float(np.max(react)) if react else None,
+    }
+
+
+def run(
+    json_path: str | Path | None,
+    quick: bool = False,
+    seeds: int | None = None,
+    out_dir: str | Path = "out/bench/faults",
+    processes: bool = True,
+    only: list[str] | None = None,
+) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    from app.faults import FAULTS
+
+    names = ["none", *FAULTS]
+    if quick:
+        names = ["none", "camera_stall", "depth_nan", "net_raises", "nmpc_fail_long", "state_stale", "rc_takeover"]
+    if only:
+        names = [n for n in names if n in only] + [n for n in only if n in ("sigkill", "sigterm")]
+    n_seeds = seeds or (1 if quick else 3)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [(n, s) for n in names if n not in ("sigkill", "sigterm") for s in range(n_seeds)]
+    proc_jobs = (
+        [] if (quick or not processes) else [(n, s) for n in ("sigkill", "sigterm") for s in range(min(2, n_seeds))]
+    )
+    if only:
+        proc_jobs = [(n, s) for n in ("sigkill", "sigterm") if n in only for s in range(min(2, n_seeds))]
+    rows: dict[str, list[dict[str, Any]]] = {}
+    with (out / "faults.jsonl").open("w") as f:
+        for name, seed in tqdm(jobs + proc_jobs, unit="flight", dynamic_ncols=True):
+            r = fly_process_fault(name, seed) if name in ("sigkill", "sigterm") else fly_with_fault(name, seed)
+            rows.setdefault(name, []).append(r)
+            f.write(json.dumps(r, default=str) + "\n")
+            f.flush()
+    faults = {name: _summarise(rs) for name, rs in rows.items()}
+    bad = bad_inputs(0, 40 if quick else 150, 200 if quick else 600)
+    from app.faults import FAULTS as F
+
+    table_rows = [
+        [
+            name,
+            F[name].response[:60]
+            if name in F
+            else ("reference: no fault" if name == "none" else "autopilot's failsafe / clean hand-over"),
+            d["flights"],
+            d["collisions"],
+            d["crashes"],
+            f"{d['safe_response']}/{d['flights']}" if name != "none" and (name not in F or F[name].safe) else "-",
+            f"{d['outcome_as_defined']}/{d['flights']}",
+            "-" if d["reaction_ms_median"] is None else f"{d['reaction_ms_median']:.0f}",
+            "-" if d["reaction_ms_max"] is None else f"{d['reaction_ms_max']:.0f}",
+        ]
+        for name, d in faults.items()
+    ]
+    text = table(
+        table_rows,
+        [
+            "fault",
+            "defined response",
+            "flights",
+            "collisions",
+            "crashes",
+            "responded",
+            "as defined",
+            "react med ms",
+            "react max ms",
+        ],
+    )
+    print(text)
+    print(
+        f"bad inputs: {bad['tried']} tried, {bad['rejected']} rejected or ignored, {bad['crashed']} crashed, "
+        f"{bad['accepted_invalid']} invalid documents accepted"
+    )
+    (out / "table.txt").write_text(text + "\n")
+    data = {
+        "machine": machine(),
+        "world": WORLD,
+        "speed_m_s": SPEED_M_S,
+        "seeds": n_seeds,
+        "faults": faults,
+        "bad_inputs": {k: bad[k] for k in ("tried", "rejected", "crashed")}
+        | {k: bad[k] for k in ("accepted_invalid", "documents", "mavlink", "categories", "findings")},
+        "flights": rows,
+        "pid": os.getpid(),
+    }
+    write_json(json_path if json_path is not None else out / "faults.json", data)
+    return data

@@ -1,0 +1,557 @@
+"""``rnav bench flights``: closed-loop success rate against speed and clutter, against baselines.
+
+Every flight is a full simulated mission (take-off, offboard, avoidance, hold at the goal)
+in lock-step virtual time, so its outcome depends only on its spec: world type, seed (the
+world, the sensor noise, the network's distortion, the wind), cruise speed, controller and
+condition. Flights run in worker processes; each finished flight is appended to
+``flights.jsonl`` in the output folder, and a rerun skips what is already there (resume).
+
+Success: the goal (1 m radius) reached without collision within the time limit
+(2 L / v + 20 s). A flight stops at its first contact.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import os
+import time
+import zlib
+from collections.abc import Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app import __version__
+from app.bench.common import machine, table, write_json
+
+WORLD_TYPES = ("forest_sparse", "forest_medium", "forest_dense", "poles", "soccer_goal", "indoor")
+FOREST_DENSITY = {"forest_sparse": 0.05, "forest_medium": 0.1, "forest_dense": 0.2}
+SPEEDS = (1.0, 3.0, 5.0, 7.0, 10.0)
+CONTROLLERS = ("rnav", "rnav_fixed_weights", "cbf_qp", "tracking")
+CONDITIONS = ("nominal", "wind_mass", "no_net")
+ALTITUDE_M = 1.5
+
+
+@dataclass(frozen=True)
+class FlightSpec:
+    """One benchmark flight."""
+
+    world_type: str
+    speed_m_s: float
+    controller: str
+    condition: str
+    seed: int
+
+    @property
+    def key(self) -> str:
+        return f"{self.world_type}/{self.speed_m_s:g}/{self.controller}/{self.condition}/{self.seed}"
+
+
+@dataclass(frozen=True)
+class Grid:
+    """Which flights to fly. ``conditions`` other than nominal are flown on ``condition_worlds``
+    by ``condition_controllers`` only (the full product would triple the run)."""
+
+    world_types: tuple[str, ...] = WORLD_TYPES
+    speeds: tuple[float, ...] = SPEEDS
+    controllers: tuple[str, ...] = CONTROLLERS
+    conditions: tuple[str, ...] = CONDITIONS
+    seeds: tuple[int, ...] = (0, 1, 2)
+    condition_worlds: tuple[str, ...] = ("forest_medium",)
+    condition_controllers: tuple[str, ...] = ("rnav", "cbf_qp")
+
+    def specs(self) -> list[FlightSpec]:
+        out = []
+        for cond in self.conditions:
+            worlds = (
+                self.world_types if cond == "nominal" else [w for w in self.world_types if w in self.condition_worlds]
+            )
+            ctrls = (
+                self.controllers
+                if cond == "nominal"
+                else [c for c in self.controllers if c in self.condition_controllers]
+            )
+            for w in worlds:
+                for v in self.speeds:
+                    for c in ctrls:
+                        for seed in self.seeds:
+                            out.append(FlightSpec(w, float(v), c, cond, int(seed)))
+        return out
+
+
+QUICK = Grid(
+    world_types=("forest_medium",),
+    speeds=(3.0, 7.0),
+    controllers=("rnav", "cbf_qp", "tracking"),
+    conditions=("nominal",),
+    seeds=(0,),
+)
+
+
+# --------------------------------------------------------------------------- scenarios
+def goal_distance_m(world_type: str, seed: int) -> float:
+    """Start-to-goal distance, 30-40 m, fixed by (world type, seed)."""
+    rng = np.random.default_rng([seed, zlib.crc32(world_type.encode())])
+    return float(rng.uniform(30.0, 40.0))
+
+
+def scenario(world_type: str, seed: int) -> tuple[Any, np.ndarray]:
+    """(World, goal NED (3,)) of a benchmark flight; the take-off is at the origin."""
+    from sitl.world import build_world
+
+    wf, goal = scenario_file(world_type, seed)
+    return build_world(wf), goal
+
+
+def scenario_file(world_type: str, seed: int) -> tuple[Any, np.ndarray]:
+    """(WorldFile, goal NED (3,)): the world as a file model (generators unexpanded)."""
+    from sitl.world import Cylinder, Forest, Region, WorldFile, load_world_file
+
+    L = goal_distance_m(world_type, seed)
+    goal = np.array([L, 0.0, -ALTITUDE_M])
+    if world_type in FOREST_DENSITY:
+        wf = WorldFile(
+            name=f"{world_type}-{seed}",
+            obstacles=[
+                Forest(
+                    type="forest",
+                    seed=seed,
+                    density_per_m2=FOREST_DENSITY[world_type],
+                    radius_m=(0.1, 0.4),
+                    region=Region(north_m=(4.0, L - 3.0), east_m=(-10.0, 10.0)),
+                    height_m=6.0,
+                    min_gap_m=1.2,
+                    keep_clear=[(0.0, 0.0, 3.0), (L, 0.0, 2.5)],
+                )
+            ],
+        )
+    elif world_type == "poles":
+        # A pole field on the straight line: the vehicle must weave.
+        rng = np.random.default_rng([seed, 7])
+        poles = []
+        n = 5.0
+        while n < L - 4.0:
+            e = float(np.clip(rng.normal(0.0, 1.0), -2.5, 2.5))
+            r = float(rng.uniform(0.15, 0.3))
+            poles.append(Cylinder(type="cylinder", north_m=n, east_m=e, radius_m=r, height_m=5.0))
+            n += float(rng.uniform(3.0, 5.0))
+        wf = WorldFile(name=f"poles-{seed}", obstacles=poles)  # type: ignore[arg-type]
+    elif world_type in ("soccer_goal", "indoor"):
+        wf = load_world_file(world_type)
+    else:
+        raise ValueError(f"unknown world type {world_type!r}; one of {', '.join(WORLD_TYPES)}")
+    return wf, goal
+
+
+def settings_for(spec: FlightSpec, base: Any) -> Any:
+    """The settings of one flight: the controller and the condition as overrides of ``base``."""
+    over: dict[str, Any] = {}
+
+    def put(section: str, key: str, value: Any) -> None:
+        over.setdefault(section, {})[key] = value
+
+    if spec.controller == "rnav_fixed_weights":
+        put("nmpc", "adaptive_weights", False)
+    elif spec.controller in ("cbf_qp", "tracking"):
+        put("runtime", "controller", spec.controller)
+    elif spec.controller != "rnav":
+        raise ValueError(f"unknown controller {spec.controller!r}; one of {', '.join(CONTROLLERS)}")
+    if spec.condition == "wind_mass":
+        put("sim", "wind_gust_std_m_s", 1.5)
+        put("sim", "wind_mean_m_s", [0.0, 1.0, 0.0])
+        put("sim", "controller_mass_scale", 1.1 if spec.seed % 2 == 0 else 0.9)
+    elif spec.condition == "no_net":
+        over.setdefault("perception", {})["depth_net"] = {"backend": "none"}
+    elif spec.condition != "nominal":
+        raise ValueError(f"unknown condition {spec.condition!r}; one of {', '.join(CONDITIONS)}")
+    return base.with_overrides(over) if over else base
+
+
+def mission_for(spec: FlightSpec, goal: np.ndarray) -> Any:
+    from app.mission import Mission
+
+    L = float(np.linalg.norm(goal[:2]))
+    return Mission.model_validate(
+        {
+            "name": f"bench-{spec.world_type}",
+            "takeoff_altitude_m": ALTITUDE_M,
+            "cruise_speed_m_s": spec.speed_m_s,
+            "waypoints": [{"north_m": float(goal[0]), "east_m": float(goal[1]), "down_m": float(goal[2])}],
+            "end": "hold",
+            "time_limit_s": 2.0 * L / spec.speed_m_s + 20.0,
+        }
+    )
+
+
+# --------------------------------------------------------------------------- one flight
+_NMPC_CACHE: dict[str, Any] = {}
+
+
+def fly_one(spec: FlightSpec, base_config: str = "sim") -> dict[str, Any]:
+    """Fly one benchmark flight in this process; returns its JSON-ready result."""
+    from app.runtime import build_nmpc
+    from app.settings import load_settings
+    from app.simulate import fly_simulated
+
+    t0 = time.perf_counter()
+    settings = settings_for(spec, load_settings(base_config))
+    world, goal = scenario(spec.world_type, spec.seed)
+    mission = mission_for(spec, goal)
+    nkey = json.dumps([settings.nmpc.model_dump(mode="json"), settings.sim.controller_mass_scale], sort_keys=True)
+    if nkey not in _NMPC_CACHE:
+        _NMPC_CACHE[nkey] = build_nmpc(settings)
+    res = fly_simulated(
+        settings,
+        mission,
+        world,
+        seed=spec.seed,
+        nmpc=_NMPC_CACHE[nkey],
+        mission_label=mission.name,
+        world_label=world.name,
+        stop_on_collision=True,
+    )
+    s = res.summary
+    collided = bool(s["collided"])
+    success = bool(s["reached_goal"]) and not collided
+    return {
+        **asdict(spec),
+        "key": spec.key,
+        "success": success,
+        "collided": collided,
+        "timeout": not success and not collided,
+        "min_clearance_m": _num(s["min_clearance_m"]),
+        "time_to_goal_s": _num(s.get("time_to_goal_s")),
+        "cbf_negative_fraction": _num(s["cbf_negative_fraction"]),
+        "min_cbf": _num(s["min_cbf"]),
+        "solve_ms_median": _num(s["nmpc_ms"].get("median")),
+        "solve_ms_p95": _num(s["nmpc_ms"].get("p95")),
+        "solve_ms_max": _num(s["nmpc_ms"].get("max")),
+        "nmpc_failed_steps": s["nmpc_failed_steps"],
+        "max_speed_m_s": _num(s["max_speed_m_s"]),
+        "mission_state": s["mission_state"],
+        "mission_reason": s["mission_reason"],
+        "faults": s["faults"],
+        "goal_distance_m": float(np.linalg.norm(goal[:2])),
+        "obstacles": world.n_obstacles,
+        "sim_time_s": _num(s["sim_time_s"]),
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def _num(x: Any) -> float | None:
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _worker_init(counter: Any) -> None:
+    """One core per worker (the solve times are per core), one thread per library."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    with counter.get_lock():
+        i = counter.value
+        counter.value += 1
+    try:
+        cores = sorted(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cores[i % len(cores)]})
+    except (AttributeError, OSError):
+        pass
+    import logging
+
+    logging.disable(logging.WARNING)
+
+
+def _run_one(spec_d: dict[str, Any], base_config: str) -> dict[str, Any]:
+    spec = FlightSpec(**spec_d)
+    try:
+        return fly_one(spec, base_config)
+    except Exception as e:  # a crash is a result too: reported, never silently dropped
+        return {**spec_d, "key": spec.key, "success": False, "collided": False, "timeout": False, "crash": repr(e)}
+
+
+# --------------------------------------------------------------------------- the run
+def load_done(path: Path) -> dict[str, dict[str, Any]]:
+    done: dict[str, dict[str, Any]] = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                r = json.loads(line)
+            except ValueError:
+                continue  # a line cut by an interrupted run: that flight is flown again
+            if "key" in r and "crash" not in r:
+                done[r["key"]] = r
+    return done
+
+
+def fly_all(
+    specs: Sequence[FlightSpec], out_dir: Path, workers: int, base_config: str = "sim", progress: bool = True
+) -> list[dict[str, Any]]:
+    """Fly every spec not already in ``out_dir/flights.jsonl``; returns the results of all specs."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    jsonl = out_dir / "flights.jsonl"
+    done = load_done(jsonl)
+    todo = [s for s in specs if s.key not in done]
+    if done:
+        print(f"resuming: {len(specs) - len(todo)} of {len(specs)} flights already in {jsonl}")
+    results = {k: v for k, v in done.items()}
+    if todo:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), unit="flight", disable=not progress, dynamic_ncols=True)
+        ok = 0
+        with jsonl.open("a") as f:
+            if workers <= 1:
+                it: Iterable[dict[str, Any]] = (_run_one(asdict(s), base_config) for s in todo)
+                for r in it:
+                    ok += _record(f, r, results, bar, ok)
+            else:
+                counter = mp.get_context("spawn").Value("i", 0)
+                with ProcessPoolExecutor(
+                    workers, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(counter,)
+                ) as ex:
+                    futs = [ex.submit(_run_one, asdict(s), base_config) for s in todo]
+                    for fut in as_completed(futs):
+                        ok += _record(f, fut.result(), results, bar, ok)
+        bar.close()
+    return [results[s.key] for s in specs if s.key in results]
+
+
+def _record(f: Any, r: dict[str, Any], results: dict[str, dict[str, Any]], bar: Any, ok: int) -> int:
+    f.write(json.dumps(r) + "\n")
+    f.flush()
+    results[r["key"]] = r
+    bar.update(1)
+    bar.set_postfix_str(f"ok {ok + int(r['success'])}/{bar.n} last {r['key']}")
+    return int(r["success"])
+
+
+def cells(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (world type, speed, controller, condition): rates and distributions."""
+    groups: dict[tuple[str, float, str, str], list[dict[str, Any]]] = {}
+    for r in results:
+        groups.setdefault((r["world_type"], r["speed_m_s"], r["controller"], r["condition"]), []).append(r)
+    out = []
+    for (w, v, c, cond), rs in sorted(groups.items(), key=lambda kv: _order(kv[0])):
+        n = len(rs)
+        clear = [r["min_clearance_m"] for r in rs if r.get("min_clearance_m") is not None]
+        ttg = [r["time_to_goal_s"] for r in rs if r["success"] and r.get("time_to_goal_s") is not None]
+        cbf = [r["cbf_negative_fraction"] for r in rs if r.get("cbf_negative_fraction") is not None]
+        p95 = [r["solve_ms_p95"] for r in rs if r.get("solve_ms_p95") is not None]
+        out.append(
+            {
+                "world_type": w,
+                "speed_m_s": v,
+                "controller": c,
+                "condition": cond,
+                "flights": n,
+                "success_rate": sum(r["success"] for r in rs) / n,
+                "collision_rate": sum(r["collided"] for r in rs) / n,
+                "timeout_rate": sum(r["timeout"] for r in rs) / n,
+                "crashes": sum(1 for r in rs if "crash" in r),
+                "clearance_median_m": float(np.median(clear)) if clear else None,
+                "clearance_min_m": float(np.min(clear)) if clear else None,
+                "time_to_goal_median_s": float(np.median(ttg)) if ttg else None,
+                "cbf_negative_fraction": float(np.mean(cbf)) if cbf else None,
+                "solve_ms_median": float(np.median([r["solve_ms_median"] for r in rs if r.get("solve_ms_median")]))
+                if p95
+                else None,
+                "solve_ms_p95": float(np.median(p95)) if p95 else None,
+                "solve_ms_max": float(max(r["solve_ms_max"] for r in rs if r.get("solve_ms_max"))) if p95 else None,
+            }
+        )
+    return out
+
+
+def _order(k: tuple[str, float, str, str]) -> tuple[int, int, float, int]:
+    w, v, c, cond = k
+    wi = WORLD_TYPES.index(w) if w in WORLD_TYPES else 99
+    ci = CONTROLLERS.index(c) if c in CONTROLLERS else 99
+    di = CONDITIONS.index(cond) if cond in CONDITIONS else 99
+    return (di, wi, v, ci)
+
+
+def print_table(cs: Sequence[dict[str, Any]]) -> str:
+    def f(x: float | None, nd: int = 2) -> str:
+        return "-" if x is None else f"{x:.{nd}f}"
+
+    rows = [
+        [
+            c["condition"],
+            c["world_type"],
+            f"{c['speed_m_s']:g}",
+            c["controller"],
+            c["flights"],
+            f"{100 * c['success_rate']:.0f}%",
+            f"{100 * c['collision_rate']:.0f}%",
+            f"{100 * c['timeout_rate']:.0f}%",
+            f(c["clearance_median_m"]),
+            f(c["clearance_min_m"]),
+            f(c["time_to_goal_median_s"], 1),
+            f(c["cbf_negative_fraction"], 3),
+            f(c["solve_ms_p95"]),
+        ]
+        for c in cs
+    ]
+    text = table(
+        rows,
+        [
+            "condition",
+            "world",
+            "m/s",
+            "controller",
+            "n",
+            "success",
+            "collide",
+            "timeout",
+            "clear med m",
+            "clear min m",
+            "t goal s",
+            "h<0 frac",
+            "solve p95 ms",
+        ],
+    )
+    print(text)
+    return text
+
+
+def plot(cs: Sequence[dict[str, Any]], results: Sequence[dict[str, Any]], out_dir: Path) -> list[Path]:
+    """success_vs_speed.png (per world type, per controller; conditions on their own panel) and
+    clearance.png (min clearance per flight, per controller and speed, nominal, all worlds)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    nominal = [c for c in cs if c["condition"] == "nominal"]
+    worlds = [w for w in WORLD_TYPES if any(c["world_type"] == w for c in nominal)]
+    conds = [c for c in cs if c["condition"] != "nominal"]
+    panels = len(worlds) + (1 if conds else 0)
+    ncol = min(3, panels)
+    nrow = math.ceil(panels / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 3.4 * nrow), squeeze=False)
+    for ax, w in zip(axes.flat, worlds, strict=False):
+        for ctrl in CONTROLLERS:
+            pts = sorted(
+                (c["speed_m_s"], c["success_rate"]) for c in nominal if c["world_type"] == w and c["controller"] == ctrl
+            )
+            if pts:
+                ax.plot(*zip(*pts, strict=True), marker="o", label=ctrl)
+        ax.set_title(w)
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_xlabel("cruise speed, m/s")
+        ax.set_ylabel("success rate")
+        ax.grid(alpha=0.3)
+    if conds:
+        ax = axes.flat[len(worlds)]
+        for ctrl, cond in sorted({(c["controller"], c["condition"]) for c in conds}):
+            for src in (conds, nominal):
+                pts = sorted(
+                    (c["speed_m_s"], c["success_rate"])
+                    for c in src
+                    if c["controller"] == ctrl
+                    and c["condition"] == cond
+                    and c["world_type"] in {x["world_type"] for x in conds}
+                )
+                if pts:
+                    ax.plot(*zip(*pts, strict=True), marker="s", linestyle="--", label=f"{ctrl} {cond}")
+        ax.set_title("conditions (" + ", ".join(sorted({c["world_type"] for c in conds})) + ")")
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_xlabel("cruise speed, m/s")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    for ax in list(axes.flat)[panels:]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=8)
+    fig.suptitle("rnav bench flights: success (goal reached, no collision)")
+    fig.tight_layout()
+    p = out_dir / "success_vs_speed.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    speeds = sorted({r["speed_m_s"] for r in results})
+    fig, axes = plt.subplots(1, len(speeds), figsize=(3.2 * len(speeds), 3.6), squeeze=False, sharey=True)
+    for ax, v in zip(axes.flat, speeds, strict=True):
+        data, labels = [], []
+        for ctrl in CONTROLLERS:
+            xs = [
+                r["min_clearance_m"]
+                for r in results
+                if r["speed_m_s"] == v
+                and r["controller"] == ctrl
+                and r["condition"] == "nominal"
+                and r.get("min_clearance_m") is not None
+            ]
+            if xs:
+                data.append(xs)
+                labels.append(ctrl.replace("_", "\n"))
+        if data:
+            ax.boxplot(data, tick_labels=labels)
+        ax.axhline(0.0, color="r", lw=0.8)
+        ax.set_title(f"{v:g} m/s")
+        ax.tick_params(axis="x", labelsize=7)
+    axes.flat[0].set_ylabel("min clearance per flight, m (< 0: contact)")
+    fig.suptitle("clearance, nominal condition, all worlds")
+    fig.tight_layout()
+    p = out_dir / "clearance.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+    return paths
+
+
+def run(
+    json_path: str | Path | None,
+    out_dir: str | Path = "out/bench/flights",
+    workers: int | None = None,
+    quick: bool = False,
+    seeds: int | None = None,
+    only: dict[str, Sequence[Any]] | None = None,
+    base_config: str = "sim",
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Fly the grid (or the quick subset), print the table, write JSON, table and plots."""
+    grid = QUICK if quick else Grid()
+    if seeds is not None:
+        grid = Grid(**{**asdict(grid), "seeds": tuple(range(seeds))})
+    if only:
+        grid = Grid(**{**asdict(grid), **{k: tuple(v) for k, v in only.items()}})
+    for name, allowed in (
+        ("world_types", WORLD_TYPES),
+        ("controllers", CONTROLLERS),
+        ("conditions", CONDITIONS),
+    ):
+        bad = [x for x in getattr(grid, name) if x not in allowed]
+        if bad:
+            raise ValueError(f"unknown {name}: {', '.join(map(str, bad))}; one of {', '.join(allowed)}")
+    specs = grid.specs()
+    out = Path(out_dir)
+    workers = workers or os.cpu_count() or 1
+    t0 = time.perf_counter()
+    print(f"rnav bench flights: {len(specs)} flights, {workers} workers, results in {out}/")
+    results = fly_all(specs, out, workers, base_config, progress)
+    cs = cells(results)
+    text = print_table(cs)
+    (out / "table.txt").write_text(text + "\n")
+    plots = plot(cs, results, out)
+    data = {
+        "machine": machine(),
+        "rnav_version": __version__,
+        "quick": quick,
+        "grid": {k: list(v) for k, v in asdict(grid).items()},
+        "definition": "success: goal (1 m) reached without collision within 2 L / v + 20 s; clearance: "
+        "ground-truth distance from the body sphere to the nearest surface; lock-step simulation, D435i "
+        "artefacts on, simulated depth network",
+        "flights": len(results),
+        "wall_s": time.perf_counter() - t0,
+        "cells": cs,
+        "plots": [str(p) for p in plots],
+    }
+    write_json(json_path if json_path is not None else out / "flights.json", data)
+    return data

@@ -1,0 +1,98 @@
+"""rnav bench flights: scenarios, settings per controller and condition, determinism, resume, cells."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.bench import flights as B
+from app.settings import load_settings
+
+
+def test_scenarios_are_fixed_by_the_seed() -> None:
+    for wt in B.WORLD_TYPES:
+        w1, g1 = B.scenario(wt, 3)
+        w2, g2 = B.scenario(wt, 3)
+        np.testing.assert_array_equal(w1.cylinders, w2.cylinders)
+        np.testing.assert_array_equal(g1, g2)
+        assert 30.0 <= g1[0] <= 40.0 and g1[2] == -B.ALTITUDE_M
+        # Take-off and goal are clear of obstacles.
+        assert w1.distance(np.array([0.0, 0.0, -1.5])) > 1.0
+        assert w1.distance(g1) > 1.0
+    a, _ = B.scenario("forest_medium", 0)
+    b, _ = B.scenario("forest_medium", 1)
+    assert not np.array_equal(a.cylinders, b.cylinders)
+    n = [
+        len(B.scenario(w, 0)[0].cylinders) / B.goal_distance_m(w, 0)
+        for w in ("forest_sparse", "forest_medium", "forest_dense")
+    ]
+    assert n[0] < n[1] < n[2]
+
+
+def test_settings_per_controller_and_condition() -> None:
+    base = load_settings("sim")
+    s = B.settings_for(B.FlightSpec("poles", 3.0, "rnav_fixed_weights", "no_net", 0), base)
+    assert s.nmpc.adaptive_weights is False and s.perception.depth_net.backend == "none"
+    s = B.settings_for(B.FlightSpec("poles", 3.0, "cbf_qp", "wind_mass", 1), base)
+    assert s.runtime.controller == "cbf_qp" and s.sim.wind_gust_std_m_s > 0 and s.sim.controller_mass_scale == 0.9
+    s = B.settings_for(B.FlightSpec("poles", 3.0, "rnav", "nominal", 0), base)
+    assert s == base
+    with pytest.raises(ValueError, match="unknown controller"):
+        B.settings_for(B.FlightSpec("poles", 3.0, "magic", "nominal", 0), base)
+    specs = B.Grid().specs()
+    assert len({s.key for s in specs}) == len(specs)
+    assert {s.condition for s in specs} == set(B.CONDITIONS)
+    assert all(s.world_type == "forest_medium" for s in specs if s.condition != "nominal")
+
+
+SPECS = [
+    B.FlightSpec("forest_sparse", 5.0, "rnav", "nominal", 0),
+    B.FlightSpec("poles", 5.0, "tracking", "nominal", 0),
+]
+
+
+@pytest.mark.slow
+def test_flights_are_deterministic_across_worker_counts_and_resume(tmp_path: Path, monkeypatch) -> None:
+    one = B.fly_all(SPECS, tmp_path / "w1", workers=1, progress=False)
+    two = B.fly_all(SPECS, tmp_path / "w2", workers=2, progress=False)
+    for a, b in zip(one, two, strict=True):
+        assert "crash" not in a, a
+        for k in ("success", "collided", "timeout", "min_clearance_m", "time_to_goal_s", "sim_time_s"):
+            assert a[k] == b[k], (a["key"], k)
+    by = {r["controller"]: r for r in one}
+    assert by["rnav"]["success"] and by["rnav"]["min_clearance_m"] > 0
+    assert by["tracking"]["collided"]  # no avoidance: the floor of the benchmark
+    # Resume: nothing is flown again.
+    monkeypatch.setattr(B, "_run_one", lambda *a: pytest.fail("flew a finished flight again"))
+    again = B.fly_all(SPECS, tmp_path / "w1", workers=1, progress=False)
+    assert [r["key"] for r in again] == [s.key for s in SPECS]
+    assert len((tmp_path / "w1" / "flights.jsonl").read_text().splitlines()) == 2
+    cs = B.cells(one)
+    keys = {
+        "world_type",
+        "speed_m_s",
+        "controller",
+        "condition",
+        "flights",
+        "success_rate",
+        "collision_rate",
+        "timeout_rate",
+        "clearance_median_m",
+        "clearance_min_m",
+        "time_to_goal_median_s",
+        "cbf_negative_fraction",
+        "solve_ms_p95",
+    }
+    assert all(keys <= set(c) for c in cs) and len(cs) == 2
+    assert json.dumps(cs)  # JSON-ready
+    paths = B.plot(cs, one, tmp_path)
+    assert all(p.stat().st_size > 1000 for p in paths)
+
+
+def test_a_cut_line_is_flown_again(tmp_path: Path) -> None:
+    p = tmp_path / "flights.jsonl"
+    p.write_text(json.dumps({"key": "a", "success": True}) + "\n" + '{"key": "b", "succ')
+    assert set(B.load_done(p)) == {"a"}
