@@ -224,6 +224,8 @@ class Runtime:
         self._n_points = 0
         self._net_busy = False
         self._episodes: set[str] = set()
+        self._empty_since: float | None = None
+        self._blind_empty = False
         dn = settings.perception.depth_net
         # Latency charged to the simulated clock for one inference (lock-step); faults change it.
         self.net_latency_s = dn.simulated_latency_ms / 1e3 if net is not None and net.name == "simulated" else 0.0
@@ -258,16 +260,28 @@ class Runtime:
             self.rec.event(self.clock.now(), "fault_end", kind, fault=kind)
 
     def _fresh(self, frame: RgbdFrame, res: PerceptionResult, source: str) -> None:
-        """Count ``res`` as perception unless the frame was blind (mostly corrupt depth)."""
-        limit = self.s.perception.max_corrupt_fraction
-        blind = res.corrupt_fraction > limit
+        """Count ``res`` as perception unless the frame was blind: mostly corrupt depth, or
+        (if configured) no valid depth for longer than ``perception.empty_depth_blind_s``."""
+        p = self.s.perception
+        blind = res.corrupt_fraction > p.max_corrupt_fraction
         if source == "raw":
             self._episode(
                 "depth_corrupt",
                 blind,
-                f"{res.corrupt_fraction * 100:.0f} % corrupt depth pixels (> {limit * 100:.0f} %): blind",
+                f"{res.corrupt_fraction * 100:.0f} % corrupt depth pixels (> {p.max_corrupt_fraction * 100:.0f} %)",
             )
-        if blind:
+            if res.valid_fraction > 0.0:
+                self._empty_since = None
+            elif self._empty_since is None:
+                self._empty_since = frame.t_s
+            empty = (
+                p.empty_depth_blind_s is not None
+                and self._empty_since is not None
+                and frame.t_s - self._empty_since > p.empty_depth_blind_s
+            )
+            self._episode("depth_empty", empty, f"no valid depth for over {p.empty_depth_blind_s} s: blind")
+            self._blind_empty = empty
+        if blind or self._blind_empty:
             return
         self._perception_t = frame.t_s if self._perception_t is None else max(self._perception_t, frame.t_s)
 

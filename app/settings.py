@@ -135,6 +135,13 @@ class PerceptionSettings(_Strict):
         "saturated) is blind: it does not count as fresh perception, so the vehicle brakes (zero, the "
         "sensor's no-data value, is not corrupt: it reads nothing within range, as in open space)",
     )
+    empty_depth_blind_s: float | None = Field(
+        None,
+        gt=0,
+        description="sensed depth with no valid pixel for longer than this is blind too (a covered or "
+        "failed sensor), s; null = never: with the D435i's 3 m range an empty frame is normal in the "
+        "open (half the frames of the simulated forest flights, runs up to 2.1 s at 3 m/s)",
+    )
     depth_net: DepthNetSettings = DepthNetSettings()
     completion: CompletionSettings = CompletionSettings()
 

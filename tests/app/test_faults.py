@@ -104,3 +104,20 @@ def test_goal_inside_an_obstacle_holds_then_lands(sim_settings: Settings) -> Non
     assert not res.summary["collided"]
     assert res.summary["mission_state"] == "aborted" and "no_progress" in res.summary["faults"]
     assert not res.sim.autopilot.armed and res.sim.autopilot.plant.on_ground
+
+
+def test_empty_depth_brakes_and_lands_when_configured() -> None:
+    """perception.empty_depth_blind_s set: a sensor that reads nothing for good is blind."""
+    import dataclasses
+
+    s = load_settings("sim").with_overrides({"perception": {"empty_depth_blind_s": 0.5}})
+    fault = dataclasses.replace(FAULTS["depth_empty"], duration_s=None, revert=None)
+    res = _fly(fault, s)
+    ev = res.recorder.events
+    assert not res.summary["collided"]
+    assert "depth_empty" in res.summary["faults"]
+    t_inj = next(e["t_s"] for e in ev if e["kind"] == "inject")
+    brakes = [e["t_s"] - t_inj for e in ev if e["kind"] == "action" and e["detail"].endswith("->brake")]
+    assert any(0.5 < dt < 0.5 + 0.25 + 0.1 for dt in brakes), brakes  # empty 0.5 s, then stale 0.25 s
+    assert res.summary["mission_state"] == "aborted"
+    assert not res.sim.autopilot.armed and res.sim.autopilot.plant.on_ground
