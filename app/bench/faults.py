@@ -8,10 +8,12 @@ whether the mission ended as defined (recovered, or stopped safely). ``none`` is
 flights without a fault: the reference. The process faults (SIGKILL, SIGTERM) are flown
 against ``rnav mock-px4`` in real time. Bad inputs: generated invalid missions and settings
 (:mod:`app.badinput`) through the real loaders, and malformed MAVLink into the mock autopilot.
+Resumable: flights already in ``faults.jsonl`` are not flown again.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -218,11 +220,16 @@ def bad_inputs(seed: int = 0, n_random: int = 150, n_mavlink: int = 600) -> dict
 
 
 # --------------------------------------------------------------------------- the run
-def _summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
+def _summarise(rows: list[dict[str, Any]], reference: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """Per fault. ``collisions_caused``: collided where the same seed without the fault did not
+    (the reference flight already collides on some seeds: those are not the fault's)."""
     react = [r["reaction_ms"] for r in rows if r.get("reaction_ms") is not None]
     return {
         "flights": len(rows),
         "collisions": sum(bool(r.get("collided")) for r in rows),
+        "collisions_caused": sum(
+            bool(r.get("collided")) and not bool(reference.get(r["seed"], {}).get("collided")) for r in rows
+        ),
         "crashes": sum(bool(r.get("crashed")) for r in rows),
         "safe_response": sum(bool(r.get("safe_response")) for r in rows),
         "outcome_as_defined": sum(bool(r.get("outcome_as_defined")) for r in rows),
@@ -257,14 +264,26 @@ def run(
     )
     if only:
         proc_jobs = [(n, s) for n in ("sigkill", "sigterm") if n in only for s in range(min(2, n_seeds))]
+    # Resumable: flights already in faults.jsonl (same fault, seed) are not flown again.
+    log_path = out / "faults.jsonl"
+    done: dict[tuple[str, int], dict[str, Any]] = {}
+    if log_path.exists():
+        for line in log_path.read_text().splitlines():
+            with contextlib.suppress(json.JSONDecodeError, KeyError):
+                r = json.loads(line)
+                done[(r["fault"], int(r["seed"]))] = r
     rows: dict[str, list[dict[str, Any]]] = {}
-    with (out / "faults.jsonl").open("w") as f:
+    with log_path.open("a") as f:
         for name, seed in tqdm(jobs + proc_jobs, unit="flight", dynamic_ncols=True):
-            r = fly_process_fault(name, seed) if name in ("sigkill", "sigterm") else fly_with_fault(name, seed)
+            if (name, seed) in done:
+                r = done[(name, seed)]
+            else:
+                r = fly_process_fault(name, seed) if name in ("sigkill", "sigterm") else fly_with_fault(name, seed)
+                f.write(json.dumps(r, default=str) + "\n")
+                f.flush()
             rows.setdefault(name, []).append(r)
-            f.write(json.dumps(r, default=str) + "\n")
-            f.flush()
-    faults = {name: _summarise(rs) for name, rs in rows.items()}
+    reference = {int(r["seed"]): r for r in rows.get("none", [])}
+    faults = {name: _summarise(rs, reference) for name, rs in rows.items()}
     bad = bad_inputs(0, 40 if quick else 150, 200 if quick else 600)
     from app.faults import FAULTS as F
 
@@ -276,6 +295,7 @@ def run(
             else ("reference: no fault" if name == "none" else "autopilot's failsafe / clean hand-over"),
             d["flights"],
             d["collisions"],
+            d["collisions_caused"] if name != "none" else "-",
             d["crashes"],
             f"{d['safe_response']}/{d['flights']}" if name != "none" and (name not in F or F[name].safe) else "-",
             f"{d['outcome_as_defined']}/{d['flights']}",
@@ -291,6 +311,7 @@ def run(
             "defined response",
             "flights",
             "collisions",
+            "caused",
             "crashes",
             "responded",
             "as defined",

@@ -121,3 +121,17 @@ def test_empty_depth_brakes_and_lands_when_configured() -> None:
     assert any(0.5 < dt < 0.5 + 0.25 + 0.1 for dt in brakes), brakes  # empty 0.5 s, then stale 0.25 s
     assert res.summary["mission_state"] == "aborted"
     assert not res.sim.autopilot.armed and res.sim.autopilot.plant.on_ground
+
+
+def test_bench_counts_only_the_collisions_a_fault_causes() -> None:
+    from app.bench.faults import _summarise
+
+    reference = {0: {"seed": 0, "collided": True}, 1: {"seed": 1, "collided": False}}
+    rows = [
+        {"fault": "x", "seed": 0, "collided": True, "reaction_ms": 10.0},
+        {"fault": "x", "seed": 1, "collided": True, "reaction_ms": 30.0},
+        {"fault": "x", "seed": 2, "collided": False, "reaction_ms": None},
+    ]
+    d = _summarise(rows, reference)
+    assert d["flights"] == 3 and d["collisions"] == 2 and d["collisions_caused"] == 1
+    assert d["reaction_ms_median"] == 20.0 and d["reaction_ms_max"] == 30.0
