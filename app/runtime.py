@@ -360,7 +360,8 @@ class Runtime:
     # ------------------------------------------------------------------ reference
     def _reference(self, now: float, state: VehicleState, dt_ctrl: float) -> tuple[NmpcReference, np.ndarray]:
         N, dt = self.cfg.horizon_steps, self.cfg.dt_s
-        if self._table is not None and self.state == MissionState.FLYING:
+        braking = self._action in (Action.BRAKE, Action.BRAKE_FALLBACK)
+        if self._table is not None and self.state == MissionState.FLYING and not braking:
             # Governor: the reference waits for the vehicle when it falls behind (avoidance),
             # and catches up when the vehicle is ahead of it (never holds it back: a frozen
             # reference behind the vehicle is a deadlock).
@@ -370,6 +371,8 @@ class Runtime:
             xr, _ = self._table.lookup(ts)
             _, ur = self._table.lookup(ts - dt)
             return NmpcReference(xr, ur), xr[0, 0:3]
+        # Holding (before and after the mission's flight) or braking: to rest at the hold
+        # point (braking: the stop point ahead), the obstacles still constrained.
         hold = self._hold_point if self._hold_point is not None else state.p_world_m
         xr = np.zeros((N, 13))
         xr[:, 0:3] = hold

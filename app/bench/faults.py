@@ -110,11 +110,11 @@ def fly_process_fault(sig: str, seed: int) -> dict[str, Any]:
             proc = subprocess.Popen(
                 [
                     *(sys.executable, "-m", "app", "fly", "--mission", str(mission_path), "--config", str(cfg)),
-                    *("--camera", "mock", "--world", str(world_path), "--seed", str(seed), "--out", str(tmp / "f")),
+                    *("--camera", "mock", "--world", str(world_path), "--out", str(tmp / "f")),
                     *("-q", "--no-report"),
                 ],
                 stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
+                stderr=(tmp / "fly.err").open("w"),  # a file: a pipe nobody reads would block rnav
             )
             t_end = time.monotonic() + 90
             while time.monotonic() < t_end and proc.poll() is None:
@@ -122,7 +122,8 @@ def fly_process_fault(sig: str, seed: int) -> dict[str, Any]:
                 if truth_path.exists() and any(m == "offboard" for _t, m in read_truth(truth_path)["modes"]):
                     break
             if proc.poll() is not None:
-                return {"fault": sig, "seed": seed, "crashed": True, "error": "rnav fly ended before offboard"}
+                err = (tmp / "fly.err").read_text()[-300:]
+                return {"fault": sig, "seed": seed, "crashed": True, "error": f"rnav fly ended before offboard: {err}"}
             time.sleep(2.0)
             t_sig_unix = time.time()
             proc.send_signal(signal.SIGKILL if sig == "sigkill" else signal.SIGTERM)

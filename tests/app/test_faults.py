@@ -39,6 +39,15 @@ def _ap_events(res: SimResult) -> list[dict]:
     return [{"t_s": e.t_s, "kind": e.kind, "detail": e.detail} for e in res.sim.autopilot.events]
 
 
+def _speed_at(res: SimResult, t_s: float) -> float:
+    """Ground-truth speed in the flight record at ``t_s``, m/s."""
+    from app.record import COLUMNS
+
+    i_t, i_v = COLUMNS.index("t_s"), [COLUMNS.index(c) for c in ("vn_m_s", "ve_m_s", "vd_m_s")]
+    row = min(res.recorder.rows, key=lambda r: abs(r[i_t] - t_s))
+    return math.sqrt(sum(row[i] ** 2 for i in i_v))
+
+
 LOCKSTEP = [n for n, f in FAULTS.items() if not f.realtime]
 
 
@@ -73,6 +82,9 @@ def test_fault_gets_its_defined_response(name: str) -> None:
         assert res.sim.autopilot.mode.value == "position"  # the pilot keeps the vehicle
     if name in ("camera_stop", "depth_blind"):
         assert not res.sim.autopilot.armed and res.sim.autopilot.plant.on_ground  # braked, then landed
+        # Braking means stopping: 1.5 s after the brake (from 3 m/s) the vehicle is nearly at rest.
+        t_brake = next(e["t_s"] for e in ev if e["kind"] == "action" and e["detail"].endswith("->brake"))
+        assert _speed_at(res, t_brake + 1.5) < 0.3, _speed_at(res, t_brake + 1.5)
 
 
 @pytest.mark.slow
