@@ -435,13 +435,21 @@ def plot(cs: Sequence[dict[str, Any]], results: Sequence[dict[str, Any]], out_di
     ncol = min(3, panels)
     nrow = math.ceil(panels / ncol)
     fig, axes = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 3.4 * nrow), squeeze=False)
+    # Controllers are drawn slightly apart in speed, with their own marker, so equal rates
+    # (common: 3 seeds give 0, 1/3, 2/3, 1) do not hide each other.
+    style = {
+        c: (m, (i - (len(CONTROLLERS) - 1) / 2) * 0.15)
+        for i, (c, m) in enumerate(zip(CONTROLLERS, "osD^", strict=False))
+    }
     for ax, w in zip(axes.flat, worlds, strict=False):
         for ctrl in CONTROLLERS:
             pts = sorted(
                 (c["speed_m_s"], c["success_rate"]) for c in nominal if c["world_type"] == w and c["controller"] == ctrl
             )
             if pts:
-                ax.plot(*zip(*pts, strict=True), marker="o", label=ctrl)
+                marker, dx = style.get(ctrl, ("o", 0.0))
+                xs, ys = zip(*pts, strict=True)
+                ax.plot([x + dx for x in xs], ys, marker=marker, label=ctrl)
         ax.set_title(w)
         ax.set_ylim(-0.05, 1.05)
         ax.set_xlabel("cruise speed, m/s")
@@ -449,17 +457,18 @@ def plot(cs: Sequence[dict[str, Any]], results: Sequence[dict[str, Any]], out_di
         ax.grid(alpha=0.3)
     if conds:
         ax = axes.flat[len(worlds)]
+        cond_worlds = {x["world_type"] for x in conds}
         for ctrl, cond in sorted({(c["controller"], c["condition"]) for c in conds}):
-            for src in (conds, nominal):
-                pts = sorted(
-                    (c["speed_m_s"], c["success_rate"])
-                    for c in src
-                    if c["controller"] == ctrl
-                    and c["condition"] == cond
-                    and c["world_type"] in {x["world_type"] for x in conds}
-                )
-                if pts:
-                    ax.plot(*zip(*pts, strict=True), marker="s", linestyle="--", label=f"{ctrl} {cond}")
+            pts = sorted(
+                (c["speed_m_s"], c["success_rate"])
+                for c in conds
+                if c["controller"] == ctrl and c["condition"] == cond and c["world_type"] in cond_worlds
+            )
+            if pts:
+                marker, dx = style.get(ctrl, ("o", 0.0))
+                xs, ys = zip(*pts, strict=True)
+                ls = "--" if cond == "wind_mass" else ":"
+                ax.plot([x + dx for x in xs], ys, marker=marker, linestyle=ls, label=f"{ctrl} {cond}")
         ax.set_title("conditions (" + ", ".join(sorted({c["world_type"] for c in conds})) + ")")
         ax.set_ylim(-0.05, 1.05)
         ax.set_xlabel("cruise speed, m/s")
