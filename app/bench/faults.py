@@ -286,19 +286,19 @@ def run(
     reference = {int(r["seed"]): r for r in rows.get("none", [])}
     faults = {name: _summarise(rs, reference) for name, rs in rows.items()}
     bad = bad_inputs(0, 40 if quick else 150, 200 if quick else 600)
-    from app.faults import FAULTS as F
-
     table_rows = [
         [
             name,
-            F[name].response[:60]
-            if name in F
+            FAULTS[name].response[:60]
+            if name in FAULTS
             else ("reference: no fault" if name == "none" else "autopilot's failsafe / clean hand-over"),
             d["flights"],
             d["collisions"],
             d["collisions_caused"] if name != "none" else "-",
             d["crashes"],
-            f"{d['safe_response']}/{d['flights']}" if name != "none" and (name not in F or F[name].safe) else "-",
+            f"{d['safe_response']}/{d['flights']}"
+            if name != "none" and (name not in FAULTS or FAULTS[name].safe)
+            else "-",
             f"{d['outcome_as_defined']}/{d['flights']}",
             "-" if d["reaction_ms_median"] is None else f"{d['reaction_ms_median']:.0f}",
             "-" if d["reaction_ms_max"] is None else f"{d['reaction_ms_max']:.0f}",

@@ -419,6 +419,15 @@ def print_table(cs: Sequence[dict[str, Any]]) -> str:
     return text
 
 
+def _save(fig: Any, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot(cs: Sequence[dict[str, Any]], results: Sequence[dict[str, Any]], out_dir: Path) -> list[Path]:
     """success_vs_speed.png (per world type, per controller; conditions on their own panel) and
     clearance.png (min clearance per flight, per controller and speed, nominal, all worlds)."""
@@ -478,11 +487,7 @@ def plot(cs: Sequence[dict[str, Any]], results: Sequence[dict[str, Any]], out_di
         ax.axis("off")
     axes.flat[0].legend(fontsize=8)
     fig.suptitle("rnav bench flights: success (goal reached, no collision)")
-    fig.tight_layout()
-    p = out_dir / "success_vs_speed.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(_save(fig, out_dir / "success_vs_speed.png"))
 
     speeds = sorted({r["speed_m_s"] for r in results})
     fig, axes = plt.subplots(1, len(speeds), figsize=(3.2 * len(speeds), 3.6), squeeze=False, sharey=True)
@@ -507,11 +512,7 @@ def plot(cs: Sequence[dict[str, Any]], results: Sequence[dict[str, Any]], out_di
         ax.tick_params(axis="x", labelsize=7)
     axes.flat[0].set_ylabel("min clearance per flight, m (< 0: contact)")
     fig.suptitle("clearance, nominal condition, all worlds")
-    fig.tight_layout()
-    p = out_dir / "clearance.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(_save(fig, out_dir / "clearance.png"))
     return paths
 
 

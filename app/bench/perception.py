@@ -162,6 +162,17 @@ def _tiny_or_vits(encoder: str = "vits") -> Any:
     return DepthAnythingForDepthEstimation(depth_anything_config(encoder)).eval()  # type: ignore[arg-type]
 
 
+def _time_calls(fn: Any, arg: Any, n: int) -> dict[str, float]:
+    """``fn(arg)`` once to warm up, then ``n`` timed calls: :func:`stats_ms` of them."""
+    fn(arg)
+    ts = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn(arg)
+        ts.append(time.perf_counter() - t0)
+    return stats_ms(ts)
+
+
 def bench_network(iters: dict[str, int], tmpdir: str) -> dict[str, Any]:
     import torch
 
@@ -175,13 +186,7 @@ def bench_network(iters: dict[str, int], tmpdir: str) -> dict[str, Any]:
         rgb = np.random.default_rng(0).integers(0, 255, (h, w, 3), dtype=np.uint8)
         size = (w + (14 - w % 14) % 14, h + (14 - h % 14) % 14)
         tnet = DepthAnythingNet(None, device=device, input_size=size, model=model)  # type: ignore[arg-type]
-        tnet.relative_depth(rgb)
-        ts = []
-        for _ in range(iters[f"{w}x{h}"]):
-            t0 = time.perf_counter()
-            tnet.relative_depth(rgb)
-            ts.append(time.perf_counter() - t0)
-        st = stats_ms(ts)
+        st = _time_calls(tnet.relative_depth, rgb, iters[f"{w}x{h}"])
         out[f"depth_anything_v2@{w}x{h}"] = {
             "median_ms": st["median_ms"],
             "p95_ms": st["p95_ms"],
@@ -192,13 +197,7 @@ def bench_network(iters: dict[str, int], tmpdir: str) -> dict[str, Any]:
         }
         path = export_onnx(model.to("cpu"), os.path.join(tmpdir, f"da_vits_{w}x{h}.onnx"), input_size=size)
         onet = OnnxDepthNet(path)
-        onet.relative_depth(rgb)
-        ts = []
-        for _ in range(iters[f"{w}x{h}"]):
-            t0 = time.perf_counter()
-            onet.relative_depth(rgb)
-            ts.append(time.perf_counter() - t0)
-        st = stats_ms(ts)
+        st = _time_calls(onet.relative_depth, rgb, iters[f"{w}x{h}"])
         out[f"onnx@{w}x{h}"] = {
             "median_ms": st["median_ms"],
             "p95_ms": st["p95_ms"],

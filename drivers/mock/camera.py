@@ -15,7 +15,40 @@ from drivers.slot import LatestSlot
 from sitl.sim import Simulation
 
 
-class MockCamera:
+class _SlotCamera:
+    """What both mock cameras share: a frame loop task (``_run``) filling a newest-only slot."""
+
+    task_name = "camera"
+
+    def __init__(self, clock: Clock, period_s: float) -> None:
+        self.clock = clock
+        self.period_s = period_s
+        self._slot: LatestSlot[RgbdFrame] = LatestSlot()
+        self._task: asyncio.Task[None] | None = None
+        self._seq = 0
+
+    async def _run(self) -> None:
+        raise NotImplementedError
+
+    async def start(self) -> None:
+        if self._task is None:
+            self._task = asyncio.create_task(self._run(), name=self.task_name)
+
+    def latest(self) -> RgbdFrame | None:
+        return self._slot.latest()
+
+    async def wait_frame(self, after_seq: int, timeout_s: float) -> RgbdFrame | None:
+        return await self._slot.wait_newer(after_seq, timeout_s, key=lambda f: f.seq)
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+
+
+class MockCamera(_SlotCamera):
     """RgbdCamera over :class:`sitl.sim.Simulation`.
 
     Parameters
@@ -26,13 +59,12 @@ class MockCamera:
     latency_s : exposure-to-delivery delay, s.
     """
 
+    task_name = "mock-camera"
+
     def __init__(self, sim: Simulation, clock: Clock, rate_hz: float = 60.0, latency_s: float = 0.01) -> None:
-        self.sim, self.clock = sim, clock
-        self.period_s = 1.0 / rate_hz
+        super().__init__(clock, 1.0 / rate_hz)
+        self.sim = sim
         self.latency_s = latency_s
-        self._slot: LatestSlot[RgbdFrame] = LatestSlot()
-        self._task: asyncio.Task[None] | None = None
-        self._seq = 0
         # Fault hooks: frames stop (paused) or are held back and released together (burst).
         self.paused = False
         self.extra_delay_s = 0.0
@@ -41,10 +73,6 @@ class MockCamera:
     @property
     def intrinsics(self) -> CameraIntrinsics:
         return self.sim.intrinsics
-
-    async def start(self) -> None:
-        if self._task is None:
-            self._task = asyncio.create_task(self._run(), name="mock-camera")
 
     async def _run(self) -> None:
         t_next = self.clock.now()
@@ -63,21 +91,8 @@ class MockCamera:
             else:
                 self._slot.put(frame)
 
-    def latest(self) -> RgbdFrame | None:
-        return self._slot.latest()
 
-    async def wait_frame(self, after_seq: int, timeout_s: float) -> RgbdFrame | None:
-        return await self._slot.wait_newer(after_seq, timeout_s, key=lambda f: f.seq)
-
-    async def stop(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
-            self._task = None
-
-
-class PoseCamera:
+class PoseCamera(_SlotCamera):
     """A mock camera for a vehicle simulated elsewhere (``rnav mock-px4``, PX4 SITL).
 
     It renders ``world`` at the camera rate from the pose ``pose_source()`` returns (the
@@ -94,13 +109,15 @@ class PoseCamera:
     seed : sensor noise.
     """
 
+    task_name = "pose-camera"
+
     def __init__(self, world, settings, clock: Clock, pose_source, seed: int = 0) -> None:
         import numpy as np
 
         from sitl.render import Renderer
         from sitl.sensor import D435iModel, SimulatedDepthNet
 
-        self.clock = clock
+        super().__init__(clock, 1.0 / settings.camera.rate_hz)
         self.settings = settings
         self._intr = settings.camera.camera_intrinsics()
         self._extr = settings.camera.camera_extrinsics()
@@ -108,10 +125,6 @@ class PoseCamera:
         self.sensor = D435iModel(settings.sim.artifacts, np.random.default_rng(seed + 2))
         self.depth_net = SimulatedDepthNet(settings.sim.depth_net, np.random.default_rng(seed + 3))
         self.pose_source = pose_source
-        self.period_s = 1.0 / settings.camera.rate_hz
-        self._slot: LatestSlot[RgbdFrame] = LatestSlot()
-        self._task: asyncio.Task[None] | None = None
-        self._seq = 0
 
     @property
     def intrinsics(self) -> CameraIntrinsics:
@@ -126,10 +139,6 @@ class PoseCamera:
         depth = self.sensor.sense(view.depth_m)
         return RgbdFrame(state.t_s, seq, view.rgb, depth, self._intr, device_t_s=state.t_s, truth_depth_m=view.depth_m)
 
-    async def start(self) -> None:
-        if self._task is None:
-            self._task = asyncio.create_task(self._run(), name="pose-camera")
-
     async def _run(self) -> None:
         t_next = self.clock.now()
         while True:
@@ -141,16 +150,3 @@ class PoseCamera:
             self._seq += 1
             frame = await self.clock.offload(self._capture, state, self._seq)
             self._slot.put(frame)
-
-    def latest(self) -> RgbdFrame | None:
-        return self._slot.latest()
-
-    async def wait_frame(self, after_seq: int, timeout_s: float) -> RgbdFrame | None:
-        return await self._slot.wait_newer(after_seq, timeout_s, key=lambda f: f.seq)
-
-    async def stop(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
-            self._task = None
