@@ -191,6 +191,7 @@ class Runtime:
             self.cfg.max_points,
             self.cfg.r_safe_m,
             merge_m=settings.perception.point_merge_m,
+            keep_near_m=settings.perception.point_keep_near_m,
         )
         self.history = StateHistory(1.0)
         self.brake = BrakeController(self.quad, settings.vehicle.hover_thrust)

@@ -112,14 +112,25 @@ class PerceptionSettings(_Strict):
         ge=0,
         description="added to the robot's half size in the size filter, m (0 = the paper's footprint)",
     )
-    min_speed_m_s: float = Field(0.2, ge=0, description="below this speed no pixel is approaching, m/s")
+    min_speed_m_s: float = Field(
+        0.2,
+        ge=0,
+        description="below this speed the vehicle counts as creeping forward at it (a hovering vehicle "
+        "still sees what is in front of it), m/s",
+    )
     max_ttc_s: float = Field(10.0, gt=0, description="points with a larger TTC are not threats, s")
     point_memory_s: float = Field(
-        1.0,
+        3.0,
         ge=0,
         description="risk points of recent frames stay constrained this long, s (0 = last frame only)",
     )
     point_merge_m: float = Field(0.15, gt=0, description="remembered points closer than this are merged, m")
+    point_keep_near_m: float = Field(
+        1.5,
+        ge=0,
+        description="remembered points within this distance of the vehicle are not forgotten (beside the "
+        "vehicle they are out of view and cannot be seen again), m; 0 = forget by age only",
+    )
     ground_ignore_m: float | None = Field(
         0.3,
         ge=0,

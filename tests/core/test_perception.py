@@ -131,6 +131,22 @@ def test_receding_and_slow_pixels_are_not_threats() -> None:
     assert np.isfinite(sideways[:, 200:]).all() and np.isinf(sideways[:, :150]).all()
 
 
+def test_a_hovering_vehicle_still_sees_what_is_ahead() -> None:
+    """Below min_speed the selector takes the vehicle to creep along the optical axis: a
+    pole 1 m in front of a hovering vehicle stays a risk point (TTC = depth / min_speed)."""
+    cfg = SelectorConfig(max_points=5, footprint_margin_m=0.3, min_speed_m_s=0.2)
+    sel = RiskSelector(INTR, camera_extrinsics(), cfg)
+    depth = np.full((240, 320), 0.0, dtype=np.float32)  # nothing in range ...
+    depth[:, 150:170] = 1.0  # ... but a pole straight ahead at 1 m
+    for v in (np.zeros(3), np.array([0.0, 0.05, -0.1])):  # at rest, or drifting back slowly
+        pts, _ = sel.select(depth, v, np.eye(3), np.zeros(3))
+        assert pts and all(150 <= p.pixel_uv[0] < 170 for p in pts)
+        assert min(p.ttc_s for p in pts) == pytest.approx(1.0 / 0.2, rel=0.02)
+    # Moving at speed, the real velocity counts: backing away, nothing approaches.
+    pts, _ = sel.select(depth, np.array([0.0, 0.0, -1.0]), np.eye(3), np.zeros(3))
+    assert pts == []
+
+
 def test_min_pool_keeps_partial_border_cells() -> None:
     t = np.full((20, 30), 9.0, dtype=np.float32)
     t[19, 29] = 1.0  # bottom-right pixel, in a partial cell
@@ -216,6 +232,20 @@ def test_risk_memory_keeps_the_pole_beside_the_vehicle() -> None:
     assert any(np.allclose(p, beside.p_world_m) for p in pts)  # 0.2 m from the margin, not approaching
     assert ttc == pytest.approx(5.0 / 3.0)
     assert len(mem.current(1.5, np.zeros(3), np.zeros(3))[0]) == 0  # forgotten after memory_s
+
+
+def test_risk_memory_keeps_what_is_near_the_vehicle_past_its_age() -> None:
+    """Hovering beside a pole (out of the camera's view): its points are not forgotten while
+    the vehicle is within keep_near_m of them, and are once it has moved away."""
+    mem = RiskMemory(memory_s=1.0, max_points=5, r_safe_m=0.5, keep_near_m=1.5)
+    pole = RiskPoint(np.array([0.0, 0.7, -1.5]), 1.0, (300, 120), 1.0)
+    far = RiskPoint(np.array([6.0, 0.0, -1.5]), 2.0, (160, 120), 6.0)
+    mem.add(0.0, [pole, far])
+    here = np.array([0.0, 0.0, -1.5])
+    pts, _ = mem.current(30.0, here, np.zeros(3))
+    assert len(pts) == 1 and np.allclose(pts[0], pole.p_world_m)  # the far one aged out
+    assert len(mem.current(31.0, here + np.array([3.0, 0, 0]), np.zeros(3))[0]) == 0  # moved on: gone
+    assert len(mem) == 0
 
 
 def test_kernels_match_the_array_formulation(rng: np.random.Generator) -> None:

@@ -2,7 +2,9 @@
 
 T(i, j) = D(i, j) / (v . r(i, j)) with D the completed (optical-axis) depth and r the unit
 ray through the pixel, both in the camera frame; a pixel the vehicle does not approach
-(v . r <= 0) has T = inf, and below a minimum speed nothing approaches.
+(v . r <= 0) has T = inf. Below a minimum speed the selector takes the vehicle to move
+along the optical axis at that speed, so a hovering vehicle keeps what is in front of it
+as risk points (the paper's T, and :func:`ttc_map`, are inf everywhere at rest).
 
 Pooling: the TTC map is cut into P x P cells; partial cells at the right and bottom
 borders are kept (padded with inf), so no border pixel is ignored. In each cell the
@@ -130,8 +132,10 @@ class RiskSelector:
         ttc = self._ttc
         v = np.asarray(v_cam_m_s, dtype=float)
         if float(np.linalg.norm(v)) < cfg.min_speed_m_s:
-            ttc.fill(np.inf)
-            return [], ttc
+            # Hovering or creeping: what lies ahead of the camera still counts as approaching
+            # at min_speed (else a vehicle stopped in front of a pole sees no risk point at
+            # all, its memory drains and nothing keeps it off the pole).
+            v = np.array([0.0, 0.0, cfg.min_speed_m_s])
         depth = np.ascontiguousarray(depth_m, dtype=np.float32)
         ttc_pool(
             depth,
@@ -153,7 +157,7 @@ class RiskSelector:
             return [], ttc
         tk, uk, vk = tmin[keep], us[keep], vs[keep]
         dk = depth_m[vk, uk].astype(np.float64)
-        uc, vc = self.footprint_center(np.asarray(v_cam_m_s, dtype=float))
+        uc, vc = self.footprint_center(v)
         half_x = (cfg.size_m[0] / 2 + cfg.footprint_margin_m) * i.fx / dk
         half_y = (cfg.size_m[1] / 2 + cfg.footprint_margin_m) * i.fy / dk
         inside = (np.abs(uk - uc) <= half_x) & (np.abs(vk - vc) <= half_y)
@@ -195,9 +199,10 @@ class RiskMemory:
         r_safe_m: float = 0.5,
         merge_m: float = 0.15,
         v_floor_m_s: float = 0.5,
+        keep_near_m: float = 0.0,
     ) -> None:
         self.memory_s, self.max_points, self.r_safe_m = memory_s, max_points, r_safe_m
-        self.merge_m, self.v_floor_m_s = merge_m, v_floor_m_s
+        self.merge_m, self.v_floor_m_s, self.keep_near_m = merge_m, v_floor_m_s, keep_near_m
         # One point per merge_m grid cell, the newest: bounded by space, not by frame count.
         self._cells: dict[tuple[int, int, int], tuple[float, FloatArray]] = {}
 
@@ -214,15 +219,27 @@ class RiskMemory:
             self._cells[key] = (t_s, p.p_world_m)  # type: ignore[index]
 
     def current(self, t_s: float, p_world_m: FloatArray, v_world_m_s: FloatArray) -> tuple[FloatArray, float]:
-        """Points (n, 3) to constrain now and their smallest current TTC (inf if none)."""
-        old = [k for k, (t, _) in self._cells.items() if t_s - t > self.memory_s]
-        for k in old:
-            del self._cells[k]
-        if not self._cells or self.max_points == 0:
+        """Points (n, 3) to constrain now and their smallest current TTC (inf if none).
+
+        A point older than ``memory_s`` is forgotten unless it is within ``keep_near_m`` of
+        the vehicle: beside the vehicle it is out of the camera's view and cannot be seen
+        again, and forgetting it is what lets a vehicle hovering next to a pole drift into it.
+        """
+        if not self._cells:
             return np.zeros((0, 3)), math.inf
-        P = np.array([p for _, p in self._cells.values()])
+        keys = list(self._cells)
+        P = np.array([self._cells[k][1] for k in keys])
+        age = t_s - np.array([self._cells[k][0] for k in keys])
         d = P - p_world_m
         dist = np.sqrt((d * d).sum(axis=1))
+        keep = (age <= self.memory_s) | (dist <= self.keep_near_m)
+        if not keep.all():
+            for k, kept in zip(keys, keep, strict=True):
+                if not kept:
+                    del self._cells[k]
+            P, d, dist = P[keep], d[keep], dist[keep]
+        if not len(P) or self.max_points == 0:
+            return np.zeros((0, 3)), math.inf
         closing = (d @ v_world_m_s) / np.maximum(dist, 1e-6)
         ttc = np.where(closing > 1e-3, dist / np.maximum(closing, 1e-3), np.inf)
         score = (dist - self.r_safe_m) / np.maximum(closing, self.v_floor_m_s)
