@@ -201,7 +201,11 @@ class NmpcSettings(_Strict):
     rk4_substeps: int = Field(1, ge=1, le=8)
     q_pos: tuple[float, float, float] = (60.0, 60.0, 80.0)
     q_vel: tuple[float, float, float] = (8.0, 8.0, 8.0)
-    q_att: tuple[float, float, float, float] = (0.0, 20.0, 20.0, 40.0)
+    q_att: tuple[float, float, float, float] = Field(
+        (20.0, 20.0, 20.0, 40.0),
+        description="quaternion (w, x, y, z) weights: with w weighted the cost grows with the rotation "
+        "angle all the way to 180 deg, so a plan never turns the long way round",
+    )
     q_rate: tuple[float, float, float] = (1.0, 1.0, 1.0)
     terminal_scale: float = Field(2.0, gt=0)
     r_thrust: float = Field(0.05, gt=0, description="input weight per motor, N^-2")
@@ -210,7 +214,7 @@ class NmpcSettings(_Strict):
     sigmoid_b: float = Field(1.0, ge=0, description="TTC at which nu = 0.5, s")
     adaptive_weights: bool = Field(True, description="scale Q by nu (the paper's heuristic); false = nu = 1")
     nu_scales: Literal["all", "pos_vel", "horizontal"] = Field(
-        "pos_vel",
+        "horizontal",
         description="weights nu scales: all (paper), position+velocity (keeps the camera heading), or "
         "horizontal position+velocity only (altitude tracked firmly too)",
     )

@@ -92,7 +92,7 @@ class NmpcConfig:
     rk4_substeps: int = 1
     q_pos: tuple[float, float, float] = (60.0, 60.0, 80.0)
     q_vel: tuple[float, float, float] = (8.0, 8.0, 8.0)
-    q_att: tuple[float, float, float, float] = (0.0, 20.0, 20.0, 40.0)
+    q_att: tuple[float, float, float, float] = (20.0, 20.0, 20.0, 40.0)
     q_rate: tuple[float, float, float] = (1.0, 1.0, 1.0)
     terminal_scale: float = 2.0
     r_thrust: float = 0.05
@@ -103,7 +103,7 @@ class NmpcConfig:
     speed_max_m_s: float = 15.0
     min_altitude_m: float = 0.5
     first_order_rows: bool = True
-    nu_scales: str = "pos_vel"
+    nu_scales: str = "horizontal"
     cbf_penalty: float = 1e4
     bound_penalty: float = 1e3
     lm_regularisation: float = 1e-6
