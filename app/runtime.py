@@ -37,7 +37,12 @@ from app.core.control.baselines import CbfQpFilter
 from app.core.control.fallback import BrakeController, tracking_setpoint
 from app.core.control.nmpc import Nmpc, NmpcReference
 from app.core.control.output import attitude_thrust_setpoint, motor_setpoint, rate_thrust_setpoint
-from app.core.control.trajectory import MinJerkTrajectory, ReferenceTable, TrajectoryError
+from app.core.control.trajectory import (
+    MinJerkTrajectory,
+    ReferenceTable,
+    TrajectoryError,
+    progress_times,
+)
 from app.core.control.weights import sigmoid_nu
 from app.core.geometry import quat_to_euler
 from app.core.perception.completion import CompletionConfig
@@ -212,6 +217,7 @@ class Runtime:
         self._hold_point: np.ndarray | None = None
         self._hold_yaw = 0.0
         self._tau = 0.0
+        self._ref_speed_scale = 1.0
         self._last_result: NmpcResult | None = None
         self._last_result_t = -math.inf
         self._fail_streak = 0
@@ -359,18 +365,25 @@ class Runtime:
             self._fresh(frame, res, "completed")
 
     # ------------------------------------------------------------------ reference
-    def _reference(self, now: float, state: VehicleState, dt_ctrl: float) -> tuple[NmpcReference, np.ndarray]:
+    def _reference(self, now: float, state: VehicleState, pts: np.ndarray) -> tuple[NmpcReference, np.ndarray]:
         N, dt = self.cfg.horizon_steps, self.cfg.dt_s
         braking = self._action in (Action.BRAKE, Action.BRAKE_FALLBACK)
         if self._table is not None and self.state == MissionState.FLYING and not braking:
-            # Governor: the reference waits for the vehicle when it falls behind (avoidance),
-            # and catches up when the vehicle is ahead of it (never holds it back: a frozen
-            # reference behind the vehicle is a deadlock).
-            x_now, _ = self._table.lookup(np.array([self._tau]))
-            self._tau += self._governor_rate(x_now[0], state.p_world_m) * dt_ctrl
-            ts = self._tau + dt * np.arange(1, N + 1)
+            # The reference is followed as a path from where the vehicle is along it, and
+            # re-accelerates from the vehicle's speed (see progress_times).
+            self._tau, ts, scale = progress_times(
+                self._table,
+                self._tau,
+                state.p_world_m,
+                state.v_world_m_s,
+                N,
+                dt,
+                self.mission.accel_max_m_s2,
+            )
             xr, _ = self._table.lookup(ts)
-            _, ur = self._table.lookup(ts - dt)
+            xr[:, 3:6] *= scale[:, None]
+            _, ur = self._table.lookup(np.concatenate([[self._tau], ts[:-1]]))
+            self._ref_speed_scale = float(scale[0])
             return NmpcReference(xr, ur), xr[0, 0:3]
         # Holding (before and after the mission's flight) or braking: to rest at the hold
         # point (braking: the stop point ahead), the obstacles still constrained.
@@ -382,19 +395,6 @@ class Runtime:
         xr[:, 9] = sy
         ur = np.full((N, 4), self.quad.hover_thrust_per_motor_N)
         return NmpcReference(xr, ur), hold
-
-    @staticmethod
-    def _governor_rate(x_ref: np.ndarray, p_world_m: np.ndarray) -> float:
-        """Rate of the reference's time: 1 on track; 0..1 when the vehicle is behind (>= 3 m: 0);
-        up to 2 when it is ahead along the path. ``x_ref`` (13,) the reference now."""
-        d = p_world_m - x_ref[0:3]
-        v = x_ref[3:6]
-        speed = float(np.linalg.norm(v))
-        along = float(d @ v) / speed if speed > 0.1 else 0.0
-        if along > 0.0:
-            return 1.0 + min(1.0, along)
-        lag = float(np.linalg.norm(d))
-        return float(np.clip(1.0 - (lag - 1.0) / 2.0, 0.0, 1.0))
 
     def _begin_hold(self, state: VehicleState, point: np.ndarray | None = None) -> None:
         self._hold_point = state.p_world_m.copy() if point is None else np.asarray(point, float).copy()
@@ -497,7 +497,7 @@ class Runtime:
             nu = 1.0
             if self.s.nmpc.adaptive_weights:
                 nu = sigmoid_nu(min_ttc, self.s.nmpc.sigmoid_a, self.s.nmpc.sigmoid_b, self.s.nmpc.nu_min)
-            ref, p_ref = self._reference(now, state, period)
+            ref, p_ref = self._reference(now, state, pts)
             if self.s.runtime.controller != "nmpc":
                 await self._baseline_step(now, state, pts, p_ref, nu)
                 return
@@ -576,7 +576,7 @@ class Runtime:
         t0 = time.perf_counter()
         if self._table is not None and self.state == MissionState.FLYING:
             xr, _ = self._table.lookup(np.array([self._tau]))
-            v_ref, a_ref = xr[0, 3:6], self._table.accel(self._tau)
+            v_ref, a_ref = xr[0, 3:6] * self._ref_speed_scale, self._table.accel(self._tau)
             yaw = quat_to_euler(xr[0, 6:10])[2]
         else:
             v_ref, a_ref, yaw = np.zeros(3), np.zeros(3), self._hold_yaw

@@ -91,24 +91,3 @@ def test_the_most_severe_reason_wins() -> None:
     d = decide(_inp(state_t_s=None, perception_t_s=None, nmpc_ok=False, nmpc_fail_streak=10), LIM)
     assert d.action == Action.STOP
     assert math.isinf(LIM.perception_land_age_s) is False
-
-
-def test_reference_governor_waits_behind_and_catches_up_ahead() -> None:
-    """The reference's clock: 1 on track, slower (down to 0) behind, faster when the vehicle leads."""
-    import numpy as np
-
-    from app.runtime import Runtime
-
-    x = np.zeros(13)
-    x[3] = 3.0  # the reference flies north at 3 m/s, now at the origin
-    rate = Runtime._governor_rate
-    assert rate(x, np.zeros(3)) == 1.0
-    assert rate(x, np.array([-0.5, 0.0, 0.0])) == 1.0  # within 1 m: on track
-    assert 0.0 < rate(x, np.array([0.0, 2.0, 0.0])) < 1.0  # pushed aside by an obstacle: wait
-    assert rate(x, np.array([-4.0, 0.0, 0.0])) == 0.0  # far behind: the reference stops
-    # Ahead of the reference (it was frozen while the vehicle went round): it catches up,
-    # never holds the vehicle back (the deadlock this prevents: a reference stuck behind).
-    assert rate(x, np.array([0.5, 0.0, 0.0])) == 1.5
-    assert rate(x, np.array([5.0, 3.0, 0.0])) == 2.0
-    hover = np.zeros(13)
-    assert rate(hover, np.array([0.5, 0.0, 0.0])) == 1.0  # no direction to be ahead in

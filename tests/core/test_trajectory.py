@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from app.core.control.quad_model import QuadParams, rk4_numpy
-from app.core.control.trajectory import MinJerkTrajectory, ReferenceTable, TrajectoryError, flat_to_reference
+from app.core.control.trajectory import (
+    MinJerkTrajectory,
+    ReferenceTable,
+    TrajectoryError,
+    flat_to_reference,
+    progress_times,
+)
 
 P = QuadParams()
 
@@ -95,3 +101,53 @@ def test_leg_at_follows_the_waypoints() -> None:
     assert traj.leg_at(traj.duration_s) == 1 and traj.leg_at(traj.duration_s + 5.0) == 1
     legs = [traj.leg_at(t) for t in np.linspace(0.0, traj.duration_s, 50)]
     assert legs == sorted(legs) and set(legs) == {0, 1}
+
+
+def _cruise_table(cruise: float = 5.0) -> ReferenceTable:
+    return ReferenceTable(MinJerkTrajectory(np.array([[0, 0, -1.5], [40, 0, -1.5]]), cruise, 4.0), P)
+
+
+def _ref_p(table: ReferenceTable, tau: float) -> np.ndarray:
+    return table.lookup(np.array([tau]))[0][0, 0:3]
+
+
+def test_progress_follows_the_vehicle_along_the_path() -> None:
+    """The reference time is the path point nearest the vehicle: on track it keeps the
+    table's own timing, and a vehicle pushed aside is followed where it is along the path."""
+    tab = _cruise_table()
+    tau0 = 4.0  # cruising at 5 m/s
+    p = _ref_p(tab, tau0)
+    tau, ts, scale = progress_times(tab, tau0, p, np.array([5.0, 0, 0]), 10, 0.1, 4.0)
+    assert tau == pytest.approx(tau0, abs=0.011)
+    np.testing.assert_allclose(np.diff(np.concatenate([[tau], ts])), 0.1, atol=1e-9)
+    np.testing.assert_allclose(scale, 1.0)
+    # Pushed 2 m to the side, 1.5 m further on: the reference comes along, it is not left behind.
+    tau2, _, _ = progress_times(tab, tau0, p + np.array([1.5, 2.0, 0.0]), np.array([5.0, 0, 0]), 10, 0.1, 4.0)
+    assert _ref_p(tab, tau2)[0] == pytest.approx(p[0] + 1.5, abs=0.06)
+
+
+def test_progress_never_runs_backwards_nor_away() -> None:
+    """Behind the reference (held up by an obstacle) the reference waits where it is; far
+    ahead of it the search window bounds the jump per step."""
+    tab = _cruise_table()
+    p = _ref_p(tab, 4.0)
+    tau, _, _ = progress_times(tab, 4.0, p - np.array([3.0, 0, 0]), np.zeros(3), 10, 0.1, 4.0)
+    assert tau == 4.0
+    tau, _, _ = progress_times(tab, 4.0, p + np.array([30.0, 0, 0]), np.array([5.0, 0, 0]), 10, 0.1, 4.0, window_s=2.0)
+    assert tau == pytest.approx(6.0, abs=0.011)
+
+
+def test_progress_reaccelerates_from_the_vehicles_speed() -> None:
+    """Slowed to 1 m/s by an obstacle mid-cruise, the horizon asks for 1 m/s + 4 m/s^2 t (capped
+    at the cruise speed), not for the table's 5 m/s at once: its nodes are closer together."""
+    tab = _cruise_table()
+    p = _ref_p(tab, 4.0)
+    tau, ts, scale = progress_times(tab, 4.0, p, np.array([1.0, 0, 0]), 10, 0.1, 4.0)
+    want = np.minimum(1.0 + 4.0 * 0.1 * np.arange(1, 11), 5.0) / 5.0
+    np.testing.assert_allclose(scale, want, atol=0.02)
+    dist = np.diff(np.concatenate([[_ref_p(tab, tau)[0]], [_ref_p(tab, t)[0] for t in ts]]))
+    np.testing.assert_allclose(dist, 5.0 * 0.1 * want, atol=0.01)  # each interval flown at its node's speed
+    # At rest at the start the table's own ramp is kept (it starts from rest anyway).
+    tau, ts, scale = progress_times(tab, 0.0, np.array([0, 0, -1.5]), np.zeros(3), 10, 0.1, 4.0)
+    assert tau == pytest.approx(0.0, abs=0.05)
+    assert ts[0] == pytest.approx(tau + 0.1, abs=1e-9)

@@ -376,3 +376,61 @@ class ReferenceTable:
         x[:, 6:10] /= np.linalg.norm(x[:, 6:10], axis=1, keepdims=True)
         u = (1 - w) * self.u[i0] + w * self.u[i0 + 1]
         return x, u
+
+
+def progress_times(
+    table: ReferenceTable,
+    tau_s: float,
+    p_world_m: FloatArray,
+    v_world_m_s: FloatArray,
+    horizon_steps: int,
+    dt_s: float,
+    accel_m_s2: float,
+    window_s: float = 2.0,
+) -> tuple[float, FloatArray, FloatArray]:
+    """Where the vehicle is along the reference, and the horizon's times from there.
+
+    The reference is followed as a path, not chased as a clock: its time ``tau`` is the
+    point of the path nearest the vehicle (searched in ``[tau_s, tau_s + window_s]``: it
+    never runs backwards and never runs away), so a vehicle held back by an obstacle is
+    not pulled on by a reference that ran ahead of it, and one that is ahead is never held
+    back. From there the horizon re-accelerates from the vehicle's own speed along the path
+    to the reference's at ``accel_m_s2``, so after an avoidance manoeuvre the vehicle is not
+    asked to catch up at full tilt (a camera pitched 45 deg down does not see the next tree).
+
+    Parameters
+    ----------
+    table : the tabulated reference.
+    tau_s : the previous step's reference time, s.
+    p_world_m, v_world_m_s : (3,) the vehicle's position (m) and velocity (m/s), NED.
+    horizon_steps, dt_s : N nodes at dt_s spacing (nodes 1..N).
+    accel_m_s2 : re-acceleration along the path, m/s^2.
+
+    Returns
+    -------
+    (tau, times (N,), speed_scale (N,)): the new reference time, the reference times of
+    nodes 1..N, and the factor to scale the table's velocity by at each node (the planned
+    speed over the table's; 1 where the table is slower than 0.3 m/s: its own ramps).
+    """
+    n_tab = len(table.t_s)
+    i0 = min(max(math.floor(tau_s / table.dt_s), 0), n_tab - 1)
+    i1 = min(n_tab, i0 + int(window_s / table.dt_s) + 1)
+    d = table.x[i0:i1, 0:3] - p_world_m
+    k = int(np.argmin((d * d).sum(axis=1)))
+    tau = max(tau_s, float(table.t_s[i0 + k]))
+    x_now, _ = table.lookup(np.array([tau]))
+    v_tab = x_now[0, 3:6]
+    s_tab = float(np.linalg.norm(v_tab))
+    v_along = float(v_world_m_s @ v_tab) / s_tab if s_tab > 0.3 else s_tab
+    want = max(v_along, 0.0) + accel_m_s2 * dt_s * np.arange(1, horizon_steps + 1)
+    times = np.empty(horizon_steps)
+    t, s_here = tau, s_tab
+    for j in range(horizon_steps):
+        t += dt_s * (min(1.0, float(want[j]) / s_here) if s_here > 0.3 else 1.0)
+        times[j] = t
+        xs, _ = table.lookup(np.array([t]))
+        s_here = float(np.linalg.norm(xs[0, 3:6]))
+    xs, _ = table.lookup(times)
+    s_nodes = np.linalg.norm(xs[:, 3:6], axis=1)
+    scale = np.where(s_nodes > 0.3, np.minimum(1.0, want / np.maximum(s_nodes, 0.3)), 1.0)
+    return tau, times, scale
