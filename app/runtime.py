@@ -34,6 +34,7 @@ import numpy as np
 
 from app.clock import Clock
 from app.core.control.baselines import CbfQpFilter
+from app.core.control.detour import Detour, DetourConfig
 from app.core.control.fallback import BrakeController, tracking_setpoint
 from app.core.control.nmpc import Nmpc, NmpcReference
 from app.core.control.output import attitude_thrust_setpoint, motor_setpoint, rate_thrust_setpoint
@@ -199,6 +200,9 @@ class Runtime:
             keep_near_m=settings.perception.point_keep_near_m,
         )
         self.history = StateHistory(1.0)
+        self.detour = Detour(
+            DetourConfig(offset_m=settings.runtime.detour_offset_m, stall_s=settings.runtime.detour_stall_s)
+        )
         self.brake = BrakeController(self.quad, settings.vehicle.hover_thrust)
         self._cbf_filter = CbfQpFilter(self.cfg.r_safe_m, self.cfg.cbf_lambda)
         self.limits = Limits(
@@ -382,6 +386,25 @@ class Runtime:
             )
             xr, _ = self._table.lookup(ts)
             xr[:, 3:6] *= scale[:, None]
+            if self.s.runtime.detour_offset_m > 0.0:
+                traj = self._table.traj
+                leg = traj.leg_at(self._tau)
+                shifts = self.detour.shifts
+                off = self.detour.update(
+                    now,
+                    state.p_world_m,
+                    state.v_world_m_s,
+                    traj.waypoints_m[leg + 1] - traj.waypoints_m[leg],
+                    pts,
+                )
+                if self.detour.shifts != shifts:
+                    self.rec.event(
+                        now,
+                        "detour",
+                        f"stopped by an obstacle: the reference steps {self.s.runtime.detour_offset_m:g} m "
+                        f"to the {self.detour.side} of the path",
+                    )
+                xr[:, 0:3] += off
             _, ur = self._table.lookup(np.concatenate([[self._tau], ts[:-1]]))
             self._ref_speed_scale = float(scale[0])
             return NmpcReference(xr, ur), xr[0, 0:3]

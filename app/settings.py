@@ -259,6 +259,14 @@ class RuntimeSettings(_Strict):
     connect_timeout_s: float = Field(30.0, gt=0)
     hold_before_land_s: float = Field(1.0, ge=0, description="hover at the goal before landing, s")
     no_progress_s: float = Field(15.0, gt=0, description="no progress towards the goal this long: abort")
+    detour_offset_m: float = Field(
+        1.2,
+        ge=0,
+        le=10,
+        description="stopped by an obstacle across the path, the reference steps this far sideways "
+        "(breaks the CBF deadlock), m; 0 = never",
+    )
+    detour_stall_s: float = Field(1.0, gt=0, description="stopped this long in front of an obstacle: detour, s")
     landed_timeout_s: float = Field(30.0, gt=0)
     watchdog_rate_hz: float = Field(20.0, gt=0)
 

@@ -72,6 +72,43 @@ def test_short_flight_past_a_pole(sim_settings: Settings, tmp_path: Path) -> Non
     json.loads((folder / "summary.json").read_text())
 
 
+@pytest.mark.parametrize("detour", [True, False])
+def test_a_wall_across_the_path_is_gone_round_not_stared_at(sim_settings: Settings, detour: bool) -> None:
+    """A 2 m wide wall straight across the path: the CBFs stop the vehicle in front of it
+    and, the reference pulling straight through, it stays there (the CBF deadlock). The
+    detour steps the reference sideways and the vehicle goes round; without it the vehicle
+    hovers, safe but stuck, until the mission's time runs out."""
+    world = build_world(
+        WorldFile.model_validate(
+            {
+                "name": "wall",
+                "obstacles": [
+                    {"type": "box", "north_m": 8.0, "east_m": 0.0, "down_m": -3.0, "size_m": [0.3, 2.0, 6.0]}
+                ],
+            }
+        )
+    )
+    mission = Mission.model_validate(
+        {
+            "name": "through-the-wall",
+            "takeoff_altitude_m": 1.5,
+            "cruise_speed_m_s": 2.0,
+            "waypoints": [{"north_m": 16.0, "east_m": 0.0, "down_m": -1.5}],
+            "end": "hold",
+            "time_limit_s": 25.0,
+        }
+    )
+    s = sim_settings if detour else sim_settings.with_overrides({"runtime": {"detour_offset_m": 0.0}})
+    res = fly_simulated(s, mission, world, seed=0)
+    detours = [e for e in res.recorder.events if e["kind"] == "detour"]
+    assert not res.summary["collided"]
+    if detour:
+        assert res.summary["reached_goal"] and detours
+    else:
+        assert not res.summary["reached_goal"] and not detours
+        assert res.summary["min_clearance_m"] > 0.3  # it never got near the wall, it stopped
+
+
 @pytest.mark.slow
 def test_default_mission_from_the_command_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """`rnav sim` with no arguments: the default forest flight reaches the goal safely."""
