@@ -222,6 +222,7 @@ class Runtime:
         self._hold_yaw = 0.0
         self._tau = 0.0
         self._ref_speed_scale = 1.0
+        self._ref_accel = np.zeros(3)
         self._last_result: NmpcResult | None = None
         self._last_result_t = -math.inf
         self._fail_streak = 0
@@ -407,6 +408,10 @@ class Runtime:
                 xr[:, 0:3] += off
             _, ur = self._table.lookup(np.concatenate([[self._tau], ts[:-1]]))
             self._ref_speed_scale = float(scale[0])
+            # The re-acceleration the horizon plans, for the baselines' feed-forward (they see
+            # one node, not the horizon's ramp).
+            v_dir = xr[0, 3:6] / max(float(np.linalg.norm(xr[0, 3:6])), 1e-6)
+            self._ref_accel = self.mission.accel_max_m_s2 * v_dir if scale[0] < 1.0 else np.zeros(3)
             return NmpcReference(xr, ur), xr[0, 0:3]
         # Holding (before and after the mission's flight) or braking: to rest at the hold
         # point (braking: the stop point ahead), the obstacles still constrained.
@@ -599,7 +604,8 @@ class Runtime:
         t0 = time.perf_counter()
         if self._table is not None and self.state == MissionState.FLYING:
             xr, _ = self._table.lookup(np.array([self._tau]))
-            v_ref, a_ref = xr[0, 3:6] * self._ref_speed_scale, self._table.accel(self._tau)
+            v_ref = xr[0, 3:6] * self._ref_speed_scale
+            a_ref = self._table.accel(self._tau) + self._ref_accel
             yaw = quat_to_euler(xr[0, 6:10])[2]
         else:
             v_ref, a_ref, yaw = np.zeros(3), np.zeros(3), self._hold_yaw
@@ -906,6 +912,9 @@ class Runtime:
         self.outcome.state = MissionState.DONE if self.outcome.state != MissionState.FAILED else self.outcome.state
 
     async def _abort_brake_land(self, why: str) -> None:
+        st = self.fc.state()
+        if st is not None:  # hold where a brake stops, not at a hold point from before the flight
+            self._begin_hold(st, self._stop_point(st))
         self._brake_requested = True
         self._set_state(MissionState.BRAKING, why)
         await self.clock.sleep(2.0)

@@ -135,3 +135,29 @@ def test_cli_help_and_bad_input(capsys: pytest.CaptureFixture[str], tmp_path: Pa
     err = capsys.readouterr().err
     assert str(bad) in err and "waypoints" in err
     assert not any(tmp_path.glob("*/summary.json"))  # nothing flew
+
+
+@pytest.mark.parametrize("controller", ["nmpc", "cbf_qp"])
+def test_an_aborted_mission_brakes_where_it_is(sim_settings: Settings, controller: str) -> None:
+    """Time limit mid-cruise: brake to the stop point ahead and land there, for the NMPC and
+    for the benchmark's baselines alike (a baseline once flew back to the take-off point's
+    hold at 14 m/s: its hold point was the one from before the flight)."""
+    world = build_world(WorldFile.model_validate({"name": "open", "obstacles": []}))
+    mission = Mission.model_validate(
+        {
+            "name": "cut-short",
+            "takeoff_altitude_m": 1.5,
+            "cruise_speed_m_s": 3.0,
+            "waypoints": [{"north_m": 40.0, "east_m": 0.0, "down_m": -1.5}],
+            "time_limit_s": 5.0,
+        }
+    )
+    s = sim_settings.with_overrides({"runtime": {"controller": controller}})
+    res = fly_simulated(s, mission, world, seed=0)
+    assert res.summary["mission_state"] == "aborted" and "time_limit" in res.summary["faults"]
+    t_abort = next(e["t_s"] for e in res.recorder.events if e.get("fault") == "time_limit")
+    it, i_n = COLUMNS.index("t_s"), COLUMNS.index("north_m")
+    north = [r[i_n] for r in res.recorder.rows if r[it] >= t_abort]
+    assert north[-1] >= north[0] - 0.1  # it did not turn back
+    assert max(north) - north[0] < 3.0  # 3 m/s stops within ~1 m (5 m/s^2 brake)
+    assert not res.sim.autopilot.armed and res.sim.autopilot.plant.on_ground
