@@ -424,13 +424,12 @@ def progress_times(
     v_along = float(v_world_m_s @ v_tab) / s_tab if s_tab > 0.3 else s_tab
     want = max(v_along, 0.0) + accel_m_s2 * dt_s * np.arange(1, horizon_steps + 1)
     times = np.empty(horizon_steps)
+    s_nodes = np.empty(horizon_steps)  # the table's speed at each node
     t, s_here = tau, s_tab
     for j in range(horizon_steps):
         t += dt_s * (min(1.0, float(want[j]) / s_here) if s_here > 0.3 else 1.0)
         times[j] = t
         xs, _ = table.lookup(np.array([t]))
-        s_here = float(np.linalg.norm(xs[0, 3:6]))
-    xs, _ = table.lookup(times)
-    s_nodes = np.linalg.norm(xs[:, 3:6], axis=1)
+        s_here = s_nodes[j] = float(np.linalg.norm(xs[0, 3:6]))
     scale = np.where(s_nodes > 0.3, np.minimum(1.0, want / np.maximum(s_nodes, 0.3)), 1.0)
     return tau, times, scale
