@@ -100,8 +100,10 @@ def render_report(cols: dict[str, np.ndarray], record: dict[str, Any], summary: 
         half = max(6.0, float(np.abs(e).max()) + 3)
         ax_map.set_xlim(-half, half)
     ax_map.legend(loc="lower right", fontsize=8)
+    impact = summary.get("ground_impact_m_s") or 0.0
+    hit_ground = summary.get("collided") and not (summary.get("min_clearance_m", -1.0) < 0)
     verdict = (
-        "COLLIDED"
+        (f"CRASHED into the ground at {impact:.1f} m/s" if hit_ground else "COLLIDED")
         if summary.get("collided")
         else ("goal reached" if summary.get("reached_goal") else "goal NOT reached")
     )

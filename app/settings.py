@@ -328,7 +328,15 @@ class SimSettings(_Strict):
     telemetry_rate_hz: float = Field(200.0, gt=0, description="state estimates from the mock autopilot, Hz")
     artifacts: SensorArtifacts = SensorArtifacts()
     depth_net: SimDepthNet = SimDepthNet()
-    offboard_loss_timeout_s: float = Field(1.0, gt=0, description="COM_OF_LOSS_T of the mock autopilot, s")
+    offboard_loss_timeout_s: float = Field(
+        1.0, gt=0, description="COM_OF_LOSS_T of the mock autopilot before rnav checks it (PX4's default), s"
+    )
+    ground_impact_limit_m_s: float = Field(
+        1.5,
+        gt=0,
+        description="a touchdown faster than this (downward) is a crash into the ground, m/s "
+        "(the autopilot lands at 0.7, PX4's MPC_LAND_SPEED)",
+    )
     time_limit_s: float = Field(120.0, gt=0, description="simulated flights end after this, s")
 
 

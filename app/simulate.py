@@ -148,6 +148,7 @@ def fly_simulated(
             "collided": sim.collisions.collided,
             "first_collision_t_s": sim.collisions.first_collision_t_s,
             "min_clearance_m": sim.collisions.min_clearance_m,
+            "ground_impact_m_s": sim.collisions.ground_impact_m_s,
             "mission_state": outcome.state.value,
             "mission_reason": outcome.reason,
             "faults": outcome.faults,

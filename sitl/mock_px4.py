@@ -112,6 +112,7 @@ class TruthLog:
     collided: bool = False
     first_collision_t_s: float | None = None
     min_clearance_m: float = math.inf
+    ground_impact_m_s: float = 0.0
     setpoint_t_s: list[float] = field(default_factory=list)
     setpoint_kinds: dict[str, int] = field(default_factory=dict)
     modes: list[tuple[float, str]] = field(default_factory=list)
@@ -406,6 +407,7 @@ class MockPx4:
         self.truth.collided = c.collided
         self.truth.first_collision_t_s = c.first_collision_t_s
         self.truth.min_clearance_m = c.min_clearance_m
+        self.truth.ground_impact_m_s = c.ground_impact_m_s
         if self.ap.mode != self._last_mode:
             self.truth.modes.append((round(now, 4), self.ap.mode.value))
             self._last_mode = self.ap.mode

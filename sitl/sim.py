@@ -24,20 +24,33 @@ from sitl.world import World
 
 @dataclass
 class CollisionMonitor:
-    """Ground-truth clearance between the body sphere and the obstacles."""
+    """Ground truth: clearance between the body sphere and the obstacles, and ground impacts.
+
+    A touchdown faster than ``ground_impact_limit_m_s`` (downward, m/s) is a crash into the
+    ground and counts as a collision (``collided``, with ``ground_impact_m_s`` set); a landing
+    at the autopilot's descent speed is not.
+    """
 
     world: World
     body_radius_m: float
+    ground_impact_limit_m_s: float = math.inf
     min_clearance_m: float = math.inf
     collided: bool = False
     first_collision_t_s: float | None = None
+    ground_impact_m_s: float = 0.0
     samples: list[tuple[float, float]] = field(default_factory=list)
 
-    def check(self, t_s: float, p: FloatArray) -> float:
+    def check(self, t_s: float, p: FloatArray, impact_m_s: float = 0.0) -> float:
+        """Clearance (m) of position ``p`` (NED, m); ``impact_m_s``: the plant's largest
+        downward speed at ground contact so far."""
         c = self.world.distance(p) - self.body_radius_m
         if c < self.min_clearance_m:
             self.min_clearance_m = c
-        if c < 0 and not self.collided:
+        hit = c < 0
+        if impact_m_s > self.ground_impact_m_s:
+            self.ground_impact_m_s = impact_m_s
+            hit = hit or impact_m_s > self.ground_impact_limit_m_s
+        if hit and not self.collided:
             self.collided = True
             self.first_collision_t_s = t_s
         return c
@@ -73,7 +86,7 @@ class Simulation:
         self.renderer = Renderer(world, self.intrinsics)
         self.sensor = D435iModel(sim.artifacts, np.random.default_rng(seed + 2))
         self.depth_net = SimulatedDepthNet(sim.depth_net, np.random.default_rng(seed + 3))
-        self.collisions = CollisionMonitor(world, settings.vehicle.body_radius_m)
+        self.collisions = CollisionMonitor(world, settings.vehicle.body_radius_m, sim.ground_impact_limit_m_s)
         self._noise_rng = np.random.default_rng(seed + 4)
         self.frames_rendered = 0
         self.render_ms: list[float] = []
@@ -93,7 +106,7 @@ class Simulation:
     def advance_to(self, t_s: float) -> None:
         if t_s > self.autopilot.t_s:
             self.autopilot.advance_to(t_s)
-            self.collisions.check(self.autopilot.t_s, self.plant.x[0:3])
+            self.collisions.check(self.autopilot.t_s, self.plant.x[0:3], self.plant.max_impact_m_s)
 
     def truth(self) -> VehicleState:
         return self.autopilot.state()

@@ -225,6 +225,7 @@ def fly_one(spec: FlightSpec, base_config: str = "sim") -> dict[str, Any]:
         "collided": collided,
         "timeout": not success and not collided,
         "min_clearance_m": _num(s["min_clearance_m"]),
+        "ground_impact_m_s": _num(s["ground_impact_m_s"]),
         "time_to_goal_s": _num(s.get("time_to_goal_s")),
         "cbf_negative_fraction": _num(s["cbf_negative_fraction"]),
         "min_cbf": _num(s["min_cbf"]),

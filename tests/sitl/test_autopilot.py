@@ -9,6 +9,8 @@ from app.core.types import FlightMode
 from app.settings import Settings
 from sitl.autopilot import AutopilotConfig, CommandResult, SimAutopilot
 from sitl.physics import Plant
+from sitl.sim import Simulation
+from sitl.world import load_world
 
 
 @pytest.fixture()
@@ -101,3 +103,44 @@ def test_start_clock_moves_the_time_origin_without_integrating_the_gap(ap: SimAu
     assert -ap.plant.x[2] == pytest.approx(2.0, abs=0.05)
     ap.start_clock(2e5)  # once something ran, the origin stays
     assert ap.t_s == pytest.approx(1e5 + 6.5)
+
+
+def _airborne_sim(ground_impact_limit_m_s: float = 1.5) -> tuple[Simulation, float]:
+    s = Settings().with_overrides({"sim": {"ground_impact_limit_m_s": ground_impact_limit_m_s}})
+    sim = Simulation(s, load_world("empty"), seed=0)
+    ap = sim.autopilot
+    ap.arm(0.0)
+    ap.takeoff(0.0, 2.0)
+    t = 0.0
+    while t < 5.0:
+        t += 0.01
+        sim.advance_to(t)
+    assert ap.mode == FlightMode.HOLD and not sim.collisions.collided
+    return sim, t
+
+
+def test_a_landing_is_not_a_crash_but_flying_into_the_ground_is() -> None:
+    sim, t = _airborne_sim()
+    sim.autopilot.land(t)
+    for _ in range(800):
+        t += 0.01
+        sim.advance_to(t)
+    assert sim.plant.on_ground and not sim.autopilot.armed
+    assert not sim.collisions.collided and 0.3 < sim.collisions.ground_impact_m_s < 1.0
+
+    sim, t = _airborne_sim()
+    ap = sim.autopilot
+    rates = (np.array([3.0, 0.0, 0.0]), ap.hover_thrust_norm)  # a held roll rate: it rolls over
+    for _ in range(30):
+        t += 0.01
+        ap.set_rates(t, *rates)
+        sim.advance_to(t)
+    ap.set_offboard(t)
+    assert ap.mode == FlightMode.OFFBOARD
+    while not sim.plant.on_ground and t < 20.0:
+        t += 0.01
+        ap.set_rates(t, *rates)
+        sim.advance_to(t)
+    c = sim.collisions
+    assert c.collided and c.min_clearance_m > 0  # no obstacle in the empty world: the ground
+    assert c.ground_impact_m_s > 1.5 and c.first_collision_t_s == pytest.approx(t, abs=0.02)
