@@ -61,6 +61,7 @@ from app.core.types import (
     VehicleState,
 )
 from app.mission import Mission, MissionState
+from app.preflight import ensure_autopilot
 from app.record import FlightRecorder
 from app.settings import Settings
 from app.supervisor import Action, Inputs, Limits, decide
@@ -839,6 +840,8 @@ class Runtime:
             self._spawn(self._net_perception_loop(), "perception-net")
         await self._wait(lambda: self.camera.latest() is not None, rt.connect_timeout_s, "camera")
 
+        await ensure_autopilot(self.fc, self.s.autopilot, self._preflight_note)
+
         self._set_state(MissionState.ARMING)
         await self.fc.arm()
         self._set_state(MissionState.TAKING_OFF)
@@ -910,6 +913,10 @@ class Runtime:
             return
         await self._land("mission complete")
         self.outcome.state = MissionState.DONE if self.outcome.state != MissionState.FAILED else self.outcome.state
+
+    def _preflight_note(self, msg: str) -> None:
+        log.info("preflight: %s", msg)
+        self.rec.event(self.clock.now(), "preflight", msg)
 
     async def _abort_brake_land(self, why: str) -> None:
         st = self.fc.state()

@@ -294,6 +294,29 @@ class DriverSettings(_Strict):
     realsense: RealsenseSettings = RealsenseSettings()
 
 
+class AutopilotSettings(_Strict):
+    """What rnav requires of the autopilot's own failsafe, checked after connecting, before arming.
+
+    If rnav dies (SIGKILL, a kernel panic, a power cut to the companion computer), nothing of
+    rnav is left to act: the autopilot flies its last setpoint until its offboard-loss timeout
+    (PX4's COM_OF_LOSS_T, 1 s by default), then its failsafe holds or lands. A held body-rate
+    setpoint keeps the vehicle rotating, so that second is the danger: rnav makes it short.
+    """
+
+    params: Literal["set", "require", "ignore"] = Field(
+        "set",
+        description="COM_OF_LOSS_T outside [0.1 s, offboard_loss_timeout_s]: set writes "
+        "offboard_loss_timeout_s and reads it back; require refuses to fly; ignore flies (recorded)",
+    )
+    offboard_loss_timeout_s: float = Field(
+        0.3,
+        ge=0.1,
+        le=5.0,
+        description="the longest COM_OF_LOSS_T rnav flies with, and the value it sets, s "
+        "(at least 0.1: two periods of MAVSDK's 20 Hz setpoint resend)",
+    )
+
+
 # --------------------------------------------------------------------------- simulator
 class SensorArtifacts(_Strict):
     enabled: bool = True
@@ -378,6 +401,7 @@ class Settings(_Strict):
     nmpc: NmpcSettings = NmpcSettings()
     runtime: RuntimeSettings = RuntimeSettings()
     drivers: DriverSettings = DriverSettings()
+    autopilot: AutopilotSettings = AutopilotSettings()
     sim: SimSettings = SimSettings()
     service: ServiceSettings = ServiceSettings()
 

@@ -72,6 +72,13 @@ class FlightController(Protocol):
     async def stop_offboard(self) -> None:
         """Leave offboard for hold; a no-op when not in offboard."""
 
+    async def get_param(self, name: str) -> float:
+        """The autopilot parameter ``name`` (PX4's, e.g. ``COM_OF_LOSS_T``; an integer one as a
+        float); raises FlightControllerError (action ``get_param``) when it cannot be read."""
+
+    async def set_param(self, name: str, value: float) -> None:
+        """Write a float parameter; raises FlightControllerError (``set_param``) when refused."""
+
     async def close(self) -> None: ...
 
 

@@ -107,6 +107,7 @@ class MavsdkFlightController:
         self._action: Any = None
         self._tel: Any = None
         self._off: Any = None
+        self._param: Any = None
         self._tasks: list[asyncio.Task[Any]] = []
         self._pos: tuple[float, np.ndarray, np.ndarray] | None = None
         self._att: tuple[float, np.ndarray] | None = None
@@ -177,6 +178,7 @@ class MavsdkFlightController:
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
         from mavsdk.asyncio.plugins.action import ActionAsync
         from mavsdk.asyncio.plugins.offboard import OffboardAsync
+        from mavsdk.asyncio.plugins.param import ParamAsync
         from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
         mavsdk.log_subscribe(_quiet_log)
@@ -192,6 +194,7 @@ class MavsdkFlightController:
             )
         self._system = system
         self._action, self._tel, self._off = ActionAsync(system), TelemetryAsync(system), OffboardAsync(system)
+        self._param = ParamAsync(system)
         for name in (
             "position_velocity_ned",
             "attitude_quaternion",
@@ -320,12 +323,29 @@ class MavsdkFlightController:
                 with contextlib.suppress(FlightControllerError):
                     await self.stop_offboard()
 
+    async def get_param(self, name: str) -> float:
+        """PX4 keeps most parameters as float or int32; MAVSDK wants the right type: float
+        first, then int on WRONG_TYPE."""
+        if self._param is None:
+            raise FlightControllerError("get_param", "not_connected", name)
+        try:
+            return float(await self._call("get_param", self._param.get_param_float(name)))
+        except FlightControllerError as e:
+            if e.result != "WRONG_TYPE":
+                raise
+        return float(await self._call("get_param", self._param.get_param_int(name)))
+
+    async def set_param(self, name: str, value: float) -> None:
+        if self._param is None:
+            raise FlightControllerError("set_param", "not_connected", name)
+        await self._call("set_param", self._param.set_param_float(name, float(value)))
+
     async def close(self) -> None:
         for t in self._tasks:
             t.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
         self._tasks.clear()
-        for p in (self._action, self._tel, self._off):
+        for p in (self._action, self._tel, self._off, self._param):
             with contextlib.suppress(Exception):
                 if p is not None:
                     p.destroy()

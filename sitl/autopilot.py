@@ -102,6 +102,23 @@ class SimAutopilot:
         self._thrust_sp_N = 0.0
         self.setpoints_received = 0
 
+    # ------------------------------------------------------------------ parameters
+    def param(self, name: str) -> float | None:
+        """A PX4 parameter this autopilot models (None: not one of them)."""
+        if name == "COM_OF_LOSS_T":
+            return self.cfg.offboard_loss_timeout_s
+        if name == "MPC_THR_HOVER":
+            return self.hover_thrust_norm
+        return None
+
+    def set_param(self, name: str, value: float) -> bool:
+        """Set a writable parameter within PX4's range (COM_OF_LOSS_T: 0-60 s); False if refused."""
+        if name == "COM_OF_LOSS_T" and math.isfinite(value) and 0.0 <= value <= 60.0:
+            self.cfg.offboard_loss_timeout_s = float(value)
+            self.events.append(Event(self.t_s, "param", f"COM_OF_LOSS_T={value:g}"))
+            return True
+        return False
+
     # ------------------------------------------------------------------ state
     @property
     def hover_thrust_norm(self) -> float:

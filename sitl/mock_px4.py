@@ -343,10 +343,12 @@ class MockPx4:
         elif kind == "PARAM_SET":
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
             name = name.rstrip("\x00")
-            if name in self.params and math.isfinite(msg.param_value):
-                self.params[name] = float(msg.param_value)
-                if name == "COM_OF_LOSS_T":
-                    self.ap.cfg.offboard_loss_timeout_s = max(0.1, float(msg.param_value))
+            value = float(msg.param_value)
+            ok = name in self.params and math.isfinite(value)
+            if ok and name == "COM_OF_LOSS_T":  # the failsafe the autopilot model runs on
+                ok = self.ap.set_param(name, value)
+            if ok:
+                self.params[name] = value
                 self.mav.param_value_send(
                     name.encode(), self.params[name], 9, len(self.params), list(self.params).index(name)
                 )

@@ -134,6 +134,20 @@ class MockDrone:
             self.sim.autopilot.hold(self.clock.now())
         self._has_setpoint = False
 
+    async def get_param(self, name: str) -> float:
+        if self.link_lost:
+            raise FlightControllerError("get_param", "connection_error", "link lost")
+        value = self.sim.autopilot.param(name)
+        if value is None:
+            raise FlightControllerError("get_param", "timeout", f"{name}: no such parameter")
+        return value
+
+    async def set_param(self, name: str, value: float) -> None:
+        if self.link_lost:
+            raise FlightControllerError("set_param", "connection_error", "link lost")
+        if not self.sim.autopilot.set_param(name, value):
+            raise FlightControllerError("set_param", "timeout", f"{name} = {value!r} not accepted")
+
     async def close(self) -> None:
         if self._task is not None:
             self._task.cancel()

@@ -38,6 +38,11 @@ async def exercise(fc: FlightController, clock: Clock) -> dict[str, Any]:
     assert st is not None and st.is_finite()
     assert clock.now() - st.t_s < 0.5
     assert not fc.status().armed
+    seen["of_loss_before"] = await fc.get_param("COM_OF_LOSS_T")
+    await fc.set_param("COM_OF_LOSS_T", 0.3)
+    seen["of_loss_after"] = await fc.get_param("COM_OF_LOSS_T")
+    with pytest.raises(FlightControllerError):
+        await fc.get_param("NO_SUCH_PARAM")
     with pytest.raises(FlightControllerError) as ei:
         await fc.start_offboard()
     seen["no_setpoint"] = ei.value.result
@@ -70,6 +75,8 @@ async def exercise(fc: FlightController, clock: Clock) -> dict[str, Any]:
 
 
 def _check(seen: dict[str, Any]) -> None:
+    assert seen["of_loss_before"] == pytest.approx(1.0)  # the simulated autopilot starts at PX4's default
+    assert seen["of_loss_after"] == pytest.approx(0.3)
     assert seen["no_setpoint"] == "no_setpoint_set"
     assert seen["takeoff"]
     assert seen["offboard_mode"] == FlightMode.OFFBOARD

@@ -113,7 +113,7 @@ def _fly_then_signal(tmp_path: Path, sig: signal.Signals) -> tuple[dict, int]:
         time.sleep(1.0)
         proc.send_signal(sig)
         rc = proc.wait(10)
-        time.sleep(7.0)  # COM_OF_LOSS_T (1 s), hold (2 s), then the landing
+        time.sleep(7.0)  # COM_OF_LOSS_T (0.3 s, set by rnav), hold (2 s), then the landing
         truth = read_truth(truth_path)
     return truth, rc
 
@@ -130,7 +130,8 @@ def test_sigterm_hands_over_to_hold_and_exits_cleanly(tmp_path: Path) -> None:
 
 
 def test_sigkill_leaves_the_autopilot_to_its_offboard_loss_failsafe(tmp_path: Path) -> None:
-    """rnav killed mid-flight: the mock autopilot's own COM_OF_LOSS_T failsafe holds, then lands."""
+    """rnav killed mid-flight: the mock autopilot's own COM_OF_LOSS_T failsafe holds, then lands,
+    0.3 s after the last setpoint: rnav set COM_OF_LOSS_T (PX4's default 1 s) before arming."""
     truth, _rc = _fly_then_signal(tmp_path, signal.SIGKILL)
     modes = [m for _t, m in truth["modes"]]
     i = modes.index("offboard")
@@ -138,4 +139,7 @@ def test_sigkill_leaves_the_autopilot_to_its_offboard_loss_failsafe(tmp_path: Pa
     fs = [e for e in truth["events"] if e["kind"] == "failsafe"]
     assert fs, truth["events"]
     last_sp = truth["setpoint_t_s"][-1]
-    assert fs[0]["t_s"] - last_sp == pytest.approx(1.0, abs=0.1)
+    assert fs[0]["t_s"] - last_sp == pytest.approx(0.3, abs=0.1)
+    kinds = [e["kind"] for e in truth["events"]]
+    assert kinds.index("param") < kinds.index("armed")
+    assert truth["events"][kinds.index("param")]["detail"] == "COM_OF_LOSS_T=0.3"

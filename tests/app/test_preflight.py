@@ -1,0 +1,114 @@
+"""Preflight: the autopilot's offboard-loss timeout is checked (and set) before rnav arms."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+import pytest
+
+from app.mission import Mission
+from app.preflight import OFFBOARD_LOSS_PARAM, ensure_autopilot, offboard_loss_check
+from app.settings import AutopilotSettings, Settings
+from app.simulate import fly_simulated
+from drivers.base import FlightControllerError
+from sitl.world import load_world
+
+
+@pytest.mark.parametrize(
+    ("value", "mode", "action", "target"),
+    [
+        (1.0, "set", "set", 0.3),  # PX4's default: too long
+        (0.25, "set", "ok", None),
+        (0.3, "require", "ok", None),
+        (0.05, "set", "set", 0.3),  # short enough to trip on one late packet
+        (math.nan, "set", "set", 0.3),
+        (None, "set", "set", 0.3),  # unreadable
+        (1.0, "require", "refuse", None),
+        (None, "require", "refuse", None),
+        (1.0, "ignore", "accept", None),
+    ],
+)
+def test_offboard_loss_verdict(value: float | None, mode: str, action: str, target: float | None) -> None:
+    v = offboard_loss_check(value, AutopilotSettings(params=mode, offboard_loss_timeout_s=0.3))  # type: ignore[arg-type]
+    assert (v.action, v.target) == (action, target)
+    assert OFFBOARD_LOSS_PARAM in v.reason
+
+
+class ParamFc:
+    """Only the parameter half of the FlightController contract."""
+
+    def __init__(self, value: float | None, obeys: bool = True) -> None:
+        self.value, self.obeys = value, obeys
+        self.writes: list[tuple[str, float]] = []
+
+    async def get_param(self, name: str) -> float:
+        if self.value is None:
+            raise FlightControllerError("get_param", "TIMEOUT", name)
+        return self.value
+
+    async def set_param(self, name: str, value: float) -> None:
+        self.writes.append((name, value))
+        if self.obeys:
+            self.value = value
+
+
+def _ensure(fc: ParamFc, mode: str) -> list[str]:
+    notes: list[str] = []
+    asyncio.run(ensure_autopilot(fc, AutopilotSettings(params=mode), notes.append))  # type: ignore[arg-type]
+    return notes
+
+
+def test_set_writes_and_reads_back() -> None:
+    fc = ParamFc(1.0)
+    notes = _ensure(fc, "set")
+    assert fc.writes == [("COM_OF_LOSS_T", 0.3)] and fc.value == 0.3
+    assert any("was 1 s" in n for n in notes)
+    fc = ParamFc(None)  # unreadable at first: written, then it reads back
+    notes = _ensure(fc, "set")
+    assert fc.value == 0.3 and any("could not be read" in n for n in notes)
+    assert any("was unreadable" in n for n in notes)
+
+
+def test_an_autopilot_that_ignores_the_write_is_not_flown() -> None:
+    fc = ParamFc(1.0, obeys=False)
+    with pytest.raises(FlightControllerError, match="reads back as 1 s"):
+        _ensure(fc, "set")
+
+
+def test_require_refuses_and_ignore_flies_without_writing() -> None:
+    with pytest.raises(FlightControllerError, match=r"COM_OF_LOSS_T is 1 s.*require"):
+        _ensure(ParamFc(1.0), "require")
+    fc = ParamFc(1.0)
+    notes = _ensure(fc, "ignore")
+    assert fc.writes == [] and any("flying anyway" in n for n in notes)
+
+
+MISSION = Mission.model_validate(
+    {
+        "name": "short",
+        "takeoff_altitude_m": 1.5,
+        "cruise_speed_m_s": 3.0,
+        "waypoints": [{"north_m": 6.0, "east_m": 0.0, "down_m": -1.5}],
+    }
+)
+
+
+def test_require_stops_the_mission_before_anything_moves(sim_settings: Settings) -> None:
+    s = sim_settings.with_overrides({"autopilot": {"params": "require"}, "sim": {"offboard_loss_timeout_s": 1.0}})
+    res = fly_simulated(s, MISSION, load_world("empty"), seed=0)
+    ap = res.sim.autopilot
+    assert res.summary["mission_state"] == "failed"
+    assert "COM_OF_LOSS_T is 1 s" in res.summary["mission_reason"]
+    assert not ap.armed and ap.setpoints_received == 0 and ap.plant.on_ground
+    assert [e for e in ap.events if e.kind == "mode"] == []  # never left its initial hold
+    assert any(e["kind"] == "preflight" for e in res.recorder.events)
+
+
+def test_set_flies_with_the_short_timeout(sim_settings: Settings) -> None:
+    s = sim_settings.with_overrides({"sim": {"offboard_loss_timeout_s": 1.0}})
+    res = fly_simulated(s, MISSION, load_world("empty"), seed=0)
+    assert res.summary["reached_goal"]
+    assert res.sim.autopilot.param("COM_OF_LOSS_T") == pytest.approx(0.3)
+    kinds = [e.kind for e in res.sim.autopilot.events]
+    assert kinds.index("param") < kinds.index("armed")  # set before arming
