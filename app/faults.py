@@ -468,10 +468,24 @@ def markers(events: list[dict[str, Any]], autopilot_events: list[dict[str, Any]]
 
 
 def reaction_s(fault: Fault, events: list[dict[str, Any]], autopilot_events: list[dict[str, Any]]) -> float:
-    """Seconds from the injection to the first safe-response marker (inf: none)."""
-    t_inj = next((e["t_s"] for e in events if e["kind"] == "inject"), None)
+    """Seconds from the injection to the first safe-response marker (inf: none).
+
+    0 when the supervisor's action in force at the injection already is the defined response
+    (actions are recorded when they change: a step that ran over budget just before an
+    ``nmpc_slow`` injection leaves the runtime bridging, and the fault's steps keep it so).
+    """
+    t_inj = None
+    in_force = "action:normal"
+    for e in events:
+        if e["kind"] == "inject":
+            t_inj = e["t_s"]
+            break
+        if e["kind"] == "action":
+            in_force = "action:" + e["detail"].split("->")[-1]
     if t_inj is None:
         return math.inf
+    if in_force in fault.safe:
+        return 0.0
     for t, m in markers(events, autopilot_events):
         if t >= t_inj - 1e-6 and m in fault.safe:  # the autopilot's clock: float sums
             return float(t - t_inj)

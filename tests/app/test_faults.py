@@ -147,3 +147,18 @@ def test_bench_counts_only_the_collisions_a_fault_causes() -> None:
     d = _summarise(rows, reference)
     assert d["flights"] == 3 and d["collisions"] == 2 and d["collisions_caused"] == 1
     assert d["reaction_ms_median"] == 20.0 and d["reaction_ms_max"] == 30.0
+
+
+def test_reaction_is_zero_when_the_response_is_already_in_force() -> None:
+    """Actions are recorded on change: bridging before the injection is the response at once."""
+    fault = FAULTS["nmpc_slow"]
+    ev = [
+        {"t_s": 1.995, "kind": "action", "detail": "normal->bridge"},
+        {"t_s": 2.0, "kind": "inject", "detail": "nmpc_slow"},
+        {"t_s": 2.06, "kind": "action", "detail": "bridge->brake_fallback"},
+        {"t_s": 2.61, "kind": "action", "detail": "normal->bridge"},
+    ]
+    assert reaction_s(fault, ev, []) == 0.0
+    ev[0]["detail"] = "bridge->normal"
+    assert reaction_s(fault, ev, []) == pytest.approx(0.61)
+    assert reaction_s(fault, ev[1:2], []) == math.inf
