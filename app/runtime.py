@@ -64,7 +64,7 @@ from app.mission import Mission, MissionState
 from app.preflight import ensure_autopilot
 from app.record import FlightRecorder
 from app.settings import Settings
-from app.supervisor import Action, Inputs, Limits, decide
+from app.supervisor import Action, Inputs, Limits, decide, goal_blocked
 from drivers.aio import Timeout, wait_timeout
 from drivers.base import FlightController, FlightControllerError, RgbdCamera
 
@@ -246,6 +246,7 @@ class Runtime:
         self._goal = mission.path_m()[-1]
         self._best_goal_dist = math.inf
         self._best_goal_t = 0.0
+        self._goal_blocked_t: float | None = None
         self.reached_goal = False
         self.last_control_t: float | None = None
 
@@ -596,7 +597,7 @@ class Runtime:
             self._setpoint, self._setpoint_t = sp, now
         self._record(now, state, res, decision.action, sp, p_ref, pts)
         if state is not None:
-            self._track_goal(now, state)
+            self._track_goal(now, state, pts)
 
     async def _baseline_step(
         self, now: float, state: VehicleState, pts: np.ndarray, p_ref: np.ndarray, nu: float
@@ -631,7 +632,7 @@ class Runtime:
             nu,
         )
         self._record(now, state, fake, Action.NORMAL, sp, p_ref, pts)
-        self._track_goal(now, state)
+        self._track_goal(now, state, pts)
 
     def _replan(self, state: VehicleState) -> None:
         """After a brake: a new min-jerk reference from where the vehicle is (near rest) along
@@ -755,7 +756,7 @@ class Runtime:
             vals["clearance_m"] = self.truth_clearance()
         self.rec.row(**vals)
 
-    def _track_goal(self, now: float, state: VehicleState) -> None:
+    def _track_goal(self, now: float, state: VehicleState, pts: np.ndarray) -> None:
         d = float(np.linalg.norm(state.p_world_m - self._goal))
         if d < self._best_goal_dist - 0.5:
             self._best_goal_dist, self._best_goal_t = d, now
@@ -763,6 +764,11 @@ class Runtime:
             if not self.reached_goal:
                 self.outcome.t_goal_s = now
             self.reached_goal = True
+        if goal_blocked(self._goal, pts, self.s.vehicle.r_safe_m):
+            if self._goal_blocked_t is None:
+                self._goal_blocked_t = now
+        else:
+            self._goal_blocked_t = None
 
     # ------------------------------------------------------------------ setpoint stream
     async def _stream_loop(self) -> None:
@@ -892,9 +898,14 @@ class Runtime:
                 return
             if self.reached_goal:
                 break
+            if self._goal_blocked_t is not None and now - self._goal_blocked_t > rt.goal_blocked_s:
+                r = self.s.vehicle.r_safe_m
+                self._fault("goal_blocked", f"the goal is within r_safe ({r:.2f} m) of an obstacle: unreachable")
+                await self._unsafe_mission("goal blocked")
+                return
             if now - self._best_goal_t > rt.no_progress_s:
                 self._fault("no_progress", f"no progress towards the goal for {rt.no_progress_s:.0f} s")
-                await self._abort_brake_land("no progress")
+                await self._unsafe_mission("no progress")
                 return
             if now - t_fly > limit:
                 self._fault("time_limit", f"mission time limit {limit:.0f} s")
@@ -918,15 +929,26 @@ class Runtime:
         log.info("preflight: %s", msg)
         self.rec.event(self.clock.now(), "preflight", msg)
 
-    async def _abort_brake_land(self, why: str) -> None:
+    async def _abort_brake_land(self, why: str, then: str = "land") -> None:
+        """Brake to a hover where the vehicle can stop (obstacles still constrained), hold 2 s,
+        then land, or (``then="hold"``) hand over to the autopilot's position hold."""
         st = self.fc.state()
         if st is not None:  # hold where a brake stops, not at a hold point from before the flight
             self._begin_hold(st, self._stop_point(st))
         self._brake_requested = True
         self._set_state(MissionState.BRAKING, why)
         await self.clock.sleep(2.0)
-        await self._land(why)
+        if then == "hold":
+            self._stop_reason = self._stop_reason or why
+            self._in_offboard = False
+            await self.fc.stop_offboard()
+        else:
+            await self._land(why)
         self.outcome.state, self.outcome.reason = MissionState.ABORTED, why
+
+    async def _unsafe_mission(self, why: str) -> None:
+        """The mission cannot be flown safely (goal blocked, no progress): hold, then the configured action."""
+        await self._abort_brake_land(why, self.s.runtime.unsafe_mission_action)
 
     async def _land(self, why: str) -> None:
         self._set_state(MissionState.LANDING, why)

@@ -259,6 +259,14 @@ class RuntimeSettings(_Strict):
     connect_timeout_s: float = Field(30.0, gt=0)
     hold_before_land_s: float = Field(1.0, ge=0, description="hover at the goal before landing, s")
     no_progress_s: float = Field(15.0, gt=0, description="no progress towards the goal this long: abort")
+    goal_blocked_s: float = Field(
+        0.5, gt=0, description="a risk point within r_safe of the goal for this long: the goal is unreachable, s"
+    )
+    unsafe_mission_action: Literal["land", "hold"] = Field(
+        "land",
+        description="after a goal found blocked or no progress: brake and hold 2 s, then land, "
+        "or hand over to the autopilot's hold",
+    )
     detour_offset_m: float = Field(
         1.2,
         ge=0,

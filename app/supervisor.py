@@ -23,6 +23,8 @@ import enum
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 
 class Action(str, enum.Enum):
     NORMAL = "normal"
@@ -114,3 +116,14 @@ def decide(inp: Inputs, lim: Limits) -> Decision:
     if brake:
         return Decision(Action.BRAKE, tuple(reasons))
     return Decision(Action.NORMAL)
+
+
+def goal_blocked(goal_m: np.ndarray, points_m: np.ndarray, r_safe_m: float) -> bool:
+    """True when a risk point lies within ``r_safe_m`` of the goal: the CBF forbids being at
+    the goal, so the mission cannot end there (a goal inside or against an obstacle).
+
+    ``goal_m`` (3,) and ``points_m`` (K, 3) in the world frame (NED, m).
+    """
+    if len(points_m) == 0:
+        return False
+    return bool(np.min(np.sum((points_m - goal_m[None, :]) ** 2, axis=1)) < r_safe_m**2)

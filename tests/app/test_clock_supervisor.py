@@ -6,6 +6,7 @@ import asyncio
 import math
 import time
 
+import numpy as np
 import pytest
 
 from app.clock import Clock, LockstepDeadlock, run
@@ -91,3 +92,14 @@ def test_the_most_severe_reason_wins() -> None:
     d = decide(_inp(state_t_s=None, perception_t_s=None, nmpc_ok=False, nmpc_fail_streak=10), LIM)
     assert d.action == Action.STOP
     assert math.isinf(LIM.perception_land_age_s) is False
+
+
+def test_goal_blocked_when_a_risk_point_is_within_r_safe_of_it() -> None:
+    from app.supervisor import goal_blocked
+
+    goal = np.array([10.0, 0.0, -1.5])
+    assert not goal_blocked(goal, np.zeros((0, 3)), 0.5)
+    pts = np.array([[5.0, 0.0, -1.5], [10.0, 0.49, -1.5]])
+    assert goal_blocked(goal, pts, 0.5)
+    assert not goal_blocked(goal, pts[:1], 0.5)
+    assert not goal_blocked(goal, np.array([[10.0, 0.51, -1.5]]), 0.5)

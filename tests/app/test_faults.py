@@ -107,14 +107,36 @@ def test_no_fault_no_response() -> None:
     assert actions == [], actions
 
 
-def test_goal_inside_an_obstacle_holds_then_lands(sim_settings: Settings) -> None:
-    """An unsafe mission: the goal is inside a pole. No progress: brake, hold, then land."""
+@pytest.mark.parametrize("then", ["land", "hold"])
+def test_goal_inside_an_obstacle_holds_then_the_configured_action(sim_settings: Settings, then: str) -> None:
+    """An unsafe mission: the goal is inside a pole. Seen blocked: brake, hold, then land or hold."""
     wp = SHORT.waypoints[0].model_copy(update={"north_m": 6.0})
     m = SHORT.model_copy(update={"waypoints": [wp], "goal_radius_m": 0.3})  # unreachable without contact
-    s = sim_settings.with_overrides({"runtime": {"no_progress_s": 4.0}})
+    s = sim_settings.with_overrides({"runtime": {"unsafe_mission_action": then}})
     res = fly_simulated(s, m, load_world("poles"), seed=1)  # a pole stands at (6, 0)
+    ev = res.recorder.events
+    assert not res.summary["collided"] and res.summary["min_clearance_m"] > 0.2
+    assert res.summary["mission_state"] == "aborted" and res.summary["faults"] == ["goal_blocked"]
+    t_fault = next(e["t_s"] for e in ev if e["kind"] == "fault")
+    assert any(e["kind"] == "action" and e["detail"] == "normal->brake" and 0 <= e["t_s"] - t_fault < 0.02 for e in ev)
+    assert _speed_at(res, t_fault + 1.9) < 0.3  # held still before the action
+    ap = res.sim.autopilot
+    if then == "land":
+        assert not ap.armed and ap.plant.on_ground
+    else:
+        assert ap.armed and ap.mode.value == "hold" and not ap.plant.on_ground
+
+
+def test_no_progress_holds_then_lands(sim_settings: Settings) -> None:
+    """A wall across the path with no way round (detour off): no progress for no_progress_s."""
+    from sitl.world import WorldFile, build_world
+
+    wall = {"type": "box", "north_m": 6.0, "east_m": 0.0, "down_m": -3.0, "size_m": [0.3, 30.0, 6.0]}
+    world = build_world(WorldFile.model_validate({"name": "wall", "obstacles": [wall]}))
+    s = sim_settings.with_overrides({"runtime": {"no_progress_s": 4.0, "detour_offset_m": 0.0}})
+    res = fly_simulated(s, SHORT, world, seed=1)
     assert not res.summary["collided"]
-    assert res.summary["mission_state"] == "aborted" and "no_progress" in res.summary["faults"]
+    assert res.summary["mission_state"] == "aborted" and res.summary["faults"] == ["no_progress"]
     assert not res.sim.autopilot.armed and res.sim.autopilot.plant.on_ground
 
 
@@ -162,3 +184,14 @@ def test_reaction_is_zero_when_the_response_is_already_in_force() -> None:
     ev[0]["detail"] = "bridge->normal"
     assert reaction_s(fault, ev, []) == pytest.approx(0.61)
     assert reaction_s(fault, ev[1:2], []) == math.inf
+
+
+def test_the_bench_puts_the_unsafe_goal_inside_a_trunk_on_the_path() -> None:
+    from app.bench.faults import WORLD, goal_in_a_trunk
+    from app.bench.flights import scenario
+
+    for seed in range(3):
+        world, goal = scenario(WORLD, seed)
+        g = goal_in_a_trunk(world, goal)
+        assert world.distance(g) < 0  # inside
+        assert 0.3 * goal[0] < g[0] < 0.7 * goal[0] and g[2] == goal[2]
