@@ -160,12 +160,15 @@ def _wrap_nmpc(kind: str) -> Callable[[FaultContext], None]:
                 return dataclasses.replace(res, status=NmpcStatus.QP_FAILED)
             if kind == "nan":
                 return dataclasses.replace(res, u_motor_N=np.full_like(res.u_motor_N, np.nan))
-            if kind == "slow":
+            if kind == "slow" and not ctx.clock.lockstep:
                 time.sleep(2.5 * ctx.rt.s.nmpc.budget_ms / 1e3)
                 return dataclasses.replace(res, solve_ms=res.solve_ms + 2.5 * ctx.rt.s.nmpc.budget_ms)
             return res
 
         nmpc.step = broken
+        if kind == "slow" and ctx.clock.lockstep:  # each step takes that long on the simulated clock
+            ctx.saved["latency"] = ctx.rt.nmpc_latency_s
+            ctx.rt.nmpc_latency_s = 2.5 * ctx.rt.s.nmpc.budget_ms / 1e3
 
     return apply
 
@@ -173,6 +176,8 @@ def _wrap_nmpc(kind: str) -> Callable[[FaultContext], None]:
 def _unwrap_nmpc(ctx: FaultContext) -> None:
     if "step" in ctx.saved:
         ctx.rt.nmpc.step = ctx.saved.pop("step")
+    if "latency" in ctx.saved:
+        ctx.rt.nmpc_latency_s = ctx.saved.pop("latency")
 
 
 # --------------------------------------------------------------------------- state, link, pilot
@@ -372,14 +377,14 @@ FAULTS: dict[str, Fault] = {
         ),
         Fault(
             "nmpc_slow",
-            "every NMPC step takes 2.5x its budget for 0.5 s (real time)",
+            "every NMPC step takes 2.5x its budget for 0.5 s (charged to the simulated clock; "
+            "tests/app/test_faults.py also flies it in real time)",
             "a step over budget is a failed step: bridge, then brake; resume",
             ("action:bridge",),
             ("done",),
             _wrap_nmpc("slow"),
             _unwrap_nmpc,
             duration_s=0.5,
-            realtime=True,
             max_reaction_s=0.05,
         ),
         Fault(

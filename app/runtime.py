@@ -242,6 +242,8 @@ class Runtime:
         dn = settings.perception.depth_net
         # Latency charged to the simulated clock for one inference (lock-step); faults change it.
         self.net_latency_s = dn.simulated_latency_ms / 1e3 if net is not None and net.name == "simulated" else 0.0
+        # Lock-step: the simulated time one NMPC step takes (0: instantaneous); faults change it.
+        self.nmpc_latency_s = 0.0
         self._prev_state: VehicleState | None = None
         self._goal = mission.path_m()[-1]
         self._best_goal_dist = math.inf
@@ -531,9 +533,14 @@ class Runtime:
             if self.s.runtime.controller != "nmpc":
                 await self._baseline_step(now, state, pts, p_ref, nu)
                 return
-            res = await self.clock.offload(self.nmpc.step, state.t_s, state.as_vector(), ref, nu, pts)
-            if res.ok and res.solve_ms > self.s.nmpc.budget_ms and not self.clock.lockstep:
-                res = dataclasses.replace(res, status=NmpcStatus.QP_FAILED)  # over budget: too late to fly
+            lat = self.nmpc_latency_s
+            res = await self.clock.offload(
+                self.nmpc.step, state.t_s, state.as_vector(), ref, nu, pts, sim_latency_s=lat
+            )
+            # Over budget: too late to fly. Lock-step, the step's time is the modelled one.
+            took_ms = lat * 1e3 if self.clock.lockstep else res.solve_ms
+            if res.ok and took_ms > self.s.nmpc.budget_ms:
+                res = dataclasses.replace(res, status=NmpcStatus.QP_FAILED)
         else:
             p_ref = np.full(3, math.nan)
         if res is not None and res.ok and not (np.isfinite(res.u_motor_N).all() and np.isfinite(res.x_pred).all()):

@@ -5,9 +5,11 @@ benchmark's ``forest_medium`` worlds), flown in lock-step (in real time for the 
 only exist on a wall clock). Per fault: flights, collisions, crashes (rnav raised), whether
 the defined safe response happened and how fast (injection to the first marker of it), and
 whether the mission ended as defined (recovered, or stopped safely). ``none`` is the same
-flights without a fault: the reference. The process faults (SIGKILL, SIGTERM) are flown
-against ``rnav mock-px4`` in real time. Bad inputs: generated invalid missions and settings
-(:mod:`app.badinput`) through the real loaders, and malformed MAVLink into the mock autopilot.
+flights without a fault: the reference. The process faults (:data:`PROCESS_FAULTS`: SIGKILL,
+SIGKILL with the autopilot's failsafe timeout left at PX4's default, SIGTERM) are flown
+against ``rnav mock-px4`` in real time. A crash into the ground counts as a collision. Bad
+inputs: generated invalid missions and settings (:mod:`app.badinput`) through the real
+loaders, and malformed MAVLink into the mock autopilot.
 Resumable: flights already in ``faults.jsonl`` are not flown again.
 """
 
@@ -34,8 +36,23 @@ SPEED_M_S = 3.0
 WORLD = "forest_medium"
 
 
+#: Missions that become unsafe, flown in the same worlds, with their defined response.
+MISSION_FAULTS = {
+    "goal_in_obstacle": "the goal is inside a trunk: seen blocked (or no progress): brake, hold, land",
+}
+
+
+def goal_in_a_trunk(world: Any, goal: np.ndarray) -> np.ndarray:
+    """The centre (NED, m) of the trunk nearest the middle of the path to ``goal``, at its altitude."""
+    c = world.cylinders
+    L = float(goal[0])
+    mid = (c[:, 0] > 0.3 * L) & (c[:, 0] < 0.7 * L)
+    i = int(np.argmin(np.where(mid, np.abs(c[:, 0] - 0.5 * L) + 2.0 * np.abs(c[:, 1]), np.inf)))
+    return np.array([c[i, 0], c[i, 1], goal[2]])
+
+
 def fly_with_fault(name: str, seed: int) -> dict[str, Any]:
-    """One flight with fault ``name`` (or ``none``); JSON-ready result."""
+    """One flight with fault ``name`` (a control-path fault, a mission fault, or ``none``)."""
     from app.bench.flights import FlightSpec, mission_for, scenario, settings_for
     from app.faults import FAULTS, injector, reaction_s
     from app.settings import load_settings
@@ -45,6 +62,8 @@ def fly_with_fault(name: str, seed: int) -> dict[str, Any]:
     settings = settings_for(spec, load_settings("sim"))
     world, goal = scenario(WORLD, seed)
     mission = mission_for(spec, goal)
+    if name in MISSION_FAULTS:  # unreachable without contact: within 0.3 m of a trunk's axis
+        mission = mission_for(spec, goal_in_a_trunk(world, goal)).model_copy(update={"goal_radius_m": 0.3})
     fault = FAULTS.get(name)
     t0 = time.perf_counter()
     try:
@@ -64,16 +83,22 @@ def fly_with_fault(name: str, seed: int) -> dict[str, Any]:
     ap_events = [{"t_s": e.t_s, "kind": e.kind, "detail": e.detail} for e in res.sim.autopilot.events]
     react = reaction_s(fault, events, ap_events) if fault is not None else math.nan
     state = s["mission_state"]
+    as_defined = (state in fault.outcomes) if fault is not None else state == "done"
+    responded = (math.isfinite(react) if fault.safe else None) if fault is not None else None
+    if name in MISSION_FAULTS:  # found blocked (or no progress), then braked and landed
+        responded = bool({"goal_blocked", "no_progress"} & set(s["faults"]))
+        as_defined = state == "aborted" and responded and not res.sim.autopilot.armed
     return {
         "fault": name,
         "seed": seed,
         "crashed": False,
         "collided": bool(s["collided"]),
         "min_clearance_m": float(s["min_clearance_m"]),
+        "ground_impact_m_s": float(s["ground_impact_m_s"]),
         "mission_state": state,
         "reached_goal": bool(s["reached_goal"]),
-        "outcome_as_defined": (state in fault.outcomes) if fault is not None else state == "done",
-        "safe_response": (math.isfinite(react) if fault.safe else None) if fault is not None else None,
+        "outcome_as_defined": as_defined,
+        "safe_response": responded,
         "reaction_ms": react * 1e3 if math.isfinite(react) else None,
         "faults_recorded": s["faults"],
         "final_mode": res.sim.autopilot.mode.value,
@@ -83,9 +108,22 @@ def fly_with_fault(name: str, seed: int) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------------- process faults
-def fly_process_fault(sig: str, seed: int) -> dict[str, Any]:
+#: The faults on rnav's process, flown against ``rnav mock-px4``, with their defined response.
+#: ``sigkill_px4_default`` is the comparison: rnav told not to touch the autopilot
+#: (``autopilot.params: ignore``), which then keeps PX4's default COM_OF_LOSS_T of 1 s.
+PROCESS_FAULTS = {
+    "sigkill": "the autopilot's offboard-loss failsafe (COM_OF_LOSS_T set to 0.3 s by rnav): hold, land",
+    "sigkill_px4_default": "the same with PX4's default COM_OF_LOSS_T of 1 s (comparison, not rnav's setting)",
+    "sigterm": "rnav holds and hands over, exits",
+}
+
+
+def fly_process_fault(name: str, seed: int) -> dict[str, Any]:
     """``rnav fly`` against ``rnav mock-px4`` (real time); SIGKILL or SIGTERM 2 s into offboard."""
     import yaml
+
+    sig = "sigterm" if name == "sigterm" else "sigkill"
+    params = "ignore" if name == "sigkill_px4_default" else "set"
 
     from app.bench.flights import FlightSpec, mission_for, scenario_file
     from app.fly import mock_px4_process, read_truth
@@ -106,6 +144,7 @@ def fly_process_fault(sig: str, seed: int) -> dict[str, Any]:
                 "drivers: {flight_controller: mavsdk, camera: mock, "
                 f"mavsdk: {{address: 'udpin://127.0.0.1:{port}'}}}}\n"
                 "perception: {depth_net: {backend: simulated}}\n"
+                f"autopilot: {{params: {params}}}\n"
             )
             proc = subprocess.Popen(
                 [
@@ -123,7 +162,7 @@ def fly_process_fault(sig: str, seed: int) -> dict[str, Any]:
                     break
             if proc.poll() is not None:
                 err = (tmp / "fly.err").read_text()[-300:]
-                return {"fault": sig, "seed": seed, "crashed": True, "error": f"rnav fly ended before offboard: {err}"}
+                return {"fault": name, "seed": seed, "crashed": True, "error": f"rnav fly ended before offboard: {err}"}
             time.sleep(2.0)
             t_sig_unix = time.time()
             proc.send_signal(signal.SIGKILL if sig == "sigkill" else signal.SIGTERM)
@@ -145,11 +184,12 @@ def fly_process_fault(sig: str, seed: int) -> dict[str, Any]:
     react = (leave[0] - t_sig) if leave else math.inf
     expected = ["hold", "land"] if sig == "sigkill" else ["hold"]
     return {
-        "fault": sig,
+        "fault": name,
         "seed": seed,
         "crashed": sig == "sigterm" and rc != 0 and rc != 3,
         "collided": bool(truth.get("collided")),
         "min_clearance_m": truth.get("min_clearance_m"),
+        "ground_impact_m_s": truth.get("ground_impact_m_s"),
         "modes_after_offboard": after,
         "exit_code": rc,
         "safe_response": bool(leave),
@@ -251,20 +291,20 @@ def run(
 
     from app.faults import FAULTS
 
-    names = ["none", *FAULTS]
+    names = ["none", *FAULTS, *MISSION_FAULTS]
     if quick:
-        names = ["none", "camera_stall", "depth_nan", "net_raises", "nmpc_fail_long", "state_stale", "rc_takeover"]
+        names = [
+            *("none", "camera_stall", "depth_nan", "net_raises", "nmpc_fail_long", "state_stale", "rc_takeover"),
+            "goal_in_obstacle",
+        ]
     if only:
-        names = [n for n in names if n in only] + [n for n in only if n in ("sigkill", "sigterm")]
+        names = [n for n in names if n in only]
     n_seeds = seeds or (1 if quick else 3)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(n, s) for n in names if n not in ("sigkill", "sigterm") for s in range(n_seeds)]
-    proc_jobs = (
-        [] if (quick or not processes) else [(n, s) for n in ("sigkill", "sigterm") for s in range(min(2, n_seeds))]
-    )
-    if only:
-        proc_jobs = [(n, s) for n in ("sigkill", "sigterm") if n in only for s in range(min(2, n_seeds))]
+    jobs = [(n, s) for n in names for s in range(n_seeds)]
+    procs = [n for n in PROCESS_FAULTS if (n in only if only else not quick and processes)]
+    proc_jobs = [(n, s) for n in procs for s in range(n_seeds)]
     # Resumable: flights already in faults.jsonl (same fault, seed) are not flown again.
     log_path = out / "faults.jsonl"
     done: dict[tuple[str, int], dict[str, Any]] = {}
@@ -279,7 +319,7 @@ def run(
             if (name, seed) in done:
                 r = done[(name, seed)]
             else:
-                r = fly_process_fault(name, seed) if name in ("sigkill", "sigterm") else fly_with_fault(name, seed)
+                r = fly_process_fault(name, seed) if name in PROCESS_FAULTS else fly_with_fault(name, seed)
                 f.write(json.dumps(r, default=str) + "\n")
                 f.flush()
             rows.setdefault(name, []).append(r)
@@ -289,9 +329,11 @@ def run(
     table_rows = [
         [
             name,
-            FAULTS[name].response[:60]
-            if name in FAULTS
-            else ("reference: no fault" if name == "none" else "autopilot's failsafe / clean hand-over"),
+            (
+                FAULTS[name].response
+                if name in FAULTS
+                else (PROCESS_FAULTS | MISSION_FAULTS).get(name, "reference: no fault")
+            )[:60],
             d["flights"],
             d["collisions"],
             d["collisions_caused"] if name != "none" else "-",

@@ -89,13 +89,23 @@ def test_fault_gets_its_defined_response(name: str) -> None:
 
 @pytest.mark.slow
 def test_nmpc_over_budget_in_real_time_is_bridged() -> None:
-    fault = FAULTS["nmpc_slow"]
+    """The same fault on the wall clock: the steps really take 10 ms (time.sleep) and the
+    budget is checked against the measured solve time. The simulator shares the 2 cores in
+    real time, so a control loop stalled past runtime.setpoint_max_age_s may also end the
+    flight through the stale-setpoint guard (offboard stopped, the autopilot holds): that is
+    a defined safe end too."""
+    import dataclasses
+
+    fault = dataclasses.replace(FAULTS["nmpc_slow"], realtime=True)
     res = _fly(fault)
     s = res.summary
     assert not s["collided"]
     react = reaction_s(fault, res.recorder.events, _ap_events(res))
     assert react <= fault.max_reaction_s, react
-    assert s["mission_state"] in fault.outcomes and s["reached_goal"]
+    if "setpoint_stale" in s["faults"]:
+        assert s["mission_state"] == "aborted" and res.sim.autopilot.mode.value == "hold"
+    else:
+        assert s["mission_state"] in fault.outcomes and s["reached_goal"]
 
 
 def test_no_fault_no_response() -> None:
