@@ -20,3 +20,9 @@ service:
   port: 8750
   data_dir: /var/lib/rnav/data
   abort_action: land
+# If rnav dies in flight, the autopilot flies its last setpoint for COM_OF_LOSS_T before its
+# failsafe holds: rnav checks it before arming and sets 0.3 s (PX4's default is 1 s);
+# `params: require` refuses to fly instead of writing the parameter.
+autopilot:
+  params: set
+  offboard_loss_timeout_s: 0.3
