@@ -103,6 +103,10 @@ def mode_from_custom(main: int, sub: int) -> FlightMode | None:
     return None
 
 
+#: Parameters the autopilot model itself runs on (read from and written to it, not stored here).
+AUTOPILOT_PARAMS = ("COM_OF_LOSS_T",)
+
+
 @dataclass
 class TruthLog:
     """What the mock saw, for tests and flight summaries."""
@@ -173,7 +177,7 @@ class MockPx4:
         self.t0 = time.monotonic()
         self.params: dict[str, float] = {
             "MIS_TAKEOFF_ALT": 2.5,
-            "COM_OF_LOSS_T": settings.sim.offboard_loss_timeout_s,
+            "COM_OF_LOSS_T": math.nan,  # AUTOPILOT_PARAMS: the value lives in the autopilot model
             "MPC_THR_HOVER": self.ap.hover_thrust_norm,
             "NAV_RCL_ACT": 2.0,
             "COM_RCL_EXCEPT": 4.0,
@@ -331,27 +335,30 @@ class MockPx4:
             if self.actuator_control == "apply":
                 self.ap.set_motors(now, np.array(msg.controls[0:4], dtype=float))
         elif kind == "PARAM_REQUEST_LIST":
-            for i, (k, v) in enumerate(self.params.items()):
-                self.mav.param_value_send(k.encode(), v, 9, len(self.params), i)
+            for name in self.params:
+                self._send_param(name)
         elif kind == "PARAM_REQUEST_READ":
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
             name = name.rstrip("\x00")
             if name in self.params:
-                self.mav.param_value_send(
-                    name.encode(), self.params[name], 9, len(self.params), list(self.params).index(name)
-                )
+                self._send_param(name)
         elif kind == "PARAM_SET":
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
             name = name.rstrip("\x00")
             value = float(msg.param_value)
             ok = name in self.params and math.isfinite(value)
-            if ok and name == "COM_OF_LOSS_T":  # the failsafe the autopilot model runs on
+            if ok and name in AUTOPILOT_PARAMS:
                 ok = self.ap.set_param(name, value)
-            if ok:
+            elif ok:
                 self.params[name] = value
-                self.mav.param_value_send(
-                    name.encode(), self.params[name], 9, len(self.params), list(self.params).index(name)
-                )
+            if ok:
+                self._send_param(name)
+
+    def _send_param(self, name: str) -> None:
+        """PARAM_VALUE for ``name``; the autopilot model's own parameters are read from it."""
+        value = self.ap.param(name) if name in AUTOPILOT_PARAMS else self.params[name]
+        assert value is not None
+        self.mav.param_value_send(name.encode(), value, 9, len(self.params), list(self.params).index(name))
 
     def _setpoint(self, now: float, kind: str) -> None:
         self.truth.setpoint_t_s.append(round(now, 4))

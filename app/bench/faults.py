@@ -1,8 +1,8 @@
 """``rnav bench faults``: every fault of :mod:`app.faults` over several seeds, and bad inputs.
 
 Each fault is injected 2 s into a flight through a medium-density forest at 3 m/s (the
-benchmark's ``forest_medium`` worlds), flown in lock-step (in real time for the faults that
-only exist on a wall clock). Per fault: flights, collisions, crashes (rnav raised), whether
+benchmark's ``forest_medium`` worlds), flown in lock-step (in real time for a fault marked
+``realtime``; none is now). Per fault: flights, collisions, crashes (rnav raised), whether
 the defined safe response happened and how fast (injection to the first marker of it), and
 whether the mission ended as defined (recovered, or stopped safely). ``none`` is the same
 flights without a fault: the reference. The process faults (:data:`PROCESS_FAULTS`: SIGKILL,
