@@ -338,6 +338,18 @@ def cmd_mock_px4(args: argparse.Namespace) -> int:
     return 0
 
 
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """``N`` -> seeds 0..N-1; ``A-B`` -> A..B inclusive (argparse type of ``--seeds``)."""
+    a, sep, b = text.partition("-")
+    try:
+        lo, hi = (int(a), int(b)) if sep else (0, int(a) - 1)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seeds {text!r}: expected N (seeds 0..N-1) or A-B (inclusive)") from None
+    if lo < 0 or hi < lo:
+        raise argparse.ArgumentTypeError(f"--seeds {text!r}: expected N >= 1, or A-B with 0 <= A <= B")
+    return tuple(range(lo, hi + 1))
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rnav", description="Reactive collision avoidance for PX4 quadrotors (CBF-NMPC).")
     p.add_argument("--version", action="version", version=f"rnav {__version__}")
@@ -427,7 +439,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="flights: results folder (flights.jsonl resumes); faults: default out/bench/faults",
     )
     b.add_argument(
-        "--seeds", type=int, default=None, help="flights: seeds per cell; faults: per fault (default 3; quick 1)"
+        "--seeds",
+        type=parse_seeds,
+        default=None,
+        metavar="N|A-B",
+        help="flights: seeds per cell, N (0..N-1) or an inclusive range A-B (tune on 0-999, report on others); "
+        "faults: per fault (default 3; quick 1)",
     )
     b.add_argument(
         "--only",

@@ -148,6 +148,19 @@ class FlightRecorder:
         write_atomic(folder / "summary.json", json.dumps(_json_safe(summary), indent=2))
 
 
+#: A vehicle whose centre is this close to the take-off ground (m) is on it.
+GROUND_CONTACT_M = 0.01
+
+
+def _ground_time(t: np.ndarray, down_m: np.ndarray, mask: np.ndarray) -> float:
+    """Seconds of the rows in ``mask`` spent on the ground (each row until the next)."""
+    if len(t) < 2:
+        return 0.0
+    dt = np.diff(t, append=t[-1])
+    on = mask & (down_m >= -GROUND_CONTACT_M)
+    return float(dt[on].sum())
+
+
 def summarize(rec: FlightRecorder, extra: dict[str, Any]) -> dict[str, Any]:
     """The flight's figures from its rows; ``extra`` adds what only the caller knows
     (``reached_goal``, ``collided``, ``min_clearance_m``, ``world``...)."""
@@ -191,6 +204,10 @@ def summarize(rec: FlightRecorder, extra: dict[str, Any]) -> dict[str, Any]:
         "perception_ms": _stats(rec.perception_ms),
         "network_ms": _stats(rec.network_ms),
         "cbf_negative_fraction": float((finite_cbf < 0).mean()) if len(finite_cbf) else 0.0,
+        # Height above the take-off ground while rnav commands (the pose columns are the
+        # simulator's truth in simulation); a row at the ground is a ground contact.
+        "min_height_m": float(-p[flying, 2].max()) if flying.any() else math.nan,
+        "ground_contact_s": _ground_time(t, p[:, 2], flying),
         "nmpc_failed_steps": int(sum(1 for s in status if s not in ("OK", "SOFTENED", "", "none"))),
         "nmpc_softened_steps": int(sum(1 for s in status if s == "SOFTENED")),
         "control_steps": len(rec.rows),

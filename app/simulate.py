@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -165,7 +166,37 @@ def fly_simulated(
             "rnav_version": __version__,
         },
     )
+    summary.update(_truth_figures(rec, sim, world, mission, outcome, settings.vehicle.r_safe_m))
     return SimResult(summary, outcome, rec, sim)
+
+
+def _truth_figures(
+    rec: FlightRecorder, sim: Simulation, world: World, mission: Mission, outcome: Outcome, r_safe_m: float
+) -> dict[str, Any]:
+    """The ground truth's verdicts (:mod:`app.flight_truth`): contact by cause, the speed
+    flown while cruising, risk-point precision, false aborts."""
+    import numpy as np
+
+    from app import flight_truth as ft
+
+    goal = mission.path_m()[-1]
+    fly = np.array([r == "flying" for r in rec.column("mission_state")], dtype=bool)
+    p = np.stack([rec.column("north_m"), rec.column("east_m"), rec.column("down_m")], axis=1) if rec.rows else None
+    t = rec.column("t_s")
+    start = p[fly][0] if p is not None and fly.any() else np.zeros(3)
+    precision, n_pts = ft.risk_point_precision(world, rec.risk_points)
+    stop = sim.plant.x[0:3].copy()
+    c = sim.collisions
+    return {
+        "obstacle_collision": bool(c.min_clearance_m < 0),
+        "ground_impact": bool(c.ground_impact_m_s > c.ground_impact_limit_m_s),
+        "achieved_speed_m_s": ft.cruise_speed(t, p, fly, start, goal, mission.cruise_speed_m_s, mission.accel_max_m_s2)
+        if p is not None
+        else math.nan,
+        "risk_point_precision": precision,
+        "risk_points_total": n_pts,
+        "false_abort": ft.false_abort(world, outcome.faults, stop, goal, r_safe_m),
+    }
 
 
 def _stats(xs: list[float]) -> dict[str, float]:

@@ -130,27 +130,72 @@ class World:
 
     def distance(self, p: FloatArray) -> float:
         """Signed distance (m) from point ``p`` (3,) NED to the nearest obstacle surface (not the ground)."""
-        d = math.inf
-        if len(self.cylinders):
-            c = self.cylinders
-            dr = np.hypot(p[0] - c[:, 0], p[1] - c[:, 1]) - c[:, 2]
-            dz = np.maximum(c[:, 3] - p[2], p[2] - c[:, 4])  # >0 above the top or below the bottom
-            outside = np.hypot(np.maximum(dr, 0), np.maximum(dz, 0))
-            inside = np.minimum(np.maximum(dr, dz), 0.0)
-            d = min(d, float((outside + inside).min()))
-        if len(self.boxes):
-            b = self.boxes
-            rel = p[None, :] - b[:, 0:3]
-            ln = b[:, 6] * rel[:, 0] + b[:, 7] * rel[:, 1]
-            le = -b[:, 7] * rel[:, 0] + b[:, 6] * rel[:, 1]
-            q = np.abs(np.stack([ln, le, rel[:, 2]], axis=1)) - b[:, 3:6]
-            outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
-            inside = np.minimum(q.max(axis=1), 0.0)
-            d = min(d, float((outside + inside).min()))
-        if len(self.spheres):
-            s = self.spheres
-            d = min(d, float((np.linalg.norm(p[None, :] - s[:, 0:3], axis=1) - s[:, 3]).min()))
-        return d
+        return float(self.distances(np.asarray(p, dtype=float).reshape(1, 3))[0])
+
+    def distances(self, P: FloatArray, chunk: int = 4096) -> FloatArray:
+        """Signed distances (n,), m, from points ``P`` (n, 3) NED to the nearest obstacle surface
+        (not the ground); inf in a world without obstacles."""
+        P = np.asarray(P, dtype=float).reshape(-1, 3)
+        out = np.full(len(P), math.inf)
+        for i in range(0, len(P), chunk):
+            p = P[i : i + chunk, None, :]  # (m, 1, 3) against (1, n_obstacles)
+            d = out[i : i + chunk]
+            if len(self.cylinders):
+                c = self.cylinders[None]
+                dr = np.hypot(p[..., 0] - c[..., 0], p[..., 1] - c[..., 1]) - c[..., 2]
+                dz = np.maximum(c[..., 3] - p[..., 2], p[..., 2] - c[..., 4])  # >0 above the top or below the bottom
+                outside = np.hypot(np.maximum(dr, 0), np.maximum(dz, 0))
+                inside = np.minimum(np.maximum(dr, dz), 0.0)
+                np.minimum(d, (outside + inside).min(axis=1), out=d)
+            if len(self.boxes):
+                b = self.boxes[None]
+                rel = p - b[..., 0:3]
+                ln = b[..., 6] * rel[..., 0] + b[..., 7] * rel[..., 1]
+                le = -b[..., 7] * rel[..., 0] + b[..., 6] * rel[..., 1]
+                q = np.abs(np.stack([ln, le, rel[..., 2]], axis=-1)) - b[..., 3:6]
+                outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
+                inside = np.minimum(q.max(axis=-1), 0.0)
+                np.minimum(d, (outside + inside).min(axis=1), out=d)
+            if len(self.spheres):
+                sp = self.spheres[None]
+                np.minimum(d, (np.linalg.norm(p - sp[..., 0:3], axis=-1) - sp[..., 3]).min(axis=1), out=d)
+        return out
+
+    def free_way(
+        self, start_m: FloatArray, goal_m: FloatArray, clearance_m: float, cell_m: float = 0.1, margin_m: float = 12.0
+    ) -> bool:
+        """Whether a path at the goal's altitude joins ``start_m`` to ``goal_m`` (NED, m) keeping
+        ``clearance_m`` from every obstacle: a flood fill over a horizontal grid of ``cell_m``
+        around both, ``margin_m`` beyond them (the ground truth behind a "no way" verdict)."""
+        a, g = np.asarray(start_m, float), np.asarray(goal_m, float)
+        lo = np.minimum(a[:2], g[:2]) - margin_m
+        hi = np.maximum(a[:2], g[:2]) + margin_m
+        ns = np.arange(lo[0], hi[0] + cell_m, cell_m)
+        es = np.arange(lo[1], hi[1] + cell_m, cell_m)
+        N, E = np.meshgrid(ns, es, indexing="ij")
+        P = np.stack([N.ravel(), E.ravel(), np.full(N.size, g[2])], axis=1)
+        free = (self.distances(P) >= clearance_m).reshape(N.shape)
+
+        def cell(p: FloatArray) -> tuple[int, int]:
+            return round((p[0] - lo[0]) / cell_m), round((p[1] - lo[1]) / cell_m)
+
+        (i0, j0), (i1, j1) = cell(a), cell(g)
+        if not (free[i0, j0] and free[i1, j1]):
+            return False
+        reached = np.zeros_like(free)
+        reached[i0, j0] = True
+        while True:
+            grown = reached.copy()
+            grown[1:] |= reached[:-1]
+            grown[:-1] |= reached[1:]
+            grown[:, 1:] |= reached[:, :-1]
+            grown[:, :-1] |= reached[:, 1:]
+            grown &= free
+            if grown[i1, j1]:
+                return True
+            if (grown == reached).all():
+                return False
+            reached = grown
 
     def surface_points(self, spacing_m: float = 0.2) -> FloatArray:
         """Points (n, 3) on the obstacle surfaces, for plots and tests."""

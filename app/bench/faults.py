@@ -25,6 +25,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -282,7 +283,7 @@ def _summarise(rows: list[dict[str, Any]], reference: dict[int, dict[str, Any]])
 def run(
     json_path: str | Path | None,
     quick: bool = False,
-    seeds: int | None = None,
+    seeds: int | Sequence[int] | None = None,
     out_dir: str | Path = "out/bench/faults",
     processes: bool = True,
     only: list[str] | None = None,
@@ -299,12 +300,13 @@ def run(
         ]
     if only:
         names = [n for n in names if n in only]
-    n_seeds = seeds or (1 if quick else 3)
+    seed_list = list(range(seeds or (1 if quick else 3))) if seeds is None or isinstance(seeds, int) else list(seeds)
+    n_seeds = len(seed_list)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(n, s) for n in names for s in range(n_seeds)]
+    jobs = [(n, s) for n in names for s in seed_list]
     procs = [n for n in PROCESS_FAULTS if (n in only if only else not quick and processes)]
-    proc_jobs = [(n, s) for n in procs for s in range(n_seeds)]
+    proc_jobs = [(n, s) for n in procs for s in seed_list]
     # Resumable: flights already in faults.jsonl (same fault, seed) are not flown again.
     log_path = out / "faults.jsonl"
     done: dict[tuple[str, int], dict[str, Any]] = {}

@@ -6,8 +6,10 @@ world, the sensor noise, the network's distortion, the wind), cruise speed, cont
 condition. Flights run in worker processes; each finished flight is appended to
 ``flights.jsonl`` in the output folder, and a rerun skips what is already there (resume).
 
-Success: the goal (1 m radius) reached without collision within the time limit
-(2 L / v + 20 s). A flight stops at its first contact.
+Success: the goal (1 m radius) reached within the time limit (2 L / v + 20 s) without
+touching an obstacle or the ground. A flight stops at its first obstacle contact. Each failed
+flight has one cause (:data:`CAUSES`). Courses grow with speed above 5 m/s
+(:func:`goal_distance_m`), so that "10 m/s" is flown at 10 m/s.
 """
 
 from __future__ import annotations
@@ -94,25 +96,32 @@ QUICK = Grid(
 
 
 # --------------------------------------------------------------------------- scenarios
-def goal_distance_m(world_type: str, seed: int) -> float:
-    """Start-to-goal distance, 30-40 m, fixed by (world type, seed)."""
+#: Up to this cruise speed the goal is 30-40 m away; faster, the course grows in proportion,
+#: so that the vehicle cruises at the commanded speed through obstacles (60-80 m at 10 m/s).
+COURSE_SPEED_M_S = 5.0
+
+
+def goal_distance_m(world_type: str, seed: int, speed_m_s: float = COURSE_SPEED_M_S) -> float:
+    """Start-to-goal distance, m: 30-40 m fixed by (world type, seed); in the generated worlds
+    (forests, poles) times max(1, v / 5 m/s). The shipped worlds (soccer goal, indoor) keep theirs."""
     rng = np.random.default_rng([seed, zlib.crc32(world_type.encode())])
-    return float(rng.uniform(30.0, 40.0))
+    grow = max(1.0, speed_m_s / COURSE_SPEED_M_S) if world_type in (*FOREST_DENSITY, "poles") else 1.0
+    return float(rng.uniform(30.0, 40.0)) * grow
 
 
-def scenario(world_type: str, seed: int) -> tuple[Any, np.ndarray]:
-    """(World, goal NED (3,)) of a benchmark flight; the take-off is at the origin."""
+def scenario(world_type: str, seed: int, speed_m_s: float = COURSE_SPEED_M_S) -> tuple[Any, np.ndarray]:
+    """(World, goal NED (3,)) of a benchmark flight at ``speed_m_s``; the take-off is at the origin."""
     from sitl.world import build_world
 
-    wf, goal = scenario_file(world_type, seed)
+    wf, goal = scenario_file(world_type, seed, speed_m_s)
     return build_world(wf), goal
 
 
-def scenario_file(world_type: str, seed: int) -> tuple[Any, np.ndarray]:
+def scenario_file(world_type: str, seed: int, speed_m_s: float = COURSE_SPEED_M_S) -> tuple[Any, np.ndarray]:
     """(WorldFile, goal NED (3,)): the world as a file model (generators unexpanded)."""
     from sitl.world import Cylinder, Forest, Region, WorldFile, load_world_file
 
-    L = goal_distance_m(world_type, seed)
+    L = goal_distance_m(world_type, seed, speed_m_s)
     goal = np.array([L, 0.0, -ALTITUDE_M])
     if world_type in FOREST_DENSITY:
         wf = WorldFile(
@@ -200,7 +209,7 @@ def fly_one(spec: FlightSpec, base_config: str = "sim") -> dict[str, Any]:
 
     t0 = time.perf_counter()
     settings = settings_for(spec, load_settings(base_config))
-    world, goal = scenario(spec.world_type, spec.seed)
+    world, goal = scenario(spec.world_type, spec.seed, spec.speed_m_s)
     mission = mission_for(spec, goal)
     nkey = json.dumps([settings.nmpc.model_dump(mode="json"), settings.sim.controller_mass_scale], sort_keys=True)
     if nkey not in _NMPC_CACHE:
@@ -216,14 +225,19 @@ def fly_one(spec: FlightSpec, base_config: str = "sim") -> dict[str, Any]:
         stop_on_collision=True,
     )
     s = res.summary
-    collided = bool(s["collided"])
-    success = bool(s["reached_goal"]) and not collided
+    cause = failure_cause(s)
     return {
         **asdict(spec),
         "key": spec.key,
-        "success": success,
-        "collided": collided,
-        "timeout": not success and not collided,
+        "success": cause == "none",
+        "cause": cause,
+        "collided": cause in ("ground", "obstacle"),
+        "timeout": cause == "timeout",
+        "ground_contact_s": _num(s["ground_contact_s"]),
+        "min_height_m": _num(s["min_height_m"]),
+        "achieved_speed_m_s": _num(s["achieved_speed_m_s"]),
+        "risk_point_precision": _num(s["risk_point_precision"]),
+        "false_abort": bool(s["false_abort"]),
         "min_clearance_m": _num(s["min_clearance_m"]),
         "ground_impact_m_s": _num(s["ground_impact_m_s"]),
         "time_to_goal_s": _num(s.get("time_to_goal_s")),
@@ -242,6 +256,28 @@ def fly_one(spec: FlightSpec, base_config: str = "sim") -> dict[str, Any]:
         "sim_time_s": _num(s["sim_time_s"]),
         "wall_s": time.perf_counter() - t0,
     }
+
+
+#: Why a flight failed, one cause each (the first that applies): ``ground`` (touched the
+#: ground while rnav flew, or crashed into it), ``obstacle`` (contact with an obstacle),
+#: ``false_abort`` (aborted as unsafe where the truth shows a free way), ``abort`` (any other
+#: stop before the goal), ``timeout`` (still short of the goal at the time limit).
+CAUSES = ("none", "ground", "obstacle", "false_abort", "abort", "timeout")
+
+
+def failure_cause(s: dict[str, Any]) -> str:
+    """The flight's failure cause (one of :data:`CAUSES`) from its summary."""
+    if s["ground_impact"] or (s["ground_contact_s"] or 0.0) > 0.0:
+        return "ground"
+    if s["obstacle_collision"] or s["collided"]:
+        return "obstacle"
+    if s["reached_goal"]:
+        return "none"
+    if s["false_abort"]:
+        return "false_abort"
+    if s["mission_state"] == "aborted" and "time_limit" not in s["faults"]:
+        return "abort"
+    return "timeout"
 
 
 def _num(x: Any) -> float | None:
@@ -343,6 +379,14 @@ def cells(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         ttg = [r["time_to_goal_s"] for r in rs if r["success"] and r.get("time_to_goal_s") is not None]
         cbf = [r["cbf_negative_fraction"] for r in rs if r.get("cbf_negative_fraction") is not None]
         p95 = [r["solve_ms_p95"] for r in rs if r.get("solve_ms_p95") is not None]
+
+        def rate(cause: str, rs: list[dict[str, Any]] = rs) -> float:
+            return sum(r.get("cause") == cause for r in rs) / len(rs)
+
+        def median(field: str, rs: list[dict[str, Any]] = rs) -> float | None:
+            xs = [r[field] for r in rs if r.get(field) is not None]
+            return float(np.median(xs)) if xs else None
+
         out.append(
             {
                 "world_type": w,
@@ -351,8 +395,14 @@ def cells(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 "condition": cond,
                 "flights": n,
                 "success_rate": sum(r["success"] for r in rs) / n,
-                "collision_rate": sum(r["collided"] for r in rs) / n,
-                "timeout_rate": sum(r["timeout"] for r in rs) / n,
+                "ground_contact_rate": rate("ground"),
+                "obstacle_collision_rate": rate("obstacle"),
+                "collision_rate": rate("ground") + rate("obstacle"),
+                "false_abort_rate": rate("false_abort"),
+                "abort_rate": rate("abort"),
+                "timeout_rate": rate("timeout"),
+                "achieved_speed_median_m_s": median("achieved_speed_m_s"),
+                "risk_point_precision_median": median("risk_point_precision"),
                 "crashes": sum(1 for r in rs if "crash" in r),
                 "clearance_median_m": float(np.median(clear)) if clear else None,
                 "clearance_min_m": float(np.min(clear)) if clear else None,
@@ -388,8 +438,12 @@ def print_table(cs: Sequence[dict[str, Any]]) -> str:
             c["controller"],
             c["flights"],
             f"{100 * c['success_rate']:.0f}%",
-            f"{100 * c['collision_rate']:.0f}%",
-            f"{100 * c['timeout_rate']:.0f}%",
+            f"{100 * c['ground_contact_rate']:.0f}%",
+            f"{100 * c['obstacle_collision_rate']:.0f}%",
+            f"{100 * c['false_abort_rate']:.0f}%",
+            f"{100 * (c['abort_rate'] + c['timeout_rate']):.0f}%",
+            f(c["achieved_speed_median_m_s"], 1),
+            f(c["risk_point_precision_median"]),
             f(c["clearance_median_m"]),
             f(c["clearance_min_m"]),
             f(c["time_to_goal_median_s"], 1),
@@ -407,8 +461,12 @@ def print_table(cs: Sequence[dict[str, Any]]) -> str:
             "controller",
             "n",
             "success",
-            "collide",
-            "timeout",
+            "ground",
+            "obstacle",
+            "false abort",
+            "abort/timeout",
+            "v cruise",
+            "precision",
             "clear med m",
             "clear min m",
             "t goal s",
@@ -522,7 +580,7 @@ def run(
     out_dir: str | Path = "out/bench/flights",
     workers: int | None = None,
     quick: bool = False,
-    seeds: int | None = None,
+    seeds: int | Sequence[int] | None = None,
     only: dict[str, Sequence[Any]] | None = None,
     base_config: str = "sim",
     progress: bool = True,
@@ -530,7 +588,8 @@ def run(
     """Fly the grid (or the quick subset), print the table, write JSON, table and plots."""
     grid = QUICK if quick else Grid()
     if seeds is not None:
-        grid = Grid(**{**asdict(grid), "seeds": tuple(range(seeds))})
+        seed_t = tuple(range(seeds)) if isinstance(seeds, int) else tuple(int(x) for x in seeds)
+        grid = Grid(**{**asdict(grid), "seeds": seed_t})
     if only:
         grid = Grid(**{**asdict(grid), **{k: tuple(v) for k, v in only.items()}})
     for name, allowed in (
@@ -556,9 +615,12 @@ def run(
         "rnav_version": __version__,
         "quick": quick,
         "grid": {k: list(v) for k, v in asdict(grid).items()},
-        "definition": "success: goal (1 m) reached without collision within 2 L / v + 20 s; clearance: "
-        "ground-truth distance from the body sphere to the nearest surface; lock-step simulation, D435i "
-        "artefacts on, simulated depth network",
+        "definition": "success: goal (1 m) reached within 2 L / v + 20 s without touching an obstacle or the "
+        "ground; failure causes (one per flight, first that applies): ground, obstacle, false_abort (aborted "
+        "as unsafe where the truth shows a free way), abort, timeout; v cruise: median over flights of the "
+        "mean speed while cruising (along-track v^2/a_max from either end); precision: median fraction of risk "
+        "points within 0.3 m of an obstacle surface; clearance: ground-truth distance from the body sphere to "
+        "the nearest surface; lock-step simulation, D435i artefacts on, simulated depth network",
         "flights": len(results),
         "wall_s": time.perf_counter() - t0,
         "cells": cs,

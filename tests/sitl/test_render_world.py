@@ -81,6 +81,35 @@ def test_distance_to_each_primitive() -> None:
     assert w.distance(np.array([0.0, 17.0, -5.0])) == pytest.approx(2.0)
 
 
+def test_distances_of_many_points_match_one_by_one(rng: np.random.Generator) -> None:
+    w = _world(
+        {"type": "cylinder", "north_m": 0.0, "east_m": 0.0, "radius_m": 1.0, "height_m": 3.0},
+        {"type": "box", "north_m": 10.0, "east_m": 0.0, "down_m": -1.0, "size_m": [2.0, 2.0, 2.0], "yaw_deg": 45},
+        {"type": "sphere", "north_m": 0.0, "east_m": 20.0, "down_m": -5.0, "radius_m": 1.0},
+    )
+    P = rng.uniform([-5, -5, -8], [15, 25, 0], (500, 3))
+    d = w.distances(P, chunk=64)
+    assert d.shape == (500,)
+    np.testing.assert_allclose(d, [w.distance(p) for p in P])
+    assert w.distance(np.array([0.0, 3.0, -1.0])) == pytest.approx(2.0)
+    assert np.isinf(_world().distances(P)).all()
+
+
+def test_free_way_finds_the_gap_in_a_wall() -> None:
+    """A wall across the path with a 2 m opening: a way with 0.5 m of clearance, none with 1.2 m;
+    closed, no way at all (the margin keeps the search from going round the wall's ends)."""
+    wall = [
+        {"type": "box", "north_m": 5.0, "east_m": -5.0, "down_m": -2.0, "size_m": [0.2, 8.0, 4.0]},
+        {"type": "box", "north_m": 5.0, "east_m": 5.0, "down_m": -2.0, "size_m": [0.2, 8.0, 4.0]},
+    ]
+    start, goal = np.array([0.0, 0.0, -1.5]), np.array([10.0, 0.0, -1.5])
+    w = _world(*wall)
+    assert w.free_way(start, goal, 0.5, margin_m=3.0)
+    assert not w.free_way(start, goal, 1.2, margin_m=3.0)
+    closed = _world(*wall, {"type": "box", "north_m": 5.0, "east_m": 0.0, "down_m": -2.0, "size_m": [0.2, 2.5, 4.0]})
+    assert not closed.free_way(start, goal, 0.3, margin_m=3.0)
+
+
 def test_forest_generator_is_seeded_and_keeps_gaps() -> None:
     a, b = load_world("forest"), load_world("forest")
     np.testing.assert_array_equal(a.cylinders, b.cylinders)
