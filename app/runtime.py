@@ -129,6 +129,7 @@ def build_perception(settings: Settings, intr: Any, extr: Any, seed: int = 0) ->
             max_fit_px=c.max_fit_px,
             max_condition=c.max_condition,
             keep_sensed=c.keep_sensed,
+            beyond_range=c.beyond_range,
         ),
         raw_depth_max_m=p.raw_depth_max_m,
     )

@@ -93,6 +93,11 @@ class CompletionSettings(_Strict):
     max_fit_px: int = Field(4000, ge=100, description="valid pixels subsampled to at most this many for the fit")
     max_condition: float = Field(1e10, gt=1, description="ill-conditioned normal equations: keep the previous fit")
     keep_sensed: bool = Field(True, description="keep the sensed depth where valid; false = the fit everywhere (paper)")
+    beyond_range: Literal["none", "clamp"] = Field(
+        "none",
+        description="what the fit puts at or beyond depth_max_m: none = no surface (inf: the far field and the sky "
+        "are no obstacle), clamp = depth_max_m (a wall at the clamp, the risk points of which are phantoms)",
+    )
 
     @model_validator(mode="after")
     def _range(self) -> CompletionSettings:

@@ -216,7 +216,9 @@ def bench_accuracy(base: Settings, worlds: tuple[str, ...], frames: int) -> dict
         for space in ("depth", "disparity"):
             se, ar, se_far, ar_far = [], [], [], []
             for w in worlds:
-                comp = DepthCompletion(CompletionConfig(order=order, space=space, ema_alpha=None, keep_sensed=False))
+                comp = DepthCompletion(
+                    CompletionConfig(order=order, space=space, ema_alpha=None, keep_sensed=False, beyond_range="clamp")
+                )
                 for f, _, rel in data[w]:
                     r = comp.complete(f.depth_m, rel)
                     gt = f.truth_depth_m

@@ -50,6 +50,25 @@ def test_affine_inverse_depth_is_exact_in_disparity_space(rng: np.random.Generat
     np.testing.assert_allclose(res.depth_m, depth, rtol=1e-4)
 
 
+def test_beyond_the_far_limit_is_no_surface(rng: np.random.Generator) -> None:
+    """What the fit puts past depth_max_m is inf (no risk points at the clamp: phantoms in open
+    space), unless beyond_range is "clamp"; within range both agree."""
+    depth = rng.uniform(0.5, 40.0, (60, 80)).astype(np.float32)
+    rel = (2.0 / depth + 0.05).astype(np.float32)
+    sensed = np.where(depth < 3.0, depth, 0.0).astype(np.float32)
+    out = {}
+    for mode in ("none", "clamp"):
+        cfg = CompletionConfig(order=1, ema_alpha=None, keep_sensed=False, min_valid_px=50, beyond_range=mode)
+        out[mode] = DepthCompletion(cfg).complete(sensed, rel).depth_m
+    far = depth >= 20.0 * 1.001
+    assert far.sum() > 100
+    assert np.isinf(out["none"][far]).all()
+    np.testing.assert_allclose(out["clamp"][far], 20.0)
+    near = depth < 19.9
+    np.testing.assert_allclose(out["none"][near], depth[near], rtol=1e-4)
+    np.testing.assert_array_equal(out["none"][near], out["clamp"][near])
+
+
 def test_masked_pixels_do_not_influence_the_fit(rng: np.random.Generator) -> None:
     rel = rng.uniform(0.2, 2.0, (60, 80)).astype(np.float32)
     true = (1.5 * rel + 0.5).astype(np.float32)
@@ -291,10 +310,12 @@ def test_compiled_fit_and_completion_match_numpy(space: str, order: int, rng: np
     x, y = rel[valid].astype(np.float64), sensed[valid].astype(np.float64)
     ref, _ = _fit_poly(x, 1.0 / y if space == "disparity" else y, order)
     np.testing.assert_allclose(res.coeffs, ref, rtol=1e-6, atol=1e-9)
-    # Where the sensor did not measure: the polynomial, inverted in disparity space, clamped.
+    # Where the sensor did not measure: the polynomial, inverted in disparity space, clamped
+    # below; at or beyond the far limit no surface (inf), not one at the limit.
     p = np.polyval(ref[::-1], rel.astype(np.float64))
     with np.errstate(divide="ignore"):
         d = np.where(p > 1 / 20.0, 1.0 / p, 20.0) if space == "disparity" else p
     d = np.clip(d, 0.1, 20.0)
+    d[d >= 20.0] = np.inf
     np.testing.assert_allclose(res.depth_m[~valid], d[~valid], rtol=1e-5)
     np.testing.assert_array_equal(res.depth_m[valid], sensed[valid])

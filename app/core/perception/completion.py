@@ -38,6 +38,7 @@ class CompletionConfig:
     max_fit_px: int = 4000
     max_condition: float = 1e10
     keep_sensed: bool = True
+    beyond_range: Literal["none", "clamp"] = "none"
 
 
 @dataclass
@@ -227,6 +228,7 @@ class DepthCompletion:
             cfg.depth_min_m,
             cfg.depth_max_m,
             cfg.keep_sensed,
+            cfg.beyond_range == "none",
             out,
         )
         return CompletionResult(out, status, coeffs, n_valid, diag)

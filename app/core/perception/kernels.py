@@ -133,10 +133,11 @@ def fit_rmse(x, y, coeffs, disparity):  # pragma: no cover - compiled
 
 
 @_jit
-def apply_completion(depth, rel, coeffs, disparity, dmin, dmax, keep_sensed, out):  # pragma: no cover
+def apply_completion(depth, rel, coeffs, disparity, dmin, dmax, keep_sensed, far_inf, out):  # pragma: no cover
     """Completed depth: the polynomial (order <= 3) of ``rel`` (inverted in disparity space),
     clamped to [dmin, dmax]; the sensed depth where it is valid when ``keep_sensed``.
-    Non-finite relative depth -> dmax."""
+    Non-finite relative depth -> dmax. With ``far_inf``, what the fit puts at or beyond dmax
+    (and non-finite relative depth) is inf instead: no surface, not one at dmax."""
     H, W = depth.shape
     c = np.zeros(4, np.float32)
     for k in range(coeffs.shape[0]):
@@ -157,6 +158,8 @@ def apply_completion(depth, rel, coeffs, disparity, dmin, dmax, keep_sensed, out
                 p = one / p if p > inv_far else hi
             p = min(max(p, lo), hi)  # NaN -> lo -> clamped
             p = p if math.isfinite(r) else hi
+            if far_inf & (p >= hi):
+                p = np.float32(np.inf)
             d = drow[u]
             orow[u] = d if (keep_sensed & (d > 0.0)) else p
 
