@@ -1,5 +1,6 @@
 """Flight report figure: top-down path with obstacles and risk points, minimum CBF value,
-speed and NMPC solve time over time. Also ``rnav report RECORD`` (re-renders a saved record)."""
+speed, height above the take-off ground and NMPC solve time over time. Also ``rnav report
+RECORD`` (re-renders a saved record)."""
 
 from __future__ import annotations
 
@@ -59,16 +60,17 @@ def _draw_world(ax: Any, world: dict[str, Any]) -> None:
 
 
 def render_report(cols: dict[str, np.ndarray], record: dict[str, Any], summary: dict[str, Any], out_png: Path) -> Path:
-    """Write the four-panel report figure."""
+    """Write the five-panel report figure."""
     t = cols["t_s"]
     t0 = t[0] if len(t) else 0.0
     tt = t - t0
-    fig = plt.figure(figsize=(13, 8.5), constrained_layout=True)
-    gs = fig.add_gridspec(3, 2, width_ratios=[1.15, 1])
+    fig = plt.figure(figsize=(13, 10), constrained_layout=True)
+    gs = fig.add_gridspec(4, 2, width_ratios=[1.15, 1])
     ax_map = fig.add_subplot(gs[:, 0])
     ax_cbf = fig.add_subplot(gs[0, 1])
     ax_v = fig.add_subplot(gs[1, 1], sharex=ax_cbf)
-    ax_ms = fig.add_subplot(gs[2, 1], sharex=ax_cbf)
+    ax_h = fig.add_subplot(gs[2, 1], sharex=ax_cbf)
+    ax_ms = fig.add_subplot(gs[3, 1], sharex=ax_cbf)
 
     meta = record.get("meta", {})
     _draw_world(ax_map, meta.get("world_geometry", {}))
@@ -102,10 +104,15 @@ def render_report(cols: dict[str, np.ndarray], record: dict[str, Any], summary: 
     ax_map.legend(loc="lower right", fontsize=8)
     impact = summary.get("ground_impact_m_s") or 0.0
     hit_ground = summary.get("collided") and not (summary.get("min_clearance_m", -1.0) < 0)
+    on_ground = summary.get("ground_contact_s") or 0.0
     verdict = (
         (f"CRASHED into the ground at {impact:.1f} m/s" if hit_ground else "COLLIDED")
         if summary.get("collided")
-        else ("goal reached" if summary.get("reached_goal") else "goal NOT reached")
+        else (
+            f"TOUCHED the ground ({on_ground:.2f} s)"
+            if on_ground > 0
+            else ("goal reached" if summary.get("reached_goal") else "goal NOT reached")
+        )
     )
     ax_map.set_title(
         f"{meta.get('world', '?')} / {meta.get('mission', '?')} @ {meta.get('cruise_speed_m_s', '?')} m/s: {verdict}\n"
@@ -133,6 +140,17 @@ def render_report(cols: dict[str, np.ndarray], record: dict[str, Any], summary: 
         ax_nu.set_ylabel("nu", color="tab:orange")
         ax_nu.set_ylim(0, 1.05)
     ax_v.set_ylabel("speed [m/s]")
+
+    ax_h.plot(tt, -cols["down_m"], lw=1, color="tab:brown", label="height (truth in simulation)")
+    if "est_down_m" in cols and np.isfinite(cols["est_down_m"]).any():
+        ax_h.plot(tt, -cols["est_down_m"], lw=0.8, color="tab:olive", alpha=0.7, label="height, estimate")
+    floor = (meta.get("settings") or {}).get("nmpc", {}).get("min_altitude_m")
+    if floor is not None:
+        ax_h.axhline(float(floor), color="tab:orange", lw=0.8, ls="--", label="ground barrier floor")
+    ax_h.axhline(0.0, color="red", lw=0.8)
+    ax_h.set_ylabel("height above take-off ground [m]")
+    ax_h.set_ylim(bottom=-0.1)
+    ax_h.legend(loc="upper right", fontsize=7)
 
     ax_ms.plot(tt, cols["nmpc_ms"], lw=0.6, color="tab:gray")
     ax_ms.set_ylabel("NMPC step [ms]")

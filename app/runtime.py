@@ -35,7 +35,7 @@ import numpy as np
 from app.clock import Clock
 from app.core.control.baselines import CbfQpFilter
 from app.core.control.detour import Detour, DetourConfig
-from app.core.control.fallback import BrakeController, tracking_setpoint
+from app.core.control.fallback import BrakeController, stop_point, tracking_setpoint
 from app.core.control.nmpc import Nmpc, NmpcReference
 from app.core.control.output import attitude_thrust_setpoint, motor_setpoint, rate_thrust_setpoint
 from app.core.control.trajectory import (
@@ -205,7 +205,9 @@ class Runtime:
         self.detour = Detour(
             DetourConfig(offset_m=settings.runtime.detour_offset_m, stall_s=settings.runtime.detour_stall_s)
         )
-        self.brake = BrakeController(self.quad, settings.vehicle.hover_thrust)
+        self.brake = BrakeController(
+            self.quad, settings.vehicle.hover_thrust, min_altitude_m=settings.nmpc.min_altitude_m
+        )
         self._cbf_filter = CbfQpFilter(self.cfg.r_safe_m, self.cfg.cbf_lambda)
         self.limits = Limits(
             state_max_age_s=rt.state_max_age_s,
@@ -517,6 +519,7 @@ class Runtime:
             self._prev_state = state
         pilot = self._in_offboard and status.mode not in (FlightMode.OFFBOARD,) and self._stop_reason is None
         res: NmpcResult | None = None
+        baseline_sp: Setpoint | None = None
         pts = np.zeros((0, 3))
         if state is not None and state.is_finite():
             frozen = self._action in (Action.BRAKE, Action.BRAKE_FALLBACK)
@@ -532,14 +535,15 @@ class Runtime:
                 nu = sigmoid_nu(min_ttc, self.s.nmpc.sigmoid_a, self.s.nmpc.sigmoid_b, self.s.nmpc.nu_min)
             ref, p_ref = self._reference(now, state, pts)
             if self.s.runtime.controller != "nmpc":
-                await self._baseline_step(now, state, pts, p_ref, nu)
-                return
-            lat = self.nmpc_latency_s
-            res = await self.clock.offload(
-                self.nmpc.step, state.t_s, state.as_vector(), ref, nu, pts, sim_latency_s=lat
-            )
+                # The baselines propose a setpoint; the supervisor decides for them as for the NMPC.
+                res, baseline_sp = self._baseline_step(now, state, pts, p_ref, nu)
+            else:
+                lat = self.nmpc_latency_s
+                res = await self.clock.offload(
+                    self.nmpc.step, state.t_s, state.as_vector(), ref, nu, pts, sim_latency_s=lat
+                )
             # Over budget: too late to fly. Lock-step, the step's time is the modelled one.
-            took_ms = lat * 1e3 if self.clock.lockstep else res.solve_ms
+            took_ms = self.nmpc_latency_s * 1e3 if self.clock.lockstep else res.solve_ms
             if res.ok and took_ms > self.s.nmpc.budget_ms:
                 res = dataclasses.replace(res, status=NmpcStatus.QP_FAILED)
         else:
@@ -575,6 +579,8 @@ class Runtime:
             if decision.action in (Action.BRAKE, Action.BRAKE_FALLBACK) and state is not None:
                 self.brake.reset()
                 self._begin_hold(state, self._stop_point(state))
+            elif decision.action == Action.BRIDGE:
+                self.brake.reset()  # if it brakes (nothing to bridge with), from where it is now
             if (
                 self._action in (Action.BRAKE, Action.BRAKE_FALLBACK)
                 and decision.action == Action.NORMAL
@@ -598,6 +604,8 @@ class Runtime:
                 sp = self._bridge(now)
             elif state is not None:
                 sp = self.brake.step(now, state)
+        elif baseline_sp is not None and res is not None and res.ok:
+            sp = baseline_sp  # no prediction to bridge with: a baseline's failure brakes
         elif res is not None and res.ok:
             sp = self._to_setpoint(now, res)
             self._last_result, self._last_result_t = res, now
@@ -607,12 +615,19 @@ class Runtime:
         if state is not None:
             self._track_goal(now, state, pts)
 
-    async def _baseline_step(
+    def _baseline_step(
         self, now: float, state: VehicleState, pts: np.ndarray, p_ref: np.ndarray, nu: float
-    ) -> None:
-        """The benchmark's baselines: tracking only, or tracking through a CBF-QP filter."""
+    ) -> tuple[NmpcResult, Setpoint]:
+        """The benchmark's baselines: tracking only, or tracking through a CBF-QP filter.
+
+        Returns the step's result (``QP_FAILED`` when the filter found no solution and fell
+        back to braking, so the supervisor counts it as a failed step) and the proposed setpoint;
+        the caller applies the supervisor's decision to it as to the NMPC's. While braking the
+        reference is the stop point at rest, as for the NMPC.
+        """
         t0 = time.perf_counter()
-        if self._table is not None and self.state == MissionState.FLYING:
+        braking = self._action in (Action.BRAKE, Action.BRAKE_FALLBACK)
+        if self._table is not None and self.state == MissionState.FLYING and not braking:
             xr, _ = self._table.lookup(np.array([self._tau]))
             v_ref = xr[0, 3:6] * self._ref_speed_scale
             a_ref = self._table.accel(self._tau) + self._ref_accel
@@ -621,15 +636,16 @@ class Runtime:
             v_ref, a_ref, yaw = np.zeros(3), np.zeros(3), self._hold_yaw
         g = self.brake.gains
         acc = a_ref + g.pos_1_s * g.vel_1_s * (p_ref - state.p_world_m) + g.vel_1_s * (v_ref - state.v_world_m_s)
+        filter_ok = True
         if self.s.runtime.controller == "cbf_qp" and len(pts):
             acc = self._cbf_filter.filter(state.p_world_m, state.v_world_m_s, acc, pts)
+            filter_ok = math.isfinite(self._cbf_filter.last_slack)
         sp, _ = tracking_setpoint(
             now, state, p_ref, v_ref, a_ref, yaw, self.quad, self.s.vehicle.hover_thrust, g, acc_override=acc
         )
-        self._setpoint, self._setpoint_t = sp, now
         ms = (time.perf_counter() - t0) * 1e3
-        fake = NmpcResult(
-            NmpcStatus.OK,
+        res = NmpcResult(
+            NmpcStatus.OK if filter_ok else NmpcStatus.QP_FAILED,
             np.zeros(4),
             np.zeros((2, 13)),
             np.zeros((1, 4)),
@@ -639,8 +655,7 @@ class Runtime:
             0,
             nu,
         )
-        self._record(now, state, fake, Action.NORMAL, sp, p_ref, pts)
-        self._track_goal(now, state, pts)
+        return res, sp
 
     def _replan(self, state: VehicleState) -> None:
         """After a brake: a new min-jerk reference from where the vehicle is (near rest) along
@@ -666,10 +681,7 @@ class Runtime:
         self.rec.event(self.clock.now(), "replan", f"from {np.round(state.p_world_m, 2).tolist()} to waypoint {j}")
 
     def _stop_point(self, state: VehicleState) -> np.ndarray:
-        v = state.v_world_m_s
-        speed = float(np.linalg.norm(v))
-        decel = 5.0
-        return state.p_world_m + (v / speed * speed * speed / (2 * decel) if speed > 1e-3 else 0.0)
+        return stop_point(state.p_world_m, state.v_world_m_s, self.brake.decel, self.s.nmpc.min_altitude_m)
 
     def _bridge(self, now: float) -> Setpoint:
         """The previous solution, shifted by the time since it was computed."""

@@ -227,7 +227,18 @@ class NmpcSettings(_Strict):
     tilt_max_deg: float = Field(60.0, gt=0, lt=90)
     rate_max_rad_s: tuple[float, float, float] = (8.0, 8.0, 3.0)
     speed_max_m_s: float = Field(15.0, gt=0)
-    min_altitude_m: float = Field(0.5, ge=0, description="altitude floor above the take-off point, m")
+    min_altitude_m: float = Field(
+        0.5, ge=0, description="floor of the ground barrier, m above the take-off ground (the ground is an obstacle)"
+    )
+    max_altitude_m: float | None = Field(
+        None, gt=0, description="ceiling of the same barrier, m above the take-off ground; null = no ceiling"
+    )
+    ground_lambda: float = Field(
+        2.0, gt=0, description="lambda of the ground barrier, 1/s: descent at most lambda x height above the floor"
+    )
+    ground_penalty: float = Field(
+        1e5, gt=0, description="L1 weight on the ground barrier's own slack (never traded for the points' slack)"
+    )
     first_order_rows: bool = Field(True, description="also constrain psi1 = hd + lambda h >= 0 at every node")
     cbf_penalty: float = Field(1e4, gt=0, description="L1 weight on CBF violation when the QP must be softened")
     bound_penalty: float = Field(1e3, gt=0, description="L1 weight on state-bound violation")
@@ -246,6 +257,12 @@ class NmpcSettings(_Strict):
         description="rates/attitude sent are the prediction's this far ahead, s (dt = 'next state')",
     )
     budget_ms: float = Field(4.0, gt=0, description="a step slower than this counts as a failed step, ms")
+
+    @model_validator(mode="after")
+    def _ceiling_above_floor(self) -> NmpcSettings:
+        if self.max_altitude_m is not None and self.max_altitude_m <= self.min_altitude_m:
+            raise ValueError("max_altitude_m must be greater than min_altitude_m")
+        return self
 
 
 # --------------------------------------------------------------------------- runtime
@@ -445,6 +462,9 @@ class Settings(_Strict):
             rate_max_rad_s=n.rate_max_rad_s,
             speed_max_m_s=n.speed_max_m_s,
             min_altitude_m=n.min_altitude_m,
+            max_altitude_m=n.max_altitude_m,
+            ground_lambda=n.ground_lambda,
+            ground_penalty=n.ground_penalty,
             first_order_rows=n.first_order_rows,
             nu_scales=n.nu_scales,
             cbf_penalty=n.cbf_penalty,

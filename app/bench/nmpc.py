@@ -81,6 +81,7 @@ class IpoptOcp:
         X = ca.SX.sym("X", 13, N + 1)
         U = ca.SX.sym("U", 4, N)
         S = ca.SX.sym("S", N)
+        Sg = ca.SX.sym("Sg", N)  # the ground barrier's own slack
         x0 = ca.SX.sym("x0", 13)
         xr = ca.SX.sym("xr", 13, N)
         ur = ca.SX.sym("ur", 4, N)
@@ -100,7 +101,7 @@ class IpoptOcp:
             w = Qd * (cfg.terminal_scale if j == N - 1 else 1.0)
             e = X[:, j + 1] - xr[:, j]
             J += ca.sum1((nu * mask + (1 - mask)) * w * e**2) + cfg.r_thrust * ca.sumsqr(U[:, j] - ur[:, j])
-            J += cfg.cbf_penalty * S[j] + 1e-3 * S[j] ** 2
+            J += cfg.cbf_penalty * S[j] + 1e-3 * S[j] ** 2 + cfg.ground_penalty * Sg[j] + 1e-3 * Sg[j] ** 2
             xj = X[:, j + 1]
             qx, qy = xj[7], xj[8]
             sc = cfg.bound_penalty / cfg.cbf_penalty
@@ -114,11 +115,15 @@ class IpoptOcp:
                 ]
                 lbg += [0.0, 0.0]
                 ubg += [ca.inf, ca.inf]
-            g += [sc * (cfg.speed_max_m_s**2 - ca.sumsqr(xj[3:6])) + S[j], sc * (-cfg.min_altitude_m - xj[2]) + S[j]]
-            lbg += [0.0, 0.0]
-            ubg += [ca.inf, ca.inf]
+            g += [sc * (cfg.speed_max_m_s**2 - ca.sumsqr(xj[3:6])) + S[j]]
+            lbg += [0.0]
+            ubg += [ca.inf]
             ju = min(j + 1, N - 1)
             a_j = model.accel(xj, U[:, ju])
+            lg, hg = cfg.ground_lambda, -cfg.min_altitude_m - xj[2]  # ground barrier (no ceiling here)
+            g += [-xj[5] + lg * hg + Sg[j], -a_j[2] - 2 * lg * xj[5] + lg**2 * hg + Sg[j]]
+            lbg += [0.0, 0.0]
+            ubg += [ca.inf, ca.inf]
             for k in range(K):
                 d = pts[:, k] - xj[0:3]
                 h = ca.sumsqr(d) - r2
@@ -132,7 +137,7 @@ class IpoptOcp:
                     g += [hd + lam * h + S[j] + off]
                     lbg += [0.0]
                     ubg += [ca.inf]
-        z = ca.vertcat(ca.vec(X), ca.vec(U), S)
+        z = ca.vertcat(ca.vec(X), ca.vec(U), S, Sg)
         p = ca.vertcat(x0, ca.vec(xr), ca.vec(ur), nu, ca.vec(pts), act)
         self.nz = z.shape[0]
         self.solver = ca.nlpsol(

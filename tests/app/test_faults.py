@@ -205,3 +205,20 @@ def test_the_bench_puts_the_unsafe_goal_inside_a_trunk_on_the_path() -> None:
         g = goal_in_a_trunk(world, goal)
         assert world.distance(g) < 0  # inside
         assert 0.3 * goal[0] < g[0] < 0.7 * goal[0] and g[2] == goal[2]
+
+
+@pytest.mark.parametrize("controller", ["cbf_qp", "tracking"])
+def test_the_baselines_obey_the_supervisor(controller: str) -> None:
+    """Stale perception brakes a baseline as it brakes the NMPC: the same decision, recorded, and
+    the vehicle slows to a hover before the land that follows (before this, the baselines
+    skipped the supervisor and flew on blind)."""
+    fault = FAULTS["camera_stop"]
+    s = load_settings("sim").with_overrides({"runtime": {"controller": controller}})
+    res = _fly(fault, s)
+    ev = res.recorder.events
+    t_inj = next(e["t_s"] for e in ev if e["kind"] == "inject")
+    brakes = [e for e in ev if e["kind"] == "action" and e["detail"].endswith("->brake") and e["t_s"] >= t_inj]
+    assert brakes, [e for e in ev if e["kind"] == "action"]
+    assert brakes[0]["t_s"] - t_inj <= fault.max_reaction_s
+    assert _speed_at(res, brakes[0]["t_s"] + 1.5) < 0.5
+    assert any(e["kind"] == "fault" and e.get("fault") == "land" for e in ev)

@@ -84,11 +84,11 @@ def test_condensed_cbf_rows_match_finite_differences(nmpc: Nmpc, settings: Setti
     condense(
         X, A, B, acc, dax, dau, np.tile(np.r_[np.zeros(6), 1.0, np.zeros(6)], (N, 1)), np.zeros(nz), u, nmpc._W,
         np.ones(13), nmpc._r_diag, nmpc._pts, K, cfg.cbf_lambda, cfg.r_safe_m**2, nmpc._cos_tilt, nmpc._rmax,
-        cfg.speed_max_m_s**2, -cfg.min_altitude_m, quad.motor_thrust_max_N,
+        cfg.speed_max_m_s**2, -cfg.min_altitude_m, -1e30, cfg.ground_lambda, quad.motor_thrust_max_N,
         nmpc._G, nmpc._H, nmpc._gvec, nmpc._Abuf, nmpc._bl, nmpc._bu,
     )  # fmt: skip
     c0, psi0 = cvals(u)
-    base = 6 * N
+    base = 7 * N
     np.testing.assert_allclose(-nmpc._bl[nz + base : nz + base + K * N].reshape(N, K), c0, rtol=1e-9, atol=1e-8)
     np.testing.assert_allclose(-nmpc._bl[nz + base + K * N :].reshape(N, K), psi0, rtol=1e-9, atol=1e-8)
     rows = nmpc._Abuf[base:]
@@ -100,6 +100,92 @@ def test_condensed_cbf_rows_match_finite_differences(nmpc: Nmpc, settings: Setti
         cm, pm = cvals(u - du)
         fd = np.concatenate([((cp - cm) / (2 * eps)).ravel(), ((pp - pm) / (2 * eps)).ravel()])
         np.testing.assert_allclose(rows[:, i], fd, rtol=1e-5, atol=1e-5)
+
+
+def test_condensed_ground_rows_match_finite_differences(nmpc: Nmpc, rng: np.random.Generator) -> None:
+    """The ground barrier's rows (psi1 and the second-order condition, with a ceiling) are the
+    linearisation of g1 = v_d + lam_g down and g2 = a_d + 2 lam_g v_d + lam_g^2 down at every node."""
+    cfg, quad = nmpc.cfg, nmpc.quad
+    N, nz, lg = nmpc.N, nmpc.nz, cfg.ground_lambda
+    floor_d, ceil_d = -cfg.min_altitude_m, -4.0
+    x0 = np.zeros(13)
+    x0[2], x0[3:6] = -1.2, [4.0, 0.3, 1.5]  # diving at 1.5 m/s
+    x0[6:10] = [0.97, 0.1, -0.2, 0.05]
+    x0[6:10] /= np.linalg.norm(x0[6:10])
+    u = np.tile([2.9, 3.1, 3.0, 2.95], N) + rng.normal(0, 0.2, nz)
+    model = export_casadi_model(quad, cfg.dt_s)
+
+    def gvals(uu: np.ndarray) -> np.ndarray:
+        x, g1, g2 = x0.copy(), [], []
+        for j in range(N):
+            x = np.array(model.f_disc(x, uu[4 * j : 4 * j + 4])).ravel()
+            ju = min(j + 1, N - 1)
+            a = np.array(model.accel(x, uu[4 * ju : 4 * ju + 4])).ravel()
+            g1.append(x[5] + lg * x[2])
+            g2.append(a[2] + 2 * lg * x[5] + lg**2 * x[2])
+        return np.concatenate([g1, g2])
+
+    nmpc._x0_in[:] = x0
+    nmpc._u_in[:] = u
+    assert nmpc._fn() == 0
+    X, A, B, acc, dax, dau = nmpc._lin_out
+    condense(
+        X, A, B, acc, dax, dau, np.tile(np.r_[np.zeros(6), 1.0, np.zeros(6)], (N, 1)), np.zeros(nz), u, nmpc._W,
+        np.ones(13), nmpc._r_diag, nmpc._pts, 0, cfg.cbf_lambda, cfg.r_safe_m**2, nmpc._cos_tilt, nmpc._rmax,
+        cfg.speed_max_m_s**2, floor_d, ceil_d, lg, quad.motor_thrust_max_N,
+        nmpc._G, nmpc._H, nmpc._gvec, nmpc._Abuf, nmpc._bl, nmpc._bu,
+    )  # fmt: skip
+    g0 = gvals(u)
+    rows = slice(5 * N, 7 * N)
+    bound = np.r_[np.full(N, lg), np.full(N, lg**2)]
+    np.testing.assert_allclose(nmpc._bu[nz:][rows], bound * floor_d - g0, rtol=1e-9, atol=1e-8)
+    np.testing.assert_allclose(nmpc._bl[nz:][rows], bound * ceil_d - g0, rtol=1e-9, atol=1e-8)
+    eps = 1e-5
+    for i in range(0, nz, 3):
+        du = np.zeros(nz)
+        du[i] = eps
+        fd = (gvals(u + du) - gvals(u - du)) / (2 * eps)
+        np.testing.assert_allclose(nmpc._Abuf[rows, i], fd, rtol=1e-5, atol=1e-5)
+
+
+def test_a_reference_into_the_ground_stops_at_the_floor(nmpc: Nmpc) -> None:
+    """A reference 1 m below the ground, from 2 m: the vehicle settles at the floor, never below,
+    and every plan descends no faster than the barrier allows (lambda_g x height above the floor)."""
+    nmpc.reset()
+    quad, cfg, dt = nmpc.quad, nmpc.cfg, 0.005
+    x = np.zeros(13)
+    x[2], x[6] = -2.0, 1.0
+    ref = _hover_ref(nmpc.N, np.array([3.0, 0.0, 1.0]), quad.hover_thrust_per_motor_N)
+    lowest = math.inf
+    for k in range(800):  # 4 s
+        r = nmpc.step(k * dt, x, ref, 1.0)
+        assert r.ok, r.status
+        x = rk4_numpy(x, r.u_motor_N, dt, quad)
+        lowest = min(lowest, -x[2] - cfg.min_altitude_m)
+        h_plan = -r.x_pred[1:, 2] - cfg.min_altitude_m
+        assert (-r.x_pred[1:, 5] + cfg.ground_lambda * h_plan).min() >= -1e-3  # psi1 >= 0 at the nodes
+    assert lowest >= -0.02
+    assert abs(-x[2] - cfg.min_altitude_m) < 0.1  # it did go down to the floor
+
+
+def test_ground_is_kept_when_the_points_must_be_softened(nmpc: Nmpc) -> None:
+    """Points that cannot all be kept (a wall ahead and points above, at 6 m/s and 1 m up): the QP
+    is softened for the points, but the ground's own slack stays unused and no plan goes under."""
+    nmpc.reset()
+    cfg = nmpc.cfg
+    x = np.zeros(13)
+    x[2], x[3], x[5], x[6] = -1.0, 6.0, 1.0, 1.0  # 1 m up, diving at 1 m/s
+    wall = [(1.2, e, d) for e in (-0.6, 0.0, 0.6) for d in (-1.5, -1.0)]
+    above = [(0.6, e, -1.7) for e in (-0.5, 0.0, 0.5)]
+    pts = np.array((wall + above)[: nmpc.K])
+    ref = _forward_ref(nmpc.N, cfg.dt_s, 0.0, 6.0, nmpc.quad.hover_thrust_per_motor_N, alt=1.0)
+    r = nmpc.step(0.0, x, ref, 0.1, pts)
+    assert r.status == NmpcStatus.SOFTENED
+    # The plan keeps the ground barrier's safe set: psi1 = -v_d + lam_g h >= 0 at every node.
+    h = -r.x_pred[1:, 2] - cfg.min_altitude_m
+    psi1 = -r.x_pred[1:, 5] + cfg.ground_lambda * h
+    assert psi1.min() >= -1e-3, psi1
+    assert h.min() >= -1e-3
 
 
 def test_hover_stays_hover(nmpc: Nmpc) -> None:
@@ -174,6 +260,23 @@ def test_failures_are_statuses_not_exceptions(nmpc: Nmpc) -> None:
     r = nmpc.step(0.0, x0, ref, 1.0)
     assert r.status == NmpcStatus.NAN and not r.ok
     assert np.all(np.isnan(r.u_motor_N))
+
+
+def test_a_failed_step_restarts_from_hover(nmpc: Nmpc) -> None:
+    """After a failure the next step linearises about hover from a cold active set, not about
+    the plan that failed."""
+    nmpc.reset()
+    x0 = np.zeros(13)
+    x0[2], x0[6] = -1.5, 1.0
+    ref = _hover_ref(nmpc.N, np.array([3.0, 1.0, -2.5]), nmpc.quad.hover_thrust_per_motor_N)
+    assert nmpc.step(0.0, x0, ref, 1.0).ok
+    assert not np.allclose(nmpc._u_guess, nmpc.quad.hover_thrust_per_motor_N)
+    bad = x0.copy()
+    bad[0] = np.nan
+    assert nmpc.step(0.005, bad, ref, 1.0).status == NmpcStatus.NAN
+    np.testing.assert_allclose(nmpc._u_guess, nmpc.quad.hover_thrust_per_motor_N)
+    assert not nmpc._warm.any()
+    assert nmpc.step(0.01, x0, ref, 1.0).ok
 
 
 def test_infeasible_points_are_softened_and_reported(nmpc: Nmpc) -> None:

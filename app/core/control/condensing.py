@@ -12,9 +12,15 @@ arrays) and as CasADi-generated C about as much (its generic sparse products).
 
 Array conventions: the linearisation's outputs arrive as CasADi wrote them (column-major):
 ``X`` (13, N+1), ``A`` (13, 13N), ``B`` (13, 4N), ``acc`` (3, N), ``dax`` (3, 13N),
-``dau`` (3, 4N). Rows of the constraint matrix (m = 6N + KN):
-[tilt_1..N, rate_x/y/z per node (3N), speed_1..N, down_1..N, CBF node-major (N x K)], and with
-the first-order option the psi1 rows (N x K) after them.
+``dau`` (3, 4N). Rows of the constraint matrix (m = 7N + KN):
+[tilt_1..N, rate_x/y/z per node (3N), speed_1..N, ground psi1_1..N, ground HOCBF_1..N, CBF
+node-major (N x K)], and with the first-order option the psi1 rows (N x K) after them.
+
+The ground (and an optional ceiling) is a second-order barrier on the height like the
+points': with h = down_floor - down (>= 0 above the floor), psi1 = -v_d + lam_g h >= 0 (a
+descent-speed limit that shrinks to zero at the floor) and -a_d - 2 lam_g v_d + lam_g^2 h >= 0.
+Both are affine in (down, v_d, a_d), so one row each carries the floor as its upper bound and
+the ceiling (h_c = down - down_ceiling) as its lower bound.
 """
 
 from __future__ import annotations
@@ -48,6 +54,8 @@ def condense(
     rmax,
     vmax2,
     down_max,
+    down_min,
+    lam_g,
     tmax,
     G,
     H,
@@ -60,12 +68,14 @@ def condense(
 
     ``xref`` (N, 13), ``uref`` (N*4,), ``W`` (N, 13) diagonal weights, ``nu_scale`` (13,) the
     adaptive factor applied to each state's weight, ``pts`` (K, 3) with
-    the first ``n_pts`` rows in use, ``rmax`` (3,). Returns nothing; outputs in place.
+    the first ``n_pts`` rows in use, ``rmax`` (3,); ``down_max`` the floor and ``down_min`` the
+    ceiling (NED down, m; -BIG: none), ``lam_g`` the ground barrier's lambda (1/s). Returns
+    nothing; outputs in place.
     """
     N = X.shape[1] - 1
     nz = NU * N
     K = pts.shape[0]
-    first_order = Amat.shape[0] == 6 * N + 2 * K * N
+    first_order = Amat.shape[0] == 7 * N + 2 * K * N
 
     # --- sensitivities
     for j in range(N):
@@ -147,14 +157,32 @@ def condense(
             Amat[row, c] = acc_c
         bl[nz + row] = -BIG
         bu[nz + row] = vmax2 - v2
-        row = 5 * N + j  # altitude floor: down <= down_max
+        # Ground (and ceiling) barrier: g1 = v_d + lam_g down <= lam_g down_max (psi1 >= 0),
+        # g2 = a_d + 2 lam_g v_d + lam_g^2 down <= lam_g^2 down_max (the second-order condition).
+        row = 5 * N + j
         for c in range(nz):
-            Amat[row, c] = G[j, 2, c]
-        bl[nz + row] = -BIG
-        bu[nz + row] = down_max - X[2, j + 1]
+            Amat[row, c] = G[j, 5, c] + lam_g * G[j, 2, c]
+        g1 = X[5, j + 1] + lam_g * X[2, j + 1]
+        bu[nz + row] = lam_g * down_max - g1
+        bl[nz + row] = lam_g * down_min - g1 if down_min > -BIG else -BIG
+        row = 6 * N + j
+        ju = min(j + 1, N - 1)
+        lim = NU * (j + 1)
+        for c in range(nz):
+            Amat[row, c] = 0.0
+        for c in range(lim):
+            ma = 0.0
+            for s in range(NX):
+                ma += dax[2, NX * j + s] * G[j, s, c]
+            Amat[row, c] = ma + 2.0 * lam_g * G[j, 5, c] + lam_g * lam_g * G[j, 2, c]
+        for c in range(NU):
+            Amat[row, NU * ju + c] += dau[2, NU * j + c]
+        g2 = acc[2, j] + 2.0 * lam_g * X[5, j + 1] + lam_g * lam_g * X[2, j + 1]
+        bu[nz + row] = lam_g * lam_g * down_max - g2
+        bl[nz + row] = lam_g * lam_g * down_min - g2 if down_min > -BIG else -BIG
 
     # --- CBF rows: dc/du = (2a + 4 lam v)^T Gp + 4 v^T Gv + d_k^T (-2 lam^2 Gp - 4 lam Gv - 2 Ma)
-    base = 6 * N
+    base = 7 * N
     common = np.empty(nz)
     T = np.empty((3, nz))
     for j in range(N):

@@ -93,11 +93,22 @@ def tracking_setpoint(
     return sp, acc
 
 
+def stop_point(p_world_m: FloatArray, v_world_m_s: FloatArray, decel_m_s2: float, min_altitude_m: float) -> FloatArray:
+    """Where a vehicle at ``p_world_m`` moving at ``v_world_m_s`` (NED) stops under a constant
+    ``decel_m_s2``, raised to ``min_altitude_m`` above the take-off ground if it lies below (3,)."""
+    v = np.asarray(v_world_m_s, dtype=float)
+    speed = float(np.linalg.norm(v))
+    p = np.asarray(p_world_m, dtype=float) + (v * speed / (2 * decel_m_s2) if speed > 1e-3 else 0.0)
+    p[2] = min(p[2], -min_altitude_m)
+    return p
+
+
 class BrakeController:
     """Brake to a hover: zero velocity target, hold where the vehicle stops.
 
     The hold point is set on the first call after :meth:`reset` to the point where the
-    vehicle would stop under ``decel_m_s2`` (so it brakes, it does not fly back).
+    vehicle would stop under ``decel_m_s2`` (so it brakes, it does not fly back), never lower
+    than ``min_altitude_m`` above the take-off ground (the NMPC's ground barrier's floor).
     """
 
     def __init__(
@@ -106,8 +117,10 @@ class BrakeController:
         hover_thrust: float,
         decel_m_s2: float = 5.0,
         gains: TrackingGains = TrackingGains(),
+        min_altitude_m: float = 0.5,
     ) -> None:
         self.params, self.hover_thrust, self.decel, self.gains = params, hover_thrust, decel_m_s2, gains
+        self.min_altitude_m = min_altitude_m
         self._hold: FloatArray | None = None
         self._yaw = 0.0
 
@@ -118,10 +131,7 @@ class BrakeController:
         from app.core.geometry import quat_to_euler
 
         if self._hold is None:
-            v = state.v_world_m_s
-            speed = float(np.linalg.norm(v))
-            stop = speed * speed / (2 * self.decel)
-            self._hold = state.p_world_m + (v / speed * stop if speed > 1e-3 else 0.0)
+            self._hold = stop_point(state.p_world_m, state.v_world_m_s, self.decel, self.min_altitude_m)
             self._yaw = quat_to_euler(state.q_wxyz)[2]
         sp, _ = tracking_setpoint(
             t_s,

@@ -5,8 +5,12 @@ Formulation (../shared/METHOD.md, "CBF-NMPC"):
     min   sum_{j=1..N} nu ||x_j - x_ref_j||^2_Q  +  sum_{j=0..N-1} ||u_j - u_ref_j||^2_R
     s.t.  x_{j+1} = F(x_j, u_j)                       (RK4 of the 13-state model, dt = T/N)
           0 <= u_j <= T_max                           (hard)
-          tilt_j <= tilt_max, |omega_j| <= omega_max, ||v_j|| <= v_max, -down_j >= alt_min
+          tilt_j <= tilt_max, |omega_j| <= omega_max, ||v_j|| <= v_max
                                                       (hard; soft with an L1 penalty if infeasible)
+          ground: h_g = -down - alt_min, psi1 = hd_g + lambda_g h_g >= 0 and
+          hdd_g + 2 lambda_g hd_g + lambda_g^2 h_g >= 0 (and a ceiling alike)
+                                                      (hard; soft only with a slack of its own
+                                                      under a far heavier penalty)
           hdd_k + 2 lambda hd_k + lambda^2 h_k >= 0   for every point k, nodes 1..N (soft, L1)
 
 Each step linearises about a forward rollout of the previous inputs (shifted by the
@@ -72,7 +76,13 @@ class NmpcConfig:
     r_thrust : input weight per motor, N^-2.
     cbf_lambda : lambda of the second-order CBF, 1/s.
     r_safe_m : safety radius around each point, m (max(Qx, Qy) + psi).
-    tilt_max_deg, rate_max_rad_s (roll, pitch, yaw), speed_max_m_s, min_altitude_m : state bounds.
+    tilt_max_deg, rate_max_rad_s (roll, pitch, yaw), speed_max_m_s : state bounds.
+    min_altitude_m : the floor of the ground barrier, m above the take-off ground.
+    max_altitude_m : the ceiling's barrier, m above the take-off ground (None: no ceiling).
+    ground_lambda : lambda of the ground (and ceiling) barrier, 1/s: the vehicle descends at
+        most ground_lambda * (height above the floor) m/s.
+    ground_penalty : L1 weight on the ground barrier's own slack (per m/s and m/s^2), used
+        only when no input keeps it: the points' slack never buys ground violation.
     cbf_penalty : L1 weight on CBF violation, per m^2/s^2.
     bound_penalty : L1 weight on state-bound violation (in each bound's unit).
     lm_regularisation : Levenberg-Marquardt term added to the Hessian diagonal.
@@ -102,6 +112,9 @@ class NmpcConfig:
     rate_max_rad_s: tuple[float, float, float] = (8.0, 8.0, 3.0)
     speed_max_m_s: float = 15.0
     min_altitude_m: float = 0.5
+    max_altitude_m: float | None = None
+    ground_lambda: float = 2.0
+    ground_penalty: float = 1e5
     first_order_rows: bool = True
     nu_scales: str = "horizontal"
     cbf_penalty: float = 1e4
@@ -178,9 +191,9 @@ def build_linearisation(quad: QuadParams, cfg: NmpcConfig) -> ca.Function:
 
 
 def constraint_rows(cfg: NmpcConfig) -> tuple[int, int]:
-    """(state-bound rows, CBF rows) of the QP: 6 per node, then K per node."""
+    """(state-bound rows, CBF rows) of the QP: 7 per node (tilt, 3 rates, speed, 2 ground), then K per node."""
     N, K = cfg.horizon_steps, cfg.max_points
-    return 6 * N, K * N * (2 if cfg.first_order_rows else 1)
+    return 7 * N, K * N * (2 if cfg.first_order_rows else 1)
 
 
 class Nmpc:
@@ -344,6 +357,8 @@ class Nmpc:
             self._rmax,
             cfg.speed_max_m_s**2,
             -cfg.min_altitude_m,
+            -BIG if cfg.max_altitude_m is None else -cfg.max_altitude_m,
+            cfg.ground_lambda,
             self.quad.motor_thrust_max_N,
             self._G,
             self._H,
@@ -435,16 +450,22 @@ class Nmpc:
         return z[:nz], flag, iters + it2, float(z[nz:].max(initial=0.0))
 
     def _solve_soft(self, H: FloatArray, g: FloatArray) -> tuple[FloatArray, int, int]:
-        """The slack QP: variables [dz (4N), s (N)], rows [tilt, rate lo, rate hi, speed, altitude, CBF]."""
+        """The slack QP: variables [dz (4N), s (N), s_g (N)].
+
+        Rows [tilt, rate lo, rate hi, speed, ground floor, ground ceiling, CBF]. ``s`` (one per
+        node) softens that node's CBF and state-bound rows; the ground barrier's rows have their
+        own ``s_g`` under ``ground_penalty``, so no amount of CBF violation makes ground
+        violation cheaper.
+        """
         N, K, nz = self.N, self.K, self.nz
-        n = nz + N
+        n = nz + 2 * N
         sc = self.cfg.bound_penalty / self.cfg.cbf_penalty
         Hs = np.zeros((n, n))
         Hs[:nz, :nz] = H
-        Hs[nz:, nz:] = np.eye(N) * 1e-3
-        gs = np.concatenate([g, np.full(N, self.cfg.cbf_penalty)])
-        nc = self.m - 6 * N
-        m = 9 * N + nc
+        Hs[nz:, nz:] = np.eye(2 * N) * 1e-3
+        gs = np.concatenate([g, np.full(N, self.cfg.cbf_penalty), np.full(N, self.cfg.ground_penalty)])
+        nc = self.m - 7 * N
+        m = 12 * N + nc
         As = np.zeros((m, n))
         lo = np.full(n + m, -BIG)
         hi = np.full(n + m, BIG)
@@ -467,22 +488,38 @@ class Nmpc:
             else:
                 hi[o + r : o + r + 3 * N] = sc * bu[N : 4 * N]
             r += 3 * N
-        for k in (4, 5):  # speed and altitude floor (upper bounds) with -s
-            As[r : r + N, :nz] = sc * A[k * N : (k + 1) * N]
-            As[r + nodes, nz + nodes] = -1.0
-            hi[o + r : o + r + N] = sc * bu[k * N : (k + 1) * N]
-            r += N
+        # speed (upper bound) with -s
+        As[r : r + N, :nz] = sc * A[4 * N : 5 * N]
+        As[r + nodes, nz + nodes] = -1.0
+        hi[o + r : o + r + N] = sc * bu[4 * N : 5 * N]
+        r += N
+        # ground barrier rows (psi1, then second order): the floor with -s_g, the ceiling with +s_g
+        for side in (-1.0, 1.0):
+            As[r : r + 2 * N, :nz] = A[5 * N : 7 * N]
+            As[r + np.arange(2 * N), nz + N + np.tile(nodes, 2)] = side
+            if side < 0:
+                hi[o + r : o + r + 2 * N] = bu[5 * N : 7 * N]
+            else:
+                lo[o + r : o + r + 2 * N] = bl[5 * N : 7 * N]
+            r += 2 * N
         if nc:
-            As[r:, :nz] = A[6 * N :]
+            As[r:, :nz] = A[7 * N :]
             As[r + np.arange(nc), nz + np.tile(np.repeat(nodes, K), nc // (K * N))] = 1.0
-            lo[o + r :] = bl[6 * N :]
+            lo[o + r :] = bl[7 * N :]
         z, _f, flag, info = daqp.solve(
             Hs, gs, As, hi, lo, np.zeros(n + m, dtype=np.int32), iter_limit=max(self.cfg.qp_iter_limit, 1000)
         )
         return z, flag, int(info["iterations"])
 
     def _fail(self, status: NmpcStatus, t0: float, nu: float, iters: int = 0) -> NmpcResult:
+        """A failed step. The next one linearises about hover from a cold active set: the
+        failed linearisation point (the previous plan, shifted) is what failed, and steps
+        that kept it after a failure were seen to fail for good (the vehicle hovering on the
+        braking fallback at the floor for 15 s)."""
         N = self.N
+        last_t = self._last_t
+        self.reset()
+        self._last_t = last_t
         return NmpcResult(
             status=status,
             u_motor_N=np.full(NU, np.nan),
