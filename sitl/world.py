@@ -162,11 +162,19 @@ class World:
         return out
 
     def free_way(
-        self, start_m: FloatArray, goal_m: FloatArray, clearance_m: float, cell_m: float = 0.1, margin_m: float = 12.0
+        self,
+        start_m: FloatArray,
+        goal_m: FloatArray,
+        clearance_m: float,
+        cell_m: float = 0.1,
+        margin_m: float = 12.0,
+        start_radius_m: float = 1.0,
     ) -> bool:
         """Whether a path at the goal's altitude joins ``start_m`` to ``goal_m`` (NED, m) keeping
         ``clearance_m`` from every obstacle: a flood fill over a horizontal grid of ``cell_m``
-        around both, ``margin_m`` beyond them (the ground truth behind a "no way" verdict)."""
+        around both, ``margin_m`` beyond them (the ground truth behind a "no way" verdict). It
+        starts from every free cell within ``start_radius_m`` of ``start_m`` (a vehicle that
+        stopped closer than ``clearance_m`` to a trunk can still back away from it)."""
         a, g = np.asarray(start_m, float), np.asarray(goal_m, float)
         lo = np.minimum(a[:2], g[:2]) - margin_m
         hi = np.maximum(a[:2], g[:2]) + margin_m
@@ -179,11 +187,10 @@ class World:
         def cell(p: FloatArray) -> tuple[int, int]:
             return round((p[0] - lo[0]) / cell_m), round((p[1] - lo[1]) / cell_m)
 
-        (i0, j0), (i1, j1) = cell(a), cell(g)
-        if not (free[i0, j0] and free[i1, j1]):
+        i1, j1 = cell(g)
+        reached = free & ((N - a[0]) ** 2 + (E - a[1]) ** 2 <= max(start_radius_m, cell_m) ** 2)
+        if not (reached.any() and free[i1, j1]):
             return False
-        reached = np.zeros_like(free)
-        reached[i0, j0] = True
         while True:
             grown = reached.copy()
             grown[1:] |= reached[:-1]

@@ -127,3 +127,12 @@ def test_shipped_worlds_load() -> None:
     assert {"forest", "poles", "soccer_goal", "indoor", "empty"} <= set(names)
     for n in names:
         load_world(n)
+
+
+def test_free_way_starts_beside_a_trunk() -> None:
+    """A vehicle stopped 0.3 m from a trunk (inside the clearance) can still back away."""
+    w = _world({"type": "cylinder", "north_m": 5.0, "east_m": 0.0, "radius_m": 0.3, "height_m": 4.0})
+    start = np.array([5.0, 0.6, -1.5])
+    assert w.distance(start) < 0.5
+    assert w.free_way(start, np.array([10.0, 0.0, -1.5]), 0.5, margin_m=3.0)
+    assert not w.free_way(start, np.array([10.0, 0.0, -1.5]), 0.5, margin_m=3.0, start_radius_m=0.05)
