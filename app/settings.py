@@ -225,7 +225,11 @@ class NmpcSettings(_Strict):
     )
     nu_min: float = Field(0.05, gt=0, le=1, description="lower bound on nu, keeps the Hessian well conditioned")
     tilt_max_deg: float = Field(60.0, gt=0, lt=90)
-    rate_max_rad_s: tuple[float, float, float] = (8.0, 8.0, 3.0)
+    rate_max_rad_s: tuple[float, float, float] = Field(
+        (8.0, 8.0, 1.5),
+        description="body-rate bounds (roll, pitch, yaw), rad/s; the yaw bound keeps the camera from being "
+        "spun away from the path in a hard avoidance",
+    )
     speed_max_m_s: float = Field(15.0, gt=0)
     min_altitude_m: float = Field(
         0.5, ge=0, description="floor of the ground barrier, m above the take-off ground (the ground is an obstacle)"

@@ -109,7 +109,7 @@ class NmpcConfig:
     cbf_lambda: float = 2.0
     r_safe_m: float = 0.5
     tilt_max_deg: float = 60.0
-    rate_max_rad_s: tuple[float, float, float] = (8.0, 8.0, 3.0)
+    rate_max_rad_s: tuple[float, float, float] = (8.0, 8.0, 1.5)
     speed_max_m_s: float = 15.0
     min_altitude_m: float = 0.5
     max_altitude_m: float | None = None
