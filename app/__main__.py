@@ -29,11 +29,28 @@ def _print_summary(s: dict[str, Any], folder: Path) -> None:
     def f(x: Any, fmt: str = ".2f") -> str:
         return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, fmt)
 
-    verdict = "COLLIDED" if s["collided"] else ("reached the goal" if s["reached_goal"] else "did NOT reach the goal")
+    on_ground = s.get("ground_contact_s") or 0.0
+    verdict = (
+        "COLLIDED"
+        if s["collided"]
+        else f"TOUCHED the ground ({on_ground:.2f} s)"
+        if on_ground > 0
+        else ("reached the goal" if s["reached_goal"] else "did NOT reach the goal")
+    )
     print(f"\n{s['world']} / {s['mission']} at {s['cruise_speed_m_s']:g} m/s, seed {s['seed']}: {verdict}")
     print(f"  mission end      {s['mission_state']} {s.get('mission_reason', '')}".rstrip())
     print(f"  min clearance    {f(s['min_clearance_m'])} m (body sphere to obstacle surfaces, ground truth)")
     print(f"  min CBF h        {f(s['min_cbf'])} m^2")
+    if "min_height_m" in s:
+        print(f"  min height       {f(s['min_height_m'])} m above the take-off ground, {f(on_ground)} s on it")
+    if "achieved_speed_m_s" in s:
+        prec = s.get("risk_point_precision")
+        print(
+            f"  cruise speed     {f(s['achieved_speed_m_s'])} m/s flown (commanded {s['cruise_speed_m_s']:g}); "
+            f"risk points on a real surface {f(None if prec is None else 100 * prec, '.0f')} %"
+        )
+        if s.get("false_abort"):
+            print("  false abort      aborted as unsafe where the ground truth shows a free way")
     print(
         f"  flight           {f(s['flight_time_s'], '.1f')} s, {f(s['path_length_m'], '.1f')} m, "
         f"max {f(s['max_speed_m_s'])} m/s, mean {f(s['mean_speed_m_s'])} m/s"
