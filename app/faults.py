@@ -59,7 +59,7 @@ class Fault:
     realtime : the fault only exists on a wall clock (time over budget): fly in real time.
     max_reaction_s : the response must start within this, s (from the default settings:
         e.g. risk points stale after perception_hover_age_s 0.25 s, plus a frame; the
-        state estimate stale after state_max_age_s 0.05 s, plus a control step).
+        state estimate stopping commands after state_stop_age_s 0.2 s, plus a control step).
     """
 
     name: str
@@ -390,11 +390,12 @@ FAULTS: dict[str, Fault] = {
         Fault(
             "state_stale",
             "the state estimate stops updating",
-            "stop commanding at once; the autopilot holds (offboard stopped, or its own failsafe)",
+            "bridge (the previous solution) while the estimate is younger than state_stop_age_s "
+            "(0.2 s), then stop commanding and land (or the autopilot's own failsafe)",
             ("action:stop",),
             ("aborted",),
             _stale,
-            max_reaction_s=0.1,
+            max_reaction_s=0.25,
         ),
         Fault(
             "state_jump",

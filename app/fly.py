@@ -4,7 +4,9 @@
 pose-rendering mock camera with ``--camera mock --world W`` when the autopilot is PX4 SITL
 or ``rnav mock-px4``), runs the same :class:`~app.runtime.Runtime` as the simulator on the
 wall clock, and writes the flight record. SIGTERM and SIGINT cancel the mission: the
-runtime stops offboard (the autopilot holds) before the drivers close.
+runtime commands the autopilot's landing and waits for the disarm before the drivers close
+(a second signal exits at once, the autopilot still landing). rnav fly never exits leaving
+the vehicle armed in a mode of rnav's: a mission that ends holding lands before the exit.
 
 ``rnav sim --autopilot mavlink`` starts ``rnav mock-px4`` as a separate process (its own
 interpreter, so its physics never compete with rnav's loops for the GIL), flies through
@@ -31,6 +33,7 @@ from typing import Any
 
 from app import __version__
 from app.clock import Clock, run
+from app.core.types import VehicleState
 from app.depth_backends import build_depth_net
 from app.mission import Mission
 from app.record import FlightRecorder, summarize
@@ -53,6 +56,7 @@ def build_flight_controller(settings: Settings, clock: Clock) -> FlightControlle
         m.setpoint_mode,
         m.telemetry_rate_hz,
         setpoint_max_age_s=max(0.1, 2 * settings.runtime.setpoint_max_age_s),
+        ground_truth=m.ground_truth,
     )
 
 
@@ -65,7 +69,14 @@ def build_camera(
 
         if world is None:
             raise ValueError("--camera mock needs --world (the world the autopilot simulates)")
-        return PoseCamera(load_world(world), settings, clock, fc.state)
+        truth = getattr(fc, "truth_state", None) if settings.drivers.mavsdk.ground_truth else None
+
+        def pose() -> VehicleState | None:
+            # What a real camera sees: the simulator's true pose when the autopilot gives it.
+            t = truth() if truth is not None else None
+            return t if t is not None else fc.state()
+
+        return PoseCamera(load_world(world), settings, clock, pose)
     from drivers.realsense import RealSenseCamera
 
     rs_cfg = settings.drivers.realsense
@@ -123,12 +134,14 @@ def fly(
                 loop.add_signal_handler(
                     sig,
                     lambda s=sig: (
-                        log.warning("signal %s: holding and handing over", s.name),
+                        log.warning("signal %s: landing, then exiting", s.name),
                         task.cancel() if task else None,
                     ),
                 )
         try:
-            return await rt.run()
+            out = await rt.run()
+            await rt.end_safe("rnav fly exits")
+            return out
         except asyncio.CancelledError:
             return rt.outcome
         finally:
@@ -170,10 +183,38 @@ def fly(
             "seed": None,
             "lockstep": False,
             "rnav_version": __version__,
+            "realtime": realtime_figures(rec, outcome, settings),
         },
     )
     rec.save(out_dir, summary)
     return summary, outcome
+
+
+def realtime_figures(rec: FlightRecorder, outcome: Outcome, settings: Settings) -> dict[str, Any]:
+    """How the loops kept time in a wall-clock flight (the figures the PX4 runs report).
+
+    ``setpoint_gap_ms``: gaps between the setpoints sent in offboard (p50, p99, p99.9, max);
+    ``nmpc_over_budget``: the fraction of NMPC steps slower than ``nmpc.budget_ms``;
+    ``bridged_sends``: setpoints the streamer bridged (the last prediction, shifted).
+    """
+    import numpy as np
+
+    t = np.asarray(outcome.setpoint_send_t_s, float)
+    gaps = np.diff(t) * 1e3 if len(t) > 1 else np.zeros(0)
+    ms = rec.column("nmpc_ms") if rec.rows else np.zeros(0)
+    ms = ms[np.isfinite(ms)]
+
+    def q(p: float) -> float | None:
+        return round(float(np.percentile(gaps, p)), 2) if len(gaps) else None
+
+    return {
+        "setpoints_sent": len(t),
+        "setpoint_gap_ms": {"p50": q(50), "p99": q(99), "p99.9": q(99.9), "max": q(100)},
+        "nmpc_steps": len(ms),
+        "nmpc_over_budget": round(float((ms > settings.nmpc.budget_ms).mean()), 5) if len(ms) else None,
+        "nmpc_ms_p99": round(float(np.percentile(ms, 99)), 2) if len(ms) else None,
+        "bridged_sends": outcome.bridged_sends,
+    }
 
 
 def free_udp_port() -> int:

@@ -1,6 +1,12 @@
-"""Preflight: what rnav requires of the autopilot before it arms.
+"""Preflight: what rnav requires of the autopilot before it arms, and what it reads from it.
 
-The one requirement today is the autopilot's offboard-loss timeout (PX4's ``COM_OF_LOSS_T``).
+Read: the thrust that hovers (PX4's ``MPC_THR_HOVER``), which the setpoint mapping runs
+through (``thrust_norm = hover * T / (m g)``, a linear curve, ``THR_MDL_FAC`` 0): a companion
+that maps with another value flies low or high by the difference (0.25 against SIH's 0.5
+dropped 0.55 m at the switch to offboard). :func:`hover_thrust_check` (pure) picks the
+value: the autopilot's unless ``vehicle.hover_thrust`` pins one (a mismatch is reported).
+
+Required: the autopilot's offboard-loss timeout (PX4's ``COM_OF_LOSS_T``).
 When rnav itself dies (SIGKILL, a crash of the interpreter, the companion computer losing
 power), no code of rnav's can act: the autopilot keeps flying the last setpoint until that
 timeout, then its failsafe holds or lands. A held body-rate setpoint keeps the vehicle
@@ -17,10 +23,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
-from app.settings import AutopilotSettings
+from app.settings import AutopilotSettings, VehicleSettings
 from drivers.base import FlightController, FlightControllerError
 
 OFFBOARD_LOSS_PARAM = "COM_OF_LOSS_T"
+HOVER_THRUST_PARAM = "MPC_THR_HOVER"
+#: A pinned hover thrust this far from the autopilot's is reported (normalised thrust).
+HOVER_MISMATCH = 0.02
 #: Below this a single late packet could trip the failsafe: MAVSDK resends at about 20 Hz.
 MIN_OFFBOARD_LOSS_S = 0.1
 
@@ -64,6 +73,16 @@ def offboard_loss_check(value: float | None, cfg: AutopilotSettings) -> ParamVer
     return ParamVerdict("accept", value, None, f"{why}; flying anyway (autopilot.params: ignore)")
 
 
+async def _read_param(fc: FlightController, name: str, note: Callable[[str], None] | None) -> float | None:
+    """The parameter's value, or None (said to ``note``) when it cannot be read."""
+    try:
+        return await fc.get_param(name)
+    except FlightControllerError as e:
+        if note is not None:
+            note(f"{name} could not be read ({e})")
+        return None
+
+
 async def ensure_autopilot(
     fc: FlightController, cfg: AutopilotSettings, note: Callable[[str], None] | None = None
 ) -> ParamVerdict:
@@ -73,12 +92,7 @@ async def ensure_autopilot(
     out of bounds and may not be set, or setting it failed or did not read back.
     ``note`` receives one line per finding.
     """
-    try:
-        value: float | None = await fc.get_param(OFFBOARD_LOSS_PARAM)
-    except FlightControllerError as e:
-        value = None
-        if note is not None:
-            note(f"{OFFBOARD_LOSS_PARAM} could not be read ({e})")
+    value = await _read_param(fc, OFFBOARD_LOSS_PARAM, note)
     v = offboard_loss_check(value, cfg)
     if note is not None:
         note(v.reason)
@@ -95,4 +109,66 @@ async def ensure_autopilot(
             raise FlightControllerError("preflight", "autopilot_param", f"{v.reason}: it reads back as {back:g} s")
         if note is not None:
             note(f"{OFFBOARD_LOSS_PARAM} = {back:g} s (was {'unreadable' if value is None else f'{value:g} s'})")
+    return v
+
+
+@dataclass(frozen=True)
+class HoverVerdict:
+    """The hover thrust rnav maps setpoints with.
+
+    Attributes
+    ----------
+    hover_thrust : the normalised thrust (0..1) used from now on.
+    autopilot_value : what the autopilot reported (None: not readable).
+    source : ``autopilot`` (read) or ``settings`` (pinned by ``vehicle.hover_thrust``).
+    mismatch : a pinned value differs from the autopilot's by more than HOVER_MISMATCH.
+    reason : one line for the log and the flight record.
+    """
+
+    hover_thrust: float
+    autopilot_value: float | None
+    source: Literal["autopilot", "settings"]
+    mismatch: bool
+    reason: str
+
+
+def hover_thrust_check(value: float | None, vehicle: VehicleSettings) -> HoverVerdict:
+    """The hover thrust to fly with, given ``MPC_THR_HOVER = value`` (None: unreadable).
+
+    Raises FlightControllerError (``preflight``) when neither the autopilot nor the settings
+    give a usable value (0 < hover < 1).
+    """
+    name = HOVER_THRUST_PARAM
+    usable = value is not None and math.isfinite(value) and 0.0 < value < 1.0
+    pinned = vehicle.hover_thrust
+    if pinned is None:
+        if not usable:
+            shown = "unreadable" if value is None else f"{value:g}"
+            raise FlightControllerError(
+                "preflight",
+                "hover_thrust",
+                f"{name} is {shown} and vehicle.hover_thrust is not set: rnav cannot map thrust",
+            )
+        assert value is not None
+        t_w = 1.0 / value
+        return HoverVerdict(
+            value, value, "autopilot", False, f"{name} = {value:g}: thrust mapped through it (thrust/weight {t_w:.1f})"
+        )
+    if not usable:
+        return HoverVerdict(pinned, value, "settings", False, f"{name} unreadable; vehicle.hover_thrust = {pinned:g}")
+    assert value is not None
+    mismatch = abs(pinned - value) > HOVER_MISMATCH
+    why = f"vehicle.hover_thrust = {pinned:g} pinned, {name} = {value:g}"
+    return HoverVerdict(
+        pinned, value, "settings", mismatch, why + (": MISMATCH, the vehicle will fly low or high" if mismatch else "")
+    )
+
+
+async def read_hover_thrust(
+    fc: FlightController, vehicle: VehicleSettings, note: Callable[[str], None] | None = None
+) -> HoverVerdict:
+    """Read ``MPC_THR_HOVER`` and decide the hover thrust (see :func:`hover_thrust_check`)."""
+    v = hover_thrust_check(await _read_param(fc, HOVER_THRUST_PARAM, note), vehicle)
+    if note is not None:
+        note(v.reason)
     return v

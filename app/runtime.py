@@ -61,7 +61,7 @@ from app.core.types import (
     VehicleState,
 )
 from app.mission import Mission, MissionState
-from app.preflight import ensure_autopilot
+from app.preflight import ensure_autopilot, read_hover_thrust
 from app.record import FlightRecorder
 from app.settings import Settings
 from app.supervisor import Action, Inputs, Limits, decide, goal_blocked
@@ -97,6 +97,8 @@ class Outcome:
     faults: list[str] = field(default_factory=list)
     t_offboard_s: float = math.nan
     t_goal_s: float = math.nan
+    setpoint_send_t_s: list[float] = field(default_factory=list)
+    bridged_sends: int = 0
 
     @property
     def time_to_goal_s(self) -> float:
@@ -159,6 +161,9 @@ class Runtime:
     nmpc : a prebuilt solver (benchmarks reuse one); built from the settings otherwise.
     connect_drivers : connect the flight controller and start the camera first (False when
         a long-running service keeps them connected between missions).
+    cancel_action : what a cancelled mission (SIGTERM, an abort) leaves: ``land`` (rnav
+        commands the autopilot's landing and waits for the disarm) or ``hold`` (offboard
+        stopped, the autopilot holds: the caller decides next, as ``rnav serve`` does).
     """
 
     def __init__(
@@ -175,6 +180,7 @@ class Runtime:
         progress: Callable[[Progress], None] | None = None,
         nmpc: Nmpc | None = None,
         connect_drivers: bool = True,
+        cancel_action: str = "land",
     ) -> None:
         self.s, self.mission, self.fc, self.camera, self.net, self.clock = (
             settings,
@@ -186,6 +192,7 @@ class Runtime:
         )
         self.rec, self.truth, self.truth_clearance, self.progress = recorder, truth, truth_clearance, progress
         self.connect_drivers = connect_drivers
+        self.cancel_action = cancel_action
         rt = settings.runtime
         self.quad = settings.controller_quad()
         self.nmpc = nmpc if nmpc is not None else build_nmpc(settings)
@@ -204,10 +211,13 @@ class Runtime:
         self.detour = Detour(
             DetourConfig(offset_m=settings.runtime.detour_offset_m, stall_s=settings.runtime.detour_stall_s)
         )
-        self.brake = BrakeController(self.quad, settings.vehicle.hover_thrust)
+        # The hover thrust is the autopilot's (MPC_THR_HOVER, read before arming) unless pinned;
+        # the brake is built again with it then.
+        self.brake = BrakeController(self.quad, settings.vehicle.hover_thrust or 0.5)
         self._cbf_filter = CbfQpFilter(self.cfg.r_safe_m, self.cfg.cbf_lambda)
         self.limits = Limits(
             state_max_age_s=rt.state_max_age_s,
+            state_stop_age_s=rt.state_stop_age_s,
             perception_hover_age_s=rt.perception_hover_age_s,
             perception_land_age_s=rt.perception_land_age_s,
             nmpc_fail_steps=rt.nmpc_fail_steps,
@@ -779,26 +789,46 @@ class Runtime:
 
     # ------------------------------------------------------------------ setpoint stream
     async def _stream_loop(self) -> None:
-        period = 1.0 / self.s.runtime.setpoint_rate_hz
+        """Send the newest setpoint every ``1 / setpoint_rate_hz`` s (absolute deadlines).
+
+        A setpoint older than ``runtime.setpoint_bridge_s`` (a slow NMPC step, a late
+        wake-up of the control loop) is bridged: the last NMPC prediction, shifted to now, is
+        sent instead, so one slow step is never an abort. One older than
+        ``runtime.setpoint_max_age_s`` is a sustained stall: rnav stops commanding and the
+        mission sequence lands (MAVSDK would resend the last setpoint forever). Every send's
+        time goes to ``outcome.setpoint_send_t_s`` (the gaps are measured from it).
+        """
+        rt = self.s.runtime
+        period = 1.0 / rt.setpoint_rate_hz
         t_next = self.clock.now()
         while True:
             t_next += period
             await self.clock.sleep_until(t_next)
             now = self.clock.now()
+            if now - t_next > period:  # woke up late: no burst of catch-up sends
+                t_next = now
             if self._stop_reason is not None:
                 return
-            if self._setpoint is None:
+            sp = self._setpoint
+            if sp is None:
                 continue
-            if now - self._setpoint_t > self.s.runtime.setpoint_max_age_s:
+            age = now - self._setpoint_t
+            if age > rt.setpoint_max_age_s:
                 if self._in_offboard:
-                    self._stop_reason = f"setpoint {1e3 * (now - self._setpoint_t):.0f} ms old"
+                    self._stop_reason = f"setpoint {1e3 * age:.0f} ms old"
                     self._fault("setpoint_stale", self._stop_reason)
                     return
                 continue
+            if age > rt.setpoint_bridge_s and self._last_result is not None and self._last_result_t == self._setpoint_t:
+                sp = self._bridge(now)
+                self.outcome.bridged_sends += 1
             try:
-                await self.fc.send(self._setpoint)
+                await self.fc.send(sp)
             except FlightControllerError as e:
                 self._fault("send_failed", str(e))
+                continue
+            if self._in_offboard:
+                self.outcome.setpoint_send_t_s.append(now)
 
     # ------------------------------------------------------------------ the mission
     async def _wait(self, cond: Callable[[], bool], timeout_s: float, what: str, poll_s: float = 0.02) -> None:
@@ -809,7 +839,11 @@ class Runtime:
             await self.clock.sleep(poll_s)
 
     async def run(self) -> Outcome:
-        """Fly the mission; always ends with the drivers closed and offboard stopped."""
+        """Fly the mission. Whatever fails on rnav's side (a take-off timeout, a refused
+        command, a stale input, an exception, a cancellation) ends in :meth:`_safe_exit`:
+        the vehicle lands and disarms, or is left in a mode rnav did not command (a pilot's,
+        the autopilot's own failsafe); a cancellation with ``cancel_action="hold"`` leaves it
+        holding for the caller."""
         try:
             await self._run()
         except FlightControllerError as e:
@@ -818,8 +852,13 @@ class Runtime:
             await self._safe_exit(str(e))
         except asyncio.CancelledError:
             self.outcome.state, self.outcome.reason = MissionState.ABORTED, "cancelled"
-            await self._safe_exit("cancelled")
+            await self._safe_exit("cancelled", self.cancel_action)
             raise
+        except Exception as e:  # a bug must not leave the vehicle hovering with rnav gone
+            log.exception("mission failed")
+            self._fault("exception", f"{type(e).__name__}: {e}")
+            self.outcome.state, self.outcome.reason = MissionState.FAILED, f"{type(e).__name__}: {e}"
+            await self._safe_exit(self.outcome.reason)
         finally:
             for t in self._tasks:
                 t.cancel()
@@ -832,12 +871,33 @@ class Runtime:
             self._set_state(self.outcome.state)
         return self.outcome
 
-    async def _safe_exit(self, why: str) -> None:
-        """Hand the vehicle to the autopilot: hold (it was in offboard), never leave it streaming."""
-        with contextlib.suppress(Exception):
-            if self._in_offboard and self.fc.status().mode == FlightMode.OFFBOARD:
-                await self.fc.stop_offboard()
+    #: Modes rnav itself puts the vehicle in; any other (a pilot's, the autopilot's own RTL
+    #: or landing) belongs to someone else and is left alone by :meth:`_safe_exit`.
+    _OWN_MODES = (FlightMode.OFFBOARD, FlightMode.HOLD, FlightMode.TAKEOFF, FlightMode.UNKNOWN)
+
+    async def _safe_exit(self, why: str, action: str = "land") -> None:
+        """End safe after a failure: stop streaming, then, if the vehicle is armed in a mode
+        of rnav's, land it and wait for the disarm (``action="land"``) or leave it holding
+        (``"hold"``). If the landing command fails, the autopilot's own offboard-loss failsafe
+        remains (PX4 without RC: RTL, which lands): it starts when rnav stops streaming."""
+        self._stop_reason = self._stop_reason or why  # the streamer stops: no setpoint after this
+        was_offboard, self._in_offboard = self._in_offboard, False
         self.rec.event(self.clock.now(), "safe_exit", why)
+        st = self.fc.status()
+        if not st.armed:
+            return
+        if st.mode not in self._OWN_MODES:
+            self.rec.event(self.clock.now(), "safe_exit", f"left to the autopilot's {st.mode.value} (not rnav's mode)")
+            return
+        if action == "hold":
+            with contextlib.suppress(Exception):
+                if was_offboard and st.mode == FlightMode.OFFBOARD:
+                    await self.fc.stop_offboard()
+            return
+        try:
+            await self._land(why)
+        except Exception as e:
+            self._fault("land_failed", f"land command failed ({e}): the autopilot's offboard-loss failsafe remains")
 
     async def _run(self) -> None:
         rt = self.s.runtime
@@ -854,6 +914,10 @@ class Runtime:
         await self._wait(lambda: self.camera.latest() is not None, rt.connect_timeout_s, "camera")
 
         await ensure_autopilot(self.fc, self.s.autopilot, self._preflight_note)
+        hover = await read_hover_thrust(self.fc, self.s.vehicle, self._preflight_note)
+        if hover.mismatch:
+            self._fault("hover_thrust_mismatch", hover.reason)
+        self._use_hover_thrust(hover.hover_thrust)
 
         self._set_state(MissionState.ARMING)
         await self.fc.arm()
@@ -861,10 +925,11 @@ class Runtime:
         await self.fc.takeoff(m.takeoff_altitude_m)
 
         def at_altitude() -> bool:
+            # In the mission frame (origin where the vehicle armed, see FlightController.state).
             st = self.fc.state()
             return (
                 st is not None
-                and abs(-st.p_world_m[2] - m.takeoff_altitude_m) < 0.15
+                and abs(-st.p_world_m[2] - m.takeoff_altitude_m) < rt.takeoff_tolerance_m
                 and self.fc.status().mode == FlightMode.HOLD
             )
 
@@ -931,6 +996,17 @@ class Runtime:
             return
         await self._land("mission complete")
         self.outcome.state = MissionState.DONE if self.outcome.state != MissionState.FAILED else self.outcome.state
+
+    async def end_safe(self, why: str) -> None:
+        """For a caller that exits after the mission (``rnav fly``): a vehicle left armed in
+        rnav's hold (``end: hold``, ``unsafe_mission_action: hold``) lands; nothing else changes."""
+        await self._safe_exit(why, "land")
+
+    def _use_hover_thrust(self, hover_thrust: float) -> None:
+        """Map thrust through ``hover_thrust`` from now on (the settings are frozen after this)."""
+        self.s = self.s.with_overrides({"vehicle": {"hover_thrust": hover_thrust}})
+        self.brake = BrakeController(self.quad, hover_thrust)
+        self.rec.event(self.clock.now(), "hover_thrust", f"{hover_thrust:g}")
 
     def _preflight_note(self, msg: str) -> None:
         log.info("preflight: %s", msg)

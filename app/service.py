@@ -265,6 +265,7 @@ class Service:
                 self.clock,
                 rec,
                 connect_drivers=False,
+                cancel_action="hold",  # an abort holds, then service.abort_action (below)
                 nmpc=self.nmpc,
                 truth=sim.truth if sim is not None else None,
             )

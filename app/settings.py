@@ -167,8 +167,12 @@ class VehicleSettings(_Strict):
     size_m: tuple[float, float] = Field((0.35, 0.35), description="(Qx, Qy) robot dimensions with propellers, m")
     psi_m: float = Field(0.15, ge=0, le=5, description="safety margin psi for estimation error, m")
     body_radius_m: float = Field(0.2, gt=0, description="collision sphere radius used by the simulator, m")
-    hover_thrust: float = Field(
-        0.25, gt=0, lt=1, description="PX4 normalised thrust that hovers (MPC_THR_HOVER); linear thrust map"
+    hover_thrust: float | None = Field(
+        None,
+        gt=0,
+        lt=1,
+        description="normalised thrust that hovers (PX4's MPC_THR_HOVER); linear thrust map through it. "
+        "null = read MPC_THR_HOVER from the autopilot before arming (a pinned value that differs is reported)",
     )
 
     @field_validator("inertia_kg_m2")
@@ -250,12 +254,31 @@ class RuntimeSettings(_Strict):
     )
     control_rate_hz: float = Field(200.0, gt=0, le=1000, description="NMPC rate, Hz")
     setpoint_rate_hz: float = Field(100.0, gt=2, le=1000, description="setpoint stream to the autopilot, Hz")
-    state_max_age_s: float = Field(0.05, gt=0, description="older state estimates are stale: stop commanding")
+    state_max_age_s: float = Field(
+        0.05, gt=0, description="an older state estimate is stale: the step flies the previous solution (bridge), s"
+    )
+    state_stop_age_s: float = Field(
+        0.2, gt=0, description="a state estimate older than this stops commanding (then rnav lands), s"
+    )
     perception_hover_age_s: float = Field(0.25, gt=0, description="risk points older than this: brake to hover")
     perception_land_age_s: float = Field(2.0, gt=0, description="risk points older than this: land")
-    setpoint_max_age_s: float = Field(0.05, gt=0, description="the streamer stops offboard on older setpoints")
+    setpoint_bridge_s: float = Field(
+        0.015,
+        gt=0,
+        description="a setpoint older than this is bridged by the streamer: the last NMPC prediction, "
+        "shifted to now (one slow step is never an abort), s",
+    )
+    setpoint_max_age_s: float = Field(
+        0.2, gt=0, description="a setpoint older than this is a sustained stall: rnav stops and lands, s"
+    )
     nmpc_fail_steps: int = Field(10, ge=1, description="failed NMPC steps bridged by the previous solution")
     takeoff_timeout_s: float = Field(20.0, gt=0)
+    takeoff_tolerance_m: float = Field(
+        0.4,
+        gt=0,
+        description="take-off is done when the autopilot holds within this of the take-off altitude "
+        "(above the point where it armed; PX4's height estimate scatters by tenths of a metre), m",
+    )
     connect_timeout_s: float = Field(30.0, gt=0)
     hold_before_land_s: float = Field(1.0, ge=0, description="hover at the goal before landing, s")
     no_progress_s: float = Field(15.0, gt=0, description="no progress towards the goal this long: abort")
@@ -286,6 +309,11 @@ class MavsdkSettings(_Strict):
         "rates", description="what is streamed: body rates + thrust (PX4 >= 1.14), attitude + thrust, motors"
     )
     telemetry_rate_hz: float = Field(100.0, gt=0)
+    ground_truth: bool = Field(
+        False,
+        description="simulation only: ask the autopilot for HIL_STATE_QUATERNION (PX4 SITL, rnav mock-px4) "
+        "and render the mock camera from the true pose (rnav still flies on the estimate)",
+    )
 
 
 class RealsenseSettings(_Strict):
@@ -419,6 +447,10 @@ class Settings(_Strict):
             raise ValueError("nmpc.max_points must be at least perception.max_points")
         if self.runtime.perception_land_age_s <= self.runtime.perception_hover_age_s:
             raise ValueError("runtime.perception_land_age_s must exceed runtime.perception_hover_age_s")
+        if self.runtime.state_stop_age_s <= self.runtime.state_max_age_s:
+            raise ValueError("runtime.state_stop_age_s must exceed runtime.state_max_age_s")
+        if self.runtime.setpoint_max_age_s <= self.runtime.setpoint_bridge_s:
+            raise ValueError("runtime.setpoint_max_age_s must exceed runtime.setpoint_bridge_s")
         return self
 
     def nmpc_config(self) -> NmpcConfig:

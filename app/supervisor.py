@@ -4,8 +4,9 @@ Every control step the runtime asks :func:`decide` what to do with the inputs it
 answer is one of:
 
 - ``NORMAL``: fly the NMPC's solution.
-- ``BRIDGE``: the NMPC failed this step; fly the previous solution, shifted in time, for at
-  most ``nmpc_fail_steps`` steps.
+- ``BRIDGE``: the NMPC failed this step, or the state estimate is late (older than
+  ``state_max_age_s``, younger than ``state_stop_age_s``); fly the previous solution,
+  shifted in time, for at most ``nmpc_fail_steps`` failed steps.
 - ``BRAKE``: brake to a hover where the vehicle can stop, still under the NMPC with the
   last known obstacles constrained (perception stale past ``perception_hover_age_s``, or the
   mission asked for it); if the NMPC itself keeps failing, the optimiser-free
@@ -14,7 +15,8 @@ answer is one of:
   landing.
 - ``STOP``: stop commanding at once, because rnav cannot command safely (state estimate
   stale or not finite, autopilot link lost) or must not (the pilot switched mode): the
-  autopilot's own logic (hold, its offboard-loss failsafe, the pilot) takes over.
+  autopilot's own logic (hold, its offboard-loss failsafe, the pilot) takes over; the
+  runtime then lands unless the mode is no longer rnav's (a pilot's, the autopilot's failsafe).
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ class Limits:
     """Thresholds (s or steps), from :class:`app.settings.RuntimeSettings`."""
 
     state_max_age_s: float = 0.05
+    state_stop_age_s: float = 0.2
     perception_hover_age_s: float = 0.25
     perception_land_age_s: float = 2.0
     nmpc_fail_steps: int = 10
@@ -93,12 +96,16 @@ def decide(inp: Inputs, lim: Limits) -> Decision:
     if not inp.link_ok:
         return Decision(Action.STOP, ("autopilot link lost",))
     s_age = age(inp.now_s, inp.state_t_s)
-    if s_age > lim.state_max_age_s:
+    if s_age > lim.state_stop_age_s:
         return Decision(Action.STOP, (f"state estimate {s_age * 1e3:.0f} ms old",))
     if not inp.state_finite:
         return Decision(Action.STOP, ("state estimate not finite",))
     if inp.state_jump_m > lim.max_state_jump_m:
         return Decision(Action.STOP, (f"state estimate jumped {inp.state_jump_m:.1f} m",))
+    if s_age > lim.state_max_age_s:
+        # A late estimate (a busy core, a delayed packet): fly the previous solution until
+        # a fresh one comes; only an estimate older than state_stop_age_s stops commanding.
+        return Decision(Action.BRIDGE, (f"state estimate {s_age * 1e3:.0f} ms old",))
     p_age = age(inp.now_s, inp.perception_t_s)
     if p_age > lim.perception_land_age_s:
         return Decision(Action.LAND, (f"no perception for {p_age:.1f} s",))

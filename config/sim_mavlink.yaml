@@ -6,6 +6,7 @@ drivers:
   mavsdk:
     address: "udpin://0.0.0.0:14540"
     setpoint_mode: rates
+    ground_truth: true  # the pose camera renders from the simulator's truth (HIL_STATE_QUATERNION)
 perception:
   depth_net:
     backend: simulated

@@ -47,7 +47,11 @@ class FlightController(Protocol):
         """Find the autopilot and start telemetry; raises FlightControllerError on timeout."""
 
     def state(self) -> VehicleState | None:
-        """The newest state estimate (its ``t_s`` is when it was received), or None yet."""
+        """The newest state estimate (its ``t_s`` is when it was received), or None yet.
+
+        Position in the mission frame: NED with its origin where the vehicle last armed (not
+        the autopilot's own local origin), so waypoints, worlds, the geofence and the
+        take-off check are relative to the take-off point."""
 
     def status(self) -> FcStatus:
         """Armed flag, flight mode, in-air, battery, link."""

@@ -16,7 +16,15 @@ and the observations in docs of this module's tests):
   failed start, and 3 s after the first one if the mode never turned OFFBOARD);
 - MAVSDK resends the last setpoint at 20 Hz by itself, so the autopilot would never notice
   a stalled rnav: the driver's own guard stops offboard (hold) when no fresh setpoint came
-  within ``setpoint_max_age_s``.
+  within ``setpoint_max_age_s``;
+- positions are in the mission frame: PX4's local NED minus the estimate at the moment the
+  heartbeat first shows armed (PX4's local origin is its estimator's; in SIH the height
+  estimate at arming sat 0.5-0.7 m off it). Before the first arming: PX4's local frame;
+- with ``ground_truth`` (simulation only) it asks for HIL_STATE_QUATERNION (PX4 SITL streams
+  it on MAV_CMD_SET_MESSAGE_INTERVAL: its mavlink module has the stream, off unless HITL)
+  through MAVSDK's MavlinkDirect plugin: :meth:`truth_state` is the simulator's true pose
+  in the mission frame (origin: the truth where the vehicle armed), for a simulated camera
+  to render what a real one would see. rnav still flies on the estimate.
 
 Setpoints: body rates + collective thrust (``set_attitude_rate``; PX4 >= 1.14), attitude +
 thrust (``set_attitude``), or per-motor commands as actuator controls (group 0, controls
@@ -27,6 +35,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 import math
 from collections.abc import AsyncGenerator, Awaitable
@@ -49,6 +58,8 @@ from drivers.base import FlightControllerError
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
+#: Spherical earth for the truth's lat/lon -> NED over a flight's few hundred metres, m.
+EARTH_RADIUS_M = 6_371_000.0
 
 _MODE_MAP = {
     "TAKEOFF": FlightMode.TAKEOFF,
@@ -86,6 +97,7 @@ class MavsdkFlightController:
     telemetry_rate_hz : rate asked of the attitude and position streams, Hz.
     setpoint_max_age_s : offboard is stopped (hold) when no fresh setpoint came this long, s.
     heartbeat_timeout_s : the link counts as lost after this long without a heartbeat, s.
+    ground_truth : subscribe to the simulator's true pose (HIL_STATE_QUATERNION, 50 Hz).
     """
 
     def __init__(
@@ -96,6 +108,7 @@ class MavsdkFlightController:
         telemetry_rate_hz: float = 100.0,
         setpoint_max_age_s: float = 0.1,
         heartbeat_timeout_s: float = 3.0,
+        ground_truth: bool = False,
     ) -> None:
         self.address, self.clock = address, clock
         self.setpoint_mode = setpoint_mode
@@ -122,6 +135,17 @@ class MavsdkFlightController:
         self._offboard_started = False
         self.stale_stops = 0
         self._mode_changed = asyncio.Event()
+        self._origin_ned_m: np.ndarray | None = None
+        self.ground_truth = ground_truth
+        self._direct: Any = None
+        self._truth: VehicleState | None = None
+        self._truth_lla0: tuple[float, float, float] | None = None  # lat, lon (rad), alt (m) at arming
+        self._truth_lla: tuple[float, float, float] | None = None
+
+    @property
+    def origin_ned_m(self) -> np.ndarray | None:
+        """Where the vehicle armed, in PX4's local NED (m); None before the first arming."""
+        return None if self._origin_ned_m is None else self._origin_ned_m.copy()
 
     # ------------------------------------------------------------------ plumbing
     async def _call(self, action: str, aw: Awaitable[T]) -> T:
@@ -158,6 +182,11 @@ class MavsdkFlightController:
         elif name == "attitude_angular_velocity_body":
             self._rates = (now, np.array([v.roll_rad_s, v.pitch_rad_s, v.yaw_rad_s]))
         elif name == "armed":
+            if bool(v) and not self._armed:
+                self._truth_lla0 = self._truth_lla
+            if bool(v) and not self._armed and self._pos is not None:
+                self._origin_ned_m = self._pos[1].copy()  # the mission frame starts here
+                log.info("armed at %s m in PX4's local NED: the mission frame's origin", np.round(self._pos[1], 2))
             self._armed = bool(v)
             self._last_heartbeat = now
         elif name == "flight_mode":
@@ -171,6 +200,32 @@ class MavsdkFlightController:
             self._in_air = bool(v)
         elif name == "battery":
             self._battery = (float(v.voltage_v), float(v.remaining_percent) / 100.0)
+        elif name == "truth":
+            self._on_truth(now, v)
+
+    def _on_truth(self, now: float, msg: Any) -> None:
+        """HIL_STATE_QUATERNION (fields as JSON) -> the true state in the mission frame."""
+        f = json.loads(msg.fields_json)
+        lla = (math.radians(f["lat"] * 1e-7), math.radians(f["lon"] * 1e-7), f["alt"] * 1e-3)
+        self._truth_lla = lla
+        if self._truth_lla0 is None:  # before arming: the first truth (the vehicle has not moved)
+            self._truth_lla0 = lla
+        lat0, lon0, alt0 = self._truth_lla0
+        p = np.array(
+            [
+                (lla[0] - lat0) * EARTH_RADIUS_M,
+                (lla[1] - lon0) * EARTH_RADIUS_M * math.cos(lat0),
+                -(lla[2] - alt0),
+            ]
+        )
+        v = np.array([f["vx"], f["vy"], f["vz"]], float) * 1e-2
+        q = np.array(f["attitude_quaternion"], float)
+        w = np.array([f["rollspeed"], f["pitchspeed"], f["yawspeed"]], float)
+        self._truth = VehicleState(now, p, v, q / max(float(np.linalg.norm(q)), 1e-9), w)
+
+    def truth_state(self) -> VehicleState | None:
+        """The simulator's true state in the mission frame (None: not asked for, or none yet)."""
+        return self._truth
 
     # ------------------------------------------------------------------ contract
     async def connect(self, timeout_s: float) -> None:
@@ -212,11 +267,32 @@ class MavsdkFlightController:
             except FlightControllerError as e:  # PX4 may cap rates on a link: not fatal, but said
                 log.warning("%s", e)
         self._tasks.append(asyncio.create_task(self._setpoint_guard(), name="mavsdk-setpoint-guard"))
+        if self.ground_truth:
+            await self._subscribe_truth(system)
         t_end = self.clock.now() + timeout_s
         while self.state() is None:
             if self.clock.now() > t_end:
                 raise FlightControllerError("connect", "no_telemetry", "no position/attitude telemetry")
             await asyncio.sleep(0.02)
+
+    async def _subscribe_truth(self, system: Any) -> None:
+        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
+        from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+        self._direct = MavlinkDirectAsync(system)
+        gen = self._direct.subscribe_message("HIL_STATE_QUATERNION")
+        self._tasks.append(asyncio.create_task(self._follow("truth", gen), name="mavsdk-truth"))
+        fields = {"target_system": 1, "target_component": 1, "command": 511, "confirmation": 0}
+        # MAV_CMD_SET_MESSAGE_INTERVAL: HIL_STATE_QUATERNION (115) every 20 ms
+        fields.update({f"param{i}": 0.0 for i in range(1, 8)}, param1=115.0, param2=20000.0)
+        cmd = MavlinkMessage("COMMAND_LONG", 255, 190, 1, 1, json.dumps(fields))
+        try:
+            ack = await self._call("request_ground_truth", self._direct.send_command(cmd))
+            result = json.loads(ack.fields_json).get("result") if ack.fields_json else None
+            if result != 0:
+                log.warning("ground truth (HIL_STATE_QUATERNION) refused: MAV_RESULT %s", result)
+        except FlightControllerError as e:
+            log.warning("ground truth (HIL_STATE_QUATERNION) not available: %s", e)
 
     def state(self) -> VehicleState | None:
         if self._pos is None or self._att is None:
@@ -224,6 +300,8 @@ class MavsdkFlightController:
         t_p, p, v = self._pos
         t_q, q = self._att
         w = self._rates[1] if self._rates is not None else np.zeros(3)
+        if self._origin_ned_m is not None:
+            p = p - self._origin_ned_m
         return VehicleState(min(t_p, t_q), p, v, q, w)
 
     def status(self) -> FcStatus:
@@ -345,7 +423,7 @@ class MavsdkFlightController:
             t.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
         self._tasks.clear()
-        for p in (self._action, self._tel, self._off, self._param):
+        for p in (self._action, self._tel, self._off, self._param, self._direct):
             with contextlib.suppress(Exception):
                 if p is not None:
                     p.destroy()

@@ -73,7 +73,8 @@ def _inp(**kw: object) -> Inputs:
         ({"perception_t_s": None}, Action.LAND),
         ({"nmpc_ok": False, "nmpc_fail_streak": 1}, Action.BRIDGE),
         ({"nmpc_ok": False, "nmpc_fail_streak": 4}, Action.BRAKE_FALLBACK),
-        ({"state_t_s": 9.9}, Action.STOP),
+        ({"state_t_s": 9.9}, Action.BRIDGE),  # 100 ms late: bridged, not a stop
+        ({"state_t_s": 9.7}, Action.STOP),  # 300 ms: past state_stop_age_s
         ({"state_t_s": None}, Action.STOP),
         ({"state_finite": False}, Action.STOP),
         ({"state_jump_m": 5.0}, Action.STOP),

@@ -1,4 +1,5 @@
-"""Preflight: the autopilot's offboard-loss timeout is checked (and set) before rnav arms."""
+"""Preflight: the autopilot's offboard-loss timeout is checked (and set) before rnav arms, and
+the hover thrust that maps setpoints is the autopilot's MPC_THR_HOVER unless pinned."""
 
 from __future__ import annotations
 
@@ -8,8 +9,8 @@ import math
 import pytest
 
 from app.mission import Mission
-from app.preflight import OFFBOARD_LOSS_PARAM, ensure_autopilot, offboard_loss_check
-from app.settings import AutopilotSettings, Settings
+from app.preflight import OFFBOARD_LOSS_PARAM, ensure_autopilot, hover_thrust_check, offboard_loss_check
+from app.settings import AutopilotSettings, Settings, VehicleSettings
 from app.simulate import fly_simulated
 from drivers.base import FlightControllerError
 from sitl.world import load_world
@@ -112,3 +113,39 @@ def test_set_flies_with_the_short_timeout(sim_settings: Settings) -> None:
     assert res.sim.autopilot.param("COM_OF_LOSS_T") == pytest.approx(0.3)
     kinds = [e.kind for e in res.sim.autopilot.events]
     assert kinds.index("param") < kinds.index("armed")  # set before arming
+
+
+@pytest.mark.parametrize(
+    ("value", "pinned", "used", "source", "mismatch"),
+    [
+        (0.5, None, 0.5, "autopilot", False),  # SIH: read and used
+        (0.25, None, 0.25, "autopilot", False),
+        (0.5, 0.25, 0.25, "settings", True),  # pinned against the autopilot: reported
+        (0.51, 0.5, 0.5, "settings", False),
+        (None, 0.4, 0.4, "settings", False),  # unreadable: the pinned value
+        (math.nan, 0.4, 0.4, "settings", False),
+    ],
+)
+def test_hover_thrust_verdict(
+    value: float | None, pinned: float | None, used: float, source: str, mismatch: bool
+) -> None:
+    v = hover_thrust_check(value, VehicleSettings(hover_thrust=pinned))
+    assert (v.hover_thrust, v.source, v.mismatch) == (used, source, mismatch)
+    assert ("MISMATCH" in v.reason) == mismatch
+
+
+@pytest.mark.parametrize("value", [None, math.nan, 0.0, 1.0])
+def test_no_usable_hover_thrust_refuses_to_fly(value: float | None) -> None:
+    with pytest.raises(FlightControllerError, match="cannot map thrust"):
+        hover_thrust_check(value, VehicleSettings())
+
+
+def test_the_flight_maps_thrust_through_the_autopilots_hover_thrust(sim_settings: Settings) -> None:
+    """The in-process plant hovers at m g / (4 T_max) = 0.25: read from the autopilot, used, no fault."""
+    res = fly_simulated(sim_settings, MISSION, load_world("empty"), seed=0)
+    ev = res.recorder.events
+    assert [e["detail"] for e in ev if e["kind"] == "hover_thrust"] == ["0.25"]
+    assert "hover_thrust_mismatch" not in res.summary["faults"] and res.summary["reached_goal"]
+    pinned = sim_settings.with_overrides({"vehicle": {"hover_thrust": 0.3}})
+    res = fly_simulated(pinned, MISSION, load_world("empty"), seed=0)
+    assert "hover_thrust_mismatch" in res.summary["faults"]

@@ -2,7 +2,9 @@
 
 Both must behave like MAVSDK over PX4 does where rnav can tell: telemetry with time stamps,
 commands acknowledged or refused with a result, offboard refused without a setpoint and
-confirmed from the flight mode, stop_offboard leaves the vehicle holding.
+confirmed from the flight mode, stop_offboard leaves the vehicle holding; positions in the
+mission frame (origin where the vehicle armed, whatever the autopilot's height estimate
+said there: the MAVLink mock, like PX4 SIH, reports its height 0.55 m off the truth).
 """
 
 from __future__ import annotations
@@ -46,8 +48,12 @@ async def exercise(fc: FlightController, clock: Clock) -> dict[str, Any]:
     with pytest.raises(FlightControllerError) as ei:
         await fc.start_offboard()
     seen["no_setpoint"] = ei.value.result
+    seen["hover"] = await fc.get_param("MPC_THR_HOVER")
     await fc.arm()
     assert fc.status().armed
+    armed = fc.state()
+    assert armed is not None
+    seen["down_at_arming"] = float(armed.p_world_m[2])
     await fc.takeoff(1.5)
 
     def at_alt() -> bool:
@@ -55,7 +61,7 @@ async def exercise(fc: FlightController, clock: Clock) -> dict[str, Any]:
         return s is not None and abs(-s.p_world_m[2] - 1.5) < 0.15 and fc.status().mode == FlightMode.HOLD
 
     seen["takeoff"] = await _wait(at_alt, clock, 12.0)
-    hover = RateThrustSetpoint(0.0, 0.0, 0.0, 0.0, 0.25)
+    hover = RateThrustSetpoint(0.0, 0.0, 0.0, 0.0, seen["hover"])
     for _ in range(30):
         await fc.send(hover)
         await asyncio.sleep(0.01)
@@ -82,7 +88,8 @@ def _check(seen: dict[str, Any]) -> None:
     assert seen["offboard_mode"] == FlightMode.OFFBOARD
     assert seen["after_stop"]
     assert seen["landed"]
-    assert seen["final_down"] == pytest.approx(0.0, abs=0.05)
+    assert seen["final_down"] == pytest.approx(0.0, abs=0.15)  # back where it armed
+    assert seen["down_at_arming"] == pytest.approx(0.0, abs=0.08)
 
 
 def test_mock_drone_meets_the_contract() -> None:
@@ -96,7 +103,9 @@ def test_mock_drone_meets_the_contract() -> None:
         sim = Simulation(s, load_world("empty"), 0)
         return await exercise(MockDrone(sim, clock), clock)
 
-    _check(run(main, lockstep=True))
+    seen = run(main, lockstep=True)
+    _check(seen)
+    assert seen["hover"] == pytest.approx(0.25)  # the in-process plant's: m g / (4 T_max)
 
 
 def test_mavsdk_driver_meets_the_contract(tmp_path: Path) -> None:
@@ -105,9 +114,15 @@ def test_mavsdk_driver_meets_the_contract(tmp_path: Path) -> None:
     with mock_px4(tmp_path) as (port, _truth):
 
         async def main(clock: Clock) -> dict[str, Any]:
-            return await exercise(MavsdkFlightController(f"udpin://127.0.0.1:{port}", clock), clock)
+            fc = MavsdkFlightController(f"udpin://127.0.0.1:{port}", clock)
+            seen = await exercise(fc, clock)
+            seen["origin"] = fc.origin_ned_m
+            return seen
 
-        _check(run(main, lockstep=False))
+        seen = run(main, lockstep=False)
+    _check(seen)
+    assert seen["hover"] == pytest.approx(0.5)  # the MAVLink mock's own, as SIH's MPC_THR_HOVER
+    assert seen["origin"][2] == pytest.approx(-0.55, abs=0.1)  # its height estimate at arming, removed
 
 
 def test_mavsdk_errors_are_typed(tmp_path: Path) -> None:
@@ -122,3 +137,41 @@ def test_mavsdk_errors_are_typed(tmp_path: Path) -> None:
 
     with pytest.raises(FlightControllerError, match="connect failed: timeout"):
         run(main, lockstep=False)
+
+
+def test_mavsdk_driver_reads_the_simulators_truth(tmp_path: Path) -> None:
+    """ground_truth: HIL_STATE_QUATERNION asked for and turned into the true pose in the
+    mission frame, next to the (offset) estimate; after take-off both say about 1.5 m up."""
+    from drivers.mavsdk_fc import MavsdkFlightController
+
+    with mock_px4(tmp_path) as (port, _truth):
+
+        async def main(clock: Clock) -> dict[str, Any]:
+            fc = MavsdkFlightController(f"udpin://127.0.0.1:{port}", clock, ground_truth=True)
+            seen: dict[str, Any] = {}
+            try:
+                await fc.connect(10.0)
+                seen["truth_seen"] = await _wait(lambda: fc.truth_state() is not None, clock, 3.0)
+                seen["est_down_before_arming"] = float(fc.state().p_world_m[2])  # type: ignore[union-attr]
+                seen["truth_down_before_arming"] = float(fc.truth_state().p_world_m[2])  # type: ignore[union-attr]
+                await fc.arm()
+                await fc.takeoff(1.5)
+                await _wait(lambda: fc.status().mode == FlightMode.TAKEOFF, clock, 3.0)
+                await _wait(lambda: fc.status().mode == FlightMode.HOLD, clock, 12.0)
+                await asyncio.sleep(0.5)
+                t = fc.truth_state()
+                assert t is not None
+                seen["truth_alt"], seen["truth_age"] = -float(t.p_world_m[2]), clock.now() - t.t_s
+                seen["truth_q_norm"] = float(np.linalg.norm(t.q_wxyz))
+                await fc.land()
+                await _wait(lambda: not fc.status().armed, clock, 20.0)
+            finally:
+                await fc.close()
+            return seen
+
+        seen = run(main, lockstep=False)
+    assert seen["truth_seen"]
+    assert seen["est_down_before_arming"] == pytest.approx(-0.55, abs=0.1)  # the mock's height offset
+    assert seen["truth_down_before_arming"] == pytest.approx(0.0, abs=0.01)
+    assert seen["truth_alt"] == pytest.approx(1.5, abs=0.15)
+    assert seen["truth_age"] < 0.2 and seen["truth_q_norm"] == pytest.approx(1.0)
