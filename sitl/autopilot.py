@@ -5,11 +5,16 @@ What it reproduces of PX4 (the parts rnav depends on; see ../shared/METHOD.md):
 - modes HOLD (position hold), TAKEOFF (climb, then HOLD), LAND (descend, disarm on the
   ground), OFFBOARD, and what a pilot can switch to (POSITION);
 - offboard accepts body rates + thrust, attitude + thrust, position, and motor commands;
-  switching to OFFBOARD is refused unless setpoints have been streaming; when they stop for
-  longer than ``offboard_loss_timeout_s`` (COM_OF_LOSS_T) it leaves offboard for HOLD and,
-  after ``failsafe_hold_s``, LANDs;
-- normalised thrust maps linearly to motor thrust (``thrust * 4 * T_max``); hover at
-  ``m g / (4 T_max)`` (MPC_THR_HOVER for a linear thrust curve);
+  switching to OFFBOARD is refused unless a setpoint is fresh (PX4 accepts right after the
+  first one); when they stop for longer than ``offboard_loss_timeout_s`` (COM_OF_LOSS_T) it
+  takes ``offboard_loss_action``: HOLD then LAND after ``failsafe_hold_s`` (the default), or
+  as PX4 without RC (NAV_RCL_ACT 2): RETURN (climb to ``rtl_alt_m``, fly home, LAND);
+- normalised thrust maps linearly to motor thrust (``thrust * 4 * T_max``, hover at
+  ``m g / (4 T_max)``), or through a hover thrust of its own (``hover_thrust_norm``: SIH's
+  0.5, full thrust then ``m g / hover``), which it reports as MPC_THR_HOVER;
+- LAND disarms ``auto_disarm_s`` after touchdown (PX4's landing detection takes seconds);
+  after that disarm the mode goes to HOLD, or back to the one before the landing
+  (``mode_after_disarm: previous``: PX4 went back to OFFBOARD, disarmed);
 - cascaded position (50 Hz) -> attitude (250 Hz) -> body-rate (physics rate) control.
 Every mode change is logged in :attr:`SimAutopilot.events`.
 """
@@ -42,7 +47,12 @@ class CommandResult(enum.Enum):
 class AutopilotConfig:
     offboard_loss_timeout_s: float = 1.0
     failsafe_hold_s: float = 2.0
-    offboard_stream_min_s: float = 0.1
+    offboard_stream_min_s: float = 0.0
+    offboard_loss_action: str = "hold_land"  # hold_land | hold | land | rtl
+    rtl_alt_m: float = 5.0
+    rtl_speed_m_s: float = 5.0
+    hover_thrust_norm: float | None = None  # None: m g / (4 T_max)
+    mode_after_disarm: str = "hold"  # hold | previous
     takeoff_speed_m_s: float = 1.5
     land_speed_m_s: float = 0.7
     tilt_max_deg: float = 35.0
@@ -101,6 +111,9 @@ class SimAutopilot:
         self._q_sp = np.array([1.0, 0.0, 0.0, 0.0])
         self._thrust_sp_N = 0.0
         self.setpoints_received = 0
+        self._home = plant.x[0:3].copy()
+        self._rtl_z = 0.0
+        self._mode_before_land = FlightMode.HOLD
 
     # ------------------------------------------------------------------ parameters
     def param(self, name: str) -> float | None:
@@ -122,8 +135,17 @@ class SimAutopilot:
     # ------------------------------------------------------------------ state
     @property
     def hover_thrust_norm(self) -> float:
+        if self.cfg.hover_thrust_norm is not None:
+            return self.cfg.hover_thrust_norm
         p = self.plant.params
         return p.mass_kg * GRAVITY_M_S2 / (4.0 * p.motor_thrust_max_N)
+
+    def _thrust_N(self, thrust_norm: float) -> float:
+        """Collective thrust (N) for a normalised offboard thrust: linear through the hover point."""
+        t_max = 4.0 * self.plant.params.motor_thrust_max_N
+        if self.cfg.hover_thrust_norm is None:
+            return thrust_norm * t_max
+        return min(thrust_norm / self.cfg.hover_thrust_norm * self._weight, t_max)
 
     def state(self) -> VehicleState:
         return VehicleState.from_vector(self.t_s, self.plant.x)
@@ -159,6 +181,7 @@ class SimAutopilot:
             return CommandResult.DENIED
         self.armed = True
         self.plant.armed = True
+        self._home = self.plant.x[0:3].copy()
         self._ground_since = None
         self._set_mode(FlightMode.HOLD)
         self.events.append(Event(t_s, "armed"))
@@ -196,7 +219,22 @@ class SimAutopilot:
             return CommandResult.DENIED
         self._target = self.plant.x[0:3].copy()
         self._hold_yaw = quat_to_euler(self.plant.x[6:10])[2]
+        if self.mode not in (FlightMode.LAND, FlightMode.RETURN):
+            self._mode_before_land = self.mode
         self._set_mode(FlightMode.LAND)
+        return CommandResult.ACCEPTED
+
+    def return_home(self, t_s: float) -> CommandResult:
+        """RETURN (PX4's RTL): climb to ``rtl_alt_m`` (or stay higher), fly home, land."""
+        self.advance_to(t_s)
+        if not self.armed:
+            return CommandResult.DENIED
+        self._target = self.plant.x[0:3].copy()
+        self._rtl_z = min(float(self.plant.x[2]), self._home[2] - self.cfg.rtl_alt_m)
+        self._hold_yaw = quat_to_euler(self.plant.x[6:10])[2]
+        if self.mode not in (FlightMode.LAND, FlightMode.RETURN):
+            self._mode_before_land = self.mode
+        self._set_mode(FlightMode.RETURN)
         return CommandResult.ACCEPTED
 
     def hold(self, t_s: float) -> CommandResult:
@@ -281,8 +319,13 @@ class SimAutopilot:
             return
         if self.mode == FlightMode.OFFBOARD and t - self.off.last_t > cfg.offboard_loss_timeout_s:
             self.events.append(Event(t, "failsafe", "offboard setpoints lost"))
-            self._set_mode(FlightMode.HOLD, "offboard loss")
-            self._failsafe_t = t
+            if cfg.offboard_loss_action == "rtl":
+                self.return_home(t)
+            elif cfg.offboard_loss_action == "land":
+                self.land(t)
+            else:
+                self._set_mode(FlightMode.HOLD, "offboard loss")
+                self._failsafe_t = t if cfg.offboard_loss_action == "hold_land" else None
         if self._failsafe_t is not None and self.mode == FlightMode.HOLD and t - self._failsafe_t > cfg.failsafe_hold_s:
             self._failsafe_t = None
             self.land(t)
@@ -291,7 +334,8 @@ class SimAutopilot:
             self._ground_since = t if self._ground_since is None else self._ground_since
             if t - self._ground_since > cfg.auto_disarm_s:
                 self._disarm("landed")
-                self._set_mode(FlightMode.HOLD, "landed")
+                after = self._mode_before_land if cfg.mode_after_disarm == "previous" else FlightMode.HOLD
+                self._set_mode(after, "landed")
                 return
         else:
             self._ground_since = None
@@ -299,7 +343,7 @@ class SimAutopilot:
         if self.mode == FlightMode.OFFBOARD and self.off.kind == "rates":
             self.plant.mode = MODE_RATES
             self.plant.rate_sp[:] = self.off.rates
-            self._thrust_sp_N = self.off.thrust_norm * 4.0 * self.plant.params.motor_thrust_max_N
+            self._thrust_sp_N = self._thrust_N(self.off.thrust_norm)
             self.plant.thrust_sp_N = self._thrust_sp_N
             return
         if self.mode == FlightMode.OFFBOARD and self.off.kind == "motors":
@@ -309,7 +353,7 @@ class SimAutopilot:
             return
         if self.mode == FlightMode.OFFBOARD and self.off.kind == "attitude":
             self._q_sp = self.off.q_wxyz
-            self._thrust_sp_N = self.off.thrust_norm * 4.0 * self.plant.params.motor_thrust_max_N
+            self._thrust_sp_N = self._thrust_N(self.off.thrust_norm)
         elif t + 1e-9 >= self._next_pos_t:
             self._next_pos_t = t + cfg.position_period_s
             self._position_control(x)
@@ -333,6 +377,18 @@ class SimAutopilot:
             self._target[2] = min(self._target[2] + cfg.land_speed_m_s * dt, 0.5)
             vel_ff[2] = cfg.land_speed_m_s
             target = self._target
+        elif self.mode == FlightMode.RETURN:
+            target = self._target
+            if target[2] > self._rtl_z + 1e-3:  # climb first
+                target[2] = max(target[2] - cfg.takeoff_speed_m_s * dt, self._rtl_z)
+                vel_ff[2] = -cfg.takeoff_speed_m_s
+            else:  # then home, at the return altitude
+                d = self._home[0:2] - target[0:2]
+                n = float(np.linalg.norm(d))
+                step = cfg.rtl_speed_m_s * dt
+                target[0:2] = self._home[0:2] if n <= step else target[0:2] + d / n * step
+                if n <= step and float(np.linalg.norm(self._home[0:2] - x[0:2])) < 0.5:
+                    self.land(self.t_s)
         elif self.mode == FlightMode.OFFBOARD and self.off.kind == "position":
             target, yaw = self.off.position, self.off.yaw_rad
         else:  # HOLD, POSITION and anything else: hold where we were

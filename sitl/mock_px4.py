@@ -19,8 +19,18 @@ answers on the same socket. What it implements of PX4's MAVLink interface:
   SET_POSITION_TARGET_LOCAL_NED (position) and SET_ACTUATOR_CONTROL_TARGET (controls 0..3 as
   normalised motor commands, which real PX4 >= 1.14 ignores: ``--px4-actuator-control
   ignore`` reproduces that);
-- refuses offboard unless setpoints stream, and leaves offboard for hold, then land, when
-  they stop for COM_OF_LOSS_T.
+- accepts offboard right after the first setpoint, and on offboard loss (no setpoint for
+  COM_OF_LOSS_T) does what NAV_RCL_ACT says, as PX4 without RC does (2, the default:
+  RETURN: climb to 5 m, fly home, land).
+
+What else it does as PX4 SITL + SIH did (../shared/METHOD.md, measured in tests/px4/):
+- hover thrust 0.5 of its own (SIH's MPC_THR_HOVER; full thrust is then twice the weight);
+- a height estimate that is not the truth: LOCAL_POSITION_NED, ODOMETRY and
+  GLOBAL_POSITION_INT report the height offset by ``height_offset_m`` (0.55 m up, the baro
+  offset seen in SIH) plus a random walk and white noise; its own controllers and the truth
+  log use the truth;
+- landing detection that takes seconds (``land_detect_s``, 4 s) before the disarm;
+- after that disarm the mode goes back to the one before the landing (PX4: OFFBOARD, disarmed).
 
 Malformed or out-of-range input is counted and ignored, never fatal. The ground truth
 (collisions, clearance, the setpoints received, the mode changes) goes to ``--truth-log``
@@ -42,6 +52,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pymavlink import mavutil
 
 from app.core.geometry import quat_to_euler
 from app.core.types import FlightMode
@@ -51,44 +62,47 @@ from sitl.sim import Simulation
 from sitl.world import World
 
 log = logging.getLogger(__name__)
+mav = mavutil.mavlink
 
-# PX4 custom modes (px4_custom_mode.h): main mode in bits 16-23, sub mode in bits 24-31.
-PX4_MAIN = {"manual": 1, "altctl": 2, "posctl": 3, "auto": 4, "acro": 5, "offboard": 6, "stabilized": 7}
-PX4_AUTO_SUB = {"ready": 1, "takeoff": 2, "loiter": 3, "mission": 4, "rtl": 5, "land": 6}
+# PX4 custom modes (pymavlink's px4_map: base mode, main mode, sub mode); main mode in bits
+# 16-23 of custom_mode, sub mode in bits 24-31.
 MODE_TO_PX4: dict[FlightMode, tuple[int, int]] = {
-    FlightMode.MANUAL: (1, 0),
-    FlightMode.ALTITUDE: (2, 0),
-    FlightMode.POSITION: (3, 0),
-    FlightMode.HOLD: (4, 3),
-    FlightMode.TAKEOFF: (4, 2),
-    FlightMode.LAND: (4, 6),
-    FlightMode.RETURN: (4, 5),
-    FlightMode.OFFBOARD: (6, 0),
-    FlightMode.STABILIZED: (7, 0),
-}
-
-MAV_CMD = {
-    "ARM_DISARM": 400,
-    "NAV_TAKEOFF": 22,
-    "NAV_LAND": 21,
-    "DO_SET_MODE": 176,
-    "SET_MESSAGE_INTERVAL": 511,
-    "REQUEST_MESSAGE": 512,
-    "REQUEST_AUTOPILOT_CAPABILITIES": 520,
-    "NAV_LOITER_UNLIM": 17,
-    "DO_REPOSITION": 192,
-    "NAV_RETURN_TO_LAUNCH": 20,
+    mode: mavutil.px4_map[name][1:]
+    for mode, name in (
+        (FlightMode.MANUAL, "MANUAL"),
+        (FlightMode.ALTITUDE, "ALTCTL"),
+        (FlightMode.POSITION, "POSCTL"),
+        (FlightMode.HOLD, "LOITER"),
+        (FlightMode.TAKEOFF, "TAKEOFF"),
+        (FlightMode.LAND, "LAND"),
+        (FlightMode.RETURN, "RTL"),
+        (FlightMode.OFFBOARD, "OFFBOARD"),
+        (FlightMode.STABILIZED, "STABILIZED"),
+    )
 }
 MAV_RESULT = {
-    CommandResult.ACCEPTED: 0,
-    CommandResult.TEMPORARILY_REJECTED: 1,
-    CommandResult.DENIED: 2,
-    CommandResult.UNSUPPORTED: 3,
-    CommandResult.FAILED: 4,
+    CommandResult.ACCEPTED: mav.MAV_RESULT_ACCEPTED,
+    CommandResult.TEMPORARILY_REJECTED: mav.MAV_RESULT_TEMPORARILY_REJECTED,
+    CommandResult.DENIED: mav.MAV_RESULT_DENIED,
+    CommandResult.UNSUPPORTED: mav.MAV_RESULT_UNSUPPORTED,
+    CommandResult.FAILED: mav.MAV_RESULT_FAILED,
 }
+#: PX4's NAV_RCL_ACT (the offboard-loss action without RC, as PX4 main applies it) -> the model's.
+RCL_ACTION = {1: "hold", 2: "rtl", 3: "land"}
 
 # A take-off point for the geodetic messages (the local frame is what matters here).
 HOME_LAT, HOME_LON, HOME_ALT_M = 47.397742, 8.545594, 488.0
+
+
+#: Spherical earth for NED -> lat/lon around the home point, m.
+EARTH_RADIUS_M = 6_371_000.0
+
+
+def _lla(x: np.ndarray) -> tuple[int, int, int]:
+    """(lat degE7, lon degE7, alt mm AMSL) of the NED position ``x[0:3]`` (m from home)."""
+    lat = HOME_LAT + math.degrees(x[0] / EARTH_RADIUS_M)
+    lon = HOME_LON + math.degrees(x[1] / (EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT))))
+    return round(float(lat) * 1e7), round(float(lon) * 1e7), round((HOME_ALT_M - float(x[2])) * 1e3)
 
 
 def custom_mode(mode: FlightMode) -> int:
@@ -104,7 +118,7 @@ def mode_from_custom(main: int, sub: int) -> FlightMode | None:
 
 
 #: Parameters the autopilot model itself runs on (read from and written to it, not stored here).
-AUTOPILOT_PARAMS = ("COM_OF_LOSS_T",)
+AUTOPILOT_PARAMS = ("COM_OF_LOSS_T", "MPC_THR_HOVER")
 
 
 @dataclass
@@ -153,13 +167,25 @@ class MockPx4:
         actuator_control: str = "apply",
         truth_log: Path | None = None,
         sysid: int = 1,
+        hover_thrust: float | None = 0.5,
+        height_offset_m: float = 0.55,
+        height_walk_m_sqrt_s: float = 0.01,
+        height_noise_m: float = 0.02,
+        land_detect_s: float = 4.0,
     ) -> None:
-        os.environ.setdefault("MAVLINK20", "1")
-        from pymavlink import mavutil
-
+        os.environ.setdefault("MAVLINK20", "1")  # read when the connection picks its dialect
         self.mavutil = mavutil
         self.sim = Simulation(settings, world, seed)
         self.ap = self.sim.autopilot
+        cfg = self.ap.cfg
+        cfg.hover_thrust_norm = hover_thrust
+        cfg.auto_disarm_s = land_detect_s
+        cfg.mode_after_disarm = "previous"
+        cfg.offboard_loss_action = RCL_ACTION[2]
+        self._rng = np.random.default_rng(seed + 1_000_003)
+        self._height_offset_m = height_offset_m
+        self._height_walk = (height_walk_m_sqrt_s, 0.0, 0.0)  # (sigma, value m, last t s)
+        self._height_noise_m = height_noise_m
         self.settings = settings
         host, port = target.rsplit(":", 1)
         self.conn = mavutil.mavlink_connection(
@@ -178,7 +204,7 @@ class MockPx4:
         self.params: dict[str, float] = {
             "MIS_TAKEOFF_ALT": 2.5,
             "COM_OF_LOSS_T": math.nan,  # AUTOPILOT_PARAMS: the value lives in the autopilot model
-            "MPC_THR_HOVER": self.ap.hover_thrust_norm,
+            "MPC_THR_HOVER": math.nan,  # AUTOPILOT_PARAMS
             "NAV_RCL_ACT": 2.0,
             "COM_RCL_EXCEPT": 4.0,
             "COM_OBL_RC_ACT": 0.0,
@@ -195,6 +221,7 @@ class MockPx4:
             245: 0.2,  # EXTENDED_SYS_STATE
             1: 0.5,  # SYS_STATUS
             147: 1.0,  # BATTERY_STATUS
+            115: 0.0,  # HIL_STATE_QUATERNION (the truth): off until asked for, as PX4 SITL
         }
         self._next_send = dict.fromkeys(self.intervals_s, 0.0)
         self._last_mode = self.ap.mode
@@ -218,8 +245,19 @@ class MockPx4:
         return 2
 
     # ------------------------------------------------------------------ sending
+    def estimate(self) -> np.ndarray:
+        """The state as this autopilot reports it (13,): the truth with PX4's height error
+        (offset + random walk + white noise, NED down, m)."""
+        x = self.sim.plant.x.copy()
+        sigma, walk, t_last = self._height_walk
+        now = self.now()
+        walk += sigma * math.sqrt(max(now - t_last, 0.0)) * float(self._rng.standard_normal())
+        self._height_walk = (sigma, walk, now)
+        x[2] += -self._height_offset_m + walk + self._height_noise_m * float(self._rng.standard_normal())
+        return x
+
     def send(self, msg_id: int) -> None:
-        x = self.sim.plant.x
+        x = self.estimate() if msg_id in (32, 331, 33) else self.sim.plant.x
         t_ms = self._boot_ms()
         m = self.mav
         if msg_id == 0:
@@ -250,9 +288,7 @@ class MockPx4:
                 100,
             )
         elif msg_id == 33:
-            lat = int((HOME_LAT + x[0] / 111_111.0) * 1e7)
-            lon = int((HOME_LON + x[1] / (111_111.0 * math.cos(math.radians(HOME_LAT)))) * 1e7)
-            alt = int((HOME_ALT_M - x[2]) * 1e3)
+            lat, lon, alt = _lla(x)
             hdg = int((math.degrees(quat_to_euler(x[6:10])[2]) % 360) * 100)
             m.global_position_int_send(
                 t_ms, lat, lon, alt, int(-x[2] * 1e3), int(x[3] * 100), int(x[4] * 100), int(x[5] * 100), hdg
@@ -278,6 +314,22 @@ class MockPx4:
             m.sys_status_send(sensors, sensors, sensors, 100, 16000, -1, 90, 0, 0, 0, 0, 0, 0)
         elif msg_id == 147:
             m.battery_status_send(0, 1, 1, 2500, [4000, 4000, 4000, 4000] + [65535] * 6, -1, -1, -1, 90)
+        elif msg_id == 115:
+            lat, lon, alt = _lla(x)
+            m.hil_state_quaternion_send(
+                int(self.now() * 1e6),
+                [float(v) for v in x[6:10]],
+                *map(float, x[10:13]),
+                lat,
+                lon,
+                alt,
+                *(round(float(v) * 100) for v in x[3:6]),
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
         elif msg_id == 148:
             caps = 0
             for name in (
@@ -349,6 +401,11 @@ class MockPx4:
             ok = name in self.params and math.isfinite(value)
             if ok and name in AUTOPILOT_PARAMS:
                 ok = self.ap.set_param(name, value)
+            elif ok and name == "NAV_RCL_ACT":
+                ok = int(value) in RCL_ACTION
+                if ok:
+                    self.params[name] = float(int(value))
+                    self.ap.cfg.offboard_loss_action = RCL_ACTION[int(value)]
             elif ok:
                 self.params[name] = value
             if ok:
@@ -370,18 +427,20 @@ class MockPx4:
         self.truth.commands.append((round(now, 4), cmd, int(msg.param1) if math.isfinite(msg.param1) else -1))
         ap = self.ap
         result = CommandResult.UNSUPPORTED
-        if cmd == MAV_CMD["ARM_DISARM"]:
+        if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
             result = ap.arm(now) if msg.param1 >= 0.5 else ap.disarm(now, force=int(msg.param2) == 21196)
-        elif cmd == MAV_CMD["NAV_TAKEOFF"]:
+        elif cmd == mav.MAV_CMD_NAV_TAKEOFF:
             alt = self.params["MIS_TAKEOFF_ALT"]
             if math.isfinite(msg.param7) and msg.param7 > HOME_ALT_M:  # AMSL, as PX4 reads it
                 alt = float(msg.param7) - HOME_ALT_M
             result = ap.takeoff(now, alt) if 0.2 <= alt <= 100 else CommandResult.DENIED
-        elif cmd == MAV_CMD["NAV_LAND"]:
+        elif cmd == mav.MAV_CMD_NAV_LAND:
             result = ap.land(now)
-        elif cmd in (MAV_CMD["NAV_LOITER_UNLIM"], MAV_CMD["DO_REPOSITION"]):
+        elif cmd == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            result = ap.return_home(now)
+        elif cmd in (mav.MAV_CMD_NAV_LOITER_UNLIM, mav.MAV_CMD_DO_REPOSITION):
             result = ap.hold(now)
-        elif cmd == MAV_CMD["DO_SET_MODE"]:
+        elif cmd == mav.MAV_CMD_DO_SET_MODE:
             mode = mode_from_custom(int(msg.param2), int(msg.param3))
             if mode == FlightMode.OFFBOARD:
                 result = ap.set_offboard(now)
@@ -389,22 +448,24 @@ class MockPx4:
                 result = ap.hold(now)
             elif mode == FlightMode.LAND:
                 result = ap.land(now)
+            elif mode == FlightMode.RETURN:
+                result = ap.return_home(now)
             elif mode in (FlightMode.POSITION, FlightMode.ALTITUDE):
                 ap.pilot_switch(now, mode)
                 result = CommandResult.ACCEPTED
             else:
                 result = CommandResult.DENIED
-        elif cmd == MAV_CMD["SET_MESSAGE_INTERVAL"]:
+        elif cmd == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
             mid, us = int(msg.param1), float(msg.param2)
             if mid in self.intervals_s:
                 self.intervals_s[mid] = 0.0 if us < 0 else (self.intervals_s[mid] if us == 0 else max(us / 1e6, 0.002))
                 result = CommandResult.ACCEPTED
             else:
                 result = CommandResult.DENIED
-        elif cmd in (MAV_CMD["REQUEST_MESSAGE"], MAV_CMD["REQUEST_AUTOPILOT_CAPABILITIES"]):
-            mid = 148 if cmd == MAV_CMD["REQUEST_AUTOPILOT_CAPABILITIES"] else int(msg.param1)
+        elif cmd in (mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
+            mid = 148 if cmd == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES else int(msg.param1)
             if mid in self.intervals_s or mid == 148:
-                self._ack(cmd, 0, src_sys, src_comp)
+                self._ack(cmd, mav.MAV_RESULT_ACCEPTED, src_sys, src_comp)
                 self.send(mid)
                 return
             result = CommandResult.DENIED

@@ -57,8 +57,9 @@ def test_full_mission_through_mavsdk_against_the_mock(tmp_path: Path) -> None:
     assert summary["mock_px4"]["malformed"] == 0
 
 
-def test_control_loop_death_is_noticed_and_the_autopilot_holds(tmp_path: Path) -> None:
-    """rnav's control loop dies in flight: setpoints go stale, offboard is stopped, the mock holds."""
+def test_control_loop_death_is_noticed_and_the_vehicle_lands(tmp_path: Path) -> None:
+    """rnav's control loop dies in flight: the streamer bridges, then (a sustained stall)
+    stops commanding and lands; the vehicle ends landed and disarmed."""
     s = load_settings("sim")
     killed: dict[str, float] = {}
 
@@ -80,12 +81,13 @@ def test_control_loop_death_is_noticed_and_the_autopilot_holds(tmp_path: Path) -
     assert "setpoint_stale" in summary["faults"]
     modes = _modes(summary)
     i = modes.index("offboard")
-    assert modes[i + 1] == "hold"  # rnav (driver or streamer) stopped offboard; the autopilot holds
+    assert "land" in modes[i + 1 : i + 3], modes  # rnav commanded the landing (perhaps via the driver's hold)
+    assert any(e["kind"] == "disarmed" for e in summary["mock_px4"]["events"])
     assert not summary["collided"]
 
 
 @pytest.mark.slow
-def _fly_then_signal(tmp_path: Path, sig: signal.Signals) -> tuple[dict, int]:
+def _fly_then_signal(tmp_path: Path, sig: signal.Signals, after_s: float = 3.0) -> tuple[dict, int]:
     """``rnav fly`` against ``rnav mock-px4``; ``sig`` 1 s into offboard. (truth log, exit code)."""
     cfg = tmp_path / "cfg.yaml"
     with mock_px4(tmp_path) as (port, truth_path):
@@ -112,30 +114,40 @@ def _fly_then_signal(tmp_path: Path, sig: signal.Signals) -> tuple[dict, int]:
                 break
         time.sleep(1.0)
         proc.send_signal(sig)
-        rc = proc.wait(10)
-        time.sleep(7.0)  # COM_OF_LOSS_T (0.3 s, set by rnav), hold (2 s), then the landing
+        rc = proc.wait(40)
+        time.sleep(after_s)  # COM_OF_LOSS_T (0.3 s, set by rnav), then the failsafe's return and landing
         truth = read_truth(truth_path)
     return truth, rc
 
 
-def test_sigterm_hands_over_to_hold_and_exits_cleanly(tmp_path: Path) -> None:
-    """systemd's stop mid-flight: rnav switches the autopilot to HOLD itself, writes its record, exits."""
+def test_sigterm_lands_disarms_and_exits_cleanly(tmp_path: Path) -> None:
+    """systemd's stop mid-flight: rnav commands the landing itself at once, waits for the
+    disarm, writes its record, exits (no failsafe needed)."""
     truth, rc = _fly_then_signal(tmp_path, signal.SIGTERM)
     assert rc == 3  # the mission did not finish: aborted, not a crash
     modes = [m for _t, m in truth["modes"]]
     i = modes.index("offboard")
-    assert modes[i + 1 :] == ["hold"]  # a clean hand-over: no failsafe, no landing
+    assert modes[i + 1] == "land", modes
+    assert any(e["kind"] == "disarmed" for e in truth["events"])
     assert not [e for e in truth["events"] if e["kind"] == "failsafe"]
     assert (tmp_path / "flights").exists() and list((tmp_path / "flights").rglob("summary.json"))
 
 
 def test_sigkill_leaves_the_autopilot_to_its_offboard_loss_failsafe(tmp_path: Path) -> None:
-    """rnav killed mid-flight: the mock autopilot's own COM_OF_LOSS_T failsafe holds, then lands,
-    0.3 s after the last setpoint: rnav set COM_OF_LOSS_T (PX4's default 1 s) before arming."""
-    truth, _rc = _fly_then_signal(tmp_path, signal.SIGKILL)
+    """rnav killed mid-flight: the mock autopilot's own COM_OF_LOSS_T failsafe starts 0.3 s
+    after the last setpoint (rnav set COM_OF_LOSS_T, PX4's default 1 s, before arming) and,
+    as PX4 without RC, returns (climb, home) and lands; the disarm comes seconds after the
+    touchdown (PX4's landing detection) and the mode then goes back to OFFBOARD (as PX4's did)."""
+    truth, _rc = _fly_then_signal(tmp_path, signal.SIGKILL, after_s=22.0)
     modes = [m for _t, m in truth["modes"]]
     i = modes.index("offboard")
-    assert modes[i + 1 : i + 3] == ["hold", "land"]
+    assert modes[i + 1 :] == ["return", "land", "offboard"], modes
+    ev = truth["events"]
+    t_disarm = next(e["t_s"] for e in ev if e["kind"] == "disarmed")
+    traj = [r for r in truth["trajectory"] if r[0] < t_disarm]
+    t_touch = next(r[0] for r in reversed(traj) if r[3] < -0.05)  # last moment 5 cm up
+    assert t_disarm - t_touch > 3.0  # landing detection: seconds, not instant
+    assert max(-r[3] for r in traj) > 4.5  # the return climbed to RTL altitude
     fs = [e for e in truth["events"] if e["kind"] == "failsafe"]
     assert fs, truth["events"]
     last_sp = truth["setpoint_t_s"][-1]
