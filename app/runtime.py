@@ -1003,8 +1003,24 @@ class Runtime:
         await self._safe_exit(why, "land")
 
     def _use_hover_thrust(self, hover_thrust: float) -> None:
-        """Map thrust through ``hover_thrust`` from now on (the settings are frozen after this)."""
-        self.s = self.s.with_overrides({"vehicle": {"hover_thrust": hover_thrust}})
+        """Map thrust through ``hover_thrust`` from now on (the settings are frozen after this).
+
+        With ``vehicle.thrust_from_hover`` the controller's full thrust is ``1 / hover_thrust``
+        times the weight: an NMPC that plans with more thrust than the motors have sinks in
+        every hard manoeuvre. It is built again (before arming) when that differs by > 5 %.
+        """
+        v = self.s.vehicle
+        over: dict[str, float] = {"hover_thrust": hover_thrust}
+        t_w = 1.0 / hover_thrust
+        if v.thrust_from_hover and abs(t_w - v.thrust_to_weight) > 0.05 * v.thrust_to_weight:
+            over["thrust_to_weight"] = t_w
+        self.s = self.s.with_overrides({"vehicle": over})
+        if "thrust_to_weight" in over:
+            self.quad = self.s.controller_quad()
+            self.nmpc = build_nmpc(self.s)
+            self.rec.event(
+                self.clock.now(), "thrust_to_weight", f"{t_w:.2f} from the hover thrust (was {v.thrust_to_weight:g})"
+            )
         self.brake = BrakeController(self.quad, hover_thrust)
         self.rec.event(self.clock.now(), "hover_thrust", f"{hover_thrust:g}")
 

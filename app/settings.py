@@ -174,6 +174,12 @@ class VehicleSettings(_Strict):
         description="normalised thrust that hovers (PX4's MPC_THR_HOVER); linear thrust map through it. "
         "null = read MPC_THR_HOVER from the autopilot before arming (a pinned value that differs is reported)",
     )
+    thrust_from_hover: bool = Field(
+        True,
+        description="the controller's full thrust follows from the hover thrust in use: 1 / hover_thrust "
+        "times the weight (a linear thrust curve through the hover point, PX4's THR_MDL_FAC 0; SIH's 0.5 "
+        "gives 2, not thrust_to_weight's 4); false keeps thrust_to_weight",
+    )
 
     @field_validator("inertia_kg_m2")
     @classmethod

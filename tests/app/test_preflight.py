@@ -146,6 +146,7 @@ def test_the_flight_maps_thrust_through_the_autopilots_hover_thrust(sim_settings
     ev = res.recorder.events
     assert [e["detail"] for e in ev if e["kind"] == "hover_thrust"] == ["0.25"]
     assert "hover_thrust_mismatch" not in res.summary["faults"] and res.summary["reached_goal"]
+    assert not [e for e in ev if e["kind"] == "thrust_to_weight"]  # 1 / 0.25 = the configured 4: kept
     pinned = sim_settings.with_overrides({"vehicle": {"hover_thrust": 0.3}})
     res = fly_simulated(pinned, MISSION, load_world("empty"), seed=0)
     assert "hover_thrust_mismatch" in res.summary["faults"]
