@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup sim test lint bench bench-smoke bench-flights bench-faults clean
+.PHONY: setup sim test test-px4 lint bench bench-smoke bench-flights bench-faults clean
 
 $(STAMP): pyproject.toml constraints/dev.txt scripts/ensure-libusb.sh
 	@scripts/ensure-libusb.sh
@@ -27,6 +27,12 @@ lint: $(STAMP)
 
 test: $(STAMP) lint
 	$(BIN)/pytest -q
+
+# rnav against PX4 SITL with the SIH quadrotor, judged from PX4's own log (sitl/README.md):
+#   make test-px4 PX4_BUILD=/path/to/PX4-Autopilot/build/px4_sitl_default
+# Without PX4_BUILD every test there is skipped, saying why.
+test-px4: $(STAMP)
+	PX4_BUILD=$(PX4_BUILD) $(BIN)/pytest -q -m px4_sitl tests/px4
 
 bench: $(STAMP)
 	$(BIN)/rnav bench nmpc --json out/bench/nmpc.json

@@ -1,0 +1,174 @@
+"""Judge a flight from PX4's own log (ULog), with SIH's ground truth, not from rnav's estimate.
+
+PX4 SITL with the SIH quadrotor logs its simulated truth as
+``vehicle_local_position_groundtruth`` (NED, origin where SIH started: the take-off point,
+ground at down = 0), next to its estimate (``vehicle_local_position``) and its modes
+(``vehicle_status``). :func:`judge_ulog` reduces one log to the figures issue #15 asks for:
+true height, time on the ground, true centre-to-surface distance against the world file,
+the height estimate's offset, the failsafe delay after the last setpoint, the end state.
+
+Times are PX4's (seconds since its boot). Needs pyulog (the dev extra).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sitl.world import World
+
+# vehicle_status (msg/versioned/VehicleStatus.msg)
+NAV_OFFBOARD, NAV_RTL, NAV_LAND, NAV_LOITER, NAV_TAKEOFF = 14, 5, 18, 4, 17
+ARMED = 2
+NAV_NAMES = {0: "manual", 1: "altctl", 2: "posctl", 4: "hold", 5: "rtl", 14: "offboard", 17: "takeoff", 18: "land"}
+#: Below this true height (m) the vehicle counts as on the ground (SIH's ground is down = 0).
+ON_GROUND_M = 0.05
+
+
+@dataclass(frozen=True)
+class Px4Verdict:
+    """One flight, judged from PX4's log (heights and distances in m, times in s).
+
+    ``offboard_*``: while PX4 was in OFFBOARD (rnav in control). ``min_clearance_m``: the
+    true centre-to-surface distance to the world's obstacles, whole armed flight.
+    ``on_ground_offboard_s``: time in OFFBOARD with the true height below ON_GROUND_M.
+    ``failsafe_after_last_setpoint_s``: from the last rates setpoint PX4 took in OFFBOARD
+    to the first mode after it (NaN when it never left OFFBOARD).
+    """
+
+    log: str
+    offboard_s: float
+    offboard_min_true_height_m: float
+    on_ground_offboard_s: float
+    min_clearance_m: float
+    max_true_height_m: float
+    height_estimate_offset_at_arming_m: float
+    modes: list[str]
+    mode_after_offboard: str
+    failsafe_after_last_setpoint_s: float
+    ended_disarmed: bool
+    final_true_xy_m: tuple[float, float]
+    land_detect_s: float
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _topic(ulog: Any, name: str) -> dict[str, np.ndarray] | None:
+    for d in ulog.data_list:
+        if d.name == name and d.multi_id == 0:
+            return {k: np.asarray(v) for k, v in d.data.items()}
+    return None
+
+
+def _intervals(t: np.ndarray, on: np.ndarray, t_end: float) -> list[tuple[float, float]]:
+    """[start, end) intervals where the step signal ``on`` (sampled at ``t``) is true."""
+    out: list[tuple[float, float]] = []
+    start: float | None = None
+    for ti, v in zip(t, on, strict=True):
+        if v and start is None:
+            start = float(ti)
+        elif not v and start is not None:
+            out.append((start, float(ti)))
+            start = None
+    if start is not None:
+        out.append((start, t_end))
+    return out
+
+
+def judge_ulog(path: str | Path, world: World) -> Px4Verdict:
+    """The :class:`Px4Verdict` of the ULog at ``path`` against ``world`` (the world rnav saw)."""
+    from pyulog import ULog
+
+    ulog = ULog(str(path))
+    gt = _topic(ulog, "vehicle_local_position_groundtruth")
+    st = _topic(ulog, "vehicle_status")
+    if gt is None or st is None:
+        raise ValueError(f"{path}: no vehicle_local_position_groundtruth / vehicle_status (not an SIH log?)")
+    t_gt = gt["timestamp"] * 1e-6
+    p = np.stack([gt["x"], gt["y"], gt["z"]], axis=1)
+    h = -p[:, 2]
+    t_st = st["timestamp"] * 1e-6
+    nav, arm = st["nav_state"].astype(int), st["arming_state"].astype(int)
+    t_end = float(max(t_gt[-1], t_st[-1]))
+    modes: list[str] = []
+    for n in nav:
+        name = NAV_NAMES.get(int(n), str(int(n)))
+        if not modes or modes[-1] != name:
+            modes.append(name)
+
+    def in_intervals(ivs: list[tuple[float, float]]) -> np.ndarray:
+        m = np.zeros(len(t_gt), bool)
+        for a, b in ivs:
+            m |= (t_gt >= a) & (t_gt < b)
+        return m
+
+    off_iv = _intervals(t_st, nav == NAV_OFFBOARD, t_end)
+    armed_iv = _intervals(t_st, arm == ARMED, t_end)
+    in_armed = in_intervals(armed_iv)
+    in_off = in_intervals(off_iv) & in_armed  # PX4 may switch to OFFBOARD by itself once disarmed
+    dt = np.diff(t_gt, append=t_gt[-1])
+    offboard_s = float(dt[in_off].sum())
+    on_ground = float(dt[in_off & (h < ON_GROUND_M)].sum())
+    clearance = min((world.distance(pi) for pi in p[in_armed]), default=math.inf)
+
+    # The height estimate against the truth at arming (what the mission frame removes).
+    offset = math.nan
+    est = _topic(ulog, "vehicle_local_position")
+    if est is not None and armed_iv:
+        t0 = armed_iv[0][0]
+        i_e = int(np.searchsorted(est["timestamp"] * 1e-6, t0))
+        i_g = int(np.searchsorted(t_gt, t0))
+        if i_e < len(est["z"]) and i_g < len(h):
+            offset = float(-est["z"][i_e] - h[i_g])
+
+    after, fs_delay = "none", math.nan
+    if off_iv:
+        a, b = off_iv[0]
+        later = nav[t_st >= b]
+        after = NAV_NAMES.get(int(later[0]), str(int(later[0]))) if len(later) else "none"
+        rs = _topic(ulog, "vehicle_rates_setpoint")
+        if rs is not None and b < t_end:
+            t_rs = rs["timestamp"] * 1e-6
+            last = t_rs[(t_rs >= a) & (t_rs <= b)]
+            if len(last):
+                fs_delay = float(b - last[-1])
+
+    land_detect = math.nan
+    ld = _topic(ulog, "vehicle_land_detected")
+    if ld is not None and armed_iv:
+        # From the true touchdown (the last time the truth comes down through ON_GROUND_M
+        # while armed) to PX4's disarm.
+        down = np.nonzero(in_armed & (h < ON_GROUND_M))[0]
+        t_disarm = armed_iv[-1][1]
+        if len(down) and t_disarm < t_end:
+            airborne = np.nonzero(in_armed & (h >= ON_GROUND_M))[0]
+            if len(airborne):
+                touch = t_gt[airborne[-1]]
+                land_detect = float(t_disarm - touch)
+
+    return Px4Verdict(
+        log=str(path),
+        offboard_s=offboard_s,
+        offboard_min_true_height_m=float(h[in_off].min()) if in_off.any() else math.nan,
+        on_ground_offboard_s=on_ground,
+        min_clearance_m=float(clearance),
+        max_true_height_m=float(h.max()),
+        height_estimate_offset_at_arming_m=offset,
+        modes=modes,
+        mode_after_offboard=after,
+        failsafe_after_last_setpoint_s=fs_delay,
+        ended_disarmed=bool(arm[-1] != ARMED),
+        final_true_xy_m=(float(p[-1, 0]), float(p[-1, 1])),
+        land_detect_s=land_detect,
+    )
+
+
+def newest_ulog(build: str | Path, after_unix_s: float = 0.0) -> Path | None:
+    """The newest ``.ulg`` under ``build/rootfs/log`` written after ``after_unix_s``."""
+    logs = [p for p in Path(build, "rootfs", "log").rglob("*.ulg") if p.stat().st_mtime >= after_unix_s]
+    return max(logs, key=lambda p: p.stat().st_mtime) if logs else None

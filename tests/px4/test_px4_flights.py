@@ -1,0 +1,128 @@
+"""rnav flies PX4 SITL (SIH) right and always ends safe, judged from PX4's log (SIH's truth).
+
+Missions: ``rnav fly --mission default --config sim_mavlink --camera mock --world W`` in its
+own process, default settings. Failures: SIGKILL and SIGTERM mid-flight, a take-off that
+times out, a 60 ms stall. What each must end in is sitl/README's failure table.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from sitl.px4_sih import fly_px4, px4_sih
+
+pytestmark = pytest.mark.px4_sitl
+
+
+def _flight_ok(v: dict[str, Any]) -> None:
+    assert v["offboard_s"] > 5.0
+    assert v["offboard_min_true_height_m"] > 0.3, v
+    assert v["on_ground_offboard_s"] == 0.0, v
+    assert v["min_clearance_m"] > 0.3, v  # true centre-to-surface distance
+    assert v["ended_disarmed"], v
+
+
+@pytest.mark.parametrize("world", ["empty", "poles", "forest"])
+def test_mission_reaches_the_goal_and_lands(px4_build: Path, tmp_path: Path, world: str) -> None:
+    f = fly_px4(px4_build, world, tmp_path)
+    assert f.rc == 0, (tmp_path / "rnav.log").read_text()[-3000:]
+    assert f.summary["reached_goal"] and f.summary["mission_state"] == "done"
+    _flight_ok(f.verdict)
+    assert f.verdict["mode_after_offboard"] == "land"
+
+
+def test_sigkill_mid_flight_px4_returns_and_lands(px4_build: Path, tmp_path: Path) -> None:
+    """rnav gone without a word: PX4's offboard-loss failsafe (COM_OF_LOSS_T 0.3 s, set by rnav's
+    preflight) within 0.5 s of the last setpoint; without RC that is RTL, which lands and disarms."""
+    f = fly_px4(px4_build, "empty", tmp_path, signal_after_offboard_s=(signal.SIGKILL, 2.0))
+    v = f.verdict
+    assert v["mode_after_offboard"] == "rtl", v["modes"]
+    assert v["failsafe_after_last_setpoint_s"] < 0.5, v
+    assert v["ended_disarmed"], v
+    assert v["min_clearance_m"] > 0.3
+
+
+def test_sigterm_mid_flight_rnav_lands_and_disarms(px4_build: Path, tmp_path: Path) -> None:
+    f = fly_px4(px4_build, "poles", tmp_path, signal_after_offboard_s=(signal.SIGTERM, 2.0))
+    v = f.verdict
+    assert f.rc == 3  # aborted, not a crash
+    assert v["mode_after_offboard"] == "land", v["modes"]
+    assert v["failsafe_after_last_setpoint_s"] < 0.5, v
+    assert v["ended_disarmed"], v
+
+
+def test_takeoff_timeout_lands(px4_build: Path, tmp_path: Path) -> None:
+    """Take-off not confirmed in time (here: a 2 s timeout): rnav lands; PX4 ends disarmed."""
+    f = fly_px4(px4_build, "empty", tmp_path, extra_config="runtime: {takeoff_timeout_s: 2.0}")
+    v = f.verdict
+    assert f.summary["mission_state"] == "failed" and "takeoff" in f.summary["mission_reason"]
+    assert "offboard" not in v["modes"] and "land" in v["modes"], v["modes"]
+    assert v["ended_disarmed"], v
+
+
+class _StallOnce:
+    """The NMPC, but one step (``at_s`` after the first one in offboard) takes ``stall_s`` more."""
+
+    def __init__(self, nmpc: Any, rt: Any, stall_s: float, at_s: float) -> None:
+        self._nmpc, self._rt, self.stall_s, self.at_s = nmpc, rt, stall_s, at_s
+        self._t0: float | None = None
+        self.stalled_at: float | None = None
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._nmpc, name)
+
+    def step(self, *args: Any) -> Any:
+        if self._rt.state.value == "flying" and self.stalled_at is None:
+            now = time.monotonic()
+            self._t0 = self._t0 or now
+            if now - self._t0 > self.at_s:
+                self.stalled_at = now
+                time.sleep(self.stall_s)
+        return self._nmpc.step(*args)
+
+
+@pytest.mark.parametrize("where", ["nmpc_step", "event_loop"])
+def test_a_60_ms_stall_mid_flight_is_bridged(px4_build: Path, tmp_path: Path, where: str) -> None:
+    """One 60 ms stall (an NMPC step in its worker thread, or the whole event loop blocked)
+    3 s into offboard: bridged, the mission goes on to the goal."""
+    from app.fly import fly
+    from app.mission import load_mission
+    from app.settings import load_settings
+
+    stalls: list[Any] = []
+
+    def setup(rt: Any, fc: Any, cam: Any, clock: Any) -> None:
+        if where == "nmpc_step":
+            rt.nmpc = _StallOnce(rt.nmpc, rt, 0.06, 3.0)
+            stalls.append(rt.nmpc)
+            return
+
+        async def block() -> None:
+            while rt.state.value != "flying":  # noqa: ASYNC110 - polling the runtime's public state
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(3.0)
+            time.sleep(0.06)  # noqa: ASYNC251 - the stall being injected
+            stalls.append(time.monotonic())
+
+        asyncio.get_running_loop().create_task(block())
+
+    with px4_sih(px4_build, tmp_path / "px4.log"):
+        _summary, outcome = fly(
+            load_settings("sim_mavlink"),
+            load_mission("default"),
+            tmp_path / "flight",
+            camera="mock",
+            world="empty",
+            setup=setup,
+        )
+    assert stalls and (where == "event_loop" or stalls[0].stalled_at is not None)
+    assert "setpoint_stale" not in outcome.faults and "stop" not in outcome.faults, outcome.faults
+    assert outcome.state.value == "done" and outcome.reached_goal
+    assert not math.isnan(outcome.t_goal_s)

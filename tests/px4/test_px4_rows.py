@@ -1,0 +1,31 @@
+"""PX4 SITL (SIH) does what rnav and its mock assume, row by row (sitl/README's table).
+
+The same probes as tests/contract/test_mock_px4_rows.py, against PX4.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import pytest
+
+from sitl.px4_sih import px4_sih
+from tests.contract import autopilot_rows
+
+pytestmark = pytest.mark.px4_sitl
+
+ADDRESS = "udpin://0.0.0.0:14540"
+
+
+def test_an_independent_client_gets_offboard_after_one_setpoint(px4_build: Path, tmp_path: Path) -> None:
+    with px4_sih(px4_build, tmp_path / "px4.log"):
+        seen = asyncio.run(autopilot_rows.offboard_after_one_setpoint(ADDRESS))
+    assert seen["start_result"] == "SUCCESS"
+    assert seen["offboard_after_s"] is not None and seen["offboard_after_s"] < 1.5, seen  # 1 Hz heartbeat
+    assert seen["disarmed"]
+
+
+def test_hover_thrust_is_half(px4_build: Path, tmp_path: Path) -> None:
+    with px4_sih(px4_build, tmp_path / "px4.log"):
+        assert asyncio.run(autopilot_rows.hover_thrust(ADDRESS)) == pytest.approx(0.5)
