@@ -335,6 +335,8 @@ class SimAutopilot:
             if t - self._ground_since > cfg.auto_disarm_s:
                 self._disarm("landed")
                 after = self._mode_before_land if cfg.mode_after_disarm == "previous" else FlightMode.HOLD
+                if after == FlightMode.TAKEOFF:  # PX4 after a landing from its take-off: hold
+                    after = FlightMode.HOLD
                 self._set_mode(after, "landed")
                 return
         else:

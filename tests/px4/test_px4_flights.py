@@ -113,9 +113,12 @@ def test_a_60_ms_stall_mid_flight_is_bridged(px4_build: Path, tmp_path: Path, wh
 
         asyncio.get_running_loop().create_task(block())
 
+    # thrust_to_weight as SIH's (1 / MPC_THR_HOVER): the NMPC is not built again at the
+    # preflight, so the one wrapped here is the one that flies.
+    s = load_settings("sim_mavlink").with_overrides({"vehicle": {"thrust_to_weight": 2.0}})
     with px4_sih(px4_build, tmp_path / "px4.log"):
         _summary, outcome = fly(
-            load_settings("sim_mavlink"),
+            s,
             load_mission("default"),
             tmp_path / "flight",
             camera="mock",

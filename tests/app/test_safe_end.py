@@ -1,0 +1,53 @@
+"""A safe end after every failure on rnav's side: the vehicle ends landed and disarmed.
+
+In-process (lock-step) against the simulated PX4-like autopilot; the same rows against the
+MAVLink mock are in tests/contract/test_mavlink_flight.py and against PX4 in tests/px4.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from app.mission import Mission
+from app.settings import Settings
+from app.simulate import fly_simulated
+from sitl.world import load_world
+
+MISSION = Mission.model_validate(
+    {
+        "name": "short",
+        "takeoff_altitude_m": 1.5,
+        "cruise_speed_m_s": 3.0,
+        "waypoints": [{"north_m": 8.0, "east_m": 0.0, "down_m": -1.5}],
+    }
+)
+
+
+def _landed(res: Any) -> None:
+    ap = res.sim.autopilot
+    assert not ap.armed and ap.plant.on_ground
+    modes = [e.detail for e in ap.events if e.kind == "mode"]
+    assert any(m.split("->")[1].startswith("land") for m in modes), modes
+
+
+def test_takeoff_timeout_lands(sim_settings: Settings) -> None:
+    s = sim_settings.with_overrides({"runtime": {"takeoff_timeout_s": 0.5}})
+    res = fly_simulated(s, MISSION, load_world("empty"), seed=0)
+    assert res.summary["mission_state"] == "failed" and "takeoff" in res.summary["mission_reason"]
+    assert res.sim.autopilot.setpoints_received == 0  # never reached offboard
+    _landed(res)
+
+
+def test_an_exception_after_takeoff_lands(sim_settings: Settings) -> None:
+    """A bug in the mission sequence while the vehicle hovers after take-off."""
+
+    def setup(sim: Any, fc: Any, cam: Any, rt: Any, clock: Any) -> None:
+        def broken(*_a: Any) -> None:
+            raise ZeroDivisionError("a bug")
+
+        rt._begin_hold = broken  # called right after the take-off is confirmed
+
+    res = fly_simulated(sim_settings, MISSION, load_world("empty"), seed=0, setup=setup)
+    assert res.summary["mission_state"] == "failed" and "ZeroDivisionError" in res.summary["mission_reason"]
+    assert "exception" in res.summary["faults"]
+    _landed(res)
