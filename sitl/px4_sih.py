@@ -64,21 +64,26 @@ def px4_sih(build: str | Path, log_path: Path, ready_timeout_s: float = 60.0) ->
             proc.wait(3)
 
 
-def wait_px4_offboard(timeout_s: float, gcs_port: int = 14550) -> bool:
-    """Wait until PX4's heartbeat on its ground-station link (udp ``gcs_port``) says OFFBOARD."""
+def wait_px4(what: str, timeout_s: float, gcs_port: int = 14550) -> float | None:
+    """Wait until PX4's heartbeat on its ground-station link (udp ``gcs_port``) says ``what``
+    (``offboard``: armed in OFFBOARD; ``disarmed``); the seconds it took, None on timeout."""
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink import mavutil
 
     main_offboard = mavutil.px4_map["OFFBOARD"][1]
     conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=254, dialect="common")
+    t0 = time.monotonic()
     try:
-        t_end = time.monotonic() + timeout_s
-        while time.monotonic() < t_end:
+        while time.monotonic() < t0 + timeout_s:
             hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
-            px4 = hb is not None and hb.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4
-            if px4 and (hb.custom_mode >> 16) & 0xFF == main_offboard and hb.base_mode & 128:
-                return True
-        return False
+            if hb is None or hb.autopilot != mavutil.mavlink.MAV_AUTOPILOT_PX4:
+                continue
+            armed = bool(hb.base_mode & 128)
+            if what == "offboard" and armed and (hb.custom_mode >> 16) & 0xFF == main_offboard:
+                return time.monotonic() - t0
+            if what == "disarmed" and not armed:
+                return time.monotonic() - t0
+        return None
     finally:
         conn.close()
 
@@ -92,6 +97,7 @@ class Flight:
     summary: dict[str, Any]
     verdict: dict[str, Any]
     signal_t_s: float | None = None
+    disarm_after_rnav_s: float | None = None  # PX4 disarmed this long after rnav exited
 
     def line(self) -> str:
         v, s = self.verdict, self.summary
@@ -103,7 +109,8 @@ class Flight:
             f"ground={v.get('on_ground_offboard_s', math.nan):.2f} s "
             f"clear={v.get('min_clearance_m', math.nan):.2f} m disarmed={v.get('ended_disarmed')} "
             f"after={v.get('mode_after_offboard')} fs={v.get('failsafe_after_last_setpoint_s', math.nan):.3f} s "
-            f"over_budget={rt.get('nmpc_over_budget')} gap_p99.9={gap} ms bridged={rt.get('bridged_sends')}"
+            f"over_budget={rt.get('nmpc_over_budget')} gap_p99.9={gap} ms bridged={rt.get('bridged_sends')} "
+            f"disarm_after_rnav={self.disarm_after_rnav_s}"
         )
 
 
@@ -146,7 +153,7 @@ def fly_px4(
             try:
                 if signal_after_offboard_s is not None:
                     sig, after = signal_after_offboard_s
-                    wait_px4_offboard(90.0)
+                    wait_px4("offboard", 90.0)
                     time.sleep(after)
                     sig_t = time.time()
                     proc.send_signal(sig)
@@ -154,13 +161,14 @@ def fly_px4(
             except subprocess.TimeoutExpired:
                 proc.kill()
                 rc = proc.wait()
-            if signal_after_offboard_s is not None and signal_after_offboard_s[0] == signal.SIGKILL:
-                time.sleep(40.0)  # PX4's own failsafe: return, land, disarm
+            # After rnav: PX4 alone (its failsafe after a SIGKILL: return, land; its landing
+            # detection, which can take tens of seconds when the estimate drifts up on the ground).
+            disarm_after_rnav_s = wait_px4("disarmed", 90.0)
     summaries = sorted((out_dir / "flights").rglob("summary.json"))
     summary = json.loads(summaries[-1].read_text()) if summaries else {}
     ulg = newest_ulog(build, t0)
     verdict = judge_ulog(ulg, load_world(world)).as_dict() if ulg is not None else {}
-    f = Flight(world, rc, summary, verdict, sig_t)
+    f = Flight(world, rc, summary, verdict, sig_t, disarm_after_rnav_s)
     (out_dir / "flight.json").write_text(json.dumps(f.__dict__, indent=1, default=str))
     return f
 
