@@ -47,15 +47,14 @@ def test_commands_are_refused_when_they_should_be(ap: SimAutopilot) -> None:
     assert ap.set_offboard(0.0) == CommandResult.TEMPORARILY_REJECTED  # no setpoint stream
 
 
-def test_offboard_needs_a_stream_and_hover_thrust_holds_altitude(ap: SimAutopilot) -> None:
+def test_offboard_after_one_setpoint_and_hover_thrust_holds_altitude(ap: SimAutopilot) -> None:
     ap.arm(0.0)
     ap.takeoff(0.0, 1.5)
     t = _fly(ap, 0.0, 4.0)
     hover = (0.0, 0.0, 0.0, ap.hover_thrust_norm)
+    assert ap.set_offboard(t) == CommandResult.TEMPORARILY_REJECTED  # no setpoint yet
     ap.set_rates(t, np.zeros(3), ap.hover_thrust_norm)
-    assert ap.set_offboard(t) == CommandResult.TEMPORARILY_REJECTED  # one setpoint is not a stream
-    t = _fly(ap, t, t + 0.3, rates=hover)
-    assert ap.set_offboard(t) == CommandResult.ACCEPTED
+    assert ap.set_offboard(t) == CommandResult.ACCEPTED  # one is enough, as PX4 (SIH) did
     assert ap.mode == FlightMode.OFFBOARD
     z0 = ap.plant.x[2]
     t = _fly(ap, t, t + 2.0, rates=hover)
@@ -144,3 +143,57 @@ def test_a_landing_is_not_a_crash_but_flying_into_the_ground_is() -> None:
     c = sim.collisions
     assert c.collided and c.min_clearance_m > 0  # no obstacle in the empty world: the ground
     assert c.ground_impact_m_s > 1.5 and c.first_collision_t_s == pytest.approx(t, abs=0.02)
+
+
+def _px4_like() -> SimAutopilot:
+    """The autopilot as ``rnav mock-px4`` configures it (PX4 SIH's behaviour)."""
+    s = Settings()
+    cfg = AutopilotConfig(
+        offboard_loss_timeout_s=0.3,
+        offboard_loss_action="rtl",
+        hover_thrust_norm=0.5,
+        auto_disarm_s=4.0,
+        mode_after_disarm="previous",
+    )
+    return SimAutopilot(Plant(s.plant_quad(), 1000.0, 0.02), cfg)
+
+
+def test_px4_like_hover_thrust_of_its_own_holds_altitude() -> None:
+    ap = _px4_like()
+    assert ap.hover_thrust_norm == 0.5 and ap.param("MPC_THR_HOVER") == 0.5
+    ap.arm(0.0)
+    ap.takeoff(0.0, 1.5)
+    t = _fly(ap, 0.0, 4.0)
+    hover = (0.0, 0.0, 0.0, 0.5)
+    ap.set_rates(t, np.zeros(3), 0.5)
+    assert ap.set_offboard(t) == CommandResult.ACCEPTED
+    z0 = ap.plant.x[2]
+    t = _fly(ap, t, t + 2.0, rates=hover)
+    assert ap.plant.x[2] == pytest.approx(z0, abs=0.05)
+
+
+def test_px4_like_offboard_loss_returns_lands_disarms_then_offboard_again() -> None:
+    ap = _px4_like()
+    ap.arm(0.0)
+    ap.takeoff(0.0, 1.5)
+    t = _fly(ap, 0.0, 4.0)
+    t = _fly(ap, t, t + 1.0, rates=(0.0, 0.0, 0.0, 0.5))
+    ap.set_offboard(t)
+    t = _fly(ap, t, t + 2.0, rates=(0.0, 0.0, 0.0, 0.5))
+    ap.plant.x[0] += 3.0  # moved 3 m north of home (the test is about the way back)
+    t_last = t
+    t = _fly(ap, t, t + 0.5)
+    assert ap.mode == FlightMode.RETURN
+    fs = next(e for e in ap.events if e.kind == "failsafe")
+    assert fs.t_s - t_last == pytest.approx(0.3, abs=0.02)
+    high = 0.0
+    while ap.armed and t < t_last + 40.0:
+        t = _fly(ap, t, t + 0.1)
+        high = max(high, -ap.plant.x[2])
+    assert 4.7 < high < 5.6  # climbed to the return altitude (5 m)
+    assert not ap.armed and abs(ap.plant.x[0]) < 0.5  # landed at home, disarmed
+    modes = [e.detail for e in ap.events if e.kind == "mode"]
+    assert modes[-3].startswith("offboard->return")
+    assert modes[-2:] == ["return->land", "land->offboard landed"]  # back to OFFBOARD, disarmed
+    touch = next(e.t_s for e in ap.events if e.kind == "disarmed")
+    assert touch > fs.t_s + 4.0  # the landing detection waited its 4 s
