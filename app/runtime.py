@@ -924,13 +924,21 @@ class Runtime:
         self._set_state(MissionState.TAKING_OFF)
         await self.fc.takeoff(m.takeoff_altitude_m)
 
+        seen_takeoff = False
+
         def at_altitude() -> bool:
             # In the mission frame (origin where the vehicle armed, see FlightController.state).
-            st = self.fc.state()
-            return (
-                st is not None
-                and abs(-st.p_world_m[2] - m.takeoff_altitude_m) < rt.takeoff_tolerance_m
-                and self.fc.status().mode == FlightMode.HOLD
+            # Done when the autopilot holds near the altitude, or when it says its take-off is
+            # complete (TAKEOFF, then HOLD) above half of it: PX4 judges its climb in its own
+            # height reference, and its local estimate drifts from it by tenths of a metre.
+            nonlocal seen_takeoff
+            st, mode = self.fc.state(), self.fc.status().mode
+            seen_takeoff = seen_takeoff or mode == FlightMode.TAKEOFF
+            if st is None or mode != FlightMode.HOLD:
+                return False
+            alt = -st.p_world_m[2]
+            return abs(alt - m.takeoff_altitude_m) < rt.takeoff_tolerance_m or (
+                seen_takeoff and alt > 0.5 * m.takeoff_altitude_m
             )
 
         await self._wait(at_altitude, rt.takeoff_timeout_s, "takeoff")
