@@ -561,7 +561,9 @@ class Runtime:
         if res is not None and res.ok and not (np.isfinite(res.u_motor_N).all() and np.isfinite(res.x_pred).all()):
             res = dataclasses.replace(res, status=NmpcStatus.QP_FAILED)  # a non-finite solution is no solution
         ok = res is not None and res.ok
-        if res is not None:
+        if res is not None and (self._in_offboard or self.state == MissionState.STARTING_OFFBOARD):
+            # Only while rnav commands: during the autopilot's landing the vehicle goes below
+            # the ground barrier's floor and the (unused) NMPC has no feasible plan.
             self._episode("nmpc_failed", not ok, f"NMPC step failed ({res.status.name}, {res.solve_ms:.1f} ms)")
         self._fail_streak = 0 if ok else self._fail_streak + 1
         decision = decide(
