@@ -38,6 +38,8 @@ class Px4Verdict:
     ``on_ground_offboard_s``: time in OFFBOARD with the true height below ON_GROUND_M.
     ``failsafe_after_last_setpoint_s``: from the last rates setpoint PX4 took in OFFBOARD
     to the first mode after it (NaN when it never left OFFBOARD).
+    ``rate_lag_ms``: how late SIH's true roll and pitch rates follow the rate setpoints in
+    OFFBOARD (the delay that fits best, mean of the two axes; NaN without OFFBOARD).
     """
 
     log: str
@@ -53,6 +55,7 @@ class Px4Verdict:
     ended_disarmed: bool
     final_true_xy_m: tuple[float, float]
     land_detect_s: float
+    rate_lag_ms: float
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -151,6 +154,21 @@ def judge_ulog(path: str | Path, world: World) -> Px4Verdict:
                 touch = t_gt[airborne[-1]]
                 land_detect = float(t_disarm - touch)
 
+    rate_lag = math.nan
+    rs_all = _topic(ulog, "vehicle_rates_setpoint")
+    av = _topic(ulog, "vehicle_angular_velocity_groundtruth")
+    if off_iv and rs_all is not None and av is not None:
+        a, b = off_iv[0]
+        grid = np.arange(a + 1.0, b - 1.0, 0.002)
+        if len(grid) > 500:
+            lags = []
+            for sp_key, av_key in (("roll", "xyz[0]"), ("pitch", "xyz[1]")):
+                sp = np.interp(grid, rs_all["timestamp"] * 1e-6, rs_all[sp_key])
+                act = np.interp(grid, av["timestamp"] * 1e-6, av[av_key])
+                errs = [float(np.mean((sp[: len(sp) - k] - act[k:]) ** 2)) for k in range(100)]
+                lags.append(2.0 * int(np.argmin(errs)))
+            rate_lag = float(np.mean(lags))
+
     return Px4Verdict(
         log=str(path),
         offboard_s=offboard_s,
@@ -165,6 +183,7 @@ def judge_ulog(path: str | Path, world: World) -> Px4Verdict:
         ended_disarmed=bool(arm[-1] != ARMED),
         final_true_xy_m=(float(p[-1, 0]), float(p[-1, 1])),
         land_detect_s=land_detect,
+        rate_lag_ms=rate_lag,
     )
 
 

@@ -34,8 +34,10 @@ def test_mission_reaches_the_goal_and_lands(px4_build: Path, tmp_path: Path, wor
     f = fly_px4(px4_build, world, tmp_path)
     assert f.rc == 0, (tmp_path / "rnav.log").read_text()[-3000:]
     assert f.summary["reached_goal"] and f.summary["mission_state"] == "done"
-    _flight_ok(f.verdict)
     assert f.verdict["mode_after_offboard"] == "land"
+    # The mock's rate response (SIH_RATE_BANDWIDTH_1_S) stands for this: keep them together.
+    assert 70.0 < f.verdict["rate_lag_ms"] < 115.0, f.verdict["rate_lag_ms"]
+    _flight_ok(f.verdict)
 
 
 def test_sigkill_mid_flight_px4_returns_and_lands(px4_build: Path, tmp_path: Path) -> None:

@@ -197,3 +197,21 @@ def test_px4_like_offboard_loss_returns_lands_disarms_then_offboard_again() -> N
     assert modes[-2:] == ["return->land", "land->offboard landed"]  # back to OFFBOARD, disarmed
     touch = next(e.t_s for e in ap.events if e.kind == "disarmed")
     assert touch > fs.t_s + 4.0  # the landing detection waited its 4 s
+
+
+def test_the_mavlink_mocks_rate_response_is_as_late_as_px4_sihs() -> None:
+    """rnav mock-px4's plant follows a body-rate step as late as PX4 SIH's true rates followed
+    rnav's setpoints (84-96 ms, best-lag fit; tests/px4 checks PX4's side)."""
+    from sitl.mock_px4 import SIH_RATE_BANDWIDTH_1_S
+    from sitl.physics import MODE_RATES
+
+    s = Settings()
+    p = Plant(s.plant_quad(), 1000.0, 0.02, rate_gains_1_s=SIH_RATE_BANDWIDTH_1_S)
+    p.x[2], p.armed, p.mode = -2.0, True, MODE_RATES
+    p.thrust_sp_N = s.plant_quad().mass_kg * 9.81
+    p.rate_sp[:] = [1.0, 0.0, 0.0]
+    t = 0.0
+    while p.x[10] < 0.632 and t < 0.5:
+        p.advance(0.001)
+        t += 0.001
+    assert 0.075 < t < 0.105, t
