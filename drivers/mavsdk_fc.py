@@ -160,6 +160,23 @@ class MavsdkFlightController:
         except RuntimeError as e:  # a destroyed plugin or system
             raise FlightControllerError(action, "runtime_error", str(e)) from e
 
+    def _call_now(self, action: str, fn: Any, *args: Any) -> Any:
+        """A quick, non-blocking MAVSDK call made on the event loop itself (a setpoint: the C++
+        side stores it and queues one message), errors as in :meth:`_call`.
+
+        MAVSDK's asyncio wrappers run every call in the loop's default executor, which the
+        NMPC, perception and the pose camera (``asyncio.to_thread``) keep busy: a setpoint
+        queued behind them is a gap in the stream."""
+        from mavsdk.exceptions import MavsdkError
+
+        try:
+            return fn(*args)
+        except MavsdkError as e:
+            result = getattr(getattr(e, "result", None), "name", type(e).__name__)
+            raise FlightControllerError(action, str(result), str(e)) from e
+        except RuntimeError as e:
+            raise FlightControllerError(action, "runtime_error", str(e)) from e
+
     async def _follow(self, name: str, gen: AsyncGenerator[Any, None]) -> None:
         try:
             async for v in gen:
@@ -347,7 +364,7 @@ class MavsdkFlightController:
     async def send(self, setpoint: Setpoint) -> None:
         from mavsdk.asyncio.plugins.offboard import ActuatorControl, ActuatorControlGroup, Attitude, AttitudeRate
 
-        off = self._off
+        off = self._off._plugin  # the synchronous plugin under MAVSDK's asyncio wrapper (see _call_now)
         if isinstance(setpoint, RateThrustSetpoint):
             sp = AttitudeRate(
                 math.degrees(setpoint.roll_rate_rad_s),
@@ -355,15 +372,15 @@ class MavsdkFlightController:
                 math.degrees(setpoint.yaw_rate_rad_s),
                 float(setpoint.thrust_norm),
             )
-            await self._call("set_attitude_rate", off.set_attitude_rate(sp))
+            self._call_now("set_attitude_rate", off.set_attitude_rate, sp)
         elif isinstance(setpoint, AttitudeThrustSetpoint):
             r, p, y = quat_to_euler(setpoint.q_wxyz)
             sp = Attitude(math.degrees(r), math.degrees(p), math.degrees(y), float(setpoint.thrust_norm))
-            await self._call("set_attitude", off.set_attitude(sp))
+            self._call_now("set_attitude", off.set_attitude, sp)
         elif isinstance(setpoint, MotorSetpoint):
             controls = [float(c) for c in setpoint.motors_norm[:4]] + [math.nan] * 4
-            await self._call(
-                "set_actuator_control", off.set_actuator_control(ActuatorControl([ActuatorControlGroup(controls)]))
+            self._call_now(
+                "set_actuator_control", off.set_actuator_control, ActuatorControl([ActuatorControlGroup(controls)])
             )
         else:
             raise TypeError(f"unsupported setpoint {type(setpoint).__name__}")
