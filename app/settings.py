@@ -275,7 +275,10 @@ class RuntimeSettings(_Strict):
         "shifted to now (one slow step is never an abort), s",
     )
     setpoint_max_age_s: float = Field(
-        0.2, gt=0, description="a setpoint older than this is a sustained stall: rnav stops and lands, s"
+        0.3,
+        gt=0,
+        description="a setpoint older than this is a sustained stall: rnav stops and lands, s (whole-process "
+        "stalls of 100-290 ms were seen on 2 loaded cores; the bridged prediction covers them)",
     )
     nmpc_fail_steps: int = Field(10, ge=1, description="failed NMPC steps bridged by the previous solution")
     takeoff_timeout_s: float = Field(20.0, gt=0)

@@ -92,8 +92,8 @@ def test_nmpc_over_budget_in_real_time_is_bridged() -> None:
     """The same fault on the wall clock: the steps really take 10 ms (time.sleep) and the
     budget is checked against the measured solve time. The simulator shares the 2 cores in
     real time, so a control loop stalled past runtime.setpoint_max_age_s may also end the
-    flight through the stale-setpoint guard (offboard stopped, the autopilot holds): that is
-    a defined safe end too."""
+    flight through the stale-setpoint guard (rnav stops commanding and lands): that is a
+    defined safe end too."""
     import dataclasses
 
     fault = dataclasses.replace(FAULTS["nmpc_slow"], realtime=True)
@@ -103,7 +103,9 @@ def test_nmpc_over_budget_in_real_time_is_bridged() -> None:
     react = reaction_s(fault, res.recorder.events, _ap_events(res))
     assert react <= fault.max_reaction_s, react
     if "setpoint_stale" in s["faults"]:
-        assert s["mission_state"] == "aborted" and res.sim.autopilot.mode.value == "hold"
+        ap = res.sim.autopilot
+        assert s["mission_state"] == "aborted"
+        assert ap.mode.value == "land" or (not ap.armed and ap.plant.on_ground), ap.mode.value
     else:
         assert s["mission_state"] in fault.outcomes and s["reached_goal"]
 
