@@ -545,7 +545,7 @@ def plot(cs: Sequence[dict[str, Any]], results: Sequence[dict[str, Any]], out_di
     for ax in list(axes.flat)[panels:]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=8)
-    fig.suptitle("rnav bench flights: success (goal reached, no collision)")
+    fig.suptitle("rnav bench flights: success (goal reached, no obstacle or ground contact)")
     paths.append(_save(fig, out_dir / "success_vs_speed.png"))
 
     speeds = sorted({r["speed_m_s"] for r in results})
