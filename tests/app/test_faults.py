@@ -14,20 +14,12 @@ import math
 import pytest
 
 from app.faults import FAULTS, Fault, injector, markers, reaction_s
-from app.mission import Mission
 from app.settings import Settings, load_settings
 from app.simulate import SimResult, fly_simulated
 from sitl.world import load_world
+from tests.missions import straight_north
 
-SHORT = Mission.model_validate(
-    {
-        "name": "short",
-        "takeoff_altitude_m": 1.5,
-        "cruise_speed_m_s": 3.0,
-        "waypoints": [{"north_m": 14.0, "east_m": 0.0, "down_m": -1.5}],
-        "end": "hold",
-    }
-)
+SHORT = straight_north(14.0, end="hold")
 
 
 def _fly(fault: Fault, settings: Settings | None = None) -> SimResult:

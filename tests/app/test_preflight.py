@@ -8,12 +8,12 @@ import math
 
 import pytest
 
-from app.mission import Mission
 from app.preflight import OFFBOARD_LOSS_PARAM, ensure_autopilot, hover_thrust_check, offboard_loss_check
 from app.settings import AutopilotSettings, Settings, VehicleSettings
 from app.simulate import fly_simulated
 from drivers.base import FlightControllerError
 from sitl.world import load_world
+from tests.missions import straight_north
 
 
 @pytest.mark.parametrize(
@@ -85,14 +85,7 @@ def test_require_refuses_and_ignore_flies_without_writing() -> None:
     assert fc.writes == [] and any("flying anyway" in n for n in notes)
 
 
-MISSION = Mission.model_validate(
-    {
-        "name": "short",
-        "takeoff_altitude_m": 1.5,
-        "cruise_speed_m_s": 3.0,
-        "waypoints": [{"north_m": 6.0, "east_m": 0.0, "down_m": -1.5}],
-    }
-)
+MISSION = straight_north(6.0)
 
 
 def test_require_stops_the_mission_before_anything_moves(sim_settings: Settings) -> None:

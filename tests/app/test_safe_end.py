@@ -8,19 +8,12 @@ from __future__ import annotations
 
 from typing import Any
 
-from app.mission import Mission
 from app.settings import Settings
 from app.simulate import fly_simulated
 from sitl.world import load_world
+from tests.missions import straight_north
 
-MISSION = Mission.model_validate(
-    {
-        "name": "short",
-        "takeoff_altitude_m": 1.5,
-        "cruise_speed_m_s": 3.0,
-        "waypoints": [{"north_m": 8.0, "east_m": 0.0, "down_m": -1.5}],
-    }
-)
+MISSION = straight_north(8.0)
 
 
 def _landed(res: Any) -> None:

@@ -9,11 +9,11 @@ from pathlib import Path
 import pytest
 
 from app.__main__ import main
-from app.mission import Mission
 from app.record import COLUMNS
 from app.settings import Settings
 from app.simulate import fly_simulated, save
 from sitl.world import WorldFile, build_world
+from tests.missions import straight_north
 
 REQUIRED_SUMMARY = {
     "reached_goal",
@@ -44,14 +44,7 @@ def test_short_flight_past_a_pole(sim_settings: Settings, tmp_path: Path) -> Non
             }
         )
     )
-    mission = Mission.model_validate(
-        {
-            "name": "short",
-            "takeoff_altitude_m": 1.5,
-            "cruise_speed_m_s": 3.0,
-            "waypoints": [{"north_m": 12.0, "east_m": 0.0, "down_m": -1.5}],
-        }
-    )
+    mission = straight_north(12.0)
     res = fly_simulated(sim_settings, mission, world, seed=3)
     s = res.summary
     assert set(s) >= REQUIRED_SUMMARY
@@ -88,16 +81,7 @@ def test_a_wall_across_the_path_is_gone_round_not_stared_at(sim_settings: Settin
             }
         )
     )
-    mission = Mission.model_validate(
-        {
-            "name": "through-the-wall",
-            "takeoff_altitude_m": 1.5,
-            "cruise_speed_m_s": 2.0,
-            "waypoints": [{"north_m": 16.0, "east_m": 0.0, "down_m": -1.5}],
-            "end": "hold",
-            "time_limit_s": 25.0,
-        }
-    )
+    mission = straight_north(16.0, 2.0, "through-the-wall", end="hold", time_limit_s=25.0)
     s = sim_settings if detour else sim_settings.with_overrides({"runtime": {"detour_offset_m": 0.0}})
     res = fly_simulated(s, mission, world, seed=0)
     detours = [e for e in res.recorder.events if e["kind"] == "detour"]
@@ -143,15 +127,7 @@ def test_an_aborted_mission_brakes_where_it_is(sim_settings: Settings, controlle
     for the benchmark's baselines alike (a baseline once flew back to the take-off point's
     hold at 14 m/s: its hold point was the one from before the flight)."""
     world = build_world(WorldFile.model_validate({"name": "open", "obstacles": []}))
-    mission = Mission.model_validate(
-        {
-            "name": "cut-short",
-            "takeoff_altitude_m": 1.5,
-            "cruise_speed_m_s": 3.0,
-            "waypoints": [{"north_m": 40.0, "east_m": 0.0, "down_m": -1.5}],
-            "time_limit_s": 5.0,
-        }
-    )
+    mission = straight_north(40.0, name="cut-short", time_limit_s=5.0)
     s = sim_settings.with_overrides({"runtime": {"controller": controller}})
     res = fly_simulated(s, mission, world, seed=0)
     assert res.summary["mission_state"] == "aborted" and "time_limit" in res.summary["faults"]

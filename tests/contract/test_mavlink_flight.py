@@ -14,18 +14,11 @@ import numpy as np
 import pytest
 
 from app.fly import fly_against_mock_px4
-from app.mission import Mission
 from app.settings import load_settings
 from tests.contract.mavlink_helpers import mock_px4, read_truth
+from tests.missions import straight_north
 
-SHORT = Mission.model_validate(
-    {
-        "name": "short",
-        "takeoff_altitude_m": 1.5,
-        "cruise_speed_m_s": 3.0,
-        "waypoints": [{"north_m": 14.0, "east_m": 0.0, "down_m": -1.5}],
-    }
-)
+SHORT = straight_north(14.0)
 
 
 def _modes(summary: dict) -> list[str]:
