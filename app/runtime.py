@@ -214,9 +214,7 @@ class Runtime:
         )
         # The hover thrust is the autopilot's (MPC_THR_HOVER, read before arming) unless pinned;
         # the brake is built again with it then.
-        self.brake = BrakeController(
-            self.quad, settings.vehicle.hover_thrust or 0.5, min_altitude_m=settings.nmpc.min_altitude_m
-        )
+        self.brake = self._brake_for(settings.vehicle.hover_thrust or 0.5)
         self._cbf_filter = CbfQpFilter(self.cfg.r_safe_m, self.cfg.cbf_lambda)
         self.limits = Limits(
             state_max_age_s=rt.state_max_age_s,
@@ -1044,8 +1042,12 @@ class Runtime:
             self.rec.event(
                 self.clock.now(), "thrust_to_weight", f"{t_w:.2f} from the hover thrust (was {v.thrust_to_weight:g})"
             )
-        self.brake = BrakeController(self.quad, hover_thrust, min_altitude_m=self.s.nmpc.min_altitude_m)
+        self.brake = self._brake_for(hover_thrust)
         self.rec.event(self.clock.now(), "hover_thrust", f"{hover_thrust:g}")
+
+    def _brake_for(self, hover_thrust: float) -> BrakeController:
+        """The optimiser-free braking controller for the current model, never below the ground barrier's floor."""
+        return BrakeController(self.quad, hover_thrust, min_altitude_m=self.s.nmpc.min_altitude_m)
 
     def _preflight_note(self, msg: str) -> None:
         log.info("preflight: %s", msg)

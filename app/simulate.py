@@ -16,7 +16,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from app import __version__
+from app import flight_truth as ft
 from app.clock import Clock, run
 from app.core.control.nmpc import Nmpc
 from app.core.perception.depth_net import DepthNet, SimulatedNet
@@ -175,10 +178,6 @@ def _truth_figures(
 ) -> dict[str, Any]:
     """The ground truth's verdicts (:mod:`app.flight_truth`): contact by cause, the speed
     flown while cruising, risk-point precision, false aborts."""
-    import numpy as np
-
-    from app import flight_truth as ft
-
     goal = mission.path_m()[-1]
     fly = np.array([r == "flying" for r in rec.column("mission_state")], dtype=bool)
     p = np.stack([rec.column("north_m"), rec.column("east_m"), rec.column("down_m")], axis=1) if rec.rows else None
