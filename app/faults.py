@@ -159,7 +159,7 @@ def _wrap_nmpc(kind: str) -> Callable[[FaultContext], None]:
             if kind == "fail":
                 return dataclasses.replace(res, status=NmpcStatus.QP_FAILED)
             if kind == "nan":
-                return dataclasses.replace(res, u_motor_N=np.full_like(res.u_motor_N, np.nan))
+                return dataclasses.replace(res, u0=np.full_like(res.u0, np.nan))
             if kind == "slow" and not ctx.clock.lockstep:
                 time.sleep(2.5 * ctx.rt.s.nmpc.budget_ms / 1e3)
                 return dataclasses.replace(res, solve_ms=res.solve_ms + 2.5 * ctx.rt.s.nmpc.budget_ms)

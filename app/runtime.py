@@ -421,7 +421,8 @@ class Runtime:
                         f"to the {self.detour.side} of the path",
                     )
                 xr[:, 0:3] += off
-            _, ur = self._table.lookup(np.concatenate([[self._tau], ts[:-1]]))
+            xu, um = self._table.lookup(np.concatenate([[self._tau], ts[:-1]]))
+            ur = self.cfg.inputs.from_motors(um, xu[:, 10:13])
             self._ref_speed_scale = float(scale[0])
             # The re-acceleration the horizon plans, for the baselines' feed-forward (they see
             # one node, not the horizon's ramp).
@@ -436,7 +437,7 @@ class Runtime:
         cy, sy = math.cos(self._hold_yaw / 2), math.sin(self._hold_yaw / 2)
         xr[:, 6] = cy
         xr[:, 9] = sy
-        ur = np.full((N, 4), self.quad.hover_thrust_per_motor_N)
+        ur = np.tile(self.cfg.inputs.hover(self.quad), (N, 1))
         return NmpcReference(xr, ur), hold
 
     def _begin_hold(self, state: VehicleState, point: np.ndarray | None = None) -> None:
@@ -448,11 +449,12 @@ class Runtime:
         mode = self.s.drivers.mavsdk.setpoint_mode
         ht = self.s.vehicle.hover_thrust
         look = self.s.nmpc.rate_lookahead_s
+        inputs = self.cfg.inputs
         if mode == "attitude":
-            return attitude_thrust_setpoint(now, res, self.quad, ht, self.cfg.dt_s, look)
+            return attitude_thrust_setpoint(now, res, self.quad, ht, self.cfg.dt_s, look, inputs)
         if mode == "motors":
-            return motor_setpoint(now, res, self.quad)
-        return rate_thrust_setpoint(now, res, self.quad, ht, self.cfg.dt_s, look)
+            return motor_setpoint(now, res, self.quad, inputs)
+        return rate_thrust_setpoint(now, res, self.quad, ht, self.cfg.dt_s, look, inputs)
 
     async def _control_loop(self) -> None:
         period = 1.0 / self.s.runtime.control_rate_hz
@@ -556,7 +558,7 @@ class Runtime:
                 res = dataclasses.replace(res, status=NmpcStatus.QP_FAILED)
         else:
             p_ref = np.full(3, math.nan)
-        if res is not None and res.ok and not (np.isfinite(res.u_motor_N).all() and np.isfinite(res.x_pred).all()):
+        if res is not None and res.ok and not (np.isfinite(res.u0).all() and np.isfinite(res.x_pred).all()):
             res = dataclasses.replace(res, status=NmpcStatus.QP_FAILED)  # a non-finite solution is no solution
         ok = res is not None and res.ok
         if res is not None and (self._in_offboard or self.state == MissionState.STARTING_OFFBOARD):

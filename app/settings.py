@@ -172,6 +172,11 @@ class VehicleSettings(_Strict):
     size_m: tuple[float, float] = Field((0.35, 0.35), description="(Qx, Qy) robot dimensions with propellers, m")
     psi_m: float = Field(0.15, ge=0, le=5, description="safety margin psi for estimation error, m")
     body_radius_m: float = Field(0.2, gt=0, description="collision sphere radius used by the simulator, m")
+    rate_time_constant_s: tuple[float, float, float] = Field(
+        (0.09, 0.09, 0.14),
+        description="time constant of the autopilot's body-rate response to a rates setpoint (roll, pitch, "
+        "yaw), s; the NMPC's 'rates' input model plans with it (PX4 SIH: 84-96 ms to 63 % of a step)",
+    )
     hover_thrust: float | None = Field(
         None,
         gt=0,
@@ -224,6 +229,15 @@ class NmpcSettings(_Strict):
     q_rate: tuple[float, float, float] = (1.0, 1.0, 1.0)
     terminal_scale: float = Field(2.0, gt=0)
     r_thrust: float = Field(0.05, gt=0, description="input weight per motor, N^-2")
+    input_model: Literal["rates", "motors"] = Field(
+        "rates",
+        description="rates: inputs are the collective thrust and the body-rate command, which the "
+        "autopilot's rate loop follows with vehicle.rate_time_constant_s (what PX4 does with the setpoint "
+        "rnav sends); motors: the paper's four motor thrusts, the rates following the torques at once",
+    )
+    r_rate: float = Field(
+        0.5, gt=0, description="'rates' model: weight on the rate command off the reference's rates, (rad/s)^-2"
+    )
     cbf_lambda: float = Field(3.0, gt=0, description="lambda of the second-order CBF, 1/s (paper: 2)")
     sigmoid_a: float = Field(3.0, gt=0, description="slope of nu = 1/(1+exp(-a (T* - b))), 1/s")
     sigmoid_b: float = Field(1.0, ge=0, description="TTC at which nu = 0.5, s")
@@ -268,7 +282,8 @@ class NmpcSettings(_Strict):
     rate_lookahead_s: float = Field(
         0.05,
         ge=0,
-        description="rates/attitude sent are the prediction's this far ahead, s (dt = 'next state')",
+        description="attitude setpoints (and the motors model's rates) are the prediction's this far ahead, s "
+        "(dt = 'next state')",
     )
     budget_ms: float = Field(4.0, gt=0, description="a step slower than this counts as a failed step, ms")
 
@@ -413,6 +428,11 @@ class SimDepthNet(_Strict):
 class SimSettings(_Strict):
     physics_rate_hz: float = Field(1000.0, ge=500, le=10000, description="plant integration rate, Hz")
     motor_time_constant_s: float = Field(0.02, ge=0, description="first-order motor lag, s (0 = none)")
+    rate_bandwidth_1_s: tuple[float, float, float] = Field(
+        (12.0, 12.0, 8.0),
+        description="the simulated autopilot's body-rate loop (roll, pitch, yaw), 1/s: 12 makes the step "
+        "response, with the motor lag, as slow as PX4 SIH's (89 ms to 63 %)",
+    )
     drag_coeff_1_s: float = Field(0.1, ge=0, description="linear drag on the plant, 1/s")
     wind_mean_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
     wind_gust_std_m_s: float = Field(0.0, ge=0, description="gust strength (Ornstein-Uhlenbeck), m/s")
@@ -501,6 +521,8 @@ class Settings(_Strict):
             q_rate=n.q_rate,
             terminal_scale=n.terminal_scale,
             r_thrust=n.r_thrust,
+            r_rate=n.r_rate,
+            rate_tau_s=self.vehicle.rate_time_constant_s if n.input_model == "rates" else None,
             cbf_lambda=n.cbf_lambda,
             r_safe_m=self.vehicle.r_safe_m,
             tilt_max_deg=n.tilt_max_deg,

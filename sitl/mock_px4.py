@@ -30,8 +30,8 @@ What else it does as PX4 SITL + SIH did (../shared/METHOD.md, measured in tests/
   offset seen in SIH) plus a random walk and white noise; its own controllers and the truth
   log use the truth;
 - landing detection that takes seconds (``land_detect_s``, 4 s) before the disarm;
-- body rates that follow the setpoint as slowly as SIH's (``rate_bandwidth_1_s``: 12 1/s
-  roll and pitch, where the in-process plant has 25);
+- body rates that follow the setpoint as slowly as SIH's (``sim.rate_bandwidth_1_s``, 12 1/s
+  roll and pitch, the in-process plant's too);
 - after that disarm the mode goes back to the one before the landing (PX4: OFFBOARD, disarmed).
 
 Malformed or out-of-range input is counted and ignored, never fatal. The ground truth
@@ -177,7 +177,7 @@ class MockPx4:
         height_walk_m_sqrt_s: float = 0.01,
         height_noise_m: float = 0.02,
         land_detect_s: float = 4.0,
-        rate_bandwidth_1_s: tuple[float, float, float] = SIH_RATE_BANDWIDTH_1_S,
+        rate_bandwidth_1_s: tuple[float, float, float] | None = None,
     ) -> None:
         os.environ.setdefault("MAVLINK20", "1")  # read when the connection picks its dialect
         self.mavutil = mavutil
@@ -189,8 +189,10 @@ class MockPx4:
         cfg.mode_after_disarm = "previous"
         cfg.offboard_loss_action = RCL_ACTION[2]
         # PX4 SIH's body rates followed the offboard setpoints 84-96 ms late (best-lag fit
-        # over a forest flight); 12 1/s puts this plant's step response at 89 ms (63 %).
-        self.sim.plant.k_rate = np.asarray(rate_bandwidth_1_s, dtype=float)
+        # over a forest flight); 12 1/s puts this plant's step response at 89 ms (63 %). The
+        # settings' default (sim.rate_bandwidth_1_s) is that already; an override wins.
+        if rate_bandwidth_1_s is not None:
+            self.sim.plant.k_rate = np.asarray(rate_bandwidth_1_s, dtype=float)
         self._rng = np.random.default_rng(seed + 1_000_003)
         self._height_offset_m = height_offset_m
         self._height_walk = (height_walk_m_sqrt_s, 0.0, 0.0)  # (sigma, value m, last t s)

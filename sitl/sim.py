@@ -79,7 +79,13 @@ class Simulation:
                 sim.wind_gust_tau_s,
                 np.random.default_rng(seed + 1),
             )
-        self.plant = Plant(settings.plant_quad(), sim.physics_rate_hz, sim.motor_time_constant_s, wind=wind)
+        self.plant = Plant(
+            settings.plant_quad(),
+            sim.physics_rate_hz,
+            sim.motor_time_constant_s,
+            rate_gains_1_s=sim.rate_bandwidth_1_s,
+            wind=wind,
+        )
         self.autopilot = SimAutopilot(self.plant, AutopilotConfig(offboard_loss_timeout_s=sim.offboard_loss_timeout_s))
         self.intrinsics: CameraIntrinsics = settings.camera.camera_intrinsics()
         self.extrinsics = settings.camera.camera_extrinsics()

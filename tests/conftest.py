@@ -24,9 +24,15 @@ def sim_settings() -> Settings:
 
 
 @pytest.fixture(scope="session")
-def nmpc(settings: Settings) -> Nmpc:
-    """The default NMPC (K = 20 slots), compiled once for the session."""
+def nmpc_rates(settings: Settings) -> Nmpc:
+    """The default NMPC (K = 20 slots, the ``rates`` input model), compiled once for the session."""
     return Nmpc(settings.controller_quad(), settings.nmpc_config())
+
+
+@pytest.fixture(scope="session")
+def nmpc_motors(settings: Settings) -> Nmpc:
+    """The paper's motor-thrust NMPC (K = 20 slots), compiled once for the session."""
+    return Nmpc(settings.controller_quad(), settings.with_overrides({"nmpc": {"input_model": "motors"}}).nmpc_config())
 
 
 @pytest.fixture()

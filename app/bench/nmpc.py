@@ -50,14 +50,14 @@ def pole_points(K: int) -> np.ndarray:
     return np.array(pts[:K])
 
 
-def reference(t: float, N: int, dt: float, hover: float) -> NmpcReference:
+def reference(t: float, N: int, dt: float, hover: np.ndarray) -> NmpcReference:
     ts = t + dt * np.arange(1, N + 1)
     xr = np.zeros((N, 13))
     xr[:, 0] = np.minimum(SPEED * ts, GOAL_N)
     xr[:, 2] = -ALT
     xr[:, 3] = np.where(SPEED * ts < GOAL_N, SPEED, 0.0)
     xr[:, 6] = 1.0
-    return NmpcReference(xr, np.full((N, 4), hover))
+    return NmpcReference(xr, np.tile(hover, (N, 1)))
 
 
 def _ttc(x: np.ndarray, pts: np.ndarray) -> float:
@@ -77,7 +77,7 @@ class IpoptOcp:
         self.quad, self.cfg = quad, cfg
         N, K = cfg.horizon_steps, cfg.max_points
         self.N, self.K = N, K
-        model = export_casadi_model(quad, cfg.dt_s, cfg.rk4_substeps)
+        model = export_casadi_model(quad, cfg.dt_s, cfg.rk4_substeps, cfg.inputs)
         X = ca.SX.sym("X", 13, N + 1)
         U = ca.SX.sym("U", 4, N)
         S = ca.SX.sym("S", N)
@@ -89,6 +89,7 @@ class IpoptOcp:
         pts = ca.SX.sym("pts", 3, K)
         act = ca.SX.sym("act", K)
         Qd = np.concatenate([cfg.q_pos, cfg.q_vel, cfg.q_att, cfg.q_rate])
+        rw = cfg.inputs.weights(cfg.r_thrust, cfg.r_rate)
         mask = nu_mask(cfg.nu_scales)
         J = 0
         g, lbg, ubg = [X[:, 0] - x0], [0.0] * 13, [0.0] * 13
@@ -100,7 +101,7 @@ class IpoptOcp:
             ubg += [0.0] * 13
             w = Qd * (cfg.terminal_scale if j == N - 1 else 1.0)
             e = X[:, j + 1] - xr[:, j]
-            J += ca.sum1((nu * mask + (1 - mask)) * w * e**2) + cfg.r_thrust * ca.sumsqr(U[:, j] - ur[:, j])
+            J += ca.sum1((nu * mask + (1 - mask)) * w * e**2) + ca.sum1(ca.DM(rw) * (U[:, j] - ur[:, j]) ** 2)
             J += cfg.cbf_penalty * S[j] + 1e-3 * S[j] ** 2 + cfg.ground_penalty * Sg[j] + 1e-3 * Sg[j] ** 2
             xj = X[:, j + 1]
             qx, qy = xj[7], xj[8]
@@ -159,8 +160,9 @@ class IpoptOcp:
         lbz = np.full(self.nz, -np.inf)
         ubz = np.full(self.nz, np.inf)
         nX = 13 * (N + 1)
-        lbz[nX : nX + 4 * N] = 0.0
-        ubz[nX : nX + 4 * N] = quad.motor_thrust_max_N
+        u_lo, u_hi = cfg.inputs.bounds(quad, np.asarray(cfg.rate_max_rad_s))
+        lbz[nX : nX + 4 * N] = np.tile(u_lo, N)
+        ubz[nX : nX + 4 * N] = np.tile(u_hi, N)
         lbz[nX + 4 * N :] = 0.0
         self.lbz, self.ubz, self.lbg, self.ubg = lbz, ubz, np.array(lbg, float), np.array(ubg, float)
         self._z: np.ndarray | None = None
@@ -180,7 +182,7 @@ class IpoptOcp:
         )
         if self._z is None:
             X0 = np.tile(x0, (N + 1, 1)).T
-            U0 = np.full((4, N), self.quad.hover_thrust_per_motor_N)
+            U0 = np.tile(self.cfg.inputs.hover(self.quad), (N, 1)).T
             self._z = np.concatenate([X0.ravel(order="F"), U0.ravel(order="F"), np.zeros(N)])
         args: dict[str, Any] = {
             "x0": self._z,
@@ -216,21 +218,22 @@ def closed_loop(K: int, quad: QuadParams, cfg: NmpcConfig, steps: int, solver: s
     reached = False
     for k in range(steps):
         t = k * ctrl_dt
-        ref = reference(t, cfg.horizon_steps, cfg.dt_s, quad.hover_thrust_per_motor_N)
+        hover = cfg.inputs.hover(quad)
+        ref = reference(t, cfg.horizon_steps, cfg.dt_s, hover)
         nu = sigmoid_nu(_ttc(x, pts), 3.0, 1.0, 0.05)
         if nmpc is not None:
             t0 = time.perf_counter()
             r = nmpc.step(t, x, ref, nu, pts)
             times.append(time.perf_counter() - t0)
             iters.append(r.qp_iter)
-            u = r.u_motor_N if r.ok else np.full(4, quad.hover_thrust_per_motor_N)
+            u = r.u0 if r.ok else hover
             failed += 0 if r.ok else 1
         else:
             assert ipopt is not None
             u, ok, dt = ipopt.step(x, ref, nu, pts)
             times.append(dt)
             failed += 0 if ok else 1
-        x = rk4_numpy(x, u, ctrl_dt, quad)
+        x = rk4_numpy(x, u, ctrl_dt, quad, inputs=cfg.inputs)
         min_clear = min(min_clear, math.hypot(x[0] - POLE[0], x[1] - POLE[1]) - POLE_R)
         reached = reached or (abs(x[0] - GOAL_N) < 1.0 and np.linalg.norm(x[1:3] - [0, -ALT]) < 1.0)
     out: dict[str, Any] = stats_ms(times)

@@ -174,9 +174,10 @@ class NmpcResult:
     Attributes
     ----------
     status : see :class:`NmpcStatus`.
-    u_motor_N : (4,) first motor thrusts, N, PX4 quad-x order.
+    u0 : (4,) the first input: motor thrusts, N, PX4 quad-x order (the ``motors`` input
+        model), or the collective thrust, N, and the body-rate command, FRD rad/s (``rates``).
     x_pred : (N+1, 13) predicted states (node 0 = the measured state).
-    u_pred : (N, 4) predicted motor thrusts, N.
+    u_pred : (N, 4) predicted inputs, as ``u0``.
     slack : largest constraint violation allowed by the soft constraints (CBF units, m^2/s^2).
     min_cbf_pred : smallest h_k over the prediction, m^2 (inf without points).
     solve_ms : wall time of the whole step, ms.
@@ -185,7 +186,7 @@ class NmpcResult:
     """
 
     status: NmpcStatus
-    u_motor_N: FloatArray
+    u0: FloatArray
     x_pred: FloatArray
     u_pred: FloatArray
     slack: float

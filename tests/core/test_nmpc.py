@@ -15,21 +15,36 @@ from app.core.control.weights import sigmoid_nu
 from app.core.types import NmpcStatus
 from app.settings import Settings
 
+BOTH = pytest.mark.parametrize("nmpc", ["rates", "motors"], indirect=True)
 
-def _hover_ref(N: int, p: np.ndarray, hover_N: float) -> NmpcReference:
+
+@pytest.fixture()
+def nmpc(request: pytest.FixtureRequest) -> Nmpc:
+    """The default NMPC (the ``rates`` input model), or the paper's ``motors`` model."""
+    kind = getattr(request, "param", "rates")
+    return request.getfixturevalue("nmpc_rates" if kind == "rates" else "nmpc_motors")
+
+
+def _hover_ref(N: int, p: np.ndarray, hover: np.ndarray) -> NmpcReference:
     xr = np.zeros((N, 13))
     xr[:, 0:3] = p
     xr[:, 6] = 1.0
-    return NmpcReference(xr, np.full((N, 4), hover_N))
+    return NmpcReference(xr, np.tile(hover, (N, 1)))
 
 
-def _forward_ref(N: int, dt: float, t0: float, speed: float, hover_N: float, alt: float = 1.5) -> NmpcReference:
+def _forward_ref(N: int, dt: float, t0: float, speed: float, hover: np.ndarray, alt: float = 1.5) -> NmpcReference:
     xr = np.zeros((N, 13))
     xr[:, 0] = speed * (t0 + dt * np.arange(1, N + 1))
     xr[:, 2] = -alt
     xr[:, 3] = speed
     xr[:, 6] = 1.0
-    return NmpcReference(xr, np.full((N, 4), hover_N))
+    return NmpcReference(xr, np.tile(hover, (N, 1)))
+
+
+def _random_inputs(nmpc: Nmpc, rng: np.random.Generator) -> np.ndarray:
+    """(4N,) inputs near hover: motor thrusts +-0.2 N, or the collective +-0.8 N and rates +-0.5 rad/s."""
+    scale = np.full(4, 0.2) if nmpc.inputs.rate_tau_s is None else np.array([0.8, 0.5, 0.5, 0.5])
+    return np.tile(nmpc.hover_input(), nmpc.N) + rng.normal(0, 1, nmpc.nz) * np.tile(scale, nmpc.N)
 
 
 def test_cbf_derivatives_match_finite_differences(rng: np.random.Generator) -> None:
@@ -51,6 +66,7 @@ def test_cbf_derivatives_match_finite_differences(rng: np.random.Generator) -> N
         np.testing.assert_allclose((cbf_value(q, p, v, a + e, 0.5, 2.0) - c0) / eps, ga[:, i], atol=1e-3)
 
 
+@BOTH
 def test_condensed_cbf_rows_match_finite_differences(nmpc: Nmpc, settings: Settings, rng: np.random.Generator) -> None:
     """The QP's CBF rows and bounds are the linearisation of c(x_j(u), u) at every node."""
     cfg, quad = nmpc.cfg, nmpc.quad
@@ -61,9 +77,9 @@ def test_condensed_cbf_rows_match_finite_differences(nmpc: Nmpc, settings: Setti
     x0[6:10] = [0.99, 0.05, -0.08, 0.02]
     x0[6:10] /= np.linalg.norm(x0[6:10])
     x0[10:13] = [0.3, -0.2, 0.1]
-    u = np.tile([2.9, 3.1, 3.0, 2.95], N) + rng.normal(0, 0.2, nz)
+    u = _random_inputs(nmpc, rng)
     pts = rng.normal([4, 0.5, -1.5], 0.5, size=(K, 3))
-    model = export_casadi_model(quad, cfg.dt_s)
+    model = export_casadi_model(quad, cfg.dt_s, inputs=nmpc.inputs)
 
     def cvals(uu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         x, c, psi = x0.copy(), [], []
@@ -84,7 +100,7 @@ def test_condensed_cbf_rows_match_finite_differences(nmpc: Nmpc, settings: Setti
     condense(
         X, A, B, acc, dax, dau, np.tile(np.r_[np.zeros(6), 1.0, np.zeros(6)], (N, 1)), np.zeros(nz), u, nmpc._W,
         np.ones(13), nmpc._r_diag, nmpc._pts, K, cfg.cbf_lambda, cfg.r_safe_m**2, nmpc._cos_tilt, nmpc._rmax,
-        cfg.speed_max_m_s**2, -cfg.min_altitude_m, -1e30, cfg.ground_lambda, quad.motor_thrust_max_N,
+        cfg.speed_max_m_s**2, -cfg.min_altitude_m, -1e30, cfg.ground_lambda, nmpc._u_lo, nmpc._u_hi,
         nmpc._G, nmpc._H, nmpc._gvec, nmpc._Abuf, nmpc._bl, nmpc._bu,
     )  # fmt: skip
     c0, psi0 = cvals(u)
@@ -102,6 +118,7 @@ def test_condensed_cbf_rows_match_finite_differences(nmpc: Nmpc, settings: Setti
         np.testing.assert_allclose(rows[:, i], fd, rtol=1e-5, atol=1e-5)
 
 
+@BOTH
 def test_condensed_ground_rows_match_finite_differences(nmpc: Nmpc, rng: np.random.Generator) -> None:
     """The ground barrier's rows (psi1 and the second-order condition, with a ceiling) are the
     linearisation of g1 = v_d + lam_g down and g2 = a_d + 2 lam_g v_d + lam_g^2 down at every node."""
@@ -112,8 +129,8 @@ def test_condensed_ground_rows_match_finite_differences(nmpc: Nmpc, rng: np.rand
     x0[2], x0[3:6] = -1.2, [4.0, 0.3, 1.5]  # diving at 1.5 m/s
     x0[6:10] = [0.97, 0.1, -0.2, 0.05]
     x0[6:10] /= np.linalg.norm(x0[6:10])
-    u = np.tile([2.9, 3.1, 3.0, 2.95], N) + rng.normal(0, 0.2, nz)
-    model = export_casadi_model(quad, cfg.dt_s)
+    u = _random_inputs(nmpc, rng)
+    model = export_casadi_model(quad, cfg.dt_s, inputs=nmpc.inputs)
 
     def gvals(uu: np.ndarray) -> np.ndarray:
         x, g1, g2 = x0.copy(), [], []
@@ -132,7 +149,7 @@ def test_condensed_ground_rows_match_finite_differences(nmpc: Nmpc, rng: np.rand
     condense(
         X, A, B, acc, dax, dau, np.tile(np.r_[np.zeros(6), 1.0, np.zeros(6)], (N, 1)), np.zeros(nz), u, nmpc._W,
         np.ones(13), nmpc._r_diag, nmpc._pts, 0, cfg.cbf_lambda, cfg.r_safe_m**2, nmpc._cos_tilt, nmpc._rmax,
-        cfg.speed_max_m_s**2, floor_d, ceil_d, lg, quad.motor_thrust_max_N,
+        cfg.speed_max_m_s**2, floor_d, ceil_d, lg, nmpc._u_lo, nmpc._u_hi,
         nmpc._G, nmpc._H, nmpc._gvec, nmpc._Abuf, nmpc._bl, nmpc._bu,
     )  # fmt: skip
     g0 = gvals(u)
@@ -148,6 +165,7 @@ def test_condensed_ground_rows_match_finite_differences(nmpc: Nmpc, rng: np.rand
         np.testing.assert_allclose(nmpc._Abuf[rows, i], fd, rtol=1e-5, atol=1e-5)
 
 
+@BOTH
 def test_a_reference_into_the_ground_stops_at_the_floor(nmpc: Nmpc) -> None:
     """A reference 1 m below the ground, from 2 m: the vehicle settles at the floor, never below,
     and every plan descends no faster than the barrier allows (lambda_g x height above the floor)."""
@@ -155,12 +173,12 @@ def test_a_reference_into_the_ground_stops_at_the_floor(nmpc: Nmpc) -> None:
     quad, cfg, dt = nmpc.quad, nmpc.cfg, 0.005
     x = np.zeros(13)
     x[2], x[6] = -2.0, 1.0
-    ref = _hover_ref(nmpc.N, np.array([3.0, 0.0, 1.0]), quad.hover_thrust_per_motor_N)
+    ref = _hover_ref(nmpc.N, np.array([3.0, 0.0, 1.0]), nmpc.hover_input())
     lowest = math.inf
     for k in range(800):  # 4 s
         r = nmpc.step(k * dt, x, ref, 1.0)
         assert r.ok, r.status
-        x = rk4_numpy(x, r.u_motor_N, dt, quad)
+        x = rk4_numpy(x, r.u0, dt, quad, inputs=nmpc.inputs)
         lowest = min(lowest, -x[2] - cfg.min_altitude_m)
         h_plan = -r.x_pred[1:, 2] - cfg.min_altitude_m
         assert (-r.x_pred[1:, 5] + cfg.ground_lambda * h_plan).min() >= -1e-3  # psi1 >= 0 at the nodes
@@ -168,6 +186,7 @@ def test_a_reference_into_the_ground_stops_at_the_floor(nmpc: Nmpc) -> None:
     assert abs(-x[2] - cfg.min_altitude_m) < 0.1  # it did go down to the floor
 
 
+@BOTH
 def test_ground_is_kept_when_the_points_must_be_softened(nmpc: Nmpc) -> None:
     """Points that cannot all be kept (a wall ahead and points above, at 6 m/s and 1 m up): the QP
     is softened for the points, but the ground's own slack stays unused and no plan goes under."""
@@ -178,7 +197,7 @@ def test_ground_is_kept_when_the_points_must_be_softened(nmpc: Nmpc) -> None:
     wall = [(1.2, e, d) for e in (-0.6, 0.0, 0.6) for d in (-1.5, -1.0)]
     above = [(0.6, e, -1.7) for e in (-0.5, 0.0, 0.5)]
     pts = np.array((wall + above)[: nmpc.K])
-    ref = _forward_ref(nmpc.N, cfg.dt_s, 0.0, 6.0, nmpc.quad.hover_thrust_per_motor_N, alt=1.0)
+    ref = _forward_ref(nmpc.N, cfg.dt_s, 0.0, 6.0, nmpc.hover_input(), alt=1.0)
     r = nmpc.step(0.0, x, ref, 0.1, pts)
     assert r.status == NmpcStatus.SOFTENED
     # The plan keeps the ground barrier's safe set: psi1 = -v_d + lam_g h >= 0 at every node.
@@ -188,20 +207,22 @@ def test_ground_is_kept_when_the_points_must_be_softened(nmpc: Nmpc) -> None:
     assert h.min() >= -1e-3
 
 
+@BOTH
 def test_hover_stays_hover(nmpc: Nmpc) -> None:
     nmpc.reset()
     x0 = np.zeros(13)
     x0[0:3] = [1, 2, -1.5]
     x0[6] = 1
-    ref = _hover_ref(nmpc.N, x0[0:3], nmpc.quad.hover_thrust_per_motor_N)
+    ref = _hover_ref(nmpc.N, x0[0:3], nmpc.hover_input())
     for k in range(5):
         r = nmpc.step(k * 0.005, x0, ref, 1.0)
     assert r.status == NmpcStatus.OK
-    np.testing.assert_allclose(r.u_motor_N, nmpc.quad.hover_thrust_per_motor_N, rtol=1e-3)
+    np.testing.assert_allclose(r.u0, nmpc.hover_input(), rtol=1e-3)
     np.testing.assert_allclose(r.x_pred[:, 0:3], np.tile(x0[0:3], (nmpc.N + 1, 1)), atol=1e-3)
     assert math.isinf(r.min_cbf_pred)
 
 
+@BOTH
 def test_without_points_it_tracks_the_reference(nmpc: Nmpc) -> None:
     """Closed loop on the model: from hover at the origin to a reference 2 m away."""
     nmpc.reset()
@@ -210,30 +231,35 @@ def test_without_points_it_tracks_the_reference(nmpc: Nmpc) -> None:
     x[2] = -1.5
     x[6] = 1
     target = np.array([2.0, -1.0, -2.0])
-    ref = _hover_ref(nmpc.N, target, quad.hover_thrust_per_motor_N)
+    ref = _hover_ref(nmpc.N, target, nmpc.hover_input())
     for k in range(800):  # 4 s
         r = nmpc.step(k * dt, x, ref, 1.0)
         assert r.ok
-        x = rk4_numpy(x, r.u_motor_N, dt, quad)
+        x = rk4_numpy(x, r.u0, dt, quad, inputs=nmpc.inputs)
     np.testing.assert_allclose(x[0:3], target, atol=0.05)
     assert np.linalg.norm(x[3:6]) < 0.1
 
 
+@BOTH
 def test_point_straight_ahead_keeps_h_nonnegative(nmpc: Nmpc) -> None:
-    """Flying at 3 m/s at a column of points 6 m ahead: h >= 0 along every prediction and the flight."""
+    """Flying at 3 m/s at a column of points 6 m ahead: h >= 0 along every prediction and the flight.
+
+    The start is 2 cm off the column's axis: exactly on it the problem is symmetric, a saddle
+    the CBFs alone do not leave (the rates model stops in front; the runtime's detour is what
+    breaks such a tie in flight)."""
     nmpc.reset()
     quad, cfg, dt = nmpc.quad, nmpc.cfg, 0.005
     x = np.zeros(13)
-    x[2], x[3], x[6] = -1.5, 3.0, 1.0
+    x[1], x[2], x[3], x[6] = 0.02, -1.5, 3.0, 1.0
     pts = np.array([[6.0, 0.0, -1.5 + dz] for dz in np.linspace(-0.6, 0.6, 7)])
     worst_pred = math.inf
     worst = math.inf
     for k in range(600):  # 3 s: without avoidance it would hit at 2 s
-        ref = _forward_ref(nmpc.N, cfg.dt_s, k * dt, 3.0, quad.hover_thrust_per_motor_N)
+        ref = _forward_ref(nmpc.N, cfg.dt_s, k * dt, 3.0, nmpc.hover_input())
         r = nmpc.step(k * dt, x, ref, sigmoid_nu(1.0, 3.0, 1.0, 0.05), pts)
         assert r.ok, r.status
         worst_pred = min(worst_pred, r.min_cbf_pred)
-        x = rk4_numpy(x, r.u_motor_N, dt, quad)
+        x = rk4_numpy(x, r.u0, dt, quad, inputs=nmpc.inputs)
         worst = min(worst, float((((pts - x[0:3]) ** 2).sum(1)).min() - cfg.r_safe_m**2))
     assert worst_pred >= -1e-2
     assert worst >= 0.0
@@ -244,7 +270,7 @@ def test_unused_slots_change_nothing(nmpc: Nmpc) -> None:
     nmpc.reset()
     x0 = np.zeros(13)
     x0[2], x0[3], x0[6] = -1.5, 2.0, 1.0
-    ref = _forward_ref(nmpc.N, nmpc.cfg.dt_s, 0.0, 2.0, nmpc.quad.hover_thrust_per_motor_N)
+    ref = _forward_ref(nmpc.N, nmpc.cfg.dt_s, 0.0, 2.0, nmpc.hover_input())
     a = nmpc.step(0.0, x0, ref, 1.0, None)
     nmpc.reset()
     b = nmpc.step(0.0, x0, ref, 1.0, np.zeros((0, 3)))
@@ -256,10 +282,10 @@ def test_failures_are_statuses_not_exceptions(nmpc: Nmpc) -> None:
     x0 = np.zeros(13)
     x0[6] = 1
     x0[2] = np.nan
-    ref = _hover_ref(nmpc.N, np.zeros(3), nmpc.quad.hover_thrust_per_motor_N)
+    ref = _hover_ref(nmpc.N, np.zeros(3), nmpc.hover_input())
     r = nmpc.step(0.0, x0, ref, 1.0)
     assert r.status == NmpcStatus.NAN and not r.ok
-    assert np.all(np.isnan(r.u_motor_N))
+    assert np.all(np.isnan(r.u0))
 
 
 def test_a_failed_step_restarts_from_hover(nmpc: Nmpc) -> None:
@@ -268,17 +294,18 @@ def test_a_failed_step_restarts_from_hover(nmpc: Nmpc) -> None:
     nmpc.reset()
     x0 = np.zeros(13)
     x0[2], x0[6] = -1.5, 1.0
-    ref = _hover_ref(nmpc.N, np.array([3.0, 1.0, -2.5]), nmpc.quad.hover_thrust_per_motor_N)
+    ref = _hover_ref(nmpc.N, np.array([3.0, 1.0, -2.5]), nmpc.hover_input())
     assert nmpc.step(0.0, x0, ref, 1.0).ok
-    assert not np.allclose(nmpc._u_guess, nmpc.quad.hover_thrust_per_motor_N)
+    assert not np.allclose(nmpc._u_guess, np.tile(nmpc.hover_input(), nmpc.N))
     bad = x0.copy()
     bad[0] = np.nan
     assert nmpc.step(0.005, bad, ref, 1.0).status == NmpcStatus.NAN
-    np.testing.assert_allclose(nmpc._u_guess, nmpc.quad.hover_thrust_per_motor_N)
+    np.testing.assert_allclose(nmpc._u_guess, np.tile(nmpc.hover_input(), nmpc.N))
     assert not nmpc._warm.any()
     assert nmpc.step(0.01, x0, ref, 1.0).ok
 
 
+@BOTH
 def test_infeasible_points_are_softened_and_reported(nmpc: Nmpc) -> None:
     """A block of points 1 to 2.5 m ahead at 5 m/s cannot be avoided: the solve returns, with slack."""
     nmpc.reset()
@@ -287,11 +314,11 @@ def test_infeasible_points_are_softened_and_reported(nmpc: Nmpc) -> None:
     grid = [(x, y, z) for x in (1.0, 1.5, 2.0, 2.5) for y in (-0.5, 0.0, 0.5) for z in (-1.5,)]
     grid += [(x, 0.0, z) for x in (1.0, 1.5, 2.0, 2.5) for z in (-2.0, -1.0)]
     pts = np.array(grid[: nmpc.K])
-    ref = _forward_ref(nmpc.N, nmpc.cfg.dt_s, 0.0, 5.0, nmpc.quad.hover_thrust_per_motor_N)
+    ref = _forward_ref(nmpc.N, nmpc.cfg.dt_s, 0.0, 5.0, nmpc.hover_input())
     r = nmpc.step(0.0, x0, ref, 0.1, pts)
     assert r.status == NmpcStatus.SOFTENED
     assert r.slack > 0
-    assert np.all(np.isfinite(r.u_motor_N))
+    assert np.all(np.isfinite(r.u0))
 
 
 def test_compiled_and_interpreted_linearisations_agree(settings: Settings) -> None:
@@ -306,7 +333,7 @@ def test_compiled_and_interpreted_linearisations_agree(settings: Settings) -> No
     x0 = np.zeros(13)
     x0[2], x0[3], x0[6] = -1.5, 2.0, 1.0
     pts = np.array([[4.0, 0.2, -1.5], [5.0, -0.3, -1.4], [6.0, 0.0, -1.6]])
-    ref = _forward_ref(cfg.horizon_steps, cfg.dt_s, 0.0, 2.0, quad.hover_thrust_per_motor_N)
+    ref = _forward_ref(cfg.horizon_steps, cfg.dt_s, 0.0, 2.0, a.hover_input())
     ra, rb = a.step(0.0, x0, ref, 0.5, pts), b.step(0.0, x0, ref, 0.5, pts)
     np.testing.assert_allclose(ra.u_pred, rb.u_pred, atol=1e-8)
     np.testing.assert_allclose(ra.x_pred, rb.x_pred, atol=1e-8)
@@ -322,3 +349,24 @@ def test_nu_follows_the_sigmoid(ttc: float, expected: float) -> None:
 
 def test_nu_floor() -> None:
     assert sigmoid_nu(0.0, a=10.0, b=2.0, nu_min=0.05) == 0.05
+
+
+def test_rates_model_setpoint_is_the_first_rate_command(nmpc: Nmpc) -> None:
+    """With the rates input model the autopilot is sent the plan's first rate command and
+    collective thrust (the model already lets its rate loop lag behind it), not a predicted rate."""
+    from app.core.control.output import rate_thrust_setpoint
+
+    nmpc.reset()
+    x0 = np.zeros(13)
+    x0[2], x0[6] = -1.5, 1.0
+    ref = _hover_ref(nmpc.N, np.array([2.0, 1.0, -1.5]), nmpc.hover_input())
+    r = nmpc.step(0.0, x0, ref, 1.0)
+    assert r.ok
+    sp = rate_thrust_setpoint(0.0, r, nmpc.quad, 0.5, nmpc.cfg.dt_s, 0.05, nmpc.inputs)
+    np.testing.assert_allclose([sp.roll_rate_rad_s, sp.pitch_rate_rad_s, sp.yaw_rate_rad_s], r.u0[1:4])
+    assert abs(sp.roll_rate_rad_s) > 0.1  # it does command a rate toward the target
+    assert sp.thrust_norm == pytest.approx(0.5 * r.u0[0] / (nmpc.quad.mass_kg * 9.81))
+    # the plan's rates lag the command as the first-order loop does (node 1 is partway)
+    tau = nmpc.cfg.rate_tau_s[0]
+    expect = r.u0[1] * (1 - math.exp(-nmpc.cfg.dt_s / tau))
+    assert r.x_pred[1, 10] == pytest.approx(expect, rel=0.05)

@@ -9,6 +9,7 @@ import pytest
 
 from app.core.control.quad_model import (
     GRAVITY_M_S2,
+    InputModel,
     QuadParams,
     allocation_matrix,
     dynamics_numpy,
@@ -68,14 +69,20 @@ def test_allocation_round_trip() -> None:
     np.testing.assert_allclose(allocation_matrix(P) @ u, [15.0, 0.1, -0.2, 0.03])
 
 
+def _random_state(rng: np.random.Generator) -> np.ndarray:
+    """A state (13,) at 2 m with random velocity, attitude and body rates."""
+    x = _level()
+    x[3:6] = rng.normal(0, 3, 3)
+    q = rng.normal(size=4)
+    x[6:10] = q / np.linalg.norm(q)
+    x[10:13] = rng.normal(0, 2, 3)
+    return x
+
+
 def test_casadi_and_numpy_models_agree(rng: np.random.Generator) -> None:
     m = export_casadi_model(P, dt_s=0.02)
     for _ in range(20):
-        x = _level()
-        x[3:6] = rng.normal(0, 3, 3)
-        q = rng.normal(size=4)
-        x[6:10] = q / np.linalg.norm(q)
-        x[10:13] = rng.normal(0, 2, 3)
+        x = _random_state(rng)
         u = rng.uniform(0, P.motor_thrust_max_N, 4)
         np.testing.assert_allclose(np.array(m.f_cont(x, u)).ravel(), dynamics_numpy(x, u, P), rtol=1e-10, atol=1e-10)
         xn_ca = np.array(m.f_disc(x, u)).ravel()
@@ -101,3 +108,58 @@ def test_simulator_plant_matches_the_model(rng: np.random.Generator) -> None:
         x = rk4_numpy(x, u, 0.001, P)
     plant.advance(0.2)
     np.testing.assert_allclose(plant.x, x, atol=1e-9)
+
+
+RATES = InputModel((0.09, 0.09, 0.14))
+
+
+def test_rates_model_casadi_and_numpy_agree(rng: np.random.Generator) -> None:
+    m = export_casadi_model(P, dt_s=0.02, inputs=RATES)
+    lo, hi = RATES.bounds(P, np.array([8.0, 8.0, 1.5]))
+    for _ in range(20):
+        x = _random_state(rng)
+        u = rng.uniform(lo, hi)
+        xdot = dynamics_numpy(x, u, P, inputs=RATES)
+        np.testing.assert_allclose(np.array(m.f_cont(x, u)).ravel(), xdot, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(xdot[10:13], (u[1:4] - x[10:13]) / np.array(RATES.rate_tau_s))
+        xn_ca = np.array(m.f_disc(x, u)).ravel()
+        xn_ca[6:10] /= np.linalg.norm(xn_ca[6:10])
+        np.testing.assert_allclose(xn_ca, rk4_numpy(x, u, 0.02, P, inputs=RATES), atol=1e-9)
+
+
+def test_rates_model_hover_and_step_response() -> None:
+    """Hover input holds still; a rate command is followed as a first-order lag: 63 % after tau."""
+    x = _level()
+    np.testing.assert_allclose(dynamics_numpy(x, RATES.hover(P), P, inputs=RATES), 0.0, atol=1e-12)
+    assert RATES.thrust_N(RATES.hover(P)) == pytest.approx(P.mass_kg * 9.81)
+    u = RATES.hover(P) + np.array([0.0, 1.0, 0.0, 0.0])
+    for _ in range(90):  # 90 ms = tau
+        x = rk4_numpy(x, u, 0.001, P, inputs=RATES)
+    assert x[10] == pytest.approx(1 - math.exp(-1), rel=1e-3)
+
+
+def test_rates_model_follows_the_simulated_rate_loop() -> None:
+    """The NMPC's rates model against the simulator's plant (rate loop 12 1/s, motor lag
+    20 ms, as slow as PX4 SIH): both reach 63 % of a rate step within 10 ms of each other and
+    differ by at most 0.15 of the step (the plant's response is second order) over 0.3 s."""
+    from app.settings import Settings
+    from sitl.physics import MODE_RATES
+
+    s = Settings()
+    inputs = InputModel(s.vehicle.rate_time_constant_s)
+    plant = Plant(s.plant_quad(), 1000.0, s.sim.motor_time_constant_s, rate_gains_1_s=s.sim.rate_bandwidth_1_s)
+    plant.x[2], plant.armed, plant.mode = -2.0, True, MODE_RATES
+    plant.thrust_sp_N = s.plant_quad().mass_kg * 9.81
+    plant.rate_sp[:] = [1.0, 0.0, 0.0]
+    x = plant.x.copy()
+    u = np.r_[plant.thrust_sp_N, 1.0, 0.0, 0.0]
+    worst, t63_plant, t63_model = 0.0, None, None
+    for k in range(1, 301):
+        plant.advance(0.001)
+        x = rk4_numpy(x, u, 0.001, s.controller_quad(), inputs=inputs)
+        worst = max(worst, abs(plant.x[10] - x[10]))
+        t63_plant = t63_plant or (k if plant.x[10] >= 1 - math.exp(-1) else None)
+        t63_model = t63_model or (k if x[10] >= 1 - math.exp(-1) else None)
+    assert t63_plant is not None and t63_model is not None
+    assert abs(t63_plant - t63_model) <= 10, (t63_plant, t63_model)
+    assert worst < 0.15, worst

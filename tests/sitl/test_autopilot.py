@@ -206,6 +206,7 @@ def test_the_mavlink_mocks_rate_response_is_as_late_as_px4_sihs() -> None:
     from sitl.physics import MODE_RATES
 
     s = Settings()
+    assert s.sim.rate_bandwidth_1_s == SIH_RATE_BANDWIDTH_1_S  # the in-process plant's default too
     p = Plant(s.plant_quad(), 1000.0, 0.02, rate_gains_1_s=SIH_RATE_BANDWIDTH_1_S)
     p.x[2], p.armed, p.mode = -2.0, True, MODE_RATES
     p.thrust_sp_N = s.plant_quad().mass_kg * 9.81

@@ -56,7 +56,8 @@ def condense(
     down_max,
     down_min,
     lam_g,
-    tmax,
+    u_lo,
+    u_hi,
     G,
     H,
     g,
@@ -67,7 +68,9 @@ def condense(
     """Fill ``G`` (N, 13, nz), ``H`` (nz, nz), ``g`` (nz), ``Amat`` (m, nz), ``bl``/``bu`` (nz + m).
 
     ``xref`` (N, 13), ``uref`` (N*4,), ``W`` (N, 13) diagonal weights, ``nu_scale`` (13,) the
-    adaptive factor applied to each state's weight, ``pts`` (K, 3) with
+    adaptive factor applied to each state's weight, ``r_diag`` (2, 4) the input weights per
+    input component (row 0 on the Hessian's diagonal, with the regularisation; row 1 on the
+    gradient), ``u_lo``/``u_hi`` (4,) the input bounds, ``pts`` (K, 3) with
     the first ``n_pts`` rows in use, ``rmax`` (3,); ``down_max`` the floor and ``down_min`` the
     ceiling (NED down, m; -BIG: none), ``lam_g`` the ground barrier's lambda (1/s). Returns
     nothing; outputs in place.
@@ -121,15 +124,15 @@ def condense(
                 for b in range(a + 1):
                     H[a, b] += ga * G[j, s, b]
     for a in range(nz):
-        H[a, a] += r_diag[0]
-        g[a] += r_diag[1] * (u_guess[a] - uref[a])
+        H[a, a] += r_diag[0, a % NU]
+        g[a] += r_diag[1, a % NU] * (u_guess[a] - uref[a])
         for b in range(a):
             H[b, a] = H[a, b]
 
-    # --- simple bounds on dz: 0 <= u + dz <= T_max
+    # --- simple bounds on dz: u_lo <= u + dz <= u_hi
     for a in range(nz):
-        bl[a] = -u_guess[a]
-        bu[a] = tmax - u_guess[a]
+        bl[a] = u_lo[a % NU] - u_guess[a]
+        bu[a] = u_hi[a % NU] - u_guess[a]
 
     # --- state bounds (rows 0 .. 6N-1)
     for j in range(N):
@@ -247,8 +250,8 @@ def condense(
 
 
 @nb.njit(cache=True, nogil=True)
-def expand(X, G, dz, u_guess, tmax, pts, n_pts, r2, Amat, bl, bu, x_pred, u_new):  # pragma: no cover
-    """After the QP: ``u_new = clip(u + dz)``, ``x_pred`` (N+1, 13) = rollout + G dz.
+def expand(X, G, dz, u_guess, u_lo, u_hi, pts, n_pts, r2, Amat, bl, bu, x_pred, u_new):  # pragma: no cover
+    """After the QP: ``u_new = clip(u + dz, u_lo, u_hi)``, ``x_pred`` (N+1, 13) = rollout + G dz.
 
     Returns (largest constraint violation over the soft rows, smallest h over the
     prediction and the points; inf without points).
@@ -257,7 +260,7 @@ def expand(X, G, dz, u_guess, tmax, pts, n_pts, r2, Amat, bl, bu, x_pred, u_new)
     nz = dz.shape[0]
     for a in range(nz):
         u = u_guess[a] + dz[a]
-        u_new[a] = min(max(u, 0.0), tmax)
+        u_new[a] = min(max(u, u_lo[a % NU]), u_hi[a % NU])
     for s in range(NX):
         x_pred[0, s] = X[s, 0]
     for j in range(N):

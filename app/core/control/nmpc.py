@@ -4,7 +4,8 @@ Formulation (../shared/METHOD.md, "CBF-NMPC"):
 
     min   sum_{j=1..N} nu ||x_j - x_ref_j||^2_Q  +  sum_{j=0..N-1} ||u_j - u_ref_j||^2_R
     s.t.  x_{j+1} = F(x_j, u_j)                       (RK4 of the 13-state model, dt = T/N)
-          0 <= u_j <= T_max                           (hard)
+          u_lo <= u_j <= u_hi                         (hard; motor thrusts in [0, T_max], or
+                                                      collective thrust and rate command)
           tilt_j <= tilt_max, |omega_j| <= omega_max, ||v_j|| <= v_max
                                                       (hard; soft with an L1 penalty if infeasible)
           ground: h_g = -down - alt_min, psi1 = hd_g + lambda_g h_g >= 0 and
@@ -38,7 +39,7 @@ import numpy as np
 
 from app.core.control.codegen import CodegenError, CompiledFunction, InterpretedFunction, compile_function
 from app.core.control.condensing import condense, expand
-from app.core.control.quad_model import QuadParams, export_casadi_model
+from app.core.control.quad_model import InputModel, QuadParams, export_casadi_model
 from app.core.types import FloatArray, NmpcResult, NmpcStatus
 
 log = logging.getLogger(__name__)
@@ -73,7 +74,13 @@ class NmpcConfig:
     q_pos, q_vel, q_att, q_rate : diagonal state weights (position m^-2, velocity (m/s)^-2,
         quaternion components (w, x, y, z), body rates (rad/s)^-2).
     terminal_scale : multiplies Q at node N.
-    r_thrust : input weight per motor, N^-2.
+    r_thrust : input weight per motor, N^-2 (the ``rates`` model weighs its collective
+        thrust by a quarter of it).
+    r_rate : ``rates`` model only: weight on the body-rate command's deviation from the
+        reference's body rates, (rad/s)^-2.
+    rate_tau_s : None: the paper's motor-thrust inputs; else the ``rates`` input model with
+        the autopilot's body-rate response time constants (roll, pitch, yaw), s (see
+        :class:`~app.core.control.quad_model.InputModel`).
     cbf_lambda : lambda of the second-order CBF, 1/s.
     r_safe_m : safety radius around each point, m (max(Qx, Qy) + psi).
     tilt_max_deg, rate_max_rad_s (roll, pitch, yaw), speed_max_m_s : state bounds.
@@ -106,6 +113,8 @@ class NmpcConfig:
     q_rate: tuple[float, float, float] = (1.0, 1.0, 1.0)
     terminal_scale: float = 2.0
     r_thrust: float = 0.05
+    r_rate: float = 0.5
+    rate_tau_s: tuple[float, float, float] | None = None
     cbf_lambda: float = 2.0
     r_safe_m: float = 0.5
     tilt_max_deg: float = 60.0
@@ -126,6 +135,10 @@ class NmpcConfig:
     def dt_s(self) -> float:
         return self.horizon_s / self.horizon_steps
 
+    @property
+    def inputs(self) -> InputModel:
+        return InputModel(self.rate_tau_s)
+
 
 @dataclass
 class NmpcReference:
@@ -134,7 +147,8 @@ class NmpcReference:
     Attributes
     ----------
     x_ref : (N, 13) desired states at nodes 1..N.
-    u_ref : (N, 4) desired motor thrusts at nodes 0..N-1, N.
+    u_ref : (N, 4) desired inputs at nodes 0..N-1 (motor thrusts, N, or collective thrust, N,
+        and body rates, rad/s: see ``NmpcConfig.inputs``).
     """
 
     x_ref: FloatArray
@@ -151,7 +165,7 @@ def build_linearisation(quad: QuadParams, cfg: NmpcConfig) -> ca.Function:
     ``dacc_dx`` (3 x 13N) and ``dacc_du`` (3 x 4N) its Jacobians.
     """
     N = cfg.horizon_steps
-    model = export_casadi_model(quad, cfg.dt_s, cfg.rk4_substeps)
+    model = export_casadi_model(quad, cfg.dt_s, cfg.rk4_substeps, cfg.inputs)
     xs = ca.SX.sym("x", NX)
     us = ca.SX.sym("u", NU)
     xn = model.f_disc(xs, us)
@@ -246,15 +260,19 @@ class Nmpc:
         self._bu = np.zeros(nz + self.m)
         self._bl = np.zeros(nz + self.m)
         self._pts = np.zeros((K, 3))
-        self._r_diag = np.array([cfg.r_thrust + cfg.lm_regularisation, cfg.r_thrust])
+        self.inputs = cfg.inputs
+        r = self.inputs.weights(cfg.r_thrust, cfg.r_rate)
+        self._r_diag = np.vstack([r + cfg.lm_regularisation, r])
         self._rmax = np.asarray(cfg.rate_max_rad_s, dtype=float)
+        self._u_lo, self._u_hi = self.inputs.bounds(quad, self._rmax)
+        self._u_hover = self.inputs.hover(quad)
         self._cos_tilt = math.cos(math.radians(cfg.tilt_max_deg))
         self._x_pred = np.zeros((N + 1, NX))
         # Which state weights nu scales: all (the paper) or position and velocity only.
         self._nu_mask = nu_mask(cfg.nu_scales)
         self._Az = np.zeros(self.m)
         self._warm = np.zeros(nz + self.m, dtype=np.int32)  # last active set: the next QP's start
-        self._u_guess = np.tile(np.full(NU, quad.hover_thrust_per_motor_N), N)
+        self._u_guess = np.tile(self._u_hover, N)
         self._u_next = np.zeros(nz)
         self._last_t: float | None = None
         self._warmup()
@@ -265,15 +283,19 @@ class Nmpc:
         x0[2], x0[3], x0[6] = -1.5, 3.0, 1.0
         xr = np.zeros((self.N, NX))
         xr[:, 6] = 1.0
-        ref = NmpcReference(xr, np.full((self.N, NU), self.quad.hover_thrust_per_motor_N))
+        ref = NmpcReference(xr, np.tile(self._u_hover, (self.N, 1)))
         pts = np.array([[0.5, 0.0, -1.5]] * min(self.K, 1)).reshape(-1, 3)
         self.step(0.0, x0, ref, 1.0, pts)
         self.reset()
 
     # ------------------------------------------------------------------ warm start
-    def reset(self, u_guess_N: FloatArray | None = None) -> None:
+    def hover_input(self) -> FloatArray:
+        """(4,) the input that hovers, in this NMPC's input model."""
+        return self._u_hover.copy()
+
+    def reset(self, u_guess: FloatArray | None = None) -> None:
         """Forget the previous solution (e.g. on entering offboard); default guess: hover."""
-        u = np.full(NU, self.quad.hover_thrust_per_motor_N) if u_guess_N is None else u_guess_N
+        u = self._u_hover if u_guess is None else u_guess
         self._u_guess = np.tile(u, self.N)
         self._last_t = None
         self._warm[:] = 0
@@ -359,7 +381,8 @@ class Nmpc:
             -cfg.min_altitude_m,
             -BIG if cfg.max_altitude_m is None else -cfg.max_altitude_m,
             cfg.ground_lambda,
-            self.quad.motor_thrust_max_N,
+            self._u_lo,
+            self._u_hi,
             self._G,
             self._H,
             self._gvec,
@@ -377,7 +400,8 @@ class Nmpc:
             self._G,
             dz,
             self._u_guess,
-            self.quad.motor_thrust_max_N,
+            self._u_lo,
+            self._u_hi,
             self._pts,
             n_pts,
             cfg.r_safe_m**2,
@@ -391,7 +415,7 @@ class Nmpc:
         slack = 0.0 if slack_used is None else max(0.0, slack_used)
         return NmpcResult(
             status=NmpcStatus.OK if slack_used is None else NmpcStatus.SOFTENED,
-            u_motor_N=u[:NU].copy(),
+            u0=u[:NU].copy(),
             x_pred=x_pred,
             u_pred=u.reshape(N, NU).copy(),
             slack=slack,
@@ -522,7 +546,7 @@ class Nmpc:
         self._last_t = last_t
         return NmpcResult(
             status=status,
-            u_motor_N=np.full(NU, np.nan),
+            u0=np.full(NU, np.nan),
             x_pred=np.full((N + 1, NX), np.nan),
             u_pred=np.full((N, NU), np.nan),
             slack=math.inf,

@@ -1,19 +1,22 @@
 """From an NMPC solution to what the autopilot accepts.
 
-- Body rates + collective thrust (PX4 >= 1.14 over MAVLink): the rates of the predicted
-  state ``lookahead_s`` ahead (linear between nodes 0 and 1; ``lookahead_s = dt`` is the
-  paper's "predicted next state"), and the first input's total thrust normalised to PX4's
-  0..1 scale through the hover point: ``thrust_norm = hover_thrust * T / (m g)`` (exact for a
+- Body rates + collective thrust (PX4 >= 1.14 over MAVLink): with the ``rates`` input model
+  the first input's rate command itself (the model already has the autopilot's rate loop
+  follow it); with the paper's ``motors`` model the rates of the predicted state
+  ``lookahead_s`` ahead (linear between nodes 0 and 1; ``lookahead_s = dt`` is the paper's
+  "predicted next state"). The first input's collective thrust is normalised to PX4's 0..1
+  scale through the hover point: ``thrust_norm = hover_thrust * T / (m g)`` (exact for a
   linear thrust curve, PX4's default THR_MDL_FAC = 0, with MPC_THR_HOVER = hover_thrust).
 - Attitude + thrust: the predicted attitude at ``lookahead_s``, same thrust.
-- Motor thrusts normalised by the per-motor maximum, for autopilots that take them.
+- Motor thrusts normalised by the per-motor maximum, for autopilots that take them (with the
+  ``rates`` model: the torque that makes the rate loop's response, through the mixer).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from app.core.control.quad_model import GRAVITY_M_S2, QuadParams
+from app.core.control.quad_model import GRAVITY_M_S2, MOTORS, InputModel, QuadParams, motors_from_wrench
 from app.core.types import (
     AttitudeThrustSetpoint,
     FloatArray,
@@ -41,25 +44,46 @@ def _interp_state(x_pred: FloatArray, dt_s: float, lookahead_s: float) -> FloatA
 
 
 def rate_thrust_setpoint(
-    t_s: float, res: NmpcResult, params: QuadParams, hover_thrust: float, dt_s: float, lookahead_s: float
+    t_s: float,
+    res: NmpcResult,
+    params: QuadParams,
+    hover_thrust: float,
+    dt_s: float,
+    lookahead_s: float,
+    inputs: InputModel = MOTORS,
 ) -> RateThrustSetpoint:
-    x = _interp_state(res.x_pred, dt_s, lookahead_s)
-    w = x[10:13]
+    """Body rates (FRD, rad/s) and normalised thrust for the autopilot's rate loop."""
+    w = _interp_state(res.x_pred, dt_s, lookahead_s)[10:13] if inputs.rate_tau_s is None else res.u0[1:4]
     return RateThrustSetpoint(
         t_s,
         float(w[0]),
         float(w[1]),
         float(w[2]),
-        thrust_to_norm(float(res.u_motor_N.sum()), params, hover_thrust),
+        thrust_to_norm(inputs.thrust_N(res.u0), params, hover_thrust),
     )
 
 
 def attitude_thrust_setpoint(
-    t_s: float, res: NmpcResult, params: QuadParams, hover_thrust: float, dt_s: float, lookahead_s: float
+    t_s: float,
+    res: NmpcResult,
+    params: QuadParams,
+    hover_thrust: float,
+    dt_s: float,
+    lookahead_s: float,
+    inputs: InputModel = MOTORS,
 ) -> AttitudeThrustSetpoint:
+    """The predicted attitude ``lookahead_s`` ahead and normalised thrust."""
     x = _interp_state(res.x_pred, dt_s, lookahead_s)
-    return AttitudeThrustSetpoint(t_s, x[6:10].copy(), thrust_to_norm(float(res.u_motor_N.sum()), params, hover_thrust))
+    return AttitudeThrustSetpoint(t_s, x[6:10].copy(), thrust_to_norm(inputs.thrust_N(res.u0), params, hover_thrust))
 
 
-def motor_setpoint(t_s: float, res: NmpcResult, params: QuadParams) -> MotorSetpoint:
-    return MotorSetpoint(t_s, np.clip(res.u_motor_N / params.motor_thrust_max_N, 0.0, 1.0))
+def motor_setpoint(t_s: float, res: NmpcResult, params: QuadParams, inputs: InputModel = MOTORS) -> MotorSetpoint:
+    """Motor commands 0..1 (PX4 quad-x order)."""
+    if inputs.rate_tau_s is None:
+        u = res.u0
+    else:
+        J = np.asarray(params.inertia_kg_m2, dtype=float)
+        w = res.x_pred[0, 10:13]
+        torque = J * (res.u0[1:4] - w) / np.asarray(inputs.rate_tau_s) + np.cross(w, J * w)
+        u = motors_from_wrench(params, float(res.u0[0]), torque)
+    return MotorSetpoint(t_s, np.clip(u / params.motor_thrust_max_N, 0.0, 1.0))
