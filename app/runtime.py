@@ -21,6 +21,7 @@ Loops (each sleeps to absolute deadlines, each input carries its time stamp):
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import dataclasses
 import logging
@@ -36,8 +37,9 @@ from app.clock import Clock
 from app.core.control.baselines import CbfQpFilter
 from app.core.control.detour import Detour, DetourConfig
 from app.core.control.fallback import BrakeController, stop_point, tracking_setpoint
+from app.core.control.latency import predict_state
 from app.core.control.nmpc import Nmpc, NmpcReference
-from app.core.control.output import attitude_thrust_setpoint, motor_setpoint, rate_thrust_setpoint
+from app.core.control.output import attitude_thrust_setpoint, motor_setpoint, norm_to_thrust, rate_thrust_setpoint
 from app.core.control.trajectory import (
     MinJerkTrajectory,
     ReferenceTable,
@@ -56,6 +58,7 @@ from app.core.types import (
     NmpcResult,
     NmpcStatus,
     PerceptionResult,
+    RateThrustSetpoint,
     RgbdFrame,
     Setpoint,
     VehicleState,
@@ -201,6 +204,11 @@ class Runtime:
         self.perception_raw = build_perception(settings, camera.intrinsics, settings.camera.camera_extrinsics())
         self.perception_net = build_perception(settings, camera.intrinsics, settings.camera.camera_extrinsics())
         self.perception_raw.warmup()  # compile (or load) the kernels now, not in the first control steps
+        if self.cfg.rate_tau_s is not None:  # the latency compensation's kernel, likewise
+            x = VehicleState.hover(0.0).as_vector()
+            predict_state(
+                x, 0.0, 0.01, np.zeros(1), self.cfg.inputs.hover(self.quad)[None], 0.005, self.quad, self.cfg.inputs
+            )
         self.memory = RiskMemory(
             settings.perception.point_memory_s,
             self.cfg.max_points,
@@ -237,6 +245,9 @@ class Runtime:
         self._ref_accel = np.zeros(3)
         self._last_result: NmpcResult | None = None
         self._last_result_t = -math.inf
+        # Rates commands sent (t, [collective N, rates rad/s]), for the latency compensation.
+        self._cmd_t: collections.deque[float] = collections.deque(maxlen=64)
+        self._cmd_u: collections.deque[np.ndarray] = collections.deque(maxlen=64)
         self._fail_streak = 0
         self._action = Action.NORMAL
         self._stop_reason: str | None = None
@@ -549,9 +560,8 @@ class Runtime:
                 res, baseline_sp = self._baseline_step(now, state, pts, p_ref, nu)
             else:
                 lat = self.nmpc_latency_s
-                res = await self.clock.offload(
-                    self.nmpc.step, state.t_s, state.as_vector(), ref, nu, pts, sim_latency_s=lat
-                )
+                t_plan, x_plan = self._planning_state(now, state)
+                res = await self.clock.offload(self.nmpc.step, t_plan, x_plan, ref, nu, pts, sim_latency_s=lat)
             # Over budget: too late to fly. Lock-step, the step's time is the modelled one.
             took_ms = self.nmpc_latency_s * 1e3 if self.clock.lockstep else res.solve_ms
             if res.ok and took_ms > self.s.nmpc.budget_ms:
@@ -623,9 +633,38 @@ class Runtime:
             self._last_result, self._last_result_t = res, now
         if sp is not None and self._stop_reason is None:
             self._setpoint, self._setpoint_t = sp, now
+            if isinstance(sp, RateThrustSetpoint):
+                ht = self.s.vehicle.hover_thrust or 0.5
+                self._cmd_t.append(now)
+                self._cmd_u.append(
+                    np.array(
+                        [
+                            norm_to_thrust(sp.thrust_norm, self.quad, ht),
+                            sp.roll_rate_rad_s,
+                            sp.pitch_rate_rad_s,
+                            sp.yaw_rate_rad_s,
+                        ]
+                    )
+                )
         self._record(now, state, res, decision.action, sp, p_ref, pts)
         if state is not None:
             self._track_goal(now, state, pts)
+
+    def _planning_state(self, now: float, state: VehicleState) -> tuple[float, np.ndarray]:
+        """(time, state (13,)) the NMPC plans from: with ``vehicle.setpoint_latency_s`` and the
+        rates model sending rates, the estimate predicted to when this step's setpoint takes
+        effect (its age plus the dead time), under the commands already sent; else the estimate."""
+        lat = self.s.vehicle.setpoint_latency_s
+        x = state.as_vector()
+        if lat <= 0.0 or self.cfg.rate_tau_s is None or not self._cmd_t or not self._in_offboard:
+            return state.t_s, x
+        if self.s.drivers.mavsdk.setpoint_mode != "rates":
+            return state.t_s, x
+        t1 = now + lat
+        x1 = predict_state(
+            x, state.t_s, t1, np.fromiter(self._cmd_t, float), np.array(self._cmd_u), lat, self.quad, self.cfg.inputs
+        )
+        return t1, x1
 
     def _baseline_step(
         self, now: float, state: VehicleState, pts: np.ndarray, p_ref: np.ndarray, nu: float

@@ -173,9 +173,17 @@ class VehicleSettings(_Strict):
     psi_m: float = Field(0.15, ge=0, le=5, description="safety margin psi for estimation error, m")
     body_radius_m: float = Field(0.2, gt=0, description="collision sphere radius used by the simulator, m")
     rate_time_constant_s: tuple[float, float, float] = Field(
-        (0.09, 0.09, 0.14),
-        description="time constant of the autopilot's body-rate response to a rates setpoint (roll, pitch, "
-        "yaw), s; the NMPC's 'rates' input model plans with it (PX4 SIH: 84-96 ms to 63 % of a step)",
+        (0.06, 0.06, 0.14),
+        description="time constant of the autopilot's body-rate response to a rates setpoint after its dead "
+        "time (roll, pitch, yaw), s; the NMPC's 'rates' input model plans with it (PX4 SIH: 50-60 ms)",
+    )
+    setpoint_latency_s: float = Field(
+        0.045,
+        ge=0,
+        le=0.5,
+        description="from rnav computing a rates setpoint to the autopilot's rate loop acting on it, s (PX4 "
+        "SIH: 40-45 ms inside PX4, plus the link); the NMPC plans from the state predicted to then, under "
+        "the commands already sent (0 = from the estimate as it is)",
     )
     hover_thrust: float | None = Field(
         None,
@@ -218,7 +226,9 @@ class VehicleSettings(_Strict):
 class NmpcSettings(_Strict):
     horizon_steps: int = Field(10, ge=2, le=50, description="N shooting intervals")
     horizon_s: float = Field(1.0, gt=0, le=5, description="prediction horizon, s")
-    rk4_substeps: int = Field(1, ge=1, le=8)
+    rk4_substeps: int = Field(
+        2, ge=1, le=8, description="RK4 steps per shooting interval (2: the rates model's 60 ms lag within 0.3 %)"
+    )
     q_pos: tuple[float, float, float] = (60.0, 60.0, 80.0)
     q_vel: tuple[float, float, float] = (8.0, 8.0, 8.0)
     q_att: tuple[float, float, float, float] = Field(
@@ -429,9 +439,16 @@ class SimSettings(_Strict):
     physics_rate_hz: float = Field(1000.0, ge=500, le=10000, description="plant integration rate, Hz")
     motor_time_constant_s: float = Field(0.02, ge=0, description="first-order motor lag, s (0 = none)")
     rate_bandwidth_1_s: tuple[float, float, float] = Field(
-        (12.0, 12.0, 8.0),
-        description="the simulated autopilot's body-rate loop (roll, pitch, yaw), 1/s: 12 makes the step "
-        "response, with the motor lag, as slow as PX4 SIH's (89 ms to 63 %)",
+        (25.0, 25.0, 8.0),
+        description="the simulated autopilot's body-rate loop (roll, pitch, yaw), 1/s; with the motor lag "
+        "and sim.setpoint_delay_s its step response is PX4 SIH's (40-45 ms dead time, then tau 50-60 ms)",
+    )
+    setpoint_delay_s: float = Field(
+        0.035,
+        ge=0,
+        le=0.5,
+        description="dead time from an offboard setpoint's arrival to the simulated autopilot's rate loop "
+        "acting on it, s (PX4 SIH: 40-45 ms from its own rates setpoint to the body rates responding)",
     )
     drag_coeff_1_s: float = Field(0.1, ge=0, description="linear drag on the plant, 1/s")
     wind_mean_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)

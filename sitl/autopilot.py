@@ -21,9 +21,11 @@ Every mode change is logged in :attr:`SimAutopilot.events`.
 
 from __future__ import annotations
 
+import collections
 import enum
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -46,6 +48,9 @@ class CommandResult(enum.Enum):
 @dataclass
 class AutopilotConfig:
     offboard_loss_timeout_s: float = 1.0
+    #: from an offboard setpoint's arrival to the rate controller acting on it, s (PX4 SIH:
+    #: 40-45 ms of dead time before its body rates respond; the loss timeout counts arrivals)
+    setpoint_delay_s: float = 0.0
     failsafe_hold_s: float = 2.0
     offboard_stream_min_s: float = 0.0
     offboard_loss_action: str = "hold_land"  # hold_land | hold | land | rtl
@@ -83,6 +88,7 @@ class _Offboard:
     last_t: float = -math.inf
     stream_start_t: float = -math.inf
     count: int = 0
+    released: bool = False  # a setpoint of this stream has reached the controllers (after the delay)
 
 
 class SimAutopilot:
@@ -114,6 +120,8 @@ class SimAutopilot:
         self._home = plant.x[0:3].copy()
         self._rtl_z = 0.0
         self._mode_before_land = FlightMode.HOLD
+        # Offboard setpoints that arrived but act only after cfg.setpoint_delay_s: (t, field, value)
+        self._pending: collections.deque[tuple[float, tuple[tuple[str, Any], ...]]] = collections.deque()
 
     # ------------------------------------------------------------------ parameters
     def param(self, name: str) -> float | None:
@@ -269,24 +277,39 @@ class SimAutopilot:
         o = self.off
         if t_s - o.last_t > 0.5 * self.cfg.offboard_loss_timeout_s or kind != o.kind:
             o.stream_start_t = t_s
+            o.released = self.cfg.setpoint_delay_s <= 0.0
         o.kind = kind
         o.last_t = t_s
         o.count += 1
         self.setpoints_received += 1
 
+    def _apply(self, t_s: float, values: tuple[tuple[str, Any], ...]) -> None:
+        """Set offboard setpoint fields now, or queue them for ``cfg.setpoint_delay_s``."""
+        if self.cfg.setpoint_delay_s <= 0.0:
+            for name, v in values:
+                setattr(self.off, name, v)
+        else:
+            self._pending.append((t_s + self.cfg.setpoint_delay_s, values))
+
+    def _release_pending(self) -> None:
+        while self._pending and self._pending[0][0] <= self.t_s + 1e-9:
+            for name, v in self._pending.popleft()[1]:
+                setattr(self.off, name, v)
+            self.off.released = True
+
     def set_rates(self, t_s: float, rates_rad_s: FloatArray, thrust_norm: float) -> None:
         self.advance_to(t_s)
         self._note_setpoint(t_s, "rates")
-        self.off.rates = np.clip(np.nan_to_num(np.asarray(rates_rad_s, float)), -20.0, 20.0)
-        self.off.thrust_norm = float(np.clip(np.nan_to_num(thrust_norm), 0.0, 1.0))
+        rates = np.clip(np.nan_to_num(np.asarray(rates_rad_s, float)), -20.0, 20.0)
+        self._apply(t_s, (("rates", rates), ("thrust_norm", float(np.clip(np.nan_to_num(thrust_norm), 0.0, 1.0)))))
 
     def set_attitude(self, t_s: float, q_wxyz: FloatArray, thrust_norm: float) -> None:
         self.advance_to(t_s)
         q = np.nan_to_num(np.asarray(q_wxyz, float))
         n = float(np.linalg.norm(q))
         self._note_setpoint(t_s, "attitude")
-        self.off.q_wxyz = q / n if n > 1e-6 else np.array([1.0, 0, 0, 0])
-        self.off.thrust_norm = float(np.clip(np.nan_to_num(thrust_norm), 0.0, 1.0))
+        q = q / n if n > 1e-6 else np.array([1.0, 0, 0, 0])
+        self._apply(t_s, (("q_wxyz", q), ("thrust_norm", float(np.clip(np.nan_to_num(thrust_norm), 0.0, 1.0)))))
 
     def set_position(self, t_s: float, p_ned_m: FloatArray, yaw_rad: float) -> None:
         self.advance_to(t_s)
@@ -297,7 +320,7 @@ class SimAutopilot:
     def set_motors(self, t_s: float, motors_norm: FloatArray) -> None:
         self.advance_to(t_s)
         self._note_setpoint(t_s, "motors")
-        self.off.motors_norm = np.clip(np.nan_to_num(np.asarray(motors_norm, float)), 0.0, 1.0)
+        self._apply(t_s, (("motors_norm", np.clip(np.nan_to_num(np.asarray(motors_norm, float)), 0.0, 1.0)),))
 
     # ------------------------------------------------------------------ simulation
     def advance_to(self, t_s: float) -> None:
@@ -315,6 +338,7 @@ class SimAutopilot:
         t = self.t_s
         cfg = self.cfg
         x = self.plant.x
+        self._release_pending()
         if not self.armed:
             return
         if self.mode == FlightMode.OFFBOARD and t - self.off.last_t > cfg.offboard_loss_timeout_s:
@@ -342,18 +366,21 @@ class SimAutopilot:
         else:
             self._ground_since = None
 
-        if self.mode == FlightMode.OFFBOARD and self.off.kind == "rates":
+        # Until the stream's first setpoint has come through the delay, the controllers go on
+        # with what they had (a delay line in the setpoint path), holding position.
+        offboard = self.mode == FlightMode.OFFBOARD and self.off.released
+        if offboard and self.off.kind == "rates":
             self.plant.mode = MODE_RATES
             self.plant.rate_sp[:] = self.off.rates
             self._thrust_sp_N = self._thrust_N(self.off.thrust_norm)
             self.plant.thrust_sp_N = self._thrust_sp_N
             return
-        if self.mode == FlightMode.OFFBOARD and self.off.kind == "motors":
+        if offboard and self.off.kind == "motors":
             self.plant.mode = MODE_MOTORS
             self.plant.motor_cmd_N[:] = self.off.motors_norm * self.plant.params.motor_thrust_max_N
             self._thrust_sp_N = float(self.plant.motor_cmd_N.sum())
             return
-        if self.mode == FlightMode.OFFBOARD and self.off.kind == "attitude":
+        if offboard and self.off.kind == "attitude":
             self._q_sp = self.off.q_wxyz
             self._thrust_sp_N = self._thrust_N(self.off.thrust_norm)
         elif t + 1e-9 >= self._next_pos_t:

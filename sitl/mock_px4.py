@@ -30,8 +30,8 @@ What else it does as PX4 SITL + SIH did (../shared/METHOD.md, measured in tests/
   offset seen in SIH) plus a random walk and white noise; its own controllers and the truth
   log use the truth;
 - landing detection that takes seconds (``land_detect_s``, 4 s) before the disarm;
-- body rates that follow the setpoint as slowly as SIH's (``sim.rate_bandwidth_1_s``, 12 1/s
-  roll and pitch, the in-process plant's too);
+- body rates that follow the setpoint as late as SIH's (``sim.setpoint_delay_s`` 35 ms of
+  dead time, then ``sim.rate_bandwidth_1_s`` 25 1/s roll and pitch; the in-process plant's too);
 - after that disarm the mode goes back to the one before the landing (PX4: OFFBOARD, disarmed).
 
 Malformed or out-of-range input is counted and ignored, never fatal. The ground truth
@@ -89,9 +89,11 @@ MAV_RESULT = {
     CommandResult.UNSUPPORTED: mav.MAV_RESULT_UNSUPPORTED,
     CommandResult.FAILED: mav.MAV_RESULT_FAILED,
 }
-#: Body-rate loop bandwidth (roll, pitch, yaw), 1/s, that makes the plant's step response as
-#: late as PX4 SIH's rates were behind rnav's setpoints (84-96 ms; tests/px4 measures it).
-SIH_RATE_BANDWIDTH_1_S = (12.0, 12.0, 8.0)
+#: Body-rate loop bandwidth (roll, pitch, yaw), 1/s, and setpoint dead time, s, that make the
+#: simulated autopilot's step response as late as PX4 SIH's: its true rates followed its own
+#: rates setpoints 40-45 ms late, then with a time constant of 50-60 ms (tests/px4 measures it).
+SIH_RATE_BANDWIDTH_1_S = (25.0, 25.0, 8.0)
+SIH_SETPOINT_DELAY_S = 0.035
 #: PX4's NAV_RCL_ACT (the offboard-loss action without RC, as PX4 main applies it) -> the model's.
 RCL_ACTION = {1: "hold", 2: "rtl", 3: "land"}
 
@@ -189,8 +191,8 @@ class MockPx4:
         cfg.mode_after_disarm = "previous"
         cfg.offboard_loss_action = RCL_ACTION[2]
         # PX4 SIH's body rates followed the offboard setpoints 84-96 ms late (best-lag fit
-        # over a forest flight); 12 1/s puts this plant's step response at 89 ms (63 %). The
-        # settings' default (sim.rate_bandwidth_1_s) is that already; an override wins.
+        # over a forest flight). The settings' defaults (sim.setpoint_delay_s,
+        # sim.rate_bandwidth_1_s) are that already; an override of the bandwidth wins.
         if rate_bandwidth_1_s is not None:
             self.sim.plant.k_rate = np.asarray(rate_bandwidth_1_s, dtype=float)
         self._rng = np.random.default_rng(seed + 1_000_003)

@@ -86,7 +86,10 @@ class Simulation:
             rate_gains_1_s=sim.rate_bandwidth_1_s,
             wind=wind,
         )
-        self.autopilot = SimAutopilot(self.plant, AutopilotConfig(offboard_loss_timeout_s=sim.offboard_loss_timeout_s))
+        self.autopilot = SimAutopilot(
+            self.plant,
+            AutopilotConfig(offboard_loss_timeout_s=sim.offboard_loss_timeout_s, setpoint_delay_s=sim.setpoint_delay_s),
+        )
         self.intrinsics: CameraIntrinsics = settings.camera.camera_intrinsics()
         self.extrinsics = settings.camera.camera_extrinsics()
         self.renderer = Renderer(world, self.intrinsics)

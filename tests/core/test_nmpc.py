@@ -79,7 +79,7 @@ def test_condensed_cbf_rows_match_finite_differences(nmpc: Nmpc, settings: Setti
     x0[10:13] = [0.3, -0.2, 0.1]
     u = _random_inputs(nmpc, rng)
     pts = rng.normal([4, 0.5, -1.5], 0.5, size=(K, 3))
-    model = export_casadi_model(quad, cfg.dt_s, inputs=nmpc.inputs)
+    model = export_casadi_model(quad, cfg.dt_s, cfg.rk4_substeps, inputs=nmpc.inputs)
 
     def cvals(uu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         x, c, psi = x0.copy(), [], []
@@ -130,7 +130,7 @@ def test_condensed_ground_rows_match_finite_differences(nmpc: Nmpc, rng: np.rand
     x0[6:10] = [0.97, 0.1, -0.2, 0.05]
     x0[6:10] /= np.linalg.norm(x0[6:10])
     u = _random_inputs(nmpc, rng)
-    model = export_casadi_model(quad, cfg.dt_s, inputs=nmpc.inputs)
+    model = export_casadi_model(quad, cfg.dt_s, cfg.rk4_substeps, inputs=nmpc.inputs)
 
     def gvals(uu: np.ndarray) -> np.ndarray:
         x, g1, g2 = x0.copy(), [], []

@@ -139,9 +139,10 @@ def test_rates_model_hover_and_step_response() -> None:
 
 
 def test_rates_model_follows_the_simulated_rate_loop() -> None:
-    """The NMPC's rates model against the simulator's plant (rate loop 12 1/s, motor lag
-    20 ms, as slow as PX4 SIH): both reach 63 % of a rate step within 10 ms of each other and
-    differ by at most 0.15 of the step (the plant's response is second order) over 0.3 s."""
+    """The NMPC's rates model against the simulator's plant behind its dead time (rate loop
+    25 1/s, motor lag 20 ms; the dead time is the autopilot's, tests/sitl): both reach 63 % of
+    a rate step within 12 ms of each other and differ by at most 0.25 of the step (the
+    plant's response is second order) over 0.3 s."""
     from app.settings import Settings
     from sitl.physics import MODE_RATES
 
@@ -161,5 +162,5 @@ def test_rates_model_follows_the_simulated_rate_loop() -> None:
         t63_plant = t63_plant or (k if plant.x[10] >= 1 - math.exp(-1) else None)
         t63_model = t63_model or (k if x[10] >= 1 - math.exp(-1) else None)
     assert t63_plant is not None and t63_model is not None
-    assert abs(t63_plant - t63_model) <= 10, (t63_plant, t63_model)
-    assert worst < 0.15, worst
+    assert abs(t63_plant - t63_model) <= 12, (t63_plant, t63_model)
+    assert worst < 0.25, worst

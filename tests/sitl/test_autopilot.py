@@ -199,20 +199,28 @@ def test_px4_like_offboard_loss_returns_lands_disarms_then_offboard_again() -> N
     assert touch > fs.t_s + 4.0  # the landing detection waited its 4 s
 
 
-def test_the_mavlink_mocks_rate_response_is_as_late_as_px4_sihs() -> None:
-    """rnav mock-px4's plant follows a body-rate step as late as PX4 SIH's true rates followed
-    rnav's setpoints (84-96 ms, best-lag fit; tests/px4 checks PX4's side)."""
-    from sitl.mock_px4 import SIH_RATE_BANDWIDTH_1_S
-    from sitl.physics import MODE_RATES
+def test_the_simulated_rate_response_is_as_late_as_px4_sihs() -> None:
+    """The simulated autopilot (in-process and rnav mock-px4, the same defaults) follows a
+    body-rate step as late as PX4 SIH's true rates followed rnav's setpoints: 84-96 ms to 63 %
+    (best-lag fit; tests/px4 checks PX4's side), nothing before its dead time."""
+    from sitl.mock_px4 import SIH_RATE_BANDWIDTH_1_S, SIH_SETPOINT_DELAY_S
 
     s = Settings()
-    assert s.sim.rate_bandwidth_1_s == SIH_RATE_BANDWIDTH_1_S  # the in-process plant's default too
-    p = Plant(s.plant_quad(), 1000.0, 0.02, rate_gains_1_s=SIH_RATE_BANDWIDTH_1_S)
-    p.x[2], p.armed, p.mode = -2.0, True, MODE_RATES
-    p.thrust_sp_N = s.plant_quad().mass_kg * 9.81
-    p.rate_sp[:] = [1.0, 0.0, 0.0]
-    t = 0.0
-    while p.x[10] < 0.632 and t < 0.5:
-        p.advance(0.001)
-        t += 0.001
-    assert 0.075 < t < 0.105, t
+    assert s.sim.rate_bandwidth_1_s == SIH_RATE_BANDWIDTH_1_S
+    assert s.sim.setpoint_delay_s == SIH_SETPOINT_DELAY_S
+    sim = Simulation(s, load_world("empty"), seed=0)
+    ap = sim.autopilot
+    ap.arm(0.0)
+    ap.takeoff(0.0, 1.5)
+    t0 = _fly(ap, 0.0, 4.0, dt=0.004)
+    hover = ap.hover_thrust_norm
+    ap.set_rates(t0, np.zeros(3), hover)
+    assert ap.set_offboard(t0) == CommandResult.ACCEPTED
+    t0 = _fly(ap, t0, t0 + 0.5, dt=0.004, rates=(0.0, 0.0, 0.0, hover))
+    t, w_at_dead = t0, None
+    while ap.plant.x[10] < 0.632 and t < t0 + 0.5:
+        t = _fly(ap, t, t + 0.001, dt=0.001, rates=(1.0, 0.0, 0.0, hover))
+        if w_at_dead is None and t - t0 >= SIH_SETPOINT_DELAY_S - 0.005:
+            w_at_dead = ap.plant.x[10]
+    assert w_at_dead is not None and abs(w_at_dead) < 0.05  # the dead time: nothing yet
+    assert 0.075 < t - t0 < 0.105, t - t0
