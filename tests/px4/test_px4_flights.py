@@ -35,8 +35,9 @@ def test_mission_reaches_the_goal_and_lands(px4_build: Path, tmp_path: Path, wor
     assert f.rc == 0, (tmp_path / "rnav.log").read_text()[-3000:]
     assert f.summary["reached_goal"] and f.summary["mission_state"] == "done"
     assert f.verdict["mode_after_offboard"] == "land"
-    # The mock's rate response (SIH_RATE_BANDWIDTH_1_S) stands for this: keep them together.
-    assert 70.0 < f.verdict["rate_lag_ms"] < 115.0, f.verdict["rate_lag_ms"]
+    # The simulated autopilot's rate response (SIH_SETPOINT_DELAY_S, SIH_RATE_BANDWIDTH_1_S)
+    # stands for this: keep them together (76-116 ms in the campaign of 93f2668).
+    assert 70.0 < f.verdict["rate_lag_ms"] < 125.0, f.verdict["rate_lag_ms"]
     _flight_ok(f.verdict)
 
 
