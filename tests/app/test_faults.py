@@ -84,8 +84,9 @@ def test_nmpc_over_budget_in_real_time_is_bridged() -> None:
     """The same fault on the wall clock: the steps really take 10 ms (time.sleep) and the
     budget is checked against the measured solve time. The simulator shares the 2 cores in
     real time, so a control loop stalled past runtime.setpoint_max_age_s may also end the
-    flight through the stale-setpoint guard (rnav stops commanding and lands): that is a
-    defined safe end too."""
+    flight through the stale-setpoint guard (rnav stops commanding and lands), or the
+    supervisor may abort it (once in a fresh clone's test run, 0 of 7 runs here): a defined safe
+    end, landing, is accepted too; a collision or a late reaction never is."""
     import dataclasses
 
     fault = dataclasses.replace(FAULTS["nmpc_slow"], realtime=True)
@@ -94,12 +95,12 @@ def test_nmpc_over_budget_in_real_time_is_bridged() -> None:
     assert not s["collided"]
     react = reaction_s(fault, res.recorder.events, _ap_events(res))
     assert react <= fault.max_reaction_s, react
-    if "setpoint_stale" in s["faults"]:
+    if s["mission_state"] == "aborted":
         ap = res.sim.autopilot
-        assert s["mission_state"] == "aborted"
-        assert ap.mode.value == "land" or (not ap.armed and ap.plant.on_ground), ap.mode.value
+        assert s["mission_reason"] or s["faults"], s
+        assert ap.mode.value == "land" or (not ap.armed and ap.plant.on_ground), (ap.mode.value, s["mission_reason"])
     else:
-        assert s["mission_state"] in fault.outcomes and s["reached_goal"]
+        assert s["mission_state"] in fault.outcomes and s["reached_goal"], (s["mission_state"], s["mission_reason"])
 
 
 def test_no_fault_no_response() -> None:
