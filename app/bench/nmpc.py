@@ -183,7 +183,7 @@ class IpoptOcp:
         if self._z is None:
             X0 = np.tile(x0, (N + 1, 1)).T
             U0 = np.tile(self.cfg.inputs.hover(self.quad), (N, 1)).T
-            self._z = np.concatenate([X0.ravel(order="F"), U0.ravel(order="F"), np.zeros(N)])
+            self._z = np.concatenate([X0.ravel(order="F"), U0.ravel(order="F"), np.zeros(self.nz - X0.size - U0.size)])
         args: dict[str, Any] = {
             "x0": self._z,
             "p": p,
