@@ -39,7 +39,7 @@ from app.core.control.detour import Detour, DetourConfig
 from app.core.control.fallback import BrakeController, stop_point, tracking_setpoint
 from app.core.control.latency import predict_state
 from app.core.control.nmpc import Nmpc, NmpcReference
-from app.core.control.output import attitude_thrust_setpoint, motor_setpoint, norm_to_thrust, rate_thrust_setpoint
+from app.core.control.output import attitude_thrust_setpoint, motor_setpoint, rate_thrust_setpoint, rates_input
 from app.core.control.trajectory import (
     MinJerkTrajectory,
     ReferenceTable,
@@ -634,18 +634,8 @@ class Runtime:
         if sp is not None and self._stop_reason is None:
             self._setpoint, self._setpoint_t = sp, now
             if isinstance(sp, RateThrustSetpoint):
-                ht = self.s.vehicle.hover_thrust or 0.5
                 self._cmd_t.append(now)
-                self._cmd_u.append(
-                    np.array(
-                        [
-                            norm_to_thrust(sp.thrust_norm, self.quad, ht),
-                            sp.roll_rate_rad_s,
-                            sp.pitch_rate_rad_s,
-                            sp.yaw_rate_rad_s,
-                        ]
-                    )
-                )
+                self._cmd_u.append(rates_input(sp, self.quad, self.s.vehicle.hover_thrust or 0.5))
         self._record(now, state, res, decision.action, sp, p_ref, pts)
         if state is not None:
             self._track_goal(now, state, pts)
@@ -656,9 +646,8 @@ class Runtime:
         effect (its age plus the dead time), under the commands already sent; else the estimate."""
         lat = self.s.vehicle.setpoint_latency_s
         x = state.as_vector()
-        if lat <= 0.0 or self.cfg.rate_tau_s is None or not self._cmd_t or not self._in_offboard:
-            return state.t_s, x
-        if self.s.drivers.mavsdk.setpoint_mode != "rates":
+        rates_sent = self.s.drivers.mavsdk.setpoint_mode == "rates" and self.cfg.rate_tau_s is not None
+        if lat <= 0.0 or not rates_sent or not self._cmd_t or not self._in_offboard:
             return state.t_s, x
         t1 = now + lat
         x1 = predict_state(

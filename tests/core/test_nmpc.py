@@ -354,7 +354,7 @@ def test_nu_floor() -> None:
 def test_rates_model_setpoint_is_the_first_rate_command(nmpc: Nmpc) -> None:
     """With the rates input model the autopilot is sent the plan's first rate command and
     collective thrust (the model already lets its rate loop lag behind it), not a predicted rate."""
-    from app.core.control.output import rate_thrust_setpoint
+    from app.core.control.output import rate_thrust_setpoint, rates_input
 
     nmpc.reset()
     x0 = np.zeros(13)
@@ -366,6 +366,7 @@ def test_rates_model_setpoint_is_the_first_rate_command(nmpc: Nmpc) -> None:
     np.testing.assert_allclose([sp.roll_rate_rad_s, sp.pitch_rate_rad_s, sp.yaw_rate_rad_s], r.u0[1:4])
     assert abs(sp.roll_rate_rad_s) > 0.1  # it does command a rate toward the target
     assert sp.thrust_norm == pytest.approx(0.5 * r.u0[0] / (nmpc.quad.mass_kg * 9.81))
+    np.testing.assert_allclose(rates_input(sp, nmpc.quad, 0.5), r.u0)  # what the latency history keeps
     # the plan's rates lag the command as the first-order loop does (node 1 is partway)
     tau = nmpc.cfg.rate_tau_s[0]
     expect = r.u0[1] * (1 - math.exp(-nmpc.cfg.dt_s / tau))

@@ -63,6 +63,19 @@ def rate_thrust_setpoint(
     )
 
 
+def rates_input(sp: RateThrustSetpoint, params: QuadParams, hover_thrust: float) -> FloatArray:
+    """(4,) the ``rates`` model's input a rates setpoint commands: [collective thrust N, body
+    rates FRD rad/s] (the inverse of :func:`rate_thrust_setpoint` for that model)."""
+    return np.array(
+        [
+            norm_to_thrust(sp.thrust_norm, params, hover_thrust),
+            sp.roll_rate_rad_s,
+            sp.pitch_rate_rad_s,
+            sp.yaw_rate_rad_s,
+        ]
+    )
+
+
 def attitude_thrust_setpoint(
     t_s: float,
     res: NmpcResult,
