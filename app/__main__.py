@@ -202,7 +202,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
     if over:
         settings = settings.with_overrides({"service": over})
     try:
-        run(lambda clock: serve(settings, clock), lockstep=False)
+        run(
+            lambda clock: serve(settings, clock),
+            lockstep=False,
+            switch_interval_s=settings.runtime.gil_switch_interval_s,
+            background_nice=settings.runtime.background_nice,
+        )
     except ServiceConfigError as e:
         print(f"rnav serve: {e}", file=sys.stderr)
         return 2

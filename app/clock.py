@@ -13,10 +13,17 @@ modelled latency can be charged to the simulated clock.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import contextvars
+import functools
+import os
 import selectors
+import sys
+import threading
 import time
 from collections.abc import Callable, Coroutine
-from typing import Any, TypeVar
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Literal, TypeVar
 
 T = TypeVar("T")
 
@@ -71,17 +78,37 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         self._vtime += dt
 
 
+Lane = Literal["control", "background"]
+
+
+def _lower_priority(nice: int) -> None:
+    """Thread initializer: raise this thread's nice value (Linux schedules threads one by one)."""
+    if nice > 0 and hasattr(os, "setpriority"):
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+
+
 class Clock:
-    """Time and sleeping for the runtime (wraps the running loop's clock).
+    """Time, sleeping and offloaded work for the runtime (wraps the running loop's clock).
 
     Parameters
     ----------
     lockstep : True when running on :class:`VirtualTimeLoop`.
+    background_nice : on wall-clock time, the nice value of the threads that run the
+        ``background`` lane (perception, the pose camera): the scheduler then gives the
+        control step, the event loop (setpoint stream, telemetry) and the autopilot the cores
+        first. 0 = same priority. Raising a thread's nice needs no privilege.
+
+    Offloaded work runs in one of two lanes, each its own thread pool: ``control`` (one
+    thread, the process's priority: the NMPC step) and ``background`` (two threads at
+    ``background_nice``). A control step never queues behind a frame.
     """
 
-    def __init__(self, lockstep: bool = False) -> None:
+    def __init__(self, lockstep: bool = False, background_nice: int = 0) -> None:
         self.lockstep = lockstep
+        self.background_nice = background_nice
         self._wall0 = time.perf_counter()
+        self._pools: dict[str, ThreadPoolExecutor] = {}
 
     def now(self) -> float:
         """Seconds on the runtime clock (monotonic, or simulated)."""
@@ -95,28 +122,74 @@ class Clock:
     async def sleep(self, dt_s: float) -> None:
         await asyncio.sleep(max(dt_s, 0.0))
 
-    async def offload(self, fn: Callable[..., T], *args: Any, sim_latency_s: float = 0.0) -> T:
-        """Run ``fn(*args)`` off the event loop (thread) or, lock-step, inline plus a modelled latency."""
+    def _pool(self, lane: Lane) -> ThreadPoolExecutor:
+        pool = self._pools.get(lane)
+        if pool is None:
+            if lane == "control":
+                pool = ThreadPoolExecutor(1, thread_name_prefix="rnav-control")
+            else:
+                pool = ThreadPoolExecutor(
+                    2,
+                    thread_name_prefix="rnav-background",
+                    initializer=_lower_priority,
+                    initargs=(self.background_nice,),
+                )
+            self._pools[lane] = pool
+        return pool
+
+    async def offload(
+        self, fn: Callable[..., T], *args: Any, sim_latency_s: float = 0.0, lane: Lane = "background"
+    ) -> T:
+        """Run ``fn(*args)`` off the event loop (a thread of ``lane``) or, lock-step, inline plus
+        a modelled latency (s)."""
         if self.lockstep:
             out = fn(*args)
             if sim_latency_s > 0:
                 await asyncio.sleep(sim_latency_s)
             return out
-        return await asyncio.to_thread(fn, *args)
+        loop = asyncio.get_running_loop()
+        ctx = contextvars.copy_context()
+        return await loop.run_in_executor(self._pool(lane), functools.partial(ctx.run, fn, *args))
+
+    def shutdown(self) -> None:
+        """Stop the lanes' threads (after the loop has finished)."""
+        for pool in self._pools.values():
+            pool.shutdown(wait=False, cancel_futures=True)
+        self._pools.clear()
 
     def wall_elapsed_s(self) -> float:
         return time.perf_counter() - self._wall0
 
 
-def run(main: Callable[[Clock], Coroutine[Any, Any, T]], lockstep: bool) -> T:
-    """Run ``main(clock)`` to completion on a fresh loop of the right kind."""
+def run(
+    main: Callable[[Clock], Coroutine[Any, Any, T]],
+    lockstep: bool,
+    switch_interval_s: float | None = None,
+    background_nice: int = 0,
+) -> T:
+    """Run ``main(clock)`` to completion on a fresh loop of the right kind.
+
+    ``switch_interval_s``: on wall-clock time, Python's thread switch interval for the run
+    (``sys.setswitchinterval``; restored after). A thread that wants the GIL waits up to this
+    long for one running Python code to hand it over: the control step, offloaded to a
+    worker thread beside perception and the pose camera, must not wait Python's default 5 ms.
+    ``background_nice``: see :class:`Clock`.
+    """
     loop: asyncio.AbstractEventLoop = VirtualTimeLoop() if lockstep else asyncio.new_event_loop()
+    old_interval = sys.getswitchinterval()
+    if not lockstep and switch_interval_s is not None:
+        sys.setswitchinterval(switch_interval_s)
     try:
         asyncio.set_event_loop(loop)
-        return loop.run_until_complete(main(Clock(lockstep)))
+        clock = Clock(lockstep, background_nice)
+        try:
+            return loop.run_until_complete(main(clock))
+        finally:
+            clock.shutdown()
     finally:
         try:
             loop.run_until_complete(loop.shutdown_asyncgens())
         finally:
             asyncio.set_event_loop(None)
             loop.close()
+            sys.setswitchinterval(old_interval)

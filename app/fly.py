@@ -152,7 +152,12 @@ def fly(
                 await cam.stop()
             await fc.close()
 
-    outcome = run(main, lockstep=False)
+    outcome = run(
+        main,
+        lockstep=False,
+        switch_interval_s=settings.runtime.gil_switch_interval_s,
+        background_nice=settings.runtime.background_nice,
+    )
     wall = time.perf_counter() - wall0
     rec.meta.update(
         rnav_version=__version__,

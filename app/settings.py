@@ -360,6 +360,21 @@ class RuntimeSettings(_Strict):
     detour_stall_s: float = Field(1.0, gt=0, description="stopped this long in front of an obstacle: detour, s")
     landed_timeout_s: float = Field(30.0, gt=0)
     watchdog_rate_hz: float = Field(20.0, gt=0)
+    gil_switch_interval_s: float = Field(
+        0.0005,
+        gt=0,
+        le=0.005,
+        description="Python's thread switch interval in real-time runs (sys.setswitchinterval; Python's "
+        "default 5 ms is longer than the NMPC's 4 ms budget: a control step waiting for the GIL held by "
+        "perception or the pose camera waited that long), s",
+    )
+    background_nice: int = Field(
+        10,
+        ge=0,
+        le=19,
+        description="real-time runs: nice value of the threads that run perception and the pose camera "
+        "(the NMPC step, the setpoint stream and the autopilot get the cores first); 0 = no difference",
+    )
 
 
 # --------------------------------------------------------------------------- drivers

@@ -124,7 +124,12 @@ def fly_simulated(
             await camera.stop()
             await drone.close()
 
-    outcome = run(main, lockstep=not realtime)
+    outcome = run(
+        main,
+        lockstep=not realtime,
+        switch_interval_s=settings.runtime.gil_switch_interval_s,
+        background_nice=settings.runtime.background_nice,
+    )
     wall = time.perf_counter() - wall0
     goal = mission.path_m()[-1]
     rec.meta.update(

@@ -39,6 +39,32 @@ def test_lockstep_offload_charges_the_modelled_latency() -> None:
     assert run(main, lockstep=True) == (5, pytest.approx(0.019))
 
 
+def test_wall_clock_offload_runs_each_lane_on_its_own_threads_at_its_priority() -> None:
+    """The NMPC's lane keeps the process's nice value; perception and the pose camera run
+    niced, on other threads, so a control step never queues behind a frame; the switch
+    interval holds for the run only."""
+    import os
+    import sys
+    import threading
+
+    def who() -> tuple[str, int]:
+        return threading.current_thread().name, os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    before = sys.getswitchinterval()
+
+    async def main(clock: Clock) -> tuple[tuple[str, int], tuple[str, int], float]:
+        control = await clock.offload(who, lane="control")
+        background = await clock.offload(who)
+        return control, background, sys.getswitchinterval()
+
+    control, background, interval = run(main, lockstep=False, switch_interval_s=0.0005, background_nice=7)
+    assert control[0].startswith("rnav-control") and control[1] == base
+    assert background[0].startswith("rnav-background") and background[1] == min(base + 7, 19)
+    assert interval == pytest.approx(0.0005)
+    assert sys.getswitchinterval() == pytest.approx(before)
+
+
 def test_lockstep_reports_a_deadlock_instead_of_hanging() -> None:
     async def main(clock: Clock) -> None:
         await asyncio.Event().wait()  # nothing will ever set it, and no timer is pending

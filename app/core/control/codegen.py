@@ -134,7 +134,9 @@ class CompiledFunction:
     def __init__(self, so_path: Path, fn: ca.Function) -> None:
         self.name = fn.name()
         try:
-            self._lib = ctypes.CDLL(str(so_path))
+            # PyDLL keeps the GIL through the call (CDLL releases it): a control step must
+            # not wait for it back from perception's threads (see condensing.condense).
+            self._lib = ctypes.PyDLL(str(so_path))
             self._f = getattr(self._lib, self.name)
         except (OSError, AttributeError) as e:
             raise CodegenError(self.name, "load", str(e)) from e

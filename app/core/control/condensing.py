@@ -32,7 +32,10 @@ NX, NU = 13, 4
 BIG = 1e30
 
 
-@nb.njit(cache=True, nogil=True)
+# The control path's kernels keep the GIL (nogil=False): a step that handed it over
+# to perception's Python threads at every kernel waited for it back each time, and over
+# a handful of kernels that was most of a 4 ms budget on 2 loaded cores.
+@nb.njit(cache=True, nogil=False)
 def condense(
     X,
     A,
@@ -249,7 +252,7 @@ def condense(
                 bu[nz + row1] = BIG
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=False)
 def expand(X, G, dz, u_guess, u_lo, u_hi, pts, n_pts, r2, Amat, bl, bu, x_pred, u_new):  # pragma: no cover
     """After the QP: ``u_new = clip(u + dz, u_lo, u_hi)``, ``x_pred`` (N+1, 13) = rollout + G dz.
 

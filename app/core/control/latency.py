@@ -22,7 +22,7 @@ from app.core.control.quad_model import GRAVITY_M_S2, InputModel, QuadParams
 from app.core.types import FloatArray
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=False)  # keeps the GIL: see condensing.condense
 def _deriv(x, u, mass, tau, drag, out):  # pragma: no cover - compiled
     # quad_model's rates input model: u = [collective thrust N, body-rate command rad/s].
     qw, qx, qy, qz = x[6], x[7], x[8], x[9]
@@ -41,7 +41,7 @@ def _deriv(x, u, mass, tau, drag, out):  # pragma: no cover - compiled
     out[12] = (u[3] - wz) / tau[2]
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=False)  # keeps the GIL: see condensing.condense
 def _predict(x0, t0, t1, cmd_t, cmd_u, n_cmd, dead, u_default, mass, tau, drag, max_step):  # pragma: no cover
     x = x0.copy()
     k1, k2, k3, k4, xt = np.empty(13), np.empty(13), np.empty(13), np.empty(13), np.empty(13)
