@@ -539,6 +539,10 @@ class Runtime:
                 jump = float(np.linalg.norm(state.p_world_m - predicted))
             self._prev_state = state
         pilot = self._in_offboard and status.mode not in (FlightMode.OFFBOARD,) and self._stop_reason is None
+        # The NMPC runs only while rnav commands (or is about to): during the autopilot's own
+        # landing it would be unused, and below the ground barrier's floor its QP iterates
+        # hundreds of times for no plan (most of the over-budget steps of the PX4 flights).
+        commanding = (self._in_offboard or self.state == MissionState.STARTING_OFFBOARD) and self._stop_reason is None
         res: NmpcResult | None = None
         baseline_sp: Setpoint | None = None
         pts = np.zeros((0, 3))
@@ -555,25 +559,28 @@ class Runtime:
             if self.s.nmpc.adaptive_weights:
                 nu = sigmoid_nu(min_ttc, self.s.nmpc.sigmoid_a, self.s.nmpc.sigmoid_b, self.s.nmpc.nu_min)
             ref, p_ref = self._reference(now, state, pts)
-            if self.s.runtime.controller != "nmpc":
+            if not commanding:
+                pass  # the autopilot flies (take-off, its landing): no step to solve
+            elif self.s.runtime.controller != "nmpc":
                 # The baselines propose a setpoint; the supervisor decides for them as for the NMPC.
                 res, baseline_sp = self._baseline_step(now, state, pts, p_ref, nu)
             else:
                 lat = self.nmpc_latency_s
                 t_plan, x_plan = self._planning_state(now, state)
-                res = await self.clock.offload(self.nmpc.step, t_plan, x_plan, ref, nu, pts, sim_latency_s=lat)
+                res = await self.clock.offload(
+                    self.nmpc.step, t_plan, x_plan, ref, nu, pts, sim_latency_s=lat, lane="control"
+                )
             # Over budget: too late to fly. Lock-step, the step's time is the modelled one.
-            took_ms = self.nmpc_latency_s * 1e3 if self.clock.lockstep else res.solve_ms
-            if res.ok and took_ms > self.s.nmpc.budget_ms:
+            took_ms = self.nmpc_latency_s * 1e3 if self.clock.lockstep else math.inf if res is None else res.solve_ms
+            if res is not None and res.ok and took_ms > self.s.nmpc.budget_ms:
                 res = dataclasses.replace(res, status=NmpcStatus.QP_FAILED)
         else:
             p_ref = np.full(3, math.nan)
         if res is not None and res.ok and not (np.isfinite(res.u0).all() and np.isfinite(res.x_pred).all()):
             res = dataclasses.replace(res, status=NmpcStatus.QP_FAILED)  # a non-finite solution is no solution
-        ok = res is not None and res.ok
-        if res is not None and (self._in_offboard or self.state == MissionState.STARTING_OFFBOARD):
-            # Only while rnav commands: during the autopilot's landing the vehicle goes below
-            # the ground barrier's floor and the (unused) NMPC has no feasible plan.
+        # Not commanding, nothing was solved and nothing failed.
+        ok = res.ok if res is not None else not commanding and state is not None and state.is_finite()
+        if res is not None:
             self._episode("nmpc_failed", not ok, f"NMPC step failed ({res.status.name}, {res.solve_ms:.1f} ms)")
         self._fail_streak = 0 if ok else self._fail_streak + 1
         decision = decide(
