@@ -148,8 +148,11 @@ def _unwrap_net(ctx: FaultContext) -> None:
 
 
 # --------------------------------------------------------------------------- NMPC
-def _wrap_nmpc(kind: str) -> Callable[[FaultContext], None]:
+def _wrap_nmpc(kind: str, slow_ms: float | None = None) -> Callable[[FaultContext], None]:
+    """``slow``: each step takes ``slow_ms`` (default 1.5x ``nmpc.late_ms``: too late to fly)."""
+
     def apply(ctx: FaultContext) -> None:
+        extra_ms = 1.5 * ctx.rt.s.nmpc.late_ms if slow_ms is None else slow_ms
         nmpc = ctx.rt.nmpc
         ctx.saved["step"] = nmpc.step
         inner = nmpc.step
@@ -161,14 +164,14 @@ def _wrap_nmpc(kind: str) -> Callable[[FaultContext], None]:
             if kind == "nan":
                 return dataclasses.replace(res, u0=np.full_like(res.u0, np.nan))
             if kind == "slow" and not ctx.clock.lockstep:
-                time.sleep(2.5 * ctx.rt.s.nmpc.budget_ms / 1e3)
-                return dataclasses.replace(res, solve_ms=res.solve_ms + 2.5 * ctx.rt.s.nmpc.budget_ms)
+                time.sleep(extra_ms / 1e3)
+                return dataclasses.replace(res, solve_ms=res.solve_ms + extra_ms)
             return res
 
         nmpc.step = broken
         if kind == "slow" and ctx.clock.lockstep:  # each step takes that long on the simulated clock
             ctx.saved["latency"] = ctx.rt.nmpc_latency_s
-            ctx.rt.nmpc_latency_s = 2.5 * ctx.rt.s.nmpc.budget_ms / 1e3
+            ctx.rt.nmpc_latency_s = extra_ms / 1e3
 
     return apply
 
@@ -377,9 +380,9 @@ FAULTS: dict[str, Fault] = {
         ),
         Fault(
             "nmpc_slow",
-            "every NMPC step takes 2.5x its budget for 0.5 s (charged to the simulated clock; "
+            "every NMPC step takes 1.5x nmpc.late_ms for 0.5 s (charged to the simulated clock; "
             "tests/app/test_faults.py also flies it in real time)",
-            "a step over budget is a failed step: bridge, then brake; resume",
+            "a step too late to fly is a failed step: bridge, then brake; resume",
             ("action:bridge",),
             ("done",),
             _wrap_nmpc("slow"),

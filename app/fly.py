@@ -199,7 +199,8 @@ def realtime_figures(rec: FlightRecorder, outcome: Outcome, settings: Settings) 
     """How the loops kept time in a wall-clock flight (the figures the PX4 runs report).
 
     ``setpoint_gap_ms``: gaps between the setpoints sent in offboard (p50, p99, p99.9, max);
-    ``nmpc_over_budget``: the fraction of NMPC steps slower than ``nmpc.budget_ms``;
+    ``nmpc_over_budget``: the fraction of NMPC steps slower than ``nmpc.budget_ms`` (flown up to
+    ``nmpc.late_ms``); ``nmpc_late``: the fraction slower than ``late_ms`` (not flown, bridged);
     ``bridged_sends``: setpoints the streamer bridged (the last prediction, shifted).
     """
     import numpy as np
@@ -217,6 +218,7 @@ def realtime_figures(rec: FlightRecorder, outcome: Outcome, settings: Settings) 
         "setpoint_gap_ms": {"p50": q(50), "p99": q(99), "p99.9": q(99.9), "max": q(100)},
         "nmpc_steps": len(ms),
         "nmpc_over_budget": round(float((ms > settings.nmpc.budget_ms).mean()), 5) if len(ms) else None,
+        "nmpc_late": round(float((ms > settings.nmpc.late_ms).mean()), 5) if len(ms) else None,
         "nmpc_ms_p99": round(float(np.percentile(ms, 99)), 2) if len(ms) else None,
         "bridged_sends": outcome.bridged_sends,
     }

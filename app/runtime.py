@@ -570,9 +570,10 @@ class Runtime:
                 res = await self.clock.offload(
                     self.nmpc.step, t_plan, x_plan, ref, nu, pts, sim_latency_s=lat, lane="control"
                 )
-            # Over budget: too late to fly. Lock-step, the step's time is the modelled one.
+            # Too late to fly (nmpc.late_ms; over budget_ms only counts). Lock-step, the
+            # step's time is the modelled one.
             took_ms = self.nmpc_latency_s * 1e3 if self.clock.lockstep else math.inf if res is None else res.solve_ms
-            if res is not None and res.ok and took_ms > self.s.nmpc.budget_ms:
+            if res is not None and res.ok and took_ms > self.s.nmpc.late_ms:
                 res = dataclasses.replace(res, status=NmpcStatus.QP_FAILED)
         else:
             p_ref = np.full(3, math.nan)

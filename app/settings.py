@@ -295,12 +295,24 @@ class NmpcSettings(_Strict):
         description="attitude setpoints (and the motors model's rates) are the prediction's this far ahead, s "
         "(dt = 'next state')",
     )
-    budget_ms: float = Field(4.0, gt=0, description="a step slower than this counts as a failed step, ms")
+    budget_ms: float = Field(
+        4.0, gt=0, description="the real-time target: a step slower than this counts as over budget (reported), ms"
+    )
+    late_ms: float = Field(
+        15.0,
+        gt=0,
+        description="a step slower than this is too late to fly: a failed step, bridged by the previous plan, ms. "
+        "Between budget_ms and this the result is flown: it plans from the state predicted "
+        "vehicle.setpoint_latency_s ahead, and a fresh plan a few ms late beats the stale one (against PX4 SIH "
+        "the slow steps were the softened QPs of hard avoidance, exactly when the old plan is wrong)",
+    )
 
     @model_validator(mode="after")
     def _ceiling_above_floor(self) -> NmpcSettings:
         if self.max_altitude_m is not None and self.max_altitude_m <= self.min_altitude_m:
             raise ValueError("max_altitude_m must be greater than min_altitude_m")
+        if self.late_ms < self.budget_ms:
+            raise ValueError("late_ms must be at least budget_ms")
         return self
 
 

@@ -109,7 +109,8 @@ class Flight:
             f"ground={v.get('on_ground_offboard_s', math.nan):.2f} s "
             f"clear={v.get('min_clearance_m', math.nan):.2f} m disarmed={v.get('ended_disarmed')} "
             f"after={v.get('mode_after_offboard')} fs={v.get('failsafe_after_last_setpoint_s', math.nan):.3f} s "
-            f"over_budget={rt.get('nmpc_over_budget')} gap_p99.9={gap} ms bridged={rt.get('bridged_sends')} "
+            f"over_budget={rt.get('nmpc_over_budget')} late={rt.get('nmpc_late')} "
+            f"gap_p99.9={gap} ms bridged={rt.get('bridged_sends')} "
             f"disarm_after_rnav={self.disarm_after_rnav_s}"
         )
 
@@ -212,6 +213,7 @@ def aggregate(flights: list[Flight]) -> dict[str, Any]:
     rts = [f.summary.get("realtime") or {} for f in flights]
     steps = sum(r.get("nmpc_steps") or 0 for r in rts)
     over = sum((r.get("nmpc_over_budget") or 0.0) * (r.get("nmpc_steps") or 0) for r in rts)
+    late = sum((r.get("nmpc_late") or 0.0) * (r.get("nmpc_steps") or 0) for r in rts)
     gaps = [(r.get("setpoint_gap_ms") or {}).get("p99.9") for r in rts]
     gaps = [g for g in gaps if g is not None]
     return {
@@ -225,6 +227,7 @@ def aggregate(flights: list[Flight]) -> dict[str, Any]:
         "on_ground_offboard_s": sum(v or 0.0 for v in vals("on_ground_offboard_s")),
         "min_true_clearance_m": min((v for v in vals("min_clearance_m") if v is not None), default=None),
         "nmpc_over_budget": over / steps if steps else None,
+        "nmpc_late": late / steps if steps else None,
         "setpoint_gap_p99_9_ms_worst": max(gaps, default=None),
         "height_offset_at_arming_m": [round(v, 2) for v in vals("height_estimate_offset_at_arming_m") if v is not None],
     }

@@ -80,6 +80,23 @@ def test_fault_gets_its_defined_response(name: str) -> None:
 
 
 @pytest.mark.slow
+def test_a_step_over_budget_but_not_late_is_flown() -> None:
+    """nmpc.late_ms, not budget_ms, decides what is flown: steps of 8 ms (twice the 4 ms
+    budget, charged to the simulated clock) are flown as they come, never bridged or failed."""
+    import dataclasses
+
+    from app.faults import _wrap_nmpc
+
+    d = Settings().nmpc
+    assert d.budget_ms < 8.0 < d.late_ms
+    fault = dataclasses.replace(FAULTS["nmpc_slow"], apply=_wrap_nmpc("slow", slow_ms=8.0), safe=())
+    res = _fly(fault)
+    actions = [e["detail"] for e in res.recorder.events if e["kind"] == "action"]
+    assert not any("bridge" in a for a in actions), actions
+    assert "nmpc_failed" not in res.summary["faults"], res.summary["faults"]
+    assert res.summary["mission_state"] == "done" and res.summary["reached_goal"]
+
+
 def test_nmpc_over_budget_in_real_time_is_bridged() -> None:
     """The same fault on the wall clock: the steps really take 10 ms (time.sleep) and the
     budget is checked against the measured solve time. The simulator shares the 2 cores in
