@@ -108,7 +108,7 @@ class Clock:
         self.lockstep = lockstep
         self.background_nice = background_nice
         self._wall0 = time.perf_counter()
-        self._pools: dict[str, ThreadPoolExecutor] = {}
+        self._pools: dict[Lane, ThreadPoolExecutor] = {}
 
     def now(self) -> float:
         """Seconds on the runtime clock (monotonic, or simulated)."""

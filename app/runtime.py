@@ -572,15 +572,16 @@ class Runtime:
                 )
             # Too late to fly (nmpc.late_ms; over budget_ms only counts). Lock-step, the
             # step's time is the modelled one.
-            took_ms = self.nmpc_latency_s * 1e3 if self.clock.lockstep else math.inf if res is None else res.solve_ms
-            if res is not None and res.ok and took_ms > self.s.nmpc.late_ms:
-                res = dataclasses.replace(res, status=NmpcStatus.QP_FAILED)
+            if res is not None and res.ok:
+                took_ms = self.nmpc_latency_s * 1e3 if self.clock.lockstep else res.solve_ms
+                if took_ms > self.s.nmpc.late_ms:
+                    res = dataclasses.replace(res, status=NmpcStatus.QP_FAILED)
         else:
             p_ref = np.full(3, math.nan)
         if res is not None and res.ok and not (np.isfinite(res.u0).all() and np.isfinite(res.x_pred).all()):
             res = dataclasses.replace(res, status=NmpcStatus.QP_FAILED)  # a non-finite solution is no solution
         # Not commanding, nothing was solved and nothing failed.
-        ok = res.ok if res is not None else not commanding and state is not None and state.is_finite()
+        ok = res.ok if res is not None else (not commanding and state is not None and state.is_finite())
         if res is not None:
             self._episode("nmpc_failed", not ok, f"NMPC step failed ({res.status.name}, {res.solve_ms:.1f} ms)")
         self._fail_streak = 0 if ok else self._fail_streak + 1
