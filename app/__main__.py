@@ -316,6 +316,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
             only[field] = [float(v) for v in vals.split(",")] if field == "speeds" else vals.split(",")
         run_f(args.json, args.out, args.workers, quick=args.quick, seeds=args.seeds, only=only, base_config=args.config)
         return 0
+    if args.what == "golden":
+        from app.bench.golden import run as run_g
+
+        out = args.out if args.out != "out/bench/flights" else "out/bench/golden"
+        return run_g(Path(out), Path(args.check) if args.check else None, only=1 if args.quick else None)
     if args.what == "faults":
         from app.bench.faults import run as run_faults
 
@@ -448,8 +453,11 @@ def build_parser() -> argparse.ArgumentParser:
     pd.set_defaults(func=cmd_perception)
 
     b = sub.add_parser("bench", help="benchmarks (print a table, write JSON)")
-    b.add_argument("what", choices=["render", "perception", "nmpc", "flights", "faults"], help="which benchmark")
+    b.add_argument(
+        "what", choices=["render", "perception", "nmpc", "flights", "faults", "golden"], help="which benchmark"
+    )
     b.add_argument("--quick", action="store_true", help="a small subset (CI smoke test)")
+    b.add_argument("--check", default=None, help="golden: compare against this golden.json (exit 1 if any differs)")
     b.add_argument("--no-network", action="store_true", help="perception: skip the depth-network timings")
     b.add_argument("--json", default=None, help="write the figures to this JSON file")
     b.add_argument("--frames", type=int, default=300, help="render: frames per world")

@@ -21,12 +21,10 @@ Loops (each sleeps to absolute deadlines, each input carries its time stamp):
 from __future__ import annotations
 
 import asyncio
-import collections
 import contextlib
 import dataclasses
 import logging
 import math
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -34,40 +32,24 @@ from typing import Any
 import numpy as np
 
 from app.clock import Clock
-from app.core.control.baselines import CbfQpFilter
-from app.core.control.detour import Detour, DetourConfig
-from app.core.control.fallback import BrakeController, stop_point, tracking_setpoint
+from app.core.control.fallback import BrakeController
 from app.core.control.latency import predict_state
-from app.core.control.nmpc import Nmpc, NmpcReference
-from app.core.control.output import attitude_thrust_setpoint, motor_setpoint, rate_thrust_setpoint, rates_input
-from app.core.control.trajectory import (
-    MinJerkTrajectory,
-    ReferenceTable,
-    TrajectoryError,
-    progress_times,
-)
-from app.core.control.weights import sigmoid_nu
-from app.core.geometry import quat_to_euler
+from app.core.control.nmpc import Nmpc
 from app.core.perception.completion import CompletionConfig
 from app.core.perception.depth_net import DepthNet
 from app.core.perception.pipeline import Perception, PerceptionConfig
 from app.core.perception.ttc import RiskMemory, SelectorConfig
 from app.core.state_history import StateHistory
-from app.core.types import (
-    FlightMode,
-    NmpcResult,
-    NmpcStatus,
-    PerceptionResult,
-    RateThrustSetpoint,
-    RgbdFrame,
-    Setpoint,
-    VehicleState,
-)
+from app.core.types import FlightMode, PerceptionResult, RateThrustSetpoint, RgbdFrame, Setpoint, VehicleState
+from app.flight.build import build_control_step
+from app.flight.control import CommandKind, ControlStep, StepContext, StepReport
+from app.flight.reference import Reference
+from app.flight.requests import Requests
 from app.mission import Mission, MissionState
 from app.preflight import ensure_autopilot, read_hover_thrust
 from app.record import FlightRecorder
 from app.settings import Settings
-from app.supervisor import Action, Inputs, Limits, decide, goal_blocked
+from app.supervisor import Action, GoalProgress, MissionLimits, mission_verdict
 from drivers.aio import Timeout, wait_timeout
 from drivers.base import FlightController, FlightControllerError, RgbdCamera
 
@@ -217,47 +199,28 @@ class Runtime:
             keep_near_m=settings.perception.point_keep_near_m,
         )
         self.history = StateHistory(1.0)
-        self.detour = Detour(
-            DetourConfig(offset_m=settings.runtime.detour_offset_m, stall_s=settings.runtime.detour_stall_s)
-        )
         # The hover thrust is the autopilot's (MPC_THR_HOVER, read before arming) unless pinned;
         # the brake is built again with it then.
         self.brake = self._brake_for(settings.vehicle.hover_thrust or 0.5)
-        self._cbf_filter = CbfQpFilter(self.cfg.r_safe_m, self.cfg.cbf_lambda)
-        self.limits = Limits(
-            state_max_age_s=rt.state_max_age_s,
-            state_stop_age_s=rt.state_stop_age_s,
-            perception_hover_age_s=rt.perception_hover_age_s,
-            perception_land_age_s=rt.perception_land_age_s,
-            nmpc_fail_steps=rt.nmpc_fail_steps,
+        self.mission_limits = MissionLimits(
+            goal_blocked_s=rt.goal_blocked_s,
+            no_progress_s=rt.no_progress_s,
+            time_limit_s=mission.time_limit_s or settings.sim.time_limit_s,
+            r_safe_m=settings.vehicle.r_safe_m,
+            goal_radius_m=mission.goal_radius_m,
         )
         self.state = MissionState.IDLE
         self.outcome = Outcome(MissionState.IDLE)
+        self.req = Requests()
+        self.goal = GoalProgress(mission.path_m()[-1])
+        # Built after the take-off (:meth:`_start_control`), with the autopilot's hover thrust.
+        self.reference: Reference
+        self.ctl: ControlStep | None = None
         self._setpoint: Setpoint | None = None
         self._setpoint_t = -math.inf
         self._perception_t: float | None = None
-        self._last_frame_seq = 0
-        self._table: ReferenceTable | None = None
-        self._hold_point: np.ndarray | None = None
-        self._hold_yaw = 0.0
-        self._tau = 0.0
-        self._ref_speed_scale = 1.0
-        self._ref_accel = np.zeros(3)
-        self._last_result: NmpcResult | None = None
-        self._last_result_t = -math.inf
-        # Rates commands sent (t, [collective N, rates rad/s]), for the latency compensation.
-        self._cmd_t: collections.deque[float] = collections.deque(maxlen=64)
-        self._cmd_u: collections.deque[np.ndarray] = collections.deque(maxlen=64)
-        self._fail_streak = 0
-        self._action = Action.NORMAL
-        self._stop_reason: str | None = None
-        self._land_requested: str | None = None
-        self._brake_requested = False
         self._in_offboard = False
         self._tasks: list[asyncio.Task[Any]] = []
-        self._min_ttc = math.inf
-        self._n_points = 0
-        self._net_busy = False
         self._episodes: set[str] = set()
         self._empty_since: float | None = None
         self._blind_empty = False
@@ -266,12 +229,6 @@ class Runtime:
         self.net_latency_s = dn.simulated_latency_ms / 1e3 if net is not None and net.name == "simulated" else 0.0
         # Lock-step: the simulated time one NMPC step takes (0: instantaneous); faults change it.
         self.nmpc_latency_s = 0.0
-        self._prev_state: VehicleState | None = None
-        self._goal = mission.path_m()[-1]
-        self._best_goal_dist = math.inf
-        self._best_goal_t = 0.0
-        self._goal_blocked_t: float | None = None
-        self.reached_goal = False
         self.last_control_t: float | None = None
 
     # ------------------------------------------------------------------ helpers
@@ -395,77 +352,14 @@ class Runtime:
                 self._publish(frame, res.points_world(), "completed")
             self._fresh(frame, res, "completed")
 
-    # ------------------------------------------------------------------ reference
-    def _reference(self, now: float, state: VehicleState, pts: np.ndarray) -> tuple[NmpcReference, np.ndarray]:
-        N, dt = self.cfg.horizon_steps, self.cfg.dt_s
-        braking = self._action in (Action.BRAKE, Action.BRAKE_FALLBACK)
-        if self._table is not None and self.state == MissionState.FLYING and not braking:
-            # The reference is followed as a path from where the vehicle is along it, and
-            # re-accelerates from the vehicle's speed (see progress_times).
-            self._tau, ts, scale = progress_times(
-                self._table,
-                self._tau,
-                state.p_world_m,
-                state.v_world_m_s,
-                N,
-                dt,
-                self.mission.accel_max_m_s2,
-            )
-            xr, _ = self._table.lookup(ts)
-            xr[:, 3:6] *= scale[:, None]
-            if self.s.runtime.detour_offset_m > 0.0:
-                traj = self._table.traj
-                leg = traj.leg_at(self._tau)
-                shifts = self.detour.shifts
-                off = self.detour.update(
-                    now,
-                    state.p_world_m,
-                    state.v_world_m_s,
-                    traj.waypoints_m[leg + 1] - traj.waypoints_m[leg],
-                    pts,
-                )
-                if self.detour.shifts != shifts:
-                    self.rec.event(
-                        now,
-                        "detour",
-                        f"stopped by an obstacle: the reference steps {self.s.runtime.detour_offset_m:g} m "
-                        f"to the {self.detour.side} of the path",
-                    )
-                xr[:, 0:3] += off
-            xu, um = self._table.lookup(np.concatenate([[self._tau], ts[:-1]]))
-            ur = self.cfg.inputs.from_motors(um, xu[:, 10:13])
-            self._ref_speed_scale = float(scale[0])
-            # The re-acceleration the horizon plans, for the baselines' feed-forward (they see
-            # one node, not the horizon's ramp).
-            v_dir = xr[0, 3:6] / max(float(np.linalg.norm(xr[0, 3:6])), 1e-6)
-            self._ref_accel = self.mission.accel_max_m_s2 * v_dir if scale[0] < 1.0 else np.zeros(3)
-            return NmpcReference(xr, ur), xr[0, 0:3]
-        # Holding (before and after the mission's flight) or braking: to rest at the hold
-        # point (braking: the stop point ahead), the obstacles still constrained.
-        hold = self._hold_point if self._hold_point is not None else state.p_world_m
-        xr = np.zeros((N, 13))
-        xr[:, 0:3] = hold
-        cy, sy = math.cos(self._hold_yaw / 2), math.sin(self._hold_yaw / 2)
-        xr[:, 6] = cy
-        xr[:, 9] = sy
-        ur = np.tile(self.cfg.inputs.hover(self.quad), (N, 1))
-        return NmpcReference(xr, ur), hold
-
-    def _begin_hold(self, state: VehicleState, point: np.ndarray | None = None) -> None:
-        self._hold_point = state.p_world_m.copy() if point is None else np.asarray(point, float).copy()
-        self._hold_yaw = quat_to_euler(state.q_wxyz)[2]
-
     # ------------------------------------------------------------------ control
-    def _to_setpoint(self, now: float, res: NmpcResult) -> Setpoint:
-        mode = self.s.drivers.mavsdk.setpoint_mode
-        ht = self.s.vehicle.hover_thrust
-        look = self.s.nmpc.rate_lookahead_s
-        inputs = self.cfg.inputs
-        if mode == "attitude":
-            return attitude_thrust_setpoint(now, res, self.quad, ht, self.cfg.dt_s, look, inputs)
-        if mode == "motors":
-            return motor_setpoint(now, res, self.quad, inputs)
-        return rate_thrust_setpoint(now, res, self.quad, ht, self.cfg.dt_s, look, inputs)
+    def _start_control(self, state: VehicleState) -> None:
+        """The control step of this flight, from where the vehicle is after the take-off."""
+        self.ctl = build_control_step(
+            self.s, self.mission, self.quad, self.nmpc, self.memory, self.brake, self.rec.event, self._episode
+        )
+        self.reference = self.ctl.reference
+        self.reference.start(state)
 
     async def _control_loop(self) -> None:
         period = 1.0 / self.s.runtime.control_rate_hz
@@ -477,14 +371,14 @@ class Runtime:
             now = self.clock.now()
             if now - t_next > period:  # overran: do not try to catch up
                 t_next = now
-            await self._control_step(now, period)
+            await self._control_step(now)
             if self.progress is not None and now - last_progress >= 1.0:
                 last_progress = now
                 self._report_progress(now)
 
     def _report_progress(self, now: float) -> None:
         st = self.fc.state()
-        if st is None or self.progress is None:
+        if st is None or self.progress is None or self.ctl is None:
             return
         self.progress(
             Progress(
@@ -492,32 +386,32 @@ class Runtime:
                 self.state,
                 st.p_world_m.copy(),
                 float(np.linalg.norm(st.v_world_m_s)),
-                float(np.linalg.norm(st.p_world_m - self._goal)),
-                self._min_ttc,
-                self._n_points,
-                self._action.value,
+                float(np.linalg.norm(st.p_world_m - self.goal.goal_m)),
+                self.ctl.min_ttc_s,
+                self.ctl.n_points,
+                self.ctl.action.value,
             )
         )
 
     def stop(self, reason: str) -> None:
         """Stop the mission from outside (a supervisor, a benchmark): offboard stops, the autopilot holds."""
-        if self._stop_reason is None:
-            self._stop_reason = reason
+        if self.req.stop(reason):
             self._fault("stop", reason)
 
     def snapshot(self) -> dict[str, Any]:
         """What ``GET /status`` shows of a running mission (JSON-ready)."""
-        res = self._last_result
+        ctl = self.ctl
+        res = None if ctl is None else ctl.last_result
 
         def num(x: float) -> float | None:
             return round(float(x), 4) if x is not None and math.isfinite(x) else None
 
         return {
             "state": self.state.value,
-            "action": self._action.value,
-            "reached_goal": self.reached_goal,
-            "min_ttc_s": num(self._min_ttc),
-            "risk_points": self._n_points,
+            "action": Action.NORMAL.value if ctl is None else ctl.action.value,
+            "reached_goal": self.goal.reached,
+            "min_ttc_s": None if ctl is None else num(ctl.min_ttc_s),
+            "risk_points": 0 if ctl is None else ctl.n_points,
             "nmpc_ms": None if res is None else num(res.solve_ms),
             "nmpc_status": None if res is None else res.status.name,
             "perception_ms": num(self.rec.perception_ms[-1]) if self.rec.perception_ms else None,
@@ -525,257 +419,53 @@ class Runtime:
             "last_control_age_s": None if self.last_control_t is None else num(self.clock.now() - self.last_control_t),
         }
 
-    async def _control_step(self, now: float, period: float) -> None:
+    async def _control_step(self, now: float) -> None:
+        """One control step: the synchronous :class:`ControlStep`, its controller in the control
+        lane, and its command applied (the setpoint to stream, a landing or a stop asked for)."""
+        ctl = self.ctl
+        assert ctl is not None
         self.last_control_t = now
         state = self.fc.state()
         status = self.fc.status()
-        jump = 0.0
         if state is not None:
             self.history.add(state)
-            if self._prev_state is not None and state.t_s > self._prev_state.t_s:
-                predicted = self._prev_state.p_world_m + self._prev_state.v_world_m_s * (
-                    state.t_s - self._prev_state.t_s
-                )
-                jump = float(np.linalg.norm(state.p_world_m - predicted))
-            self._prev_state = state
-        pilot = self._in_offboard and status.mode not in (FlightMode.OFFBOARD,) and self._stop_reason is None
-        # The NMPC runs only while rnav commands (or is about to): during the autopilot's own
-        # landing it would be unused, and below the ground barrier's floor its QP iterates
-        # hundreds of times for no plan (most of the over-budget steps of the PX4 flights).
-        commanding = (self._in_offboard or self.state == MissionState.STARTING_OFFBOARD) and self._stop_reason is None
-        res: NmpcResult | None = None
-        baseline_sp: Setpoint | None = None
-        pts = np.zeros((0, 3))
-        if state is not None and state.is_finite():
-            frozen = self._action in (Action.BRAKE, Action.BRAKE_FALLBACK)
-            # While braking on stale perception the last obstacles stay constrained.
-            pts, min_ttc = self.memory.current(
-                now if not frozen else min(now, (self._perception_t or now) + self.s.perception.point_memory_s),
-                state.p_world_m,
-                state.v_world_m_s,
-            )
-            self._min_ttc, self._n_points = min_ttc, len(pts)
-            nu = 1.0
-            if self.s.nmpc.adaptive_weights:
-                nu = sigmoid_nu(min_ttc, self.s.nmpc.sigmoid_a, self.s.nmpc.sigmoid_b, self.s.nmpc.nu_min)
-            ref, p_ref = self._reference(now, state, pts)
-            if not commanding:
-                pass  # the autopilot flies (take-off, its landing): no step to solve
-            elif self.s.runtime.controller != "nmpc":
-                # The baselines propose a setpoint; the supervisor decides for them as for the NMPC.
-                res, baseline_sp = self._baseline_step(now, state, pts, p_ref, nu)
-            else:
-                lat = self.nmpc_latency_s
-                t_plan, x_plan = self._planning_state(now, state)
-                res = await self.clock.offload(
-                    self.nmpc.step, t_plan, x_plan, ref, nu, pts, sim_latency_s=lat, lane="control"
-                )
-            # Too late to fly (nmpc.late_ms; over budget_ms only counts). Lock-step, the
-            # step's time is the modelled one.
-            if res is not None and res.ok:
-                took_ms = self.nmpc_latency_s * 1e3 if self.clock.lockstep else res.solve_ms
-                if took_ms > self.s.nmpc.late_ms:
-                    res = dataclasses.replace(res, status=NmpcStatus.QP_FAILED)
-        else:
-            p_ref = np.full(3, math.nan)
-        if res is not None and res.ok and not (np.isfinite(res.u0).all() and np.isfinite(res.x_pred).all()):
-            res = dataclasses.replace(res, status=NmpcStatus.QP_FAILED)  # a non-finite solution is no solution
-        # Not commanding, nothing was solved and nothing failed.
-        ok = res.ok if res is not None else (not commanding and state is not None and state.is_finite())
-        if res is not None:
-            self._episode("nmpc_failed", not ok, f"NMPC step failed ({res.status.name}, {res.solve_ms:.1f} ms)")
-        self._fail_streak = 0 if ok else self._fail_streak + 1
-        decision = decide(
-            Inputs(
-                now_s=now,
-                state_t_s=None if state is None else state.t_s,
-                state_finite=state is not None and state.is_finite(),
-                state_jump_m=jump,
-                perception_t_s=self._perception_t,
-                nmpc_ok=ok,
-                nmpc_fail_streak=self._fail_streak,
-                link_ok=status.connected,
-                pilot_override=pilot,
-                brake_requested=self._brake_requested,
-            ),
-            self.limits,
+        # The controller runs only while rnav commands (or is about to): during the autopilot's
+        # own landing it would be unused, and below the ground barrier's floor the NMPC's QP
+        # iterates hundreds of times for no plan (most of the over-budget steps against PX4).
+        stopping = self.req.stopping
+        ctx = StepContext(
+            following=self.state == MissionState.FLYING,
+            commanding=(self._in_offboard or self.state == MissionState.STARTING_OFFBOARD) and not stopping,
+            in_offboard=self._in_offboard,
+            stopping=stopping,
+            brake_requested=self.req.braking,
+            perception_t_s=self._perception_t,
         )
-        if decision.action != self._action:
-            self.rec.event(
-                now,
-                "action",
-                f"{self._action.value}->{decision.action.value}",
-                reasons=list(decision.reasons),
-            )
-            if decision.action in (Action.BRAKE, Action.BRAKE_FALLBACK) and state is not None:
-                self.brake.reset()
-                self._begin_hold(state, self._stop_point(state))
-            elif decision.action == Action.BRIDGE:
-                self.brake.reset()  # if it brakes (nothing to bridge with), from where it is now
-            if (
-                self._action in (Action.BRAKE, Action.BRAKE_FALLBACK)
-                and decision.action == Action.NORMAL
-                and state is not None
-            ):
-                self._replan(state)
-            self._action = decision.action
-        sp: Setpoint | None = None
-        if decision.action == Action.STOP:
-            if self._stop_reason is None and self._in_offboard:
-                self._stop_reason = "; ".join(decision.reasons)
-                self._fault("stop", self._stop_reason)
-        elif decision.action == Action.LAND:
-            if self._land_requested is None and self._in_offboard:
-                self._land_requested = "; ".join(decision.reasons)
-                self._fault("land", self._land_requested)
-        elif decision.action == Action.BRAKE_FALLBACK and state is not None:
-            sp = self.brake.step(now, state)
-        elif decision.action == Action.BRIDGE:
-            if self._last_result is not None and now - self._last_result_t < 0.5:
-                sp = self._bridge(now)
-            elif state is not None:
-                sp = self.brake.step(now, state)
-        elif baseline_sp is not None and res is not None and res.ok:
-            sp = baseline_sp  # no prediction to bridge with: a baseline's failure brakes
-        elif res is not None and res.ok:
-            sp = self._to_setpoint(now, res)
-            self._last_result, self._last_result_t = res, now
-        if sp is not None and self._stop_reason is None:
-            self._setpoint, self._setpoint_t = sp, now
-            if isinstance(sp, RateThrustSetpoint):
-                self._cmd_t.append(now)
-                self._cmd_u.append(rates_input(sp, self.quad, self.s.vehicle.hover_thrust or 0.5))
-        self._record(now, state, res, decision.action, sp, p_ref, pts)
+        pending = ctl.prepare(now, state, status, ctx)
+        res = None
+        if pending.request is not None:
+            res = await self.clock.offload(ctl.solve, pending, sim_latency_s=self.nmpc_latency_s, lane="control")
+        # Lock-step, the step's time is the modelled one.
+        rep = ctl.conclude(pending, res, self.nmpc_latency_s * 1e3 if self.clock.lockstep else None)
+        cmd = rep.command
+        if cmd.kind == CommandKind.STOP and self._in_offboard and self.req.stop(cmd.reason):
+            self._fault("stop", cmd.reason)
+        elif cmd.kind == CommandKind.LAND and self._in_offboard and self.req.land(cmd.reason):
+            self._fault("land", cmd.reason)
+        if cmd.setpoint is not None and not self.req.stopping:
+            self._setpoint, self._setpoint_t = cmd.setpoint, now
+        self._record(now, state, rep)
         if state is not None:
-            self._track_goal(now, state, pts)
+            was = self.goal.reached
+            self.goal.update(now, state.p_world_m, rep.points_m, self.state == MissionState.FLYING, self.mission_limits)
+            if self.goal.reached and not was:
+                self.outcome.t_goal_s = now
 
-    def _planning_state(self, now: float, state: VehicleState) -> tuple[float, np.ndarray]:
-        """(time, state (13,)) the NMPC plans from: with ``vehicle.setpoint_latency_s`` and the
-        rates model sending rates, the estimate predicted to when this step's setpoint takes
-        effect (its age plus the dead time), under the commands already sent; else the estimate."""
-        lat = self.s.vehicle.setpoint_latency_s
-        x = state.as_vector()
-        rates_sent = self.s.drivers.mavsdk.setpoint_mode == "rates" and self.cfg.rate_tau_s is not None
-        if lat <= 0.0 or not rates_sent or not self._cmd_t or not self._in_offboard:
-            return state.t_s, x
-        t1 = now + lat
-        x1 = predict_state(
-            x, state.t_s, t1, np.fromiter(self._cmd_t, float), np.array(self._cmd_u), lat, self.quad, self.cfg.inputs
-        )
-        return t1, x1
-
-    def _baseline_step(
-        self, now: float, state: VehicleState, pts: np.ndarray, p_ref: np.ndarray, nu: float
-    ) -> tuple[NmpcResult, Setpoint]:
-        """The benchmark's baselines: tracking only, or tracking through a CBF-QP filter.
-
-        Returns the step's result (``QP_FAILED`` when the filter found no solution and fell
-        back to braking, so the supervisor counts it as a failed step) and the proposed setpoint;
-        the caller applies the supervisor's decision to it as to the NMPC's. While braking the
-        reference is the stop point at rest, as for the NMPC.
-        """
-        t0 = time.perf_counter()
-        braking = self._action in (Action.BRAKE, Action.BRAKE_FALLBACK)
-        if self._table is not None and self.state == MissionState.FLYING and not braking:
-            xr, _ = self._table.lookup(np.array([self._tau]))
-            v_ref = xr[0, 3:6] * self._ref_speed_scale
-            a_ref = self._table.accel(self._tau) + self._ref_accel
-            yaw = quat_to_euler(xr[0, 6:10])[2]
-        else:
-            v_ref, a_ref, yaw = np.zeros(3), np.zeros(3), self._hold_yaw
-        g = self.brake.gains
-        acc = a_ref + g.pos_1_s * g.vel_1_s * (p_ref - state.p_world_m) + g.vel_1_s * (v_ref - state.v_world_m_s)
-        filter_ok = True
-        if self.s.runtime.controller == "cbf_qp" and len(pts):
-            acc = self._cbf_filter.filter(state.p_world_m, state.v_world_m_s, acc, pts)
-            filter_ok = math.isfinite(self._cbf_filter.last_slack)
-        sp, _ = tracking_setpoint(
-            now, state, p_ref, v_ref, a_ref, yaw, self.quad, self.s.vehicle.hover_thrust, g, acc_override=acc
-        )
-        ms = (time.perf_counter() - t0) * 1e3
-        res = NmpcResult(
-            NmpcStatus.OK if filter_ok else NmpcStatus.QP_FAILED,
-            np.zeros(4),
-            np.zeros((2, 13)),
-            np.zeros((1, 4)),
-            self._cbf_filter.last_slack,
-            math.nan,
-            ms,
-            0,
-            nu,
-        )
-        return res, sp
-
-    def _replan(self, state: VehicleState) -> None:
-        """After a brake: a new min-jerk reference from where the vehicle is (near rest) along
-        the rest of the mission, so it accelerates smoothly instead of chasing the old one."""
-        if self._table is None or self.state != MissionState.FLYING:
-            return
-        m = self.mission
-        traj = self._table.traj
-        nxt = traj.waypoints_m[traj.leg_at(self._tau) + 1]
-        path = m.path_m()
-        j = next((k for k in range(1, len(path)) if np.allclose(path[k], nxt)), len(path) - 1)
-        yaw = m.yaw_rad()
-        try:
-            new = MinJerkTrajectory(
-                np.vstack([state.p_world_m, path[j:]]),
-                m.cruise_speed_m_s,
-                m.accel_max_m_s2,
-                None if yaw is None else np.concatenate([[yaw[j - 1]], yaw[j:]]),
-            )
-        except TrajectoryError:  # already at the last waypoint: the old reference holds there
-            return
-        self._table, self._tau = ReferenceTable(new, self.quad), 0.0
-        self.rec.event(self.clock.now(), "replan", f"from {np.round(state.p_world_m, 2).tolist()} to waypoint {j}")
-
-    def _stop_point(self, state: VehicleState) -> np.ndarray:
-        return stop_point(state.p_world_m, state.v_world_m_s, self.brake.decel, self.s.nmpc.min_altitude_m)
-
-    def _bridge(self, now: float) -> Setpoint:
-        """The previous solution, shifted by the time since it was computed."""
-        res = self._last_result
-        assert res is not None
-        k = int((now - self._last_result_t) / self.cfg.dt_s)
-        k = min(k, len(res.u_pred) - 1)
-        shifted = NmpcResult(
-            res.status,
-            res.u_pred[k],
-            res.x_pred[k:],
-            res.u_pred[k:],
-            res.slack,
-            res.min_cbf_pred,
-            0.0,
-            0,
-            res.nu,
-        )
-        if len(shifted.x_pred) < 2:
-            shifted = NmpcResult(
-                res.status,
-                res.u_pred[-1],
-                res.x_pred[-2:],
-                res.u_pred[-1:],
-                res.slack,
-                res.min_cbf_pred,
-                0.0,
-                0,
-                res.nu,
-            )
-        return self._to_setpoint(now, shifted)
-
-    def _record(
-        self,
-        now: float,
-        state: VehicleState | None,
-        res: NmpcResult | None,
-        action: Action,
-        sp: Setpoint | None,
-        p_ref: np.ndarray,
-        pts: np.ndarray,
-    ) -> None:
+    def _record(self, now: float, state: VehicleState | None, rep: StepReport) -> None:
         truth = self.truth() if self.truth is not None else state
         if truth is None:
             return
+        pts, p_ref, res, sp = rep.points_m, rep.p_ref_m, rep.result, rep.command.setpoint
         min_cbf = math.nan
         if state is not None and len(pts):
             d2 = ((pts - state.p_world_m) ** 2).sum(axis=1)
@@ -793,9 +483,9 @@ class Runtime:
             "qy": truth.q_wxyz[2],
             "qz": truth.q_wxyz[3],
             "min_cbf": min_cbf,
-            "min_ttc_s": self._min_ttc,
+            "min_ttc_s": rep.min_ttc_s,
             "n_points": len(pts),
-            "action": action.value,
+            "action": rep.action.value,
             "mission_state": self.state.value,
             "ref_north_m": p_ref[0],
             "ref_east_m": p_ref[1],
@@ -815,7 +505,7 @@ class Runtime:
             vals.update(nmpc_status="none")
         if sp is not None and hasattr(sp, "thrust_norm"):
             vals["sp_thrust"] = sp.thrust_norm
-            if hasattr(sp, "roll_rate_rad_s"):
+            if isinstance(sp, RateThrustSetpoint):
                 vals.update(
                     sp_roll_rate_rad_s=sp.roll_rate_rad_s,
                     sp_pitch_rate_rad_s=sp.pitch_rate_rad_s,
@@ -824,20 +514,6 @@ class Runtime:
         if self.truth_clearance is not None:
             vals["clearance_m"] = self.truth_clearance()
         self.rec.row(**vals)
-
-    def _track_goal(self, now: float, state: VehicleState, pts: np.ndarray) -> None:
-        d = float(np.linalg.norm(state.p_world_m - self._goal))
-        if d < self._best_goal_dist - 0.5:
-            self._best_goal_dist, self._best_goal_t = d, now
-        if self.state == MissionState.FLYING and d < self.mission.goal_radius_m:
-            if not self.reached_goal:
-                self.outcome.t_goal_s = now
-            self.reached_goal = True
-        if goal_blocked(self._goal, pts, self.s.vehicle.r_safe_m):
-            if self._goal_blocked_t is None:
-                self._goal_blocked_t = now
-        else:
-            self._goal_blocked_t = None
 
     # ------------------------------------------------------------------ setpoint stream
     async def _stream_loop(self) -> None:
@@ -859,7 +535,7 @@ class Runtime:
             now = self.clock.now()
             if now - t_next > period:  # woke up late: no burst of catch-up sends
                 t_next = now
-            if self._stop_reason is not None:
+            if self.req.stopping:
                 return
             sp = self._setpoint
             if sp is None:
@@ -867,12 +543,13 @@ class Runtime:
             age = now - self._setpoint_t
             if age > rt.setpoint_max_age_s:
                 if self._in_offboard:
-                    self._stop_reason = f"setpoint {1e3 * age:.0f} ms old"
-                    self._fault("setpoint_stale", self._stop_reason)
+                    why = f"setpoint {1e3 * age:.0f} ms old"
+                    self.req.stop(why)
+                    self._fault("setpoint_stale", why)
                     return
                 continue
-            if age > rt.setpoint_bridge_s and self._last_result is not None and self._last_result_t == self._setpoint_t:
-                sp = self._bridge(now)
+            if age > rt.setpoint_bridge_s and self.ctl is not None and self.ctl.bridgeable(self._setpoint_t):
+                sp = self.ctl.bridge(now)
                 self.outcome.bridged_sends += 1
             try:
                 await self.fc.send(sp)
@@ -918,7 +595,7 @@ class Runtime:
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await t
             self._tasks.clear()
-            self.outcome.reached_goal = self.reached_goal
+            self.outcome.reached_goal = self.goal.reached
             self.outcome.t_end_s = self.clock.now()
             self._set_state(self.outcome.state)
         return self.outcome
@@ -932,7 +609,7 @@ class Runtime:
         of rnav's, land it and wait for the disarm (``action="land"``) or leave it holding
         (``"hold"``). If the landing command fails, the autopilot's own offboard-loss failsafe
         remains (PX4 without RC: RTL, which lands): it starts when rnav stops streaming."""
-        self._stop_reason = self._stop_reason or why  # the streamer stops: no setpoint after this
+        self.req.stop(why)  # the streamer stops: no setpoint after this
         was_offboard, self._in_offboard = self._in_offboard, False
         self.rec.event(self.clock.now(), "safe_exit", why)
         st = self.fc.status()
@@ -998,12 +675,7 @@ class Runtime:
         self._set_state(MissionState.STARTING_OFFBOARD)
         state = self.fc.state()
         assert state is not None
-        self._begin_hold(state)
-        path = m.path_m()
-        path[0] = state.p_world_m
-        traj = MinJerkTrajectory(path, m.cruise_speed_m_s, m.accel_max_m_s2, m.yaw_rad())
-        self._table = ReferenceTable(traj, self.quad)
-        self.nmpc.reset()
+        self._start_control(state)
         self._spawn(self._control_loop(), "control")
         self._spawn(self._stream_loop(), "setpoints")
         await self._wait(lambda: self._setpoint is not None, 1.0, "first setpoint")
@@ -1015,38 +687,33 @@ class Runtime:
         self._set_state(MissionState.FLYING)
         t_fly = self.clock.now()
         self.outcome.t_offboard_s = t_fly
-        self._best_goal_t = t_fly
-        limit = m.time_limit_s or self.s.sim.time_limit_s
+        self.goal.best_t_s = t_fly
+        lim = dataclasses.replace(self.mission_limits, time_limit_s=m.time_limit_s or self.s.sim.time_limit_s)
         while True:
             await self.clock.sleep(0.02)
             now = self.clock.now()
-            if self._stop_reason is not None:
-                self.outcome.state, self.outcome.reason = MissionState.ABORTED, self._stop_reason
-                await self._safe_exit(self._stop_reason)
+            if self.req.stop_reason is not None:
+                self.outcome.state, self.outcome.reason = MissionState.ABORTED, self.req.stop_reason
+                await self._safe_exit(self.req.stop_reason)
                 return
-            if self._land_requested is not None:
-                await self._land(self._land_requested)
-                self.outcome.state, self.outcome.reason = MissionState.ABORTED, self._land_requested
+            if self.req.land_reason is not None:
+                await self._land(self.req.land_reason)
+                self.outcome.state, self.outcome.reason = MissionState.ABORTED, self.req.land_reason
                 return
-            if self.reached_goal:
+            if self.goal.reached:
                 break
-            if self._goal_blocked_t is not None and now - self._goal_blocked_t > rt.goal_blocked_s:
-                r = self.s.vehicle.r_safe_m
-                self._fault("goal_blocked", f"the goal is within r_safe ({r:.2f} m) of an obstacle: unreachable")
-                await self._unsafe_mission("goal blocked")
-                return
-            if now - self._best_goal_t > rt.no_progress_s:
-                self._fault("no_progress", f"no progress towards the goal for {rt.no_progress_s:.0f} s")
-                await self._unsafe_mission("no progress")
-                return
-            if now - t_fly > limit:
-                self._fault("time_limit", f"mission time limit {limit:.0f} s")
-                await self._abort_brake_land("time limit")
+            verdict = mission_verdict(now, t_fly, self.goal, lim)
+            if verdict is not None:
+                self._fault(verdict.kind, verdict.detail)
+                if verdict.unsafe:
+                    await self._unsafe_mission(verdict.kind.replace("_", " "))
+                else:
+                    await self._abort_brake_land(verdict.kind.replace("_", " "))
                 return
 
         st = self.fc.state()
         assert st is not None
-        self._begin_hold(st, self._goal)
+        self.reference.hold_at(st, self.goal.goal_m)
         self._set_state(MissionState.HOLDING)
         await self.clock.sleep(rt.hold_before_land_s)
         if m.end == "hold":
@@ -1097,12 +764,12 @@ class Runtime:
         then land, or (``then="hold"``) hand over to the autopilot's position hold."""
         st = self.fc.state()
         if st is not None:  # hold where a brake stops, not at a hold point from before the flight
-            self._begin_hold(st, self._stop_point(st))
-        self._brake_requested = True
+            self.reference.hold_at(st, self.ctl.stop_point(st) if self.ctl is not None else st.p_world_m)
+        self.req.brake(why)
         self._set_state(MissionState.BRAKING, why)
         await self.clock.sleep(2.0)
         if then == "hold":
-            self._stop_reason = self._stop_reason or why
+            self.req.stop(why)
             self._in_offboard = False
             await self.fc.stop_offboard()
         else:
@@ -1116,7 +783,7 @@ class Runtime:
     async def _land(self, why: str) -> None:
         self._set_state(MissionState.LANDING, why)
         # Stop streaming first, so the mode change is not mistaken for a pilot's.
-        self._stop_reason = self._stop_reason or "landing"
+        self.req.stop("landing")
         self._in_offboard = False
         await self.fc.land()  # the autopilot leaves offboard and lands
         with contextlib.suppress(FlightControllerError):

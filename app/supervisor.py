@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.flight.controllers import ControlResult
+
 
 class Action(str, enum.Enum):
     NORMAL = "normal"
@@ -123,6 +125,80 @@ def decide(inp: Inputs, lim: Limits) -> Decision:
     if brake:
         return Decision(Action.BRAKE, tuple(reasons))
     return Decision(Action.NORMAL)
+
+
+def vet(result: ControlResult, took_ms: float, late_ms: float) -> ControlResult:
+    """A solved step is refused (``QP_FAILED``: bridged like a failed one) when it came too
+    late to fly (``took_ms`` over ``late_ms``; over the budget it only counts) or its plan is
+    not finite."""
+    if not result.ok:
+        return result
+    if took_ms > late_ms:
+        return result.failed()
+    plan = result.plan
+    if plan is not None and not (np.isfinite(plan.u0).all() and np.isfinite(plan.x_pred).all()):
+        return result.failed()
+    return result
+
+
+@dataclass(frozen=True)
+class MissionLimits:
+    """The mission-level rules (s, m), from :class:`app.settings.RuntimeSettings` and the mission."""
+
+    goal_blocked_s: float
+    no_progress_s: float
+    time_limit_s: float
+    r_safe_m: float
+    goal_radius_m: float
+    progress_m: float = 0.5
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The mission cannot go on: ``kind`` (a fault kind) and why."""
+
+    kind: str
+    detail: str
+    unsafe: bool  # the mission is unsafe to fly (hold, then unsafe_mission_action); else: abort and land
+
+
+@dataclass
+class GoalProgress:
+    """How the flight approaches its goal (mission frame, NED, m; times in s), updated each control step."""
+
+    goal_m: np.ndarray
+    best_dist_m: float = math.inf
+    best_t_s: float = 0.0
+    blocked_since_s: float | None = None
+    reached: bool = False
+    t_reached_s: float = math.nan
+
+    def update(self, now_s: float, p_m: np.ndarray, points_m: np.ndarray, flying: bool, lim: MissionLimits) -> None:
+        d = float(np.linalg.norm(p_m - self.goal_m))
+        if d < self.best_dist_m - lim.progress_m:
+            self.best_dist_m, self.best_t_s = d, now_s
+        if flying and d < lim.goal_radius_m:
+            if not self.reached:
+                self.t_reached_s = now_s
+            self.reached = True
+        if goal_blocked(self.goal_m, points_m, lim.r_safe_m):
+            if self.blocked_since_s is None:
+                self.blocked_since_s = now_s
+        else:
+            self.blocked_since_s = None
+
+
+def mission_verdict(now_s: float, t_fly_s: float, prog: GoalProgress, lim: MissionLimits) -> Verdict | None:
+    """Whether the mission in flight (since ``t_fly_s``) must end short of its goal, and why."""
+    if prog.blocked_since_s is not None and now_s - prog.blocked_since_s > lim.goal_blocked_s:
+        return Verdict(
+            "goal_blocked", f"the goal is within r_safe ({lim.r_safe_m:.2f} m) of an obstacle: unreachable", True
+        )
+    if now_s - prog.best_t_s > lim.no_progress_s:
+        return Verdict("no_progress", f"no progress towards the goal for {lim.no_progress_s:.0f} s", True)
+    if now_s - t_fly_s > lim.time_limit_s:
+        return Verdict("time_limit", f"mission time limit {lim.time_limit_s:.0f} s", False)
+    return None
 
 
 def goal_blocked(goal_m: np.ndarray, points_m: np.ndarray, r_safe_m: float) -> bool:

@@ -38,7 +38,7 @@ def test_an_exception_after_takeoff_lands(sim_settings: Settings) -> None:
         def broken(*_a: Any) -> None:
             raise ZeroDivisionError("a bug")
 
-        rt._begin_hold = broken  # called right after the take-off is confirmed
+        rt._start_control = broken  # called right after the take-off is confirmed
 
     res = fly_simulated(sim_settings, MISSION, load_world("empty"), seed=0, setup=setup)
     assert res.summary["mission_state"] == "failed" and "ZeroDivisionError" in res.summary["mission_reason"]

@@ -1,0 +1,93 @@
+"""The control step of a flight, built from the settings (the one place that maps them)."""
+
+from __future__ import annotations
+
+from app.core.control.baselines import CbfQpFilter
+from app.core.control.detour import DetourConfig
+from app.core.control.fallback import BrakeController, TrackingGains
+from app.core.control.nmpc import Nmpc
+from app.core.control.quad_model import QuadParams
+from app.core.perception.ttc import RiskMemory
+from app.flight.control import ControlStep, Episodes, Events
+from app.flight.controllers import Controller, NmpcController, OutputMap, TrackingController
+from app.flight.reference import Reference
+from app.mission import Mission
+from app.settings import Settings
+from app.supervisor import Limits
+
+
+def build_controller(
+    settings: Settings, quad: QuadParams, nmpc: Nmpc, output: OutputMap, gains: TrackingGains
+) -> Controller:
+    """The controller ``runtime.controller`` names: the NMPC, or a baseline (``cbf_qp``, ``tracking``)."""
+    kind = settings.runtime.controller
+    if kind == "nmpc":
+        return NmpcController(nmpc, output)
+    cfg = settings.nmpc_config()
+    cbf = CbfQpFilter(cfg.r_safe_m, cfg.cbf_lambda) if kind == "cbf_qp" else None
+    return TrackingController(kind, quad, settings.vehicle.hover_thrust or 0.5, gains, cbf)
+
+
+def supervisor_limits(settings: Settings) -> Limits:
+    rt = settings.runtime
+    return Limits(
+        state_max_age_s=rt.state_max_age_s,
+        state_stop_age_s=rt.state_stop_age_s,
+        perception_hover_age_s=rt.perception_hover_age_s,
+        perception_land_age_s=rt.perception_land_age_s,
+        nmpc_fail_steps=rt.nmpc_fail_steps,
+    )
+
+
+def build_control_step(
+    settings: Settings,
+    mission: Mission,
+    quad: QuadParams,
+    nmpc: Nmpc,
+    memory: RiskMemory,
+    brake: BrakeController,
+    events: Events,
+    episodes: Episodes,
+) -> ControlStep:
+    """The control step for ``mission`` with the settings' controller (reset for a new flight).
+
+    ``settings`` carry the hover thrust the flight uses (the autopilot's, read before arming);
+    ``events(t_s, kind, detail, **fields)`` and ``episodes(kind, active, detail)`` reach the
+    flight record.
+    """
+    s, rt = settings, settings.runtime
+    cfg = s.nmpc_config()
+    hover = s.vehicle.hover_thrust or 0.5
+    reference = Reference(
+        mission,
+        quad,
+        cfg.inputs,
+        cfg.horizon_steps,
+        cfg.dt_s,
+        DetourConfig(offset_m=rt.detour_offset_m, stall_s=rt.detour_stall_s),
+        lambda t, kind, detail: events(t, kind, detail),
+    )
+    output = OutputMap(s.drivers.mavsdk.setpoint_mode, quad, hover, cfg.dt_s, s.nmpc.rate_lookahead_s, cfg)
+    controller = build_controller(s, quad, nmpc, output, brake.gains)
+    controller.reset()
+    return ControlStep(
+        controller,
+        output,
+        reference,
+        memory,
+        brake,
+        supervisor_limits(s),
+        cfg,
+        quad,
+        adaptive_weights=s.nmpc.adaptive_weights,
+        sigmoid=(s.nmpc.sigmoid_a, s.nmpc.sigmoid_b, s.nmpc.nu_min),
+        point_memory_s=s.perception.point_memory_s,
+        late_ms=s.nmpc.late_ms,
+        bridge_max_s=0.5,
+        min_altitude_m=s.nmpc.min_altitude_m,
+        setpoint_latency_s=s.vehicle.setpoint_latency_s,
+        rates_sent=s.drivers.mavsdk.setpoint_mode == "rates" and cfg.rate_tau_s is not None,
+        hover_thrust=hover,
+        events=events,
+        episodes=episodes,
+    )

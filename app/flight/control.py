@@ -1,0 +1,301 @@
+"""One control step, synchronous: state + risk points + reference -> controller -> supervisor -> command.
+
+:class:`ControlStep` holds what lasts between steps (the reference, the supervisor's
+action, the plan to bridge with, the commands sent for the latency compensation) and
+answers each step with one :class:`Command`: fly a setpoint (the controller's, a bridged
+plan, the brake's), or ask to land or to stop commanding. It does not sleep, send or
+await: the async runtime calls :meth:`ControlStep.prepare`, runs the controller in the
+control lane, and calls :meth:`ControlStep.conclude`; :meth:`ControlStep.run` does all
+three in one call (tests, lock-step tools).
+"""
+
+from __future__ import annotations
+
+import collections
+import enum
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.core.control.fallback import BrakeController, stop_point
+from app.core.control.latency import predict_state
+from app.core.control.nmpc import NmpcConfig
+from app.core.control.output import rates_input
+from app.core.control.quad_model import QuadParams
+from app.core.control.weights import sigmoid_nu
+from app.core.perception.ttc import RiskMemory
+from app.core.types import FcStatus, FlightMode, RateThrustSetpoint, Setpoint, VehicleState
+from app.flight.controllers import Controller, ControlRequest, ControlResult, OutputMap
+from app.flight.reference import Reference
+from app.supervisor import Action, Decision, Inputs, Limits, decide, vet
+
+#: ``(t_s, kind, detail, reasons)``: the step's events for the flight record.
+Events = Callable[..., None]
+#: ``(kind, active, detail)``: a fault that lasts (see ``Runtime._episode``).
+Episodes = Callable[[str, bool, str], None]
+
+BRAKING = (Action.BRAKE, Action.BRAKE_FALLBACK)
+
+
+class CommandKind(str, enum.Enum):
+    """What the step asks of the rest of rnav."""
+
+    FLY = "fly"  # send the setpoint (the controller's solution, or the NMPC braking)
+    BRIDGE = "bridge"  # send the setpoint: the previous plan shifted to now
+    BRAKE = "brake"  # send the setpoint: the optimiser-free brake
+    LAND = "land"  # hand over to the autopilot's landing
+    STOP = "stop"  # stop commanding at once
+    NONE = "none"  # nothing to send this step
+
+
+@dataclass(frozen=True)
+class Command:
+    """The step's one answer: ``setpoint`` for FLY / BRIDGE / BRAKE; ``reason`` for LAND / STOP."""
+
+    kind: CommandKind
+    setpoint: Setpoint | None = None
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class StepContext:
+    """What the mission sequence tells the step.
+
+    Attributes
+    ----------
+    following : the mission is in flight (the reference follows the trajectory).
+    commanding : rnav commands (offboard, or about to start it) and nothing stopped it.
+    in_offboard : rnav started offboard and has not handed it back.
+    stopping : a stop was asked for (the streamer is stopping).
+    brake_requested : the mission asks to brake (an abort, no progress).
+    perception_t_s : time stamp of the frame behind the newest risk points (None: never).
+    """
+
+    following: bool
+    commanding: bool
+    in_offboard: bool
+    stopping: bool
+    brake_requested: bool
+    perception_t_s: float | None
+
+
+@dataclass
+class Pending:
+    """A step between :meth:`ControlStep.prepare` and :meth:`ControlStep.conclude`."""
+
+    now_s: float
+    state: VehicleState | None
+    status: FcStatus
+    ctx: StepContext
+    jump_m: float
+    points_m: np.ndarray
+    p_ref_m: np.ndarray
+    request: ControlRequest | None  # None: nothing to solve (not commanding, no finite state)
+
+
+@dataclass(frozen=True)
+class StepReport:
+    """What the step did, for the flight record and the status display."""
+
+    result: ControlResult | None
+    action: Action
+    command: Command
+    points_m: np.ndarray
+    p_ref_m: np.ndarray
+    min_ttc_s: float
+
+
+class ControlStep:
+    """The control step of one flight (see the module docstring).
+
+    Parameters
+    ----------
+    controller : the NMPC or a baseline.
+    output : the NMPC plan -> setpoint mapping (bridging).
+    reference : the mission's reference (shared with the mission sequence: it sets hold points).
+    memory : the risk points of both perception loops.
+    brake : the optimiser-free braking controller.
+    limits : the supervisor's thresholds.
+    cfg : the NMPC's configuration (horizon, inputs, r_safe, latency model).
+    """
+
+    def __init__(
+        self,
+        controller: Controller,
+        output: OutputMap,
+        reference: Reference,
+        memory: RiskMemory,
+        brake: BrakeController,
+        limits: Limits,
+        cfg: NmpcConfig,
+        quad: QuadParams,
+        *,
+        adaptive_weights: bool,
+        sigmoid: tuple[float, float, float],
+        point_memory_s: float,
+        late_ms: float,
+        bridge_max_s: float,
+        min_altitude_m: float,
+        setpoint_latency_s: float,
+        rates_sent: bool,
+        hover_thrust: float,
+        events: Events,
+        episodes: Episodes,
+    ) -> None:
+        self.controller, self.output, self.reference, self.memory = controller, output, reference, memory
+        self.brake, self.limits, self.cfg, self.quad = brake, limits, cfg, quad
+        self.adaptive_weights, self.sigmoid = adaptive_weights, sigmoid
+        self.point_memory_s, self.late_ms, self.bridge_max_s = point_memory_s, late_ms, bridge_max_s
+        self.min_altitude_m, self.setpoint_latency_s, self.rates_sent = min_altitude_m, setpoint_latency_s, rates_sent
+        self.hover_thrust = hover_thrust
+        self.events, self.episodes = events, episodes
+        self.action = Action.NORMAL
+        self.fail_streak = 0
+        self.min_ttc_s = math.inf
+        self.n_points = 0
+        self.last_result: ControlResult | None = None  # the newest result (status display)
+        self._plan: ControlResult | None = None  # the newest flown NMPC plan (bridging)
+        self._plan_t = -math.inf
+        self._prev_state: VehicleState | None = None
+        # Rates commands sent (t, [collective N, rates rad/s]), for the latency compensation.
+        self._cmd_t: collections.deque[float] = collections.deque(maxlen=64)
+        self._cmd_u: collections.deque[np.ndarray] = collections.deque(maxlen=64)
+
+    # ------------------------------------------------------------------ the three phases
+    def prepare(self, now: float, state: VehicleState | None, status: FcStatus, ctx: StepContext) -> Pending:
+        """Everything before the solve: the state's jump, the risk points, the reference."""
+        jump = 0.0
+        if state is not None:
+            prev = self._prev_state
+            if prev is not None and state.t_s > prev.t_s:
+                jump = float(
+                    np.linalg.norm(state.p_world_m - (prev.p_world_m + prev.v_world_m_s * (state.t_s - prev.t_s)))
+                )
+            self._prev_state = state
+        if state is None or not state.is_finite():
+            return Pending(now, state, status, ctx, jump, np.zeros((0, 3)), np.full(3, math.nan), None)
+        braking = self.action in BRAKING
+        # While braking on stale perception the last obstacles stay constrained.
+        t_pts = now if not braking else min(now, (ctx.perception_t_s or now) + self.point_memory_s)
+        pts, min_ttc = self.memory.current(t_pts, state.p_world_m, state.v_world_m_s)
+        self.min_ttc_s, self.n_points = min_ttc, len(pts)
+        nu = sigmoid_nu(min_ttc, *self.sigmoid) if self.adaptive_weights else 1.0
+        follow = ctx.following and not braking
+        ref, p_ref = self.reference.at(now, state, pts, follow)
+        if not ctx.commanding:  # the autopilot flies (take-off, its landing): nothing to solve
+            return Pending(now, state, status, ctx, jump, pts, p_ref, None)
+        t_plan, x_plan = self._planning_state(now, state, ctx.in_offboard)
+        req = ControlRequest(now, state, t_plan, x_plan, ref, self.reference.tracking(p_ref, follow), pts, nu)
+        return Pending(now, state, status, ctx, jump, pts, p_ref, req)
+
+    def solve(self, pending: Pending) -> ControlResult | None:
+        """The controller (thread-safe with respect to the event loop: touches only the controller)."""
+        return None if pending.request is None else self.controller.solve(pending.request)
+
+    def conclude(self, p: Pending, result: ControlResult | None, took_ms: float | None = None) -> StepReport:
+        """The supervisor's decision on the result, and the command. ``took_ms``: how long the
+        step took (default: the result's own wall time; lock-step: the modelled one)."""
+        now, state, ctx = p.now_s, p.state, p.ctx
+        if result is not None:
+            result = vet(result, result.solve_ms if took_ms is None else took_ms, self.late_ms)
+        # Not commanding, nothing was solved and nothing failed.
+        ok = result.ok if result is not None else (not ctx.commanding and state is not None and state.is_finite())
+        if result is not None:
+            self.last_result = result
+            self.episodes("nmpc_failed", not ok, f"NMPC step failed ({result.status.name}, {result.solve_ms:.1f} ms)")
+        self.fail_streak = 0 if ok else self.fail_streak + 1
+        pilot = ctx.in_offboard and p.status.mode not in (FlightMode.OFFBOARD,) and not ctx.stopping
+        decision = decide(
+            Inputs(
+                now_s=now,
+                state_t_s=None if state is None else state.t_s,
+                state_finite=state is not None and state.is_finite(),
+                state_jump_m=p.jump_m,
+                perception_t_s=ctx.perception_t_s,
+                nmpc_ok=ok,
+                nmpc_fail_streak=self.fail_streak,
+                link_ok=p.status.connected,
+                pilot_override=pilot,
+                brake_requested=ctx.brake_requested,
+            ),
+            self.limits,
+        )
+        self._transition(now, state, decision, ctx)
+        cmd = self._command(now, state, decision, result)
+        if cmd.setpoint is not None and not ctx.stopping and isinstance(cmd.setpoint, RateThrustSetpoint):
+            self._cmd_t.append(now)
+            self._cmd_u.append(rates_input(cmd.setpoint, self.quad, self.hover_thrust))
+        return StepReport(result, decision.action, cmd, p.points_m, p.p_ref_m, self.min_ttc_s)
+
+    def run(self, now: float, state: VehicleState | None, status: FcStatus, ctx: StepContext) -> StepReport:
+        """:meth:`prepare`, :meth:`solve`, :meth:`conclude` in one call."""
+        p = self.prepare(now, state, status, ctx)
+        return self.conclude(p, self.solve(p))
+
+    # ------------------------------------------------------------------ helpers
+    def _transition(self, now: float, state: VehicleState | None, decision: Decision, ctx: StepContext) -> None:
+        if decision.action == self.action:
+            return
+        self.events(now, "action", f"{self.action.value}->{decision.action.value}", reasons=list(decision.reasons))
+        if decision.action in BRAKING and state is not None:
+            self.brake.reset()
+            self.reference.hold_at(state, self.stop_point(state))
+        elif decision.action == Action.BRIDGE:
+            self.brake.reset()  # if it brakes (nothing to bridge with), from where it is now
+        if self.action in BRAKING and decision.action == Action.NORMAL and state is not None and ctx.following:
+            self.reference.replan(now, state)
+        self.action = decision.action
+
+    def _command(
+        self, now: float, state: VehicleState | None, decision: Decision, result: ControlResult | None
+    ) -> Command:
+        a = decision.action
+        why = "; ".join(decision.reasons)
+        if a == Action.STOP:
+            return Command(CommandKind.STOP, reason=why)
+        if a == Action.LAND:
+            return Command(CommandKind.LAND, reason=why)
+        if a == Action.BRAKE_FALLBACK:
+            return (
+                Command(CommandKind.BRAKE, self.brake.step(now, state))
+                if state is not None
+                else Command(CommandKind.NONE)
+            )
+        if a == Action.BRIDGE:
+            if self._plan is not None and now - self._plan_t < self.bridge_max_s:
+                return Command(CommandKind.BRIDGE, self.bridge(now))
+            if state is not None:
+                return Command(CommandKind.BRAKE, self.brake.step(now, state))
+            return Command(CommandKind.NONE)
+        if result is not None and result.ok and result.setpoint is not None:
+            if result.plan is not None:
+                self._plan, self._plan_t = result, now
+            return Command(CommandKind.FLY, result.setpoint)
+        return Command(CommandKind.NONE)
+
+    def bridge(self, now: float) -> Setpoint:
+        """The newest flown plan, shifted by the time since it was computed."""
+        assert self._plan is not None and self._plan.plan is not None
+        return self.output.shifted(now, self._plan.plan, now - self._plan_t)
+
+    def bridgeable(self, setpoint_t_s: float) -> bool:
+        """The setpoint of time ``setpoint_t_s`` came from a plan that can be bridged."""
+        return self._plan is not None and self._plan_t == setpoint_t_s
+
+    def stop_point(self, state: VehicleState) -> np.ndarray:
+        """Where a brake from ``state`` stops (never below the ground barrier's floor) (3,)."""
+        return stop_point(state.p_world_m, state.v_world_m_s, self.brake.decel, self.min_altitude_m)
+
+    def _planning_state(self, now: float, state: VehicleState, in_offboard: bool) -> tuple[float, np.ndarray]:
+        """(time, state (13,)) the NMPC plans from: with ``vehicle.setpoint_latency_s`` and the
+        rates model sending rates, the estimate predicted to when this step's setpoint takes
+        effect (its age plus the dead time), under the commands already sent; else the estimate."""
+        lat = self.setpoint_latency_s
+        x = state.as_vector()
+        if lat <= 0.0 or not self.rates_sent or not self._cmd_t or not in_offboard:
+            return state.t_s, x
+        t1 = now + lat
+        cmd_t, cmd_u = np.fromiter(self._cmd_t, float), np.array(self._cmd_u)
+        return t1, predict_state(x, state.t_s, t1, cmd_t, cmd_u, lat, self.quad, self.cfg.inputs)

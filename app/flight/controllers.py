@@ -1,0 +1,197 @@
+"""The controllers, peers behind one interface: the NMPC, the CBF-QP safety filter, tracking.
+
+Each takes a :class:`ControlRequest` (the state to plan from, the reference, the risk
+points) and returns a :class:`ControlResult`: a status, the setpoint to fly if it solved,
+and (the NMPC only) the predicted plan the supervisor may bridge with. What is done with a
+result (fly it, bridge, brake) is the supervisor's decision, the same for every controller.
+Synchronous and pure of the application: the async layer runs :meth:`Controller.solve`
+in the control lane.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from app.core.control.baselines import CbfQpFilter
+from app.core.control.fallback import TrackingGains, tracking_setpoint
+from app.core.control.nmpc import Nmpc, NmpcConfig, NmpcReference
+from app.core.control.output import attitude_thrust_setpoint, motor_setpoint, rate_thrust_setpoint
+from app.core.control.quad_model import QuadParams
+from app.core.types import NmpcResult, NmpcStatus, Setpoint, VehicleState
+from app.flight.reference import Tracking
+
+
+@dataclass(frozen=True)
+class ControlRequest:
+    """One control step's question.
+
+    Attributes
+    ----------
+    now_s : the step's time, s.
+    state : the newest state estimate (mission frame, NED).
+    t_plan_s, x_plan : the time and state (13,) to plan from (the estimate, or the estimate
+        predicted to when this step's setpoint takes effect).
+    ref : the reference over the horizon.
+    tracking : its current node, for the one-node controllers.
+    points_m : (K, 3) risk points, mission frame, m.
+    nu : the tracking-weight scale (sigmoid of the minimum TTC; 1 = nominal).
+    """
+
+    now_s: float
+    state: VehicleState
+    t_plan_s: float
+    x_plan: np.ndarray
+    ref: NmpcReference
+    tracking: Tracking
+    points_m: np.ndarray
+    nu: float
+
+
+@dataclass(frozen=True, eq=False)
+class ControlResult:
+    """One controller's answer.
+
+    Attributes
+    ----------
+    status : OK / SOFTENED fly; anything else failed (the supervisor bridges or brakes).
+    setpoint : what to send if it solved (None otherwise).
+    plan : the NMPC's prediction (bridged from when a later step fails); None for the baselines.
+    solve_ms : wall time of the step, ms.
+    qp_iter : QP iterations (0 without a QP).
+    slack : largest constraint slack used (inf: the filter found no solution).
+    nu : the tracking-weight scale used.
+    """
+
+    status: NmpcStatus
+    setpoint: Setpoint | None
+    plan: NmpcResult | None
+    solve_ms: float
+    qp_iter: int
+    slack: float
+    nu: float
+
+    @property
+    def ok(self) -> bool:
+        return self.status in (NmpcStatus.OK, NmpcStatus.SOFTENED)
+
+    def failed(self, status: NmpcStatus = NmpcStatus.QP_FAILED) -> ControlResult:
+        """This result refused (too late, not finite): nothing to fly, nothing to bridge from."""
+        plan = None if self.plan is None else _with_status(self.plan, status)
+        return ControlResult(status, None, plan, self.solve_ms, self.qp_iter, self.slack, self.nu)
+
+
+def _with_status(res: NmpcResult, status: NmpcStatus) -> NmpcResult:
+    return NmpcResult(
+        status, res.u0, res.x_pred, res.u_pred, res.slack, res.min_cbf_pred, res.solve_ms, res.qp_iter, res.nu
+    )
+
+
+class Controller(Protocol):
+    """A controller of the control step."""
+
+    name: str
+
+    def reset(self) -> None:
+        """Forget warm starts (a new flight)."""
+
+    def solve(self, req: ControlRequest) -> ControlResult:
+        """One step. Never raises for a failed solve: the status says so."""
+        ...
+
+
+@dataclass(frozen=True)
+class OutputMap:
+    """The NMPC's plan -> the setpoint the autopilot takes (``drivers.mavsdk.setpoint_mode``).
+
+    ``hover_thrust`` maps thrust to PX4's normalised thrust; ``lookahead_s`` reads the rates
+    a little ahead along the plan (``nmpc.rate_lookahead_s``).
+    """
+
+    mode: str
+    quad: QuadParams
+    hover_thrust: float
+    dt_s: float
+    lookahead_s: float
+    cfg: NmpcConfig
+
+    def __call__(self, now_s: float, res: NmpcResult) -> Setpoint:
+        inputs = self.cfg.inputs
+        if self.mode == "attitude":
+            return attitude_thrust_setpoint(
+                now_s, res, self.quad, self.hover_thrust, self.dt_s, self.lookahead_s, inputs
+            )
+        if self.mode == "motors":
+            return motor_setpoint(now_s, res, self.quad, inputs)
+        return rate_thrust_setpoint(now_s, res, self.quad, self.hover_thrust, self.dt_s, self.lookahead_s, inputs)
+
+    def shifted(self, now_s: float, res: NmpcResult, since_s: float) -> Setpoint:
+        """The plan ``res``, computed ``since_s`` ago, shifted to now (the bridge)."""
+        k = min(int(since_s / self.dt_s), len(res.u_pred) - 1)
+        shifted = NmpcResult(
+            res.status, res.u_pred[k], res.x_pred[k:], res.u_pred[k:], res.slack, res.min_cbf_pred, 0.0, 0, res.nu
+        )
+        if len(shifted.x_pred) < 2:
+            shifted = NmpcResult(
+                res.status,
+                res.u_pred[-1],
+                res.x_pred[-2:],
+                res.u_pred[-1:],
+                res.slack,
+                res.min_cbf_pred,
+                0.0,
+                0,
+                res.nu,
+            )
+        return self(now_s, shifted)
+
+
+class NmpcController:
+    """The paper's NMPC: second-order CBFs on the risk points, TTC-scaled weights."""
+
+    name = "nmpc"
+
+    def __init__(self, nmpc: Nmpc, output: OutputMap) -> None:
+        self.nmpc, self.output = nmpc, output
+
+    def reset(self) -> None:
+        self.nmpc.reset()
+
+    def solve(self, req: ControlRequest) -> ControlResult:
+        res = self.nmpc.step(req.t_plan_s, req.x_plan, req.ref, req.nu, req.points_m)
+        sp = self.output(req.now_s, res) if res.ok else None
+        return ControlResult(res.status, sp, res, res.solve_ms, res.qp_iter, res.slack, res.nu)
+
+
+class TrackingController:
+    """The benchmark's baselines: PX4-like cascaded tracking of the reference's current node,
+    its acceleration through the CBF-QP safety filter (``cbf_qp``) or not (``tracking``)."""
+
+    def __init__(
+        self, name: str, quad: QuadParams, hover_thrust: float, gains: TrackingGains, cbf: CbfQpFilter | None
+    ) -> None:
+        self.name, self.quad, self.hover_thrust, self.gains, self.cbf = name, quad, hover_thrust, gains, cbf
+
+    def reset(self) -> None:
+        pass
+
+    def solve(self, req: ControlRequest) -> ControlResult:
+        t0 = time.perf_counter()
+        st, tr, g = req.state, req.tracking, self.gains
+        acc = tr.a_m_s2 + g.pos_1_s * g.vel_1_s * (tr.p_m - st.p_world_m) + g.vel_1_s * (tr.v_m_s - st.v_world_m_s)
+        ok = True
+        slack = 0.0 if self.cbf is None else self.cbf.last_slack
+        if self.cbf is not None and len(req.points_m):
+            acc = self.cbf.filter(st.p_world_m, st.v_world_m_s, acc, req.points_m)
+            slack = self.cbf.last_slack
+            ok = math.isfinite(slack)
+        sp, _ = tracking_setpoint(
+            req.now_s, st, tr.p_m, tr.v_m_s, tr.a_m_s2, tr.yaw_rad, self.quad, self.hover_thrust, g, acc_override=acc
+        )
+        ms = (time.perf_counter() - t0) * 1e3
+        # A filter that found no solution brakes by itself; counted as a failed step.
+        return ControlResult(NmpcStatus.OK if ok else NmpcStatus.QP_FAILED, sp, None, ms, 0, slack, req.nu)

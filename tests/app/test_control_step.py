@@ -1,0 +1,239 @@
+"""The synchronous control step, without asyncio or a simulator: controller -> supervisor -> command.
+
+A scripted controller stands in for the NMPC (a plan it returns, a status it is told to
+return), so each policy of the supervisor is checked on its own: fly, refuse a late or
+non-finite plan and bridge it, brake when the bridge is too old, stop on a stale state,
+land on stale perception, nothing solved while not commanding, the baselines under the
+same rules, and the mission-level verdicts.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+
+from app.core.control.fallback import BrakeController
+from app.core.perception.ttc import RiskMemory
+from app.core.types import FcStatus, FlightMode, NmpcResult, NmpcStatus, RateThrustSetpoint, VehicleState
+from app.flight.build import build_control_step
+from app.flight.control import CommandKind, ControlStep, StepContext
+from app.flight.controllers import ControlRequest, ControlResult, OutputMap
+from app.flight.requests import Requests
+from app.settings import Settings
+from app.supervisor import Action, GoalProgress, MissionLimits, mission_verdict
+from tests.missions import straight_north
+
+ALT = 1.5
+
+
+class Scripted:
+    """A controller that returns a hover plan with the status it is given (and counts its calls)."""
+
+    name = "scripted"
+
+    def __init__(self, output: OutputMap, n: int) -> None:
+        self.output, self.n = output, n
+        self.status = NmpcStatus.OK
+        self.solve_ms = 1.0
+        self.nan = False
+        self.calls = 0
+
+    def reset(self) -> None:
+        pass
+
+    def solve(self, req: ControlRequest) -> ControlResult:
+        self.calls += 1
+        q = self.output.quad
+        u = np.array([q.mass_kg * 9.81, 0.1 * self.calls, 0.0, 0.0])  # collective N, rates: a marker per call
+        x = np.tile(req.x_plan, (self.n + 1, 1))
+        if self.nan:
+            x[3, 0] = math.nan
+        plan = NmpcResult(self.status, u, x, np.tile(u, (self.n, 1)), 0.0, math.inf, self.solve_ms, 3, req.nu)
+        sp = self.output(req.now_s, plan) if plan.ok else None
+        return ControlResult(self.status, sp, plan, self.solve_ms, 3, 0.0, req.nu)
+
+
+def _state(t: float, north: float = 0.0, v_north: float = 0.0) -> VehicleState:
+    s = VehicleState.hover(t)
+    s.p_world_m[:] = [north, 0.0, -ALT]
+    s.v_world_m_s[:] = [v_north, 0.0, 0.0]
+    return s
+
+
+def _status(t: float, mode: FlightMode = FlightMode.OFFBOARD) -> FcStatus:
+    return FcStatus(t, True, mode, True, math.nan, math.nan, True)
+
+
+def _ctx(**kw: Any) -> StepContext:
+    base = dict(following=True, commanding=True, in_offboard=True, stopping=False, brake_requested=False)
+    base.update(kw)
+    base.setdefault("perception_t_s", None)
+    return StepContext(**base)  # type: ignore[arg-type]
+
+
+@pytest.fixture()
+def step(sim_settings: Settings) -> tuple[ControlStep, Scripted, list[tuple[str, str]]]:
+    s = sim_settings.with_overrides({"vehicle": {"hover_thrust": 0.5}})
+    quad = s.controller_quad()
+    cfg = s.nmpc_config()
+    events: list[tuple[str, str]] = []
+    memory = RiskMemory(s.perception.point_memory_s, cfg.max_points, cfg.r_safe_m)
+    brake = BrakeController(quad, 0.5, min_altitude_m=s.nmpc.min_altitude_m)
+    # Built as the tracking baseline (no NMPC to compile), then given the scripted controller.
+    ctl = build_control_step(
+        s.with_overrides({"runtime": {"controller": "tracking"}}),
+        straight_north(20.0),
+        quad,
+        None,  # type: ignore[arg-type]
+        memory,
+        brake,
+        lambda t, kind, detail, **kw: events.append((kind, detail)),
+        lambda kind, active, detail: events.append((f"episode:{kind}", str(active))),
+    )
+    scripted = Scripted(ctl.output, cfg.horizon_steps)
+    ctl.controller = scripted
+    ctl.reference.start(_state(0.0))
+    return ctl, scripted, events
+
+
+def _fly(ctl: ControlStep, t: float, **ctx: Any) -> Any:
+    ctx.setdefault("perception_t_s", t)
+    return ctl.run(t, _state(t), _status(t), _ctx(**ctx))
+
+
+def test_a_solved_step_is_flown(step: Any) -> None:
+    ctl, sc, _ = step
+    rep = _fly(ctl, 1.0)
+    assert rep.action == Action.NORMAL and rep.command.kind == CommandKind.FLY
+    assert isinstance(rep.command.setpoint, RateThrustSetpoint)
+    assert sc.calls == 1
+
+
+def test_a_failed_step_bridges_the_previous_plan_then_brakes_when_it_is_too_old(step: Any) -> None:
+    ctl, sc, events = step
+    flown = _fly(ctl, 1.0).command.setpoint
+    sc.status = NmpcStatus.QP_FAILED
+    rep = _fly(ctl, 1.005)
+    assert rep.action == Action.BRIDGE and rep.command.kind == CommandKind.BRIDGE
+    # The bridged setpoint is the flown plan's (marker 0.1 rad/s of call 1), not the failed one's.
+    assert rep.command.setpoint.roll_rate_rad_s == pytest.approx(flown.roll_rate_rad_s)
+    assert ("episode:nmpc_failed", "True") in events
+    rep = _fly(ctl, 1.0 + ctl.bridge_max_s + 0.01)  # the plan is older than the bridge may fly
+    assert rep.action == Action.BRIDGE and rep.command.kind == CommandKind.BRAKE
+
+
+def test_a_step_past_late_ms_is_refused_one_within_it_is_flown(step: Any) -> None:
+    ctl, sc, _ = step
+    _fly(ctl, 1.0)
+    sc.solve_ms = ctl.late_ms - 1.0
+    assert _fly(ctl, 1.005).command.kind == CommandKind.FLY
+    sc.solve_ms = ctl.late_ms + 1.0
+    rep = _fly(ctl, 1.010)
+    assert rep.result.status == NmpcStatus.QP_FAILED and rep.command.kind == CommandKind.BRIDGE
+
+
+def test_a_non_finite_plan_is_no_plan(step: Any) -> None:
+    ctl, sc, _ = step
+    _fly(ctl, 1.0)
+    sc.nan = True
+    rep = _fly(ctl, 1.005)
+    assert not rep.result.ok and rep.command.kind == CommandKind.BRIDGE
+
+
+def test_sustained_failure_falls_back_to_the_brake(step: Any) -> None:
+    ctl, sc, _ = step
+    _fly(ctl, 1.0)
+    sc.status = NmpcStatus.NAN
+    kinds = [_fly(ctl, 1.0 + 0.005 * k).action for k in range(1, ctl.limits.nmpc_fail_steps + 3)]
+    assert kinds[0] == Action.BRIDGE and kinds[-1] == Action.BRAKE_FALLBACK
+
+
+def test_a_stale_state_stops_commanding(step: Any) -> None:
+    ctl, _, _ = step
+    now = 2.0
+    old = _state(now - ctl.limits.state_stop_age_s - 0.01)
+    rep = ctl.run(now, old, _status(now), _ctx(perception_t_s=now))
+    assert rep.action == Action.STOP and rep.command.kind == CommandKind.STOP and rep.command.setpoint is None
+
+
+def test_stale_perception_brakes_then_lands(step: Any) -> None:
+    ctl, _, _ = step
+    lim = ctl.limits
+    rep = _fly(ctl, 3.0, perception_t_s=3.0 - lim.perception_hover_age_s - 0.01)
+    assert rep.action == Action.BRAKE and rep.command.kind == CommandKind.FLY  # the NMPC brakes
+    rep = _fly(ctl, 3.0, perception_t_s=3.0 - lim.perception_land_age_s - 0.01)
+    assert rep.action == Action.LAND and rep.command.kind == CommandKind.LAND
+
+
+def test_the_pilot_taking_over_stops_commanding(step: Any) -> None:
+    ctl, _, _ = step
+    rep = ctl.run(1.0, _state(1.0), _status(1.0, FlightMode.POSITION), _ctx(perception_t_s=1.0))
+    assert rep.command.kind == CommandKind.STOP and "pilot" in rep.command.reason
+
+
+def test_nothing_is_solved_while_not_commanding(step: Any) -> None:
+    ctl, sc, _ = step
+    rep = _fly(ctl, 1.0, commanding=False, in_offboard=False)
+    assert sc.calls == 0 and rep.result is None and rep.command.kind == CommandKind.NONE
+    assert rep.action == Action.NORMAL  # not a failure
+
+
+def test_a_brake_holds_at_the_stop_point_ahead(step: Any) -> None:
+    ctl, _, _ = step
+    _fly(ctl, 1.0)
+    st = _state(1.005, north=2.0, v_north=5.0)
+    ctl.run(1.005, st, _status(1.005), _ctx(perception_t_s=1.005, brake_requested=True))
+    assert ctl.action == Action.BRAKE
+    hold = ctl.reference.hold_point
+    assert hold is not None and hold[0] > st.p_world_m[0] + 1.0  # ahead, where a brake stops
+
+
+def test_the_cbf_filter_baseline_is_under_the_same_supervisor(sim_settings: Settings) -> None:
+    """A baseline's failed step is bridged like the NMPC's: with no plan to bridge it brakes."""
+    s = sim_settings.with_overrides({"vehicle": {"hover_thrust": 0.5}, "runtime": {"controller": "cbf_qp"}})
+    quad, cfg = s.controller_quad(), s.nmpc_config()
+    memory = RiskMemory(s.perception.point_memory_s, cfg.max_points, cfg.r_safe_m)
+    ctl = build_control_step(
+        s,
+        straight_north(20.0),
+        quad,
+        None,  # type: ignore[arg-type]
+        memory,
+        BrakeController(quad, 0.5),
+        lambda *a, **k: None,
+        lambda *a: None,
+    )
+    ctl.reference.start(_state(0.0))
+    rep = _fly(ctl, 1.0)
+    assert rep.command.kind == CommandKind.FLY and rep.result.plan is None
+    ctl.late_ms = -1.0  # every step now too late
+    rep = _fly(ctl, 1.005)
+    assert rep.action == Action.BRIDGE and rep.command.kind == CommandKind.BRAKE
+
+
+def test_requests_keep_the_first_reason() -> None:
+    r = Requests()
+    assert not r.stopping and r.stop("a") and not r.stop("b") and r.stop_reason == "a"
+    assert r.land("x") and not r.land("y") and r.land_reason == "x"
+    assert r.brake("z") and r.braking
+
+
+def test_mission_verdicts() -> None:
+    lim = MissionLimits(goal_blocked_s=1.0, no_progress_s=5.0, time_limit_s=60.0, r_safe_m=0.6, goal_radius_m=1.0)
+    goal = np.array([20.0, 0.0, -1.5])
+    g = GoalProgress(goal, best_t_s=0.0)
+    g.update(0.0, np.zeros(3), np.zeros((0, 3)), True, lim)
+    assert mission_verdict(1.0, 0.0, g, lim) is None
+    assert mission_verdict(5.5, 0.0, g, lim).kind == "no_progress"
+    g.update(5.0, np.array([10.0, 0, -1.5]), goal[None] + 0.1, True, lim)  # progress, goal blocked
+    assert mission_verdict(5.5, 0.0, g, lim) is None
+    v = mission_verdict(6.1, 0.0, g, lim)
+    assert v is not None and v.kind == "goal_blocked" and v.unsafe
+    g.update(58.0, np.array([15.0, 0, -1.5]), np.zeros((0, 3)), True, lim)  # progress, unblocked
+    v = mission_verdict(61.0, 0.0, g, lim)
+    assert v is not None and v.kind == "time_limit" and not v.unsafe
+    g.update(62.0, goal, np.zeros((0, 3)), True, lim)
+    assert g.reached and g.t_reached_s == 62.0
