@@ -1,10 +1,11 @@
 """Fault injection: each fault of the control path, its defined response, and how to inject it.
 
-A fault is injected into a simulated flight (``fly_simulated(setup=...)``) a fixed time
-after offboard flight starts, through the mock drivers' hooks or by wrapping the runtime's
-parts; it lasts ``duration_s`` (None: to the end). The flight record gets an ``inject``
-event, and the runtime's own events (``action`` changes, ``fault`` lines, the autopilot's
-mode changes) show the response. :func:`reaction_s` measures the time from the injection
+A fault is injected into a simulated flight (``fly_simulated(faults=injector(fault))``) a
+fixed time after offboard flight starts, through the mock drivers' hooks or the faulty
+network and controller the composition root wraps around the real ones (nothing patched);
+it lasts ``duration_s`` (None: to the end). The flight record gets an ``inject`` event,
+and the runtime's own events (``action`` changes, ``fault`` lines, the autopilot's mode
+changes) show the response. :func:`reaction_s` measures the time from the injection
 to the first sign of the defined safe response.
 
 The process-level faults (SIGKILL, SIGTERM) need a separate autopilot process: see
@@ -23,21 +24,22 @@ from typing import Any
 
 import numpy as np
 
-from app.core.control.nmpc import NmpcResult, NmpcStatus
-from app.core.perception.depth_net import DepthNetError
+from app.core.perception.depth_net import DepthNet, DepthNetError
 from app.core.types import FlightMode, RgbdFrame, VehicleState
+from app.flight.controllers import Controller, ControlRequest, ControlResult
 
 
 @dataclass
 class FaultContext:
-    """What an injection may touch: the simulation, the mock drivers, the runtime, the clock."""
+    """What an injection may touch: the simulation, the mock drivers, the clock, and the
+    faulty network and controller the composition root built around the real ones."""
 
     sim: Any
     drone: Any
     camera: Any
-    rt: Any
     clock: Any
-    saved: dict[str, Any] = dataclasses.field(default_factory=dict)
+    net: FaultyNet | None = None
+    controller: FaultyController | None = None
 
 
 @dataclass(frozen=True)
@@ -114,73 +116,88 @@ def _no_rgb(f: RgbdFrame) -> RgbdFrame:
 
 
 # --------------------------------------------------------------------------- network
-def _wrap_net(kind: str) -> Callable[[FaultContext], None]:
+class FaultyNet:
+    """A depth network that fails on command (``mode``): ``raise`` (inference errors),
+    ``slow`` (each inference takes twice ``deadline_s``; lock-step: charged to the simulated
+    clock), ``nan`` (non-finite output); None: the network itself."""
+
+    def __init__(self, inner: DepthNet, deadline_s: float) -> None:
+        self.inner, self.deadline_s = inner, deadline_s
+        self.name, self.device = inner.name, inner.device
+        self.mode: str | None = None
+        self.lockstep = True
+
+    @property
+    def sim_latency_s(self) -> float:
+        return 2.0 * self.deadline_s if self.mode == "slow" else self.inner.sim_latency_s
+
+    def relative_depth(self, rgb: np.ndarray) -> np.ndarray:
+        return self.inner.relative_depth(rgb)
+
+    def relative_depth_for(self, frame: RgbdFrame) -> np.ndarray:
+        mode = self.mode  # an inference that started before the injection is not faulty
+        if mode == "raise":
+            raise DepthNetError(self.name, None, "injected: inference failed (CUDA error)")
+        if mode == "slow" and not self.lockstep:
+            time.sleep(2.0 * self.deadline_s)
+        out = self.inner.relative_depth_for(frame)
+        return np.full_like(out, np.nan) if mode == "nan" else out
+
+
+def _net(mode: str | None) -> Callable[[FaultContext], None]:
     def apply(ctx: FaultContext) -> None:
-        net = ctx.rt.net
-        if net is None:
-            return
-        ctx.saved["net_fn"] = net.relative_depth_for
-        inner = net.relative_depth_for
-
-        def broken(frame: RgbdFrame) -> np.ndarray:
-            if kind == "raise":
-                raise DepthNetError(net.name, None, "injected: inference failed (CUDA error)")
-            if kind == "slow":
-                deadline_s = ctx.rt.s.perception.depth_net.deadline_ms / 1e3
-                if not ctx.clock.lockstep:
-                    time.sleep(2.0 * deadline_s)
-                return inner(frame)
-            return np.full_like(inner(frame), np.nan)
-
-        net.relative_depth_for = broken
-        if kind == "slow":  # lock-step: the latency charged to simulated time is what counts
-            ctx.saved["latency"] = ctx.rt.net_latency_s
-            ctx.rt.net_latency_s = 2.0 * ctx.rt.s.perception.depth_net.deadline_ms / 1e3
+        if ctx.net is not None:
+            ctx.net.mode = mode
 
     return apply
 
 
-def _unwrap_net(ctx: FaultContext) -> None:
-    if "net_fn" in ctx.saved and ctx.rt.net is not None:
-        ctx.rt.net.relative_depth_for = ctx.saved.pop("net_fn")
-    if "latency" in ctx.saved:
-        ctx.rt.net_latency_s = ctx.saved.pop("latency")
+# --------------------------------------------------------------------------- controller
+class FaultyController:
+    """A controller that fails on command (``mode``): ``fail`` (QP_FAILED), ``nan`` (a plan
+    with non-finite thrusts), ``slow`` (each step takes ``slow_ms`` more; lock-step: charged
+    to the simulated clock); None: the controller itself."""
+
+    def __init__(self, inner: Controller, slow_ms: float) -> None:
+        self.inner, self.slow_ms = inner, slow_ms
+        self.name = inner.name
+        self.mode: str | None = None
+        self.since_s = -math.inf  # the time the mode was set, s
+        self.lockstep = True
+
+    @property
+    def sim_latency_s(self) -> float:
+        return self.slow_ms / 1e3 if self.mode == "slow" and self.lockstep else self.inner.sim_latency_s
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def solve(self, req: ControlRequest) -> ControlResult:
+        # A step of a time before the injection is not faulty (it may start in the control
+        # lane just after the injection).
+        mode = self.mode if req.now_s >= self.since_s else None
+        res = self.inner.solve(req)
+        if mode == "fail":
+            return res.failed()
+        if mode == "nan" and res.plan is not None:
+            plan = dataclasses.replace(res.plan, u0=np.full_like(res.plan.u0, np.nan))
+            return dataclasses.replace(res, plan=plan)
+        if mode == "slow" and not self.lockstep:
+            time.sleep(self.slow_ms / 1e3)
+            return dataclasses.replace(res, solve_ms=res.solve_ms + self.slow_ms)
+        return res
 
 
-# --------------------------------------------------------------------------- NMPC
-def _wrap_nmpc(kind: str, slow_ms: float | None = None) -> Callable[[FaultContext], None]:
-    """``slow``: each step takes ``slow_ms`` (default 1.5x ``nmpc.late_ms``: too late to fly)."""
+def _controller(mode: str | None, slow_ms: float | None = None) -> Callable[[FaultContext], None]:
+    """``slow``: each step takes ``slow_ms`` more (default 1.5x ``nmpc.late_ms``: too late to fly)."""
 
     def apply(ctx: FaultContext) -> None:
-        extra_ms = 1.5 * ctx.rt.s.nmpc.late_ms if slow_ms is None else slow_ms
-        nmpc = ctx.rt.nmpc
-        ctx.saved["step"] = nmpc.step
-        inner = nmpc.step
-
-        def broken(*args: Any, **kw: Any) -> NmpcResult:
-            res: NmpcResult = inner(*args, **kw)
-            if kind == "fail":
-                return dataclasses.replace(res, status=NmpcStatus.QP_FAILED)
-            if kind == "nan":
-                return dataclasses.replace(res, u0=np.full_like(res.u0, np.nan))
-            if kind == "slow" and not ctx.clock.lockstep:
-                time.sleep(extra_ms / 1e3)
-                return dataclasses.replace(res, solve_ms=res.solve_ms + extra_ms)
-            return res
-
-        nmpc.step = broken
-        if kind == "slow" and ctx.clock.lockstep:  # each step takes that long on the simulated clock
-            ctx.saved["latency"] = ctx.rt.nmpc_latency_s
-            ctx.rt.nmpc_latency_s = extra_ms / 1e3
+        if ctx.controller is not None:
+            ctx.controller.mode, ctx.controller.since_s = mode, ctx.clock.now()
+            if slow_ms is not None:
+                ctx.controller.slow_ms = slow_ms
 
     return apply
-
-
-def _unwrap_nmpc(ctx: FaultContext) -> None:
-    if "step" in ctx.saved:
-        ctx.rt.nmpc.step = ctx.saved.pop("step")
-    if "latency" in ctx.saved:
-        ctx.rt.nmpc_latency_s = ctx.saved.pop("latency")
 
 
 # --------------------------------------------------------------------------- state, link, pilot
@@ -318,8 +335,8 @@ FAULTS: dict[str, Fault] = {
             "the sensed depth alone; keep flying",
             ("fault:depth_net_error",),
             ("done",),
-            _wrap_net("raise"),
-            _unwrap_net,
+            _net("raise"),
+            _net(None),
             duration_s=3.0,
             max_reaction_s=0.1,
         ),
@@ -329,8 +346,8 @@ FAULTS: dict[str, Fault] = {
             "past the deadline: the sensed depth alone; keep flying",
             ("fault:depth_net_deadline",),
             ("done",),
-            _wrap_net("slow"),
-            _unwrap_net,
+            _net("slow"),
+            _net(None),
             duration_s=3.0,
             max_reaction_s=0.3,
         ),
@@ -340,8 +357,8 @@ FAULTS: dict[str, Fault] = {
             "completion refuses it: the sensed depth alone; keep flying",
             ("fault:depth_net_output",),
             ("done",),
-            _wrap_net("nan"),
-            _unwrap_net,
+            _net("nan"),
+            _net(None),
             duration_s=3.0,
             max_reaction_s=0.1,
         ),
@@ -351,8 +368,8 @@ FAULTS: dict[str, Fault] = {
             "fly the shifted previous solution (bridge); resume",
             ("action:bridge",),
             ("done",),
-            _wrap_nmpc("fail"),
-            _unwrap_nmpc,
+            _controller("fail"),
+            _controller(None),
             duration_s=0.025,
             max_reaction_s=0.02,
         ),
@@ -362,8 +379,8 @@ FAULTS: dict[str, Fault] = {
             "bridge for nmpc_fail_steps, then the optimiser-free braking controller; resume",
             ("action:bridge",),
             ("done",),
-            _wrap_nmpc("fail"),
-            _unwrap_nmpc,
+            _controller("fail"),
+            _controller(None),
             duration_s=1.0,
             max_reaction_s=0.02,
         ),
@@ -373,8 +390,8 @@ FAULTS: dict[str, Fault] = {
             "a non-finite solution is a failed step: bridge, then brake; resume",
             ("action:bridge",),
             ("done",),
-            _wrap_nmpc("nan"),
-            _unwrap_nmpc,
+            _controller("nan"),
+            _controller(None),
             duration_s=1.0,
             max_reaction_s=0.02,
         ),
@@ -385,8 +402,8 @@ FAULTS: dict[str, Fault] = {
             "a step too late to fly is a failed step: bridge, then brake; resume",
             ("action:bridge",),
             ("done",),
-            _wrap_nmpc("slow"),
-            _unwrap_nmpc,
+            _controller("slow"),
+            _controller(None),
             duration_s=0.5,
             max_reaction_s=0.05,
         ),
@@ -440,16 +457,47 @@ FAULTS: dict[str, Fault] = {
 }
 
 
-def injector(fault: Fault, after_s: float = 2.0) -> Callable[..., None]:
-    """A ``fly_simulated`` setup hook: inject ``fault`` ``after_s`` into the offboard flight."""
+class Injector:
+    """Injects one fault into a simulated flight (``fly_simulated(faults=...)``).
 
-    def setup(sim: Any, drone: Any, camera: Any, rt: Any, clock: Any) -> None:
-        ctx = FaultContext(sim, drone, camera, rt, clock)
+    The composition root wraps the depth network (:meth:`wrap_net`) and the flight's
+    controller (:meth:`wrap_controller`) in their faulty versions, which behave as the real
+    ones until the fault is applied; :meth:`start` schedules the fault ``after_s`` into the
+    offboard flight, for ``fault.duration_s`` (None: to the end). Nothing of the runtime is
+    patched.
+    """
+
+    def __init__(self, fault: Fault, after_s: float = 2.0) -> None:
+        self.fault, self.after_s = fault, after_s
+        self.net: FaultyNet | None = None
+        self.controller: FaultyController | None = None
+        self.task: asyncio.Task[None] | None = None
+        self._lockstep = True
+        self._slow_ms = 0.0
+
+    def wrap_net(self, net: DepthNet | None, settings: Any, lockstep: bool) -> DepthNet | None:
+        self._lockstep = lockstep
+        self._slow_ms = 1.5 * settings.nmpc.late_ms
+        if net is None:
+            return None
+        self.net = FaultyNet(net, settings.perception.depth_net.deadline_ms / 1e3)
+        self.net.lockstep = lockstep
+        return self.net
+
+    def wrap_controller(self, controller: Controller) -> Controller:
+        self.controller = FaultyController(controller, self._slow_ms)
+        self.controller.lockstep = self._lockstep
+        return self.controller
+
+    def start(self, sim: Any, drone: Any, camera: Any, rt: Any, clock: Any) -> None:
+        """Schedule the fault in the running flight of ``rt``."""
+        fault = self.fault
 
         async def run() -> None:
             while rt.state.value != "flying":
                 await clock.sleep(0.01)
-            await clock.sleep(after_s)
+            await clock.sleep(self.after_s)
+            ctx = FaultContext(sim, drone, camera, clock, self.net, self.controller)
             rt.rec.event(clock.now(), "inject", fault.name, what=fault.what)
             fault.apply(ctx)
             if fault.duration_s is not None and fault.revert is not None:
@@ -457,9 +505,12 @@ def injector(fault: Fault, after_s: float = 2.0) -> Callable[..., None]:
                 fault.revert(ctx)
                 rt.rec.event(clock.now(), "inject_end", fault.name)
 
-        rt.injection_task = asyncio.get_running_loop().create_task(run(), name=f"inject-{fault.name}")
+        self.task = asyncio.get_running_loop().create_task(run(), name=f"inject-{fault.name}")
 
-    return setup
+
+def injector(fault: Fault, after_s: float = 2.0) -> Injector:
+    """An :class:`Injector` of ``fault``, ``after_s`` into the offboard flight."""
+    return Injector(fault, after_s)
 
 
 def markers(events: list[dict[str, Any]], autopilot_events: list[dict[str, Any]]) -> list[tuple[float, str]]:

@@ -33,8 +33,7 @@ from typing import Any
 
 from app import __version__
 from app.clock import Clock, run
-from app.core.types import VehicleState
-from app.depth_backends import build_depth_net
+from app.compose import build, build_net, flight_meta
 from app.mission import Mission
 from app.record import FlightRecorder, summarize
 from app.runtime import Outcome, Progress, Runtime
@@ -42,54 +41,6 @@ from app.settings import Settings
 from drivers.base import FlightController, RgbdCamera
 
 log = logging.getLogger(__name__)
-
-
-def build_flight_controller(settings: Settings, clock: Clock) -> FlightController:
-    if settings.drivers.flight_controller != "mavsdk":
-        raise ValueError("rnav fly flies through MAVSDK: set drivers.flight_controller: mavsdk")
-    from drivers.mavsdk_fc import MavsdkFlightController
-
-    m = settings.drivers.mavsdk
-    return MavsdkFlightController(
-        m.address,
-        clock,
-        m.setpoint_mode,
-        m.telemetry_rate_hz,
-        setpoint_max_age_s=max(0.1, 2 * settings.runtime.setpoint_max_age_s),
-        ground_truth=m.ground_truth,
-    )
-
-
-def build_camera(
-    settings: Settings, clock: Clock, fc: FlightController, camera: str, world: str | None, camera_file: Path | None
-) -> RgbdCamera:
-    if camera == "mock":
-        from drivers.mock.camera import PoseCamera
-        from sitl.world import load_world
-
-        if world is None:
-            raise ValueError("--camera mock needs --world (the world the autopilot simulates)")
-        truth = getattr(fc, "truth_state", None) if settings.drivers.mavsdk.ground_truth else None
-
-        def pose() -> VehicleState | None:
-            # What a real camera sees: the simulator's true pose when the autopilot gives it.
-            t = truth() if truth is not None else None
-            return t if t is not None else fc.state()
-
-        return PoseCamera(load_world(world), settings, clock, pose)
-    from drivers.realsense import RealSenseCamera
-
-    rs_cfg = settings.drivers.realsense
-    c = settings.camera
-    return RealSenseCamera(
-        c.width,
-        c.height,
-        int(c.rate_hz),
-        serial=rs_cfg.serial,
-        preset=rs_cfg.preset,
-        playback_file=camera_file or rs_cfg.playback_file,
-        reconnect_s=rs_cfg.reconnect_s,
-    )
 
 
 def fly(
@@ -107,24 +58,12 @@ def fly(
     """Fly ``mission`` on the configured drivers; writes the record to ``out_dir``; returns (summary, outcome)."""
     rec = FlightRecorder()
     wall0 = time.perf_counter()
-    # A depth network is built (and its checkpoint checked) before anything connects.
-    net = None
-    if settings.perception.depth_net.backend != "none":
-        if settings.perception.depth_net.backend == "simulated":
-            if camera != "mock":
-                raise ValueError("the simulated depth network needs the mock camera")
-        else:
-            net = build_depth_net(settings)
+    net = build_net(settings, camera=camera)  # a checkpoint is loaded and checked before anything connects
 
     async def main(clock: Clock) -> Outcome:
-        fc = build_flight_controller(settings, clock)
-        cam = build_camera(settings, clock, fc, camera, world, camera_file)
-        sim_net = None
-        if settings.perception.depth_net.backend == "simulated":
-            from app.core.perception.depth_net import SimulatedNet
-
-            sim_net = SimulatedNet(cam.depth_net.relative_depth)  # type: ignore[attr-defined]
-        rt = Runtime(settings, mission, fc, cam, net or sim_net, clock, rec, progress=progress)
+        parts = build(settings, "fly", clock, net=net, world=world, camera=camera, camera_file=camera_file)
+        fc, cam = parts.fc, parts.camera
+        rt = Runtime(settings, mission, fc, cam, parts.net, clock, rec, progress=progress)
         if setup is not None:
             setup(rt, fc, cam, clock)
         task = asyncio.current_task()
@@ -160,15 +99,15 @@ def fly(
     )
     wall = time.perf_counter() - wall0
     rec.meta.update(
-        rnav_version=__version__,
-        mission=mission_label or mission.name,
-        world=world or "real",
-        cruise_speed_m_s=mission.cruise_speed_m_s,
-        goal_ned_m=mission.path_m()[-1].tolist(),
-        settings=settings.model_dump(mode="json"),
-        mission_doc=mission.model_dump(mode="json"),
-        outcome={"state": outcome.state.value, "reason": outcome.reason, "faults": outcome.faults},
-        **(extra_meta or {}),
+        flight_meta(
+            settings,
+            mission,
+            outcome,
+            None,
+            mission=mission_label or mission.name,
+            world=world or "real",
+            **(extra_meta or {}),
+        )
     )
     summary = summarize(
         rec,

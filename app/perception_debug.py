@@ -21,7 +21,7 @@ import numpy as np
 from app.core.geometry import euler_to_quat
 from app.core.perception.pipeline import PerceptionDebug
 from app.core.types import CameraIntrinsics, PerceptionResult, RgbdFrame, VehicleState
-from app.runtime import build_perception
+from app.flight.perceive import build_perception
 from app.settings import Settings
 
 

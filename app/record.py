@@ -61,6 +61,68 @@ COLUMNS = [
 ]
 
 
+def control_row(
+    now_s: float,
+    truth: Any,
+    state: Any,
+    report: Any,
+    mission_state: str,
+    r_safe_m: float,
+    clearance_m: float | None,
+) -> dict[str, Any]:
+    """One ``flight.csv`` row of a control step.
+
+    ``truth`` and ``state``: the simulator's true state (the estimate on a real drone) and
+    the estimate, :class:`~app.core.types.VehicleState` (mission frame, NED); ``report``: the
+    step's :class:`~app.flight.control.StepReport`; ``clearance_m``: the simulator's true
+    centre-to-surface distance (None without a simulator).
+    """
+    pts, p_ref, res, sp = report.points_m, report.p_ref_m, report.result, report.command.setpoint
+    min_cbf = math.nan
+    if state is not None and len(pts):
+        d2 = ((pts - state.p_world_m) ** 2).sum(axis=1)
+        min_cbf = float(d2.min() - r_safe_m**2)
+    p, v, q = truth.p_world_m, truth.v_world_m_s, truth.q_wxyz
+    vals: dict[str, Any] = {
+        "t_s": now_s,
+        "north_m": p[0],
+        "east_m": p[1],
+        "down_m": p[2],
+        "vn_m_s": v[0],
+        "ve_m_s": v[1],
+        "vd_m_s": v[2],
+        "qw": q[0],
+        "qx": q[1],
+        "qy": q[2],
+        "qz": q[3],
+        "min_cbf": min_cbf,
+        "min_ttc_s": report.min_ttc_s,
+        "n_points": len(pts),
+        "action": report.action.value,
+        "mission_state": mission_state,
+        "ref_north_m": p_ref[0],
+        "ref_east_m": p_ref[1],
+        "ref_down_m": p_ref[2],
+    }
+    if state is not None:
+        vals.update(est_north_m=state.p_world_m[0], est_east_m=state.p_world_m[1], est_down_m=state.p_world_m[2])
+    if res is not None:
+        vals.update(nu=res.nu, nmpc_ms=res.solve_ms, nmpc_status=res.status.name, qp_iter=res.qp_iter, slack=res.slack)
+    else:
+        vals.update(nmpc_status="none")
+    if sp is not None and hasattr(sp, "thrust_norm"):
+        vals["sp_thrust"] = sp.thrust_norm
+        if hasattr(sp, "roll_rate_rad_s"):
+            vals.update(
+                sp_roll_rate_rad_s=sp.roll_rate_rad_s,
+                sp_pitch_rate_rad_s=sp.pitch_rate_rad_s,
+                sp_yaw_rate_rad_s=sp.yaw_rate_rad_s,
+            )
+    if clearance_m is not None:
+        vals["clearance_m"] = clearance_m
+    return vals
+
+
 def write_atomic(path: Path, data: str | bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and a rename."""
     path = Path(path)

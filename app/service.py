@@ -44,6 +44,7 @@ from pydantic import BaseModel
 
 from app import __version__
 from app.clock import Clock
+from app.compose import Parts, build, build_net, flight_meta
 from app.core.control.nmpc import Nmpc
 from app.mission import Mission, MissionState
 from app.record import FlightRecorder, summarize
@@ -148,6 +149,7 @@ class Service:
         self.camera: RgbdCamera | None = None
         self.net: Any = None
         self.sim: Any = None
+        self.parts: Parts | None = None
         self.runtime: Runtime | None = None
         self.nmpc: Nmpc | None = None
         self.flight_id: str | None = None
@@ -160,32 +162,10 @@ class Service:
     # ------------------------------------------------------------------ drivers
     async def start_drivers(self) -> None:
         s = self.settings
-        d = s.drivers
-        if d.flight_controller == "mock":
-            from drivers.mock.camera import MockCamera
-            from drivers.mock.drone import MockDrone
-            from sitl.sim import Simulation
-            from sitl.world import load_world
-
-            self.sim = Simulation(s, load_world(s.service.sim_world), 0)
-            self.fc = MockDrone(self.sim, self.clock, s.sim.telemetry_rate_hz)
-            self.camera = MockCamera(self.sim, self.clock, s.camera.rate_hz)
-        else:
-            from app.fly import build_camera, build_flight_controller
-
-            self.fc = build_flight_controller(s, self.clock)
-            world = s.service.sim_world if d.camera == "mock" else None
-            self.camera = build_camera(s, self.clock, self.fc, d.camera, world, None)
-        backend = s.perception.depth_net.backend
-        if backend == "simulated":
-            from app.core.perception.depth_net import SimulatedNet
-
-            source = self.sim.depth_net if self.sim is not None else self.camera.depth_net  # type: ignore[union-attr]
-            self.net = SimulatedNet(source.relative_depth)
-        elif backend != "none":
-            from app.depth_backends import build_depth_net
-
-            self.net = build_depth_net(s)
+        # A real network's checkpoint is loaded (and checked) before anything connects.
+        net = None if s.perception.depth_net.backend == "simulated" else build_net(s)
+        self.parts = build(s, "serve", self.clock, net=net)
+        self.fc, self.camera, self.net, self.sim = self.parts.fc, self.parts.camera, self.parts.net, self.parts.sim
         self.notifier.status("connecting to the autopilot")
         await self.fc.connect(s.service.ready_timeout_s)
         await self.camera.start()
@@ -202,7 +182,8 @@ class Service:
 
     def _warm_up(self) -> None:
         """Build the NMPC (compiled code from the cache) and compile the perception kernels."""
-        from app.runtime import build_nmpc, build_perception
+        from app.flight.perceive import build_perception
+        from app.runtime import build_nmpc
 
         assert self.camera is not None
         s = self.settings
@@ -239,7 +220,7 @@ class Service:
 
     async def _fly(self, mission_id: str, mission: Mission, fid: str, folder: Path) -> None:
         s = self.settings
-        assert self.fc is not None and self.camera is not None
+        assert self.fc is not None and self.camera is not None and self.parts is not None
         try:
             if s.service.require_confirmation:
                 self.state = "awaiting_confirmation"
@@ -267,7 +248,8 @@ class Service:
                 connect_drivers=False,
                 cancel_action="hold",  # an abort holds, then service.abort_action (below)
                 nmpc=self.nmpc,
-                truth=sim.truth if sim is not None else None,
+                truth=self.parts.truth,
+                truth_clearance=self.parts.truth_clearance,
             )
             self.runtime = rt
             wall0 = time.perf_counter()
@@ -302,22 +284,7 @@ class Service:
                 "collided": sim.collisions.collided if sim is not None else None,
                 "min_clearance_m": sim.collisions.min_clearance_m if sim is not None else None,
             }
-            rec.meta.update(
-                mission=mission.name,
-                mission_id=mission_id,
-                settings=s.model_dump(mode="json"),
-                mission_doc=mission.model_dump(mode="json"),
-                goal_ned_m=mission.path_m()[-1].tolist(),
-                cruise_speed_m_s=mission.cruise_speed_m_s,
-                outcome={"state": outcome.state.value, "reason": outcome.reason, "faults": outcome.faults},
-            )
-            if sim is not None:
-                w = sim.world
-                rec.meta["world_geometry"] = {
-                    "cylinders": w.cylinders.tolist(),
-                    "boxes": w.boxes.tolist(),
-                    "spheres": w.spheres.tolist(),
-                }
+            rec.meta.update(flight_meta(s, mission, outcome, sim, mission=mission.name, mission_id=mission_id))
             self.last_flight = {"id": fid, "state": outcome.state.value, "reason": outcome.reason}
             summary = summarize(rec, extra)
             await asyncio.to_thread(rec.save, folder, summary)

@@ -21,15 +21,13 @@ import numpy as np
 from app import __version__
 from app import flight_truth as ft
 from app.clock import Clock, run
+from app.compose import Parts, build, flight_meta
 from app.core.control.nmpc import Nmpc
-from app.core.perception.depth_net import DepthNet, SimulatedNet
-from app.depth_backends import build_depth_net
+from app.faults import Injector
 from app.mission import Mission, MissionState
 from app.record import FlightRecorder, summarize
 from app.runtime import Outcome, Progress, Runtime
 from app.settings import Settings
-from drivers.mock.camera import MockCamera
-from drivers.mock.drone import MockDrone
 from sitl.sim import Simulation
 from sitl.world import World
 
@@ -44,16 +42,6 @@ class SimResult:
     sim: Simulation
 
 
-def make_net(settings: Settings, sim: Simulation) -> DepthNet | None:
-    """The depth network for a simulated flight: the simulated backend, or a real one from the settings."""
-    backend = settings.perception.depth_net.backend
-    if backend == "none":
-        return None
-    if backend == "simulated":
-        return SimulatedNet(sim.depth_net.relative_depth)
-    return build_depth_net(settings)
-
-
 def fly_simulated(
     settings: Settings,
     mission: Mission,
@@ -64,26 +52,31 @@ def fly_simulated(
     nmpc: Nmpc | None = None,
     mission_label: str = "",
     world_label: str = "",
-    setup: Callable[[Simulation, MockDrone, MockCamera, Runtime, Clock], Any] | None = None,
+    setup: Callable[[Simulation, Any, Any, Runtime, Clock], Any] | None = None,
     stop_on_collision: bool = False,
     after_abort_s: float = 8.0,
+    faults: Injector | None = None,
 ) -> SimResult:
     """Fly ``mission`` in ``world``; returns the summary (not written to disk: see :func:`save`).
 
-    ``setup`` runs once the drivers and the runtime exist, before the flight (fault
-    injection uses it to schedule its faults). ``stop_on_collision`` ends the flight at
+    ``setup(sim, drone, camera, runtime, clock)`` runs once the drivers and the runtime
+    exist, before the flight (tests use it to reach the mock drivers). ``stop_on_collision`` ends the flight at
     the first contact (benchmarks: a collided flight has failed, flying on only costs time).
     After an aborted mission the simulation runs on up to ``after_abort_s`` (until the
     autopilot disarms), so the autopilot's failsafe and any contact after the hand-over count.
+    ``faults``: a fault injector (:mod:`app.faults`): its faulty network and controller are
+    wrapped around the real ones, and it schedules its fault.
     """
-    sim = Simulation(settings, world, seed)
     rec = FlightRecorder()
     wall0 = time.perf_counter()
+    built: list[Parts] = []
 
     async def main(clock: Clock) -> Outcome:
-        drone = MockDrone(sim, clock, settings.sim.telemetry_rate_hz)
-        camera = MockCamera(sim, clock, settings.camera.rate_hz)
-        net = make_net(settings, sim)
+        parts = build(settings, "sim", clock, world=world, seed=seed)
+        built.append(parts)
+        sim, drone, camera, net = parts.sim, parts.fc, parts.camera, parts.net
+        if faults is not None:
+            net = faults.wrap_net(net, settings, lockstep=not realtime)
         rt = Runtime(
             settings,
             mission,
@@ -92,11 +85,14 @@ def fly_simulated(
             net,
             clock,
             rec,
-            truth=sim.truth,
-            truth_clearance=lambda: sim.collisions.world.distance(sim.plant.x[0:3]) - sim.collisions.body_radius_m,
+            truth=parts.truth,
+            truth_clearance=parts.truth_clearance,
             progress=progress,
             nmpc=nmpc,
+            wrap_controller=None if faults is None else faults.wrap_controller,
         )
+        if faults is not None:
+            faults.start(sim, drone, camera, rt, clock)
         if setup is not None:
             setup(sim, drone, camera, rt, clock)
         watcher = None
@@ -131,23 +127,17 @@ def fly_simulated(
         background_nice=settings.runtime.background_nice,
     )
     wall = time.perf_counter() - wall0
-    goal = mission.path_m()[-1]
+    sim = built[0].sim
     rec.meta.update(
-        rnav_version=__version__,
-        world=world_label or world.name,
-        mission=mission_label or mission.name,
-        seed=seed,
-        cruise_speed_m_s=mission.cruise_speed_m_s,
-        goal_ned_m=goal.tolist(),
-        settings=settings.model_dump(mode="json"),
-        mission_doc=mission.model_dump(mode="json"),
-        world_geometry={
-            "cylinders": world.cylinders.tolist(),
-            "boxes": world.boxes.tolist(),
-            "spheres": world.spheres.tolist(),
-        },
-        autopilot_events=[{"t_s": e.t_s, "kind": e.kind, "detail": e.detail} for e in sim.autopilot.events],
-        outcome={"state": outcome.state.value, "reason": outcome.reason, "faults": outcome.faults},
+        flight_meta(
+            settings,
+            mission,
+            outcome,
+            sim,
+            world=world_label or world.name,
+            mission=mission_label or mission.name,
+            seed=seed,
+        )
     )
     sim_time = outcome.t_end_s - outcome.t_start_s
     summary = summarize(

@@ -73,7 +73,7 @@ def fly_with_fault(name: str, seed: int) -> dict[str, Any]:
             mission,
             world,
             seed=seed,
-            setup=injector(fault) if fault is not None else None,
+            faults=injector(fault) if fault is not None else None,
             stop_on_collision=True,
             realtime=fault.realtime if fault is not None else False,
         )

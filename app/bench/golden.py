@@ -110,7 +110,7 @@ def _fly_fault(name: str, seed: int, folder: Path) -> dict[str, Any]:
         mission,
         world,
         seed=seed,
-        setup=injector(fault) if fault is not None else None,
+        faults=injector(fault) if fault is not None else None,
         stop_on_collision=True,
     )
     save(res, folder, report=False)

@@ -31,7 +31,7 @@ from app.bench.common import machine, pin_one_core, stats_ms, table, write_json
 from app.core.geometry import cam_to_world, euler_to_quat, quat_to_rot
 from app.core.perception.completion import CompletionConfig, DepthCompletion
 from app.core.types import CameraIntrinsics, RgbdFrame, VehicleState
-from app.runtime import build_perception
+from app.flight.perceive import build_perception
 from app.settings import Settings
 
 RESOLUTIONS = ((160, 120), (320, 240), (640, 480))

@@ -92,9 +92,13 @@ def _with_status(res: NmpcResult, status: NmpcStatus) -> NmpcResult:
 
 
 class Controller(Protocol):
-    """A controller of the control step."""
+    """A controller of the control step.
+
+    ``sim_latency_s``: lock-step only, the simulated time one step is charged (0: instantaneous).
+    """
 
     name: str
+    sim_latency_s: float
 
     def reset(self) -> None:
         """Forget warm starts (a new flight)."""
@@ -154,6 +158,7 @@ class NmpcController:
     """The paper's NMPC: second-order CBFs on the risk points, TTC-scaled weights."""
 
     name = "nmpc"
+    sim_latency_s = 0.0
 
     def __init__(self, nmpc: Nmpc, output: OutputMap) -> None:
         self.nmpc, self.output = nmpc, output
@@ -170,6 +175,8 @@ class NmpcController:
 class TrackingController:
     """The benchmark's baselines: PX4-like cascaded tracking of the reference's current node,
     its acceleration through the CBF-QP safety filter (``cbf_qp``) or not (``tracking``)."""
+
+    sim_latency_s = 0.0
 
     def __init__(
         self, name: str, quad: QuadParams, hover_thrust: float, gains: TrackingGains, cbf: CbfQpFilter | None

@@ -24,7 +24,7 @@ SHORT = straight_north(14.0, end="hold")
 
 def _fly(fault: Fault, settings: Settings | None = None) -> SimResult:
     s = settings or load_settings("sim")
-    return fly_simulated(s, SHORT, load_world("poles"), seed=1, setup=injector(fault), realtime=fault.realtime)
+    return fly_simulated(s, SHORT, load_world("poles"), seed=1, faults=injector(fault), realtime=fault.realtime)
 
 
 def _ap_events(res: SimResult) -> list[dict]:
@@ -85,11 +85,11 @@ def test_a_step_over_budget_but_not_late_is_flown() -> None:
     budget, charged to the simulated clock) are flown as they come, never bridged or failed."""
     import dataclasses
 
-    from app.faults import _wrap_nmpc
+    from app.faults import _controller
 
     d = Settings().nmpc
     assert d.budget_ms < 8.0 < d.late_ms
-    fault = dataclasses.replace(FAULTS["nmpc_slow"], apply=_wrap_nmpc("slow", slow_ms=8.0), safe=())
+    fault = dataclasses.replace(FAULTS["nmpc_slow"], apply=_controller("slow", slow_ms=8.0), safe=())
     res = _fly(fault)
     actions = [e["detail"] for e in res.recorder.events if e["kind"] == "action"]
     assert not any("bridge" in a for a in actions), actions
@@ -111,7 +111,8 @@ def test_nmpc_over_budget_in_real_time_is_bridged() -> None:
     s = res.summary
     assert not s["collided"]
     react = reaction_s(fault, res.recorder.events, _ap_events(res))
-    assert react <= fault.max_reaction_s, react
+    seen = [(round(e["t_s"], 3), e["kind"], e["detail"][:60]) for e in res.recorder.events if e["kind"] != "preflight"]
+    assert react <= fault.max_reaction_s, (react, seen)
     if s["mission_state"] == "aborted":
         ap = res.sim.autopilot
         assert s["mission_reason"] or s["faults"], s

@@ -50,8 +50,15 @@ class DepthNetError(RuntimeError):
 
 
 class DepthNet(Protocol):
+    """A relative-depth network.
+
+    ``sim_latency_s``: lock-step only, the simulated time one inference is charged (a real
+    network takes its own wall time: 0).
+    """
+
     name: str
     device: str
+    sim_latency_s: float
 
     def relative_depth(self, rgb: np.ndarray) -> np.ndarray: ...
 
@@ -163,6 +170,7 @@ class DepthAnythingNet:
     """Depth Anything V2 through transformers (torch)."""
 
     name = "depth_anything_v2"
+    sim_latency_s = 0.0
 
     def __init__(
         self,
@@ -238,6 +246,7 @@ class OnnxDepthNet:
     """The exported network run by onnxruntime."""
 
     name = "onnx"
+    sim_latency_s = 0.0
 
     def __init__(self, path: Path, providers: tuple[str, ...] = ("CPUExecutionProvider",)) -> None:
         import onnxruntime as ort
@@ -280,14 +289,16 @@ class OnnxDepthNet:
 class SimulatedNet:
     """The simulator-only backend: relative depth derived from the frame's ground truth.
 
-    ``model`` maps (true depth (H, W), time) to relative depth (sitl.sensor.SimulatedDepthNet).
+    ``model`` maps (true depth (H, W), time) to relative depth (sitl.sensor.SimulatedDepthNet);
+    ``sim_latency_s`` is the inference time charged to the simulated clock (lock-step), s.
     """
 
     name = "simulated"
     device = "cpu"
 
-    def __init__(self, model: Callable[[np.ndarray, float], np.ndarray]) -> None:
+    def __init__(self, model: Callable[[np.ndarray, float], np.ndarray], sim_latency_s: float = 0.0) -> None:
         self._model = model
+        self.sim_latency_s = sim_latency_s
         self.last_ms = float("nan")
 
     def relative_depth(self, rgb: np.ndarray) -> np.ndarray:

@@ -1,0 +1,205 @@
+"""The one composition root: drivers, depth network, simulator truth and record metadata
+for ``rnav sim``, ``rnav fly`` and ``rnav serve``.
+
+:func:`build_net` builds the depth network the settings name (a checkpoint is loaded and
+checked before anything connects); :func:`build` the drivers of a mode:
+
+- ``sim``: the built-in simulator (physics, the autopilot's behaviour) behind the mock drone
+  and camera, its ground truth for the record;
+- ``fly``: MAVSDK to the autopilot, and the RealSense, or (``camera="mock"`` with a world:
+  PX4 SITL or ``rnav mock-px4``) the pose-rendering camera;
+- ``serve``: as ``sim`` when ``drivers.flight_controller`` is ``mock`` (in the world
+  ``service.sim_world``), as ``fly`` otherwise.
+
+:func:`flight_meta` is the flight record's metadata, the same fields for every mode.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from app import __version__
+from app.clock import Clock
+from app.core.perception.depth_net import DepthNet, SimulatedNet
+from app.core.types import VehicleState
+from app.mission import Mission
+from app.settings import Settings
+from drivers.base import FlightController, RgbdCamera
+
+Mode = Literal["sim", "fly", "serve"]
+
+
+@dataclass
+class Parts:
+    """What a flight flies with.
+
+    Attributes
+    ----------
+    fc, camera : the drivers.
+    net : the depth network (None: sensed depth only).
+    sim : the built-in simulator (``sim``, ``serve`` on the mock drone), else None.
+    truth : the simulator's true state for the record (None: the estimate is recorded).
+    truth_clearance : the simulator's true centre-to-surface distance, m (None without one).
+    world_label : the world's name for the record (``real`` on a real drone).
+    """
+
+    fc: FlightController
+    camera: RgbdCamera
+    net: DepthNet | None
+    sim: Any = None
+    truth: Callable[[], VehicleState] | None = None
+    truth_clearance: Callable[[], float] | None = None
+    world_label: str = "real"
+
+
+def build_net(settings: Settings, simulated_source: Any = None, camera: str = "realsense") -> DepthNet | None:
+    """The depth network of ``perception.depth_net``.
+
+    ``simulated``: relative depth from a simulator's depth model (``simulated_source``, a
+    :class:`sitl.sensor.SimulatedDepthNet`, or the mock camera's); it needs a simulator or
+    the mock camera. A real backend's checkpoint is loaded here, so a wrong file fails before
+    anything connects.
+    """
+    dn = settings.perception.depth_net
+    if dn.backend == "none":
+        return None
+    if dn.backend == "simulated":
+        if simulated_source is None:
+            if camera != "mock":
+                raise ValueError("the simulated depth network needs the simulator or the mock camera")
+            return None  # built with the camera (its depth model), see build()
+        return SimulatedNet(simulated_source.relative_depth, dn.simulated_latency_ms / 1e3)
+    from app.depth_backends import build_depth_net
+
+    return build_depth_net(settings)
+
+
+def _simulated(settings: Settings, clock: Clock, world: Any, seed: int, net: DepthNet | None) -> Parts:
+    from drivers.mock.camera import MockCamera
+    from drivers.mock.drone import MockDrone
+    from sitl.sim import Simulation
+
+    sim = Simulation(settings, world, seed)
+    body_r = sim.collisions.body_radius_m
+    return Parts(
+        MockDrone(sim, clock, settings.sim.telemetry_rate_hz),
+        MockCamera(sim, clock, settings.camera.rate_hz),
+        net if net is not None else build_net(settings, sim.depth_net),
+        sim,
+        truth=sim.truth,
+        truth_clearance=lambda: sim.collisions.world.distance(sim.plant.x[0:3]) - body_r,
+        world_label=world.name,
+    )
+
+
+def build_flight_controller(settings: Settings, clock: Clock) -> FlightController:
+    """MAVSDK to the autopilot at ``drivers.mavsdk.address``."""
+    if settings.drivers.flight_controller != "mavsdk":
+        raise ValueError("rnav fly flies through MAVSDK: set drivers.flight_controller: mavsdk")
+    from drivers.mavsdk_fc import MavsdkFlightController
+
+    m = settings.drivers.mavsdk
+    return MavsdkFlightController(
+        m.address,
+        clock,
+        m.setpoint_mode,
+        m.telemetry_rate_hz,
+        setpoint_max_age_s=max(0.1, 2 * settings.runtime.setpoint_max_age_s),
+        ground_truth=m.ground_truth,
+    )
+
+
+def build_camera(
+    settings: Settings, clock: Clock, fc: FlightController, camera: str, world: str | None, camera_file: Path | None
+) -> RgbdCamera:
+    """The RealSense (``camera="realsense"``, or a recorded ``.bag``), or the pose-rendering
+    mock camera in ``world`` (the world the autopilot simulates), rendering from the
+    simulator's true pose where the autopilot streams it (``drivers.mavsdk.ground_truth``)."""
+    if camera == "mock":
+        from drivers.mock.camera import PoseCamera
+        from sitl.world import load_world
+
+        if world is None:
+            raise ValueError("--camera mock needs --world (the world the autopilot simulates)")
+        truth = getattr(fc, "truth_state", None) if settings.drivers.mavsdk.ground_truth else None
+
+        def pose() -> VehicleState | None:
+            # What a real camera sees: the simulator's true pose when the autopilot gives it.
+            t = truth() if truth is not None else None
+            return t if t is not None else fc.state()
+
+        return PoseCamera(load_world(world), settings, clock, pose)
+    from drivers.realsense import RealSenseCamera
+
+    rs_cfg = settings.drivers.realsense
+    c = settings.camera
+    return RealSenseCamera(
+        c.width,
+        c.height,
+        int(c.rate_hz),
+        serial=rs_cfg.serial,
+        preset=rs_cfg.preset,
+        playback_file=camera_file or rs_cfg.playback_file,
+        reconnect_s=rs_cfg.reconnect_s,
+    )
+
+
+def build(
+    settings: Settings,
+    mode: Mode,
+    clock: Clock,
+    *,
+    net: DepthNet | None = None,
+    world: Any = None,
+    seed: int = 0,
+    camera: str = "realsense",
+    camera_file: Path | None = None,
+) -> Parts:
+    """The drivers of ``mode`` (see the module docstring). ``net``: the network from
+    :func:`build_net` (built first, so a wrong checkpoint fails before anything connects).
+    ``world``: a :class:`sitl.world.World` (``sim``) or a world name (``fly`` with the mock
+    camera); ``serve`` uses ``service.sim_world``."""
+    if mode == "serve":
+        if settings.drivers.flight_controller == "mock":
+            from sitl.world import load_world
+
+            return _simulated(settings, clock, load_world(settings.service.sim_world), 0, net)
+        camera = settings.drivers.camera
+        world = settings.service.sim_world if camera == "mock" else None
+        mode = "fly"
+    if mode == "sim":
+        return _simulated(settings, clock, world, seed, net)
+    fc = build_flight_controller(settings, clock)
+    cam = build_camera(settings, clock, fc, camera, world, camera_file)
+    if net is None and settings.perception.depth_net.backend == "simulated":
+        net = build_net(settings, cam.depth_net)  # type: ignore[attr-defined]  # the pose camera's model
+    return Parts(fc, cam, net, world_label=world or "real")
+
+
+def flight_meta(settings: Settings, plan: Mission, outcome: Any, parts_sim: Any = None, **extra: Any) -> dict[str, Any]:
+    """The flight record's metadata (``record.json``): version, settings, mission, outcome,
+    and the world's geometry when a simulator flew it. ``plan``: the mission flown; ``extra``
+    adds (or replaces) fields (``mission``: its label, ``world``, ``seed``...)."""
+    meta: dict[str, Any] = {
+        "rnav_version": __version__,
+        "cruise_speed_m_s": plan.cruise_speed_m_s,
+        "goal_ned_m": plan.path_m()[-1].tolist(),
+        "settings": settings.model_dump(mode="json"),
+        "mission_doc": plan.model_dump(mode="json"),
+        "outcome": {"state": outcome.state.value, "reason": outcome.reason, "faults": outcome.faults},
+    }
+    if parts_sim is not None:
+        w = parts_sim.world
+        meta["world_geometry"] = {
+            "cylinders": w.cylinders.tolist(),
+            "boxes": w.boxes.tolist(),
+            "spheres": w.spheres.tolist(),
+        }
+        meta["autopilot_events"] = [
+            {"t_s": e.t_s, "kind": e.kind, "detail": e.detail} for e in parts_sim.autopilot.events
+        ]
+    meta.update(extra)
+    return meta

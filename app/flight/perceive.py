@@ -1,0 +1,184 @@
+"""The perception loops of a flight: camera frames -> risk points in the shared memory.
+
+- ``raw``: every camera frame, risk points from the sensed depth alone (short range, camera rate);
+- ``net``: whenever the depth network is free, the newest frame through the network, depth
+  completion and risk selection (long range, at the network's own rate: a network slower
+  than the camera costs range, not safety).
+
+The points of both feed one :class:`~app.core.perception.ttc.RiskMemory`; the newest frame
+that counts as seen (not blind) sets :attr:`PerceptionLoops.perception_t`, whose age the
+supervisor judges.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from app.clock import Clock
+from app.core.perception.completion import CompletionConfig
+from app.core.perception.depth_net import DepthNet
+from app.core.perception.pipeline import Perception, PerceptionConfig
+from app.core.perception.ttc import RiskMemory, SelectorConfig
+from app.core.state_history import StateHistory
+from app.core.types import PerceptionResult, RgbdFrame
+from app.flight.faultlog import FaultLog
+from app.record import FlightRecorder
+from app.settings import Settings
+from drivers.aio import Timeout, wait_timeout
+from drivers.base import RgbdCamera
+
+
+def build_perception(settings: Settings, intr: Any, extr: Any, seed: int = 0) -> Perception:
+    p = settings.perception
+    c = p.completion
+    cfg = PerceptionConfig(
+        selector=SelectorConfig(
+            pool_size_px=p.pool_size_px,
+            max_points=p.max_points,
+            size_m=settings.vehicle.size_m,
+            footprint_margin_m=p.footprint_margin_m,
+            footprint_center=p.footprint_center,
+            min_speed_m_s=p.min_speed_m_s,
+            max_ttc_s=p.max_ttc_s,
+            ground_ignore_m=p.ground_ignore_m,
+        ),
+        completion=CompletionConfig(
+            order=c.order,
+            space=c.space,
+            ema_alpha=c.ema_alpha,
+            robust=c.robust,
+            depth_min_m=c.depth_min_m,
+            depth_max_m=c.depth_max_m,
+            min_valid_px=c.min_valid_px,
+            max_fit_px=c.max_fit_px,
+            max_condition=c.max_condition,
+            keep_sensed=c.keep_sensed,
+            beyond_range=c.beyond_range,
+        ),
+        raw_depth_max_m=p.raw_depth_max_m,
+    )
+    return Perception(intr, extr, cfg, seed)
+
+
+class PerceptionLoops:
+    """The two perception loops of one flight (see the module docstring).
+
+    ``history`` gives the state at each frame's time; ``memory`` receives the points;
+    ``faults`` the blind and failed frames.
+    """
+
+    def __init__(
+        self,
+        settings: Settings,
+        camera: RgbdCamera,
+        net: DepthNet | None,
+        clock: Clock,
+        history: StateHistory,
+        memory: RiskMemory,
+        rec: FlightRecorder,
+        faults: FaultLog,
+    ) -> None:
+        self.s, self.camera, self.net, self.clock = settings, camera, net, clock
+        self.history, self.memory, self.rec, self.faults = history, memory, rec, faults
+        extr = settings.camera.camera_extrinsics()
+        self.raw = build_perception(settings, camera.intrinsics, extr)
+        self.completed = build_perception(settings, camera.intrinsics, extr)
+        self.raw.warmup()  # compile (or load) the kernels now, not in the first control steps
+        self.perception_t: float | None = None
+        self._empty_since: float | None = None
+        self._blind_empty = False
+        self._episode = faults.episode
+
+    def _fresh(self, frame: RgbdFrame, res: PerceptionResult, source: str) -> None:
+        """Count ``res`` as perception unless the frame was blind: mostly corrupt depth, or
+        (if configured) no valid depth for longer than ``perception.empty_depth_blind_s``."""
+        p = self.s.perception
+        blind = res.corrupt_fraction > p.max_corrupt_fraction
+        if source == "raw":
+            self._episode(
+                "depth_corrupt",
+                blind,
+                f"{res.corrupt_fraction * 100:.0f} % corrupt depth pixels (> {p.max_corrupt_fraction * 100:.0f} %)",
+            )
+            if res.valid_fraction > 0.0:
+                self._empty_since = None
+            elif self._empty_since is None:
+                self._empty_since = frame.t_s
+            empty = (
+                p.empty_depth_blind_s is not None
+                and self._empty_since is not None
+                and frame.t_s - self._empty_since > p.empty_depth_blind_s
+            )
+            self._episode("depth_empty", empty, f"no valid depth for over {p.empty_depth_blind_s} s: blind")
+            self._blind_empty = empty
+        if blind or self._blind_empty:
+            return
+        self.perception_t = frame.t_s if self.perception_t is None else max(self.perception_t, frame.t_s)
+
+    async def raw_loop(self) -> None:
+        """Every frame: risk points from the sensed depth (near field)."""
+        seq = 0
+        while True:
+            frame = await self.camera.wait_frame(seq, timeout_s=0.5)
+            if frame is None:
+                continue
+            seq = frame.seq
+            state = self.history.at(frame.t_s)
+            if state is None:
+                continue
+            res, _ = await self.clock.offload(self.raw.process, frame, state, None)
+            self.memory.add(frame.t_s, res.points)
+            self.rec.perception_ms.append(float(res.diagnostics.get("perception_ms", math.nan)))
+            if res.points:
+                self.rec.points(frame.t_s, res.points_world(), "raw")
+            self._fresh(frame, res, "raw")
+
+    async def net_loop(self) -> None:
+        """Whenever the network is free: the newest frame, completed, for long-range points."""
+        assert self.net is not None
+        net = self.net
+        seq = 0
+        deadline_s = self.s.perception.depth_net.deadline_ms / 1e3
+        while True:
+            frame = await self.camera.wait_frame(seq, timeout_s=0.5)
+            if frame is None:
+                continue
+            seq = frame.seq
+            # No RGB, no network input: the sensed-depth loop goes on alone (near field).
+            self._episode("rgb_missing", frame.rgb is None, "frame without RGB: sensed depth only")
+            if frame.rgb is None:
+                continue
+            t0 = self.clock.now()
+            latency = net.sim_latency_s
+            try:
+                rel = await wait_timeout(
+                    self.clock.offload(net.relative_depth_for, frame, sim_latency_s=latency), deadline_s
+                )
+            except Timeout:
+                self._episode(
+                    "depth_net_deadline", True, f"inference over {deadline_s * 1e3:.0f} ms: sensed depth only"
+                )
+                continue
+            except Exception as e:  # a network failure must not stop the flight
+                self._episode("depth_net_error", True, f"{type(e).__name__}: {e}: sensed depth only")
+                await self.clock.sleep(0.1)
+                continue
+            self._episode("depth_net_deadline", False)
+            self._episode("depth_net_error", False)
+            finite = bool(np.isfinite(rel).all())
+            self._episode("depth_net_output", not finite, "non-finite network output refused: sensed depth only")
+            if not finite:
+                continue
+            self.rec.network_ms.append((self.clock.now() - t0) * 1e3 if self.clock.lockstep is False else latency * 1e3)
+            state = self.history.at(frame.t_s)
+            if state is None:
+                continue
+            res, _ = await self.clock.offload(self.completed.process, frame, state, rel)
+            self.memory.add(frame.t_s, res.points)
+            self.rec.perception_ms.append(float(res.diagnostics.get("perception_ms", math.nan)))
+            if res.points:
+                self.rec.points(frame.t_s, res.points_world(), "completed")
+            self._fresh(frame, res, "completed")
