@@ -93,6 +93,8 @@ class Pending:
     points_m: np.ndarray
     p_ref_m: np.ndarray
     request: ControlRequest | None  # None: nothing to solve (not commanding, no finite state)
+    began_brake: bool = False  # this step starts a brake: the hold point is the stop point ahead
+    ended_brake: bool = False  # this step ends a brake: the reference was planned again
 
 
 @dataclass(frozen=True)
@@ -176,7 +178,18 @@ class ControlStep:
             self._prev_state = state
         if state is None or not state.is_finite():
             return Pending(now, state, status, ctx, jump, np.zeros((0, 3)), np.full(3, math.nan), None)
-        braking = self.action in BRAKING
+        # The supervisor's decision on what is known before the solve (brake or not), so that
+        # the step that starts a brake already solves towards the stop point, and the step
+        # that ends one follows the new reference (not the previous step's).
+        pre = decide(self._inputs(now, state, status, ctx, jump, True), self.limits).action
+        began = ended = False
+        if pre == Action.BRAKE and self.action not in BRAKING:
+            self._begin_brake(state)
+            began = True
+        elif pre == Action.NORMAL and self.action == Action.BRAKE and ctx.following:
+            self.reference.replan(now, state)
+            ended = True
+        braking = (self.action in BRAKING or began) and not ended
         # While braking on stale perception the last obstacles stay constrained.
         t_pts = now if not braking else min(now, (ctx.perception_t_s or now) + self.point_memory_s)
         pts, min_ttc = self.memory.current(t_pts, state.p_world_m, state.v_world_m_s)
@@ -184,11 +197,11 @@ class ControlStep:
         nu = sigmoid_nu(min_ttc, *self.sigmoid) if self.adaptive_weights else 1.0
         follow = ctx.following and not braking
         ref, p_ref = self.reference.at(now, state, pts, follow)
-        if not ctx.commanding:  # the autopilot flies (take-off, its landing): nothing to solve
-            return Pending(now, state, status, ctx, jump, pts, p_ref, None)
-        t_plan, x_plan = self._planning_state(now, state, ctx.in_offboard)
-        req = ControlRequest(now, state, t_plan, x_plan, ref, self.reference.tracking(p_ref, follow), pts, nu)
-        return Pending(now, state, status, ctx, jump, pts, p_ref, req)
+        req = None
+        if ctx.commanding:  # else the autopilot flies (take-off, its landing): nothing to solve
+            t_plan, x_plan = self._planning_state(now, state, ctx.in_offboard)
+            req = ControlRequest(now, state, t_plan, x_plan, ref, self.reference.tracking(p_ref, follow), pts, nu)
+        return Pending(now, state, status, ctx, jump, pts, p_ref, req, began, ended)
 
     def solve(self, pending: Pending) -> ControlResult | None:
         """The controller (thread-safe with respect to the event loop: touches only the controller)."""
@@ -206,23 +219,8 @@ class ControlStep:
             self.last_result = result
             self.episodes("nmpc_failed", not ok, f"NMPC step failed ({result.status.name}, {result.solve_ms:.1f} ms)")
         self.fail_streak = 0 if ok else self.fail_streak + 1
-        pilot = ctx.in_offboard and p.status.mode not in (FlightMode.OFFBOARD,) and not ctx.stopping
-        decision = decide(
-            Inputs(
-                now_s=now,
-                state_t_s=None if state is None else state.t_s,
-                state_finite=state is not None and state.is_finite(),
-                state_jump_m=p.jump_m,
-                perception_t_s=ctx.perception_t_s,
-                nmpc_ok=ok,
-                nmpc_fail_streak=self.fail_streak,
-                link_ok=p.status.connected,
-                pilot_override=pilot,
-                brake_requested=ctx.brake_requested,
-            ),
-            self.limits,
-        )
-        self._transition(now, state, decision, ctx)
+        decision = decide(self._inputs(now, state, p.status, ctx, p.jump_m, ok), self.limits)
+        self._transition(p, decision)
         cmd = self._command(now, state, decision, result)
         if cmd.setpoint is not None and not ctx.stopping and isinstance(cmd.setpoint, RateThrustSetpoint):
             self._cmd_t.append(now)
@@ -235,16 +233,39 @@ class ControlStep:
         return self.conclude(p, self.solve(p))
 
     # ------------------------------------------------------------------ helpers
-    def _transition(self, now: float, state: VehicleState | None, decision: Decision, ctx: StepContext) -> None:
+    def _inputs(
+        self, now: float, state: VehicleState | None, status: FcStatus, ctx: StepContext, jump_m: float, ok: bool
+    ) -> Inputs:
+        pilot = ctx.in_offboard and status.mode not in (FlightMode.OFFBOARD,) and not ctx.stopping
+        return Inputs(
+            now_s=now,
+            state_t_s=None if state is None else state.t_s,
+            state_finite=state is not None and state.is_finite(),
+            state_jump_m=jump_m,
+            perception_t_s=ctx.perception_t_s,
+            nmpc_ok=ok,
+            nmpc_fail_streak=self.fail_streak if not ok else 0,
+            link_ok=status.connected,
+            pilot_override=pilot,
+            brake_requested=ctx.brake_requested,
+        )
+
+    def _begin_brake(self, state: VehicleState) -> None:
+        self.brake.reset()
+        self.reference.hold_at(state, self.stop_point(state))
+
+    def _transition(self, p: Pending, decision: Decision) -> None:
+        now, state = p.now_s, p.state
         if decision.action == self.action:
             return
         self.events(now, "action", f"{self.action.value}->{decision.action.value}", reasons=list(decision.reasons))
         if decision.action in BRAKING and state is not None:
-            self.brake.reset()
-            self.reference.hold_at(state, self.stop_point(state))
+            if not p.began_brake:
+                self._begin_brake(state)
         elif decision.action == Action.BRIDGE:
             self.brake.reset()  # if it brakes (nothing to bridge with), from where it is now
-        if self.action in BRAKING and decision.action == Action.NORMAL and state is not None and ctx.following:
+        ended = self.action in BRAKING and decision.action == Action.NORMAL
+        if ended and state is not None and p.ctx.following and not p.ended_brake:
             self.reference.replan(now, state)
         self.action = decision.action
 

@@ -237,3 +237,19 @@ def test_mission_verdicts() -> None:
     assert v is not None and v.kind == "time_limit" and not v.unsafe
     g.update(62.0, goal, np.zeros((0, 3)), True, lim)
     assert g.reached and g.t_reached_s == 62.0
+
+
+def test_the_step_that_starts_a_brake_already_solves_towards_the_stop_point(step: Any) -> None:
+    """The braking-step order: the supervisor's brake decision comes before the reference, so
+    the first braking step's reference is the stop point at rest, not the trajectory's node."""
+    ctl, _, events = step
+    _fly(ctl, 1.0)
+    st = _state(1.005, north=2.0, v_north=5.0)
+    rep = ctl.run(1.005, st, _status(1.005), _ctx(perception_t_s=1.005, brake_requested=True))
+    assert rep.action == Action.BRAKE
+    np.testing.assert_allclose(rep.p_ref_m, ctl.stop_point(st))
+    # ... and the step that ends it follows the new reference, planned from where it is.
+    st2 = _state(1.5, north=4.0, v_north=0.2)
+    rep = ctl.run(1.5, st2, _status(1.5), _ctx(perception_t_s=1.5))
+    assert rep.action == Action.NORMAL
+    assert ("replan" in [k for k, _ in events]) and np.linalg.norm(rep.p_ref_m - st2.p_world_m) < 0.5
