@@ -14,7 +14,7 @@ from typing import Any
 
 from app import __version__
 from app.core.perception.depth_net import DepthNetError
-from app.yamlio import FieldError, InputError
+from app.core.yamlio import FieldError, InputError
 from drivers.base import CameraError, FlightControllerError
 
 log = logging.getLogger("rnav")
@@ -187,9 +187,9 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from app.clock import run
     from app.service import ServiceConfigError, serve
     from app.settings import load_settings
+    from drivers.clock import run
 
     settings = load_settings(args.config)
     over: dict[str, Any] = {}
@@ -353,7 +353,7 @@ def cmd_mock_px4(args: argparse.Namespace) -> int:
     settings = load_settings(args.config)
     world = load_world(args.world, seed_override=args.world_seed)
     serve(
-        settings,
+        settings.sim_spec(),
         world,
         args.seed,
         args.target,

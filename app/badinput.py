@@ -2,7 +2,7 @@
 
 Every generated mission or settings document is invalid by construction (one defect from
 each category below, applied to a valid document), so each must be rejected with an
-:class:`app.yamlio.InputError` naming the field; anything else (accepted, or another
+:class:`app.core.yamlio.InputError` naming the field; anything else (accepted, or another
 exception) is a finding. Categories: wrong type, NaN/inf, negative or absurd numbers, huge
 lists, unknown keys, duplicate keys, alias bombs, unsafe tags, non-UTF-8, oversize, not a
 mapping, missing required fields.
@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from app.yamlio import MAX_FILE_BYTES, InputError
+from app.core.yamlio import MAX_FILE_BYTES, InputError
 
 VALID_MISSION: dict[str, Any] = {
     "name": "bad-input",
@@ -198,9 +198,9 @@ def documents(kind: str, rng: np.random.Generator, n_random: int = 100) -> Itera
 
 def check_document(bad: BadInput) -> str:
     """'rejected' (an InputError naming the field), 'accepted' (a finding) or 'crashed: ...'."""
+    from app.core.yamlio import parse_yaml_text, validate_document
     from app.mission import parse_mission
     from app.settings import Settings
-    from app.yamlio import parse_yaml_text, validate_document
 
     try:
         if bad.kind == "mission":

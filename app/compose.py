@@ -22,12 +22,12 @@ from pathlib import Path
 from typing import Any, Literal
 
 from app import __version__
-from app.clock import Clock
 from app.core.perception.depth_net import DepthNet, SimulatedNet
 from app.core.types import VehicleState
 from app.mission import Mission
 from app.settings import Settings
 from drivers.base import FlightController, RgbdCamera
+from drivers.clock import Clock
 
 Mode = Literal["sim", "fly", "serve"]
 
@@ -82,7 +82,7 @@ def _simulated(settings: Settings, clock: Clock, world: Any, seed: int, net: Dep
     from drivers.mock.drone import MockDrone
     from sitl.sim import Simulation
 
-    sim = Simulation(settings, world, seed)
+    sim = Simulation(settings.sim_spec(), world, seed)
     body_r = sim.collisions.body_radius_m
     return Parts(
         MockDrone(sim, clock, settings.sim.telemetry_rate_hz),

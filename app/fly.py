@@ -32,13 +32,13 @@ from pathlib import Path
 from typing import Any
 
 from app import __version__
-from app.clock import Clock, run
 from app.compose import build, build_net, flight_meta
 from app.mission import Mission
 from app.record import FlightRecorder, summarize
 from app.runtime import Outcome, Progress, Runtime
 from app.settings import Settings
 from drivers.base import FlightController, RgbdCamera
+from drivers.clock import Clock, run
 
 log = logging.getLogger(__name__)
 

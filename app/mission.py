@@ -17,7 +17,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from app.core.types import FloatArray
-from app.yamlio import parse_yaml_text, read_yaml_file, validate_document
+from app.core.yamlio import parse_yaml_text, read_yaml_file, validate_document
 
 MISSIONS_DIR = Path(__file__).resolve().parent.parent / "config" / "missions"
 MAX_WAYPOINTS = 500
@@ -96,7 +96,7 @@ def resolve_mission(name_or_path: str | Path) -> Path:
 
 
 def load_mission(name_or_path: str | Path) -> Mission:
-    """Load and validate a mission file; raises :class:`app.yamlio.InputError`."""
+    """Load and validate a mission file; raises :class:`app.core.yamlio.InputError`."""
     path = resolve_mission(name_or_path)
     mission: Mission = validate_document(Mission, read_yaml_file(path, "mission"), str(path), "mission")
     return mission

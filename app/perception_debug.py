@@ -33,7 +33,7 @@ def simulated_frame(
     from sitl.world import load_world
 
     world = load_world(world_name)
-    sim = Simulation(settings, world, seed)
+    sim = Simulation(settings.sim_spec(), world, seed)
     n, e, d, yaw = pose[:4]
     pitch = pose[4] if len(pose) > 4 else 0.0
     q = euler_to_quat(0.0, math.radians(pitch), math.radians(yaw))

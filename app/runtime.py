@@ -31,7 +31,6 @@ from typing import Any
 
 import numpy as np
 
-from app.clock import Clock
 from app.core.control.fallback import BrakeController
 from app.core.control.latency import predict_state
 from app.core.control.nmpc import Nmpc
@@ -55,6 +54,7 @@ from app.record import FlightRecorder
 from app.settings import Settings
 from app.supervisor import GoalProgress, MissionLimits, mission_verdict
 from drivers.base import FlightController, FlightControllerError, RgbdCamera
+from drivers.clock import Clock
 
 log = logging.getLogger(__name__)
 
@@ -170,7 +170,7 @@ class Runtime:
         self.mission_limits = MissionLimits(
             goal_blocked_s=rt.goal_blocked_s,
             no_progress_s=rt.no_progress_s,
-            time_limit_s=mission.time_limit_s or settings.sim.time_limit_s,
+            time_limit_s=mission.time_limit_s or settings.runtime.mission_time_limit_s,
             r_safe_m=settings.vehicle.r_safe_m,
             goal_radius_m=mission.goal_radius_m,
         )
@@ -394,7 +394,9 @@ class Runtime:
         t_fly = self.clock.now()
         self.outcome.t_offboard_s = t_fly
         self.goal.best_t_s = t_fly
-        lim = dataclasses.replace(self.mission_limits, time_limit_s=m.time_limit_s or self.s.sim.time_limit_s)
+        lim = dataclasses.replace(
+            self.mission_limits, time_limit_s=m.time_limit_s or self.s.runtime.mission_time_limit_s
+        )
         while True:
             await self.clock.sleep(0.02)
             now = self.clock.now()

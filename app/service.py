@@ -43,17 +43,17 @@ from fastapi.responses import FileResponse, JSONResponse
 from pydantic import BaseModel
 
 from app import __version__
-from app.clock import Clock
 from app.compose import Parts, build, build_net, flight_meta
 from app.core.control.nmpc import Nmpc
+from app.core.yamlio import FieldError, InputError, parse_yaml_text, validate_document
 from app.mission import Mission, MissionState
 from app.record import FlightRecorder, summarize
 from app.runtime import Runtime
 from app.sdnotify import Notifier
 from app.settings import Settings
 from app.store import Store, UnknownId
-from app.yamlio import FieldError, InputError, parse_yaml_text, validate_document
 from drivers.base import FlightController, RgbdCamera
+from drivers.clock import Clock
 
 log = logging.getLogger(__name__)
 

@@ -3,7 +3,7 @@
 Every field has a unit in its name or description and a default; a settings file
 (config/*.yaml) overrides the defaults it names and nothing else. Unknown keys are
 errors, choices are Literals whose error lists the allowed values, and the loaded object
-is frozen. ``load_settings`` raises :class:`app.yamlio.InputError` naming the file, the
+is frozen. ``load_settings`` raises :class:`app.core.yamlio.InputError` naming the file, the
 field and the reason.
 """
 
@@ -14,24 +14,21 @@ import json
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from app.core.control.nmpc import NmpcConfig
 from app.core.control.quad_model import GRAVITY_M_S2, QuadParams
 from app.core.geometry import camera_extrinsics
 from app.core.types import CameraExtrinsics, CameraIntrinsics
-from app.yamlio import read_yaml_file, validate_document
+from app.core.yamlio import StrictModel, read_yaml_file, validate_document
+from sitl.settings import SimSettings, SimSpec
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO_ROOT / "config"
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, validate_default=True)
-
-
 # --------------------------------------------------------------------------- camera
-class IntrinsicsSettings(_Strict):
+class IntrinsicsSettings(StrictModel):
     """Pinhole intrinsics at the configured resolution (the real driver reads them from the device)."""
 
     fx: float = Field(307.0, gt=0, description="focal length, px")
@@ -40,12 +37,12 @@ class IntrinsicsSettings(_Strict):
     cy: float = Field(119.5, description="principal point row, px")
 
 
-class ExtrinsicsSettings(_Strict):
+class ExtrinsicsSettings(StrictModel):
     pitch_up_deg: float = Field(0.0, ge=-45, le=45, description="camera tilt above the body's forward axis, deg")
     t_body_cam_m: tuple[float, float, float] = Field((0.08, 0.0, 0.0), description="camera origin in body FRD, m")
 
 
-class CameraSettings(_Strict):
+class CameraSettings(StrictModel):
     width: int = Field(320, ge=32, le=1920, description="image width, px")
     height: int = Field(240, ge=24, le=1080, description="image height, px")
     rate_hz: float = Field(60.0, gt=0, le=120, description="frame rate, Hz")
@@ -61,7 +58,7 @@ class CameraSettings(_Strict):
 
 
 # --------------------------------------------------------------------------- perception
-class DepthNetSettings(_Strict):
+class DepthNetSettings(StrictModel):
     backend: Literal["simulated", "depth_anything_v2", "onnx", "none"] = Field(
         "simulated", description="relative-depth source; 'none' uses the sensed depth only"
     )
@@ -80,7 +77,7 @@ class DepthNetSettings(_Strict):
     )
 
 
-class CompletionSettings(_Strict):
+class CompletionSettings(StrictModel):
     order: Literal[1, 2, 3] = Field(1, description="polynomial order of the fit")
     space: Literal["depth", "disparity"] = Field(
         "disparity", description="fit in depth (paper) or 1/depth (authors' code)"
@@ -106,7 +103,7 @@ class CompletionSettings(_Strict):
         return self
 
 
-class PerceptionSettings(_Strict):
+class PerceptionSettings(StrictModel):
     pool_size_px: int = Field(17, ge=1, le=64, description="min-pooling cell size P, px")
     max_points: int = Field(10, ge=0, le=200, description="K, risk points kept per frame")
     footprint_center: Literal["principal_point", "velocity"] = Field(
@@ -163,7 +160,7 @@ class PerceptionSettings(_Strict):
 
 
 # --------------------------------------------------------------------------- vehicle
-class VehicleSettings(_Strict):
+class VehicleSettings(StrictModel):
     mass_kg: float = Field(1.2, gt=0, le=50)
     inertia_kg_m2: tuple[float, float, float] = Field((0.0060, 0.0060, 0.0105), description="Jxx, Jyy, Jzz, kg m^2")
     arm_length_m: float = Field(0.125, gt=0, le=2, description="centre to motor (half the 25 cm motor span), m")
@@ -223,7 +220,7 @@ class VehicleSettings(_Strict):
 
 
 # --------------------------------------------------------------------------- NMPC
-class NmpcSettings(_Strict):
+class NmpcSettings(StrictModel):
     horizon_steps: int = Field(10, ge=2, le=50, description="N shooting intervals")
     horizon_s: float = Field(1.0, gt=0, le=5, description="prediction horizon, s")
     rk4_substeps: int = Field(
@@ -317,7 +314,7 @@ class NmpcSettings(_Strict):
 
 
 # --------------------------------------------------------------------------- runtime
-class RuntimeSettings(_Strict):
+class RuntimeSettings(StrictModel):
     controller: Literal["nmpc", "cbf_qp", "tracking"] = Field(
         "nmpc", description="nmpc (rnav); cbf_qp / tracking: the benchmark's baselines (filter, no avoidance)"
     )
@@ -354,6 +351,9 @@ class RuntimeSettings(_Strict):
     connect_timeout_s: float = Field(30.0, gt=0)
     hold_before_land_s: float = Field(1.0, ge=0, description="hover at the goal before landing, s")
     no_progress_s: float = Field(15.0, gt=0, description="no progress towards the goal this long: abort")
+    mission_time_limit_s: float = Field(
+        120.0, gt=0, description="a mission without its own time_limit_s aborts (hold, then land) after this, s"
+    )
     goal_blocked_s: float = Field(
         0.5, gt=0, description="a risk point within r_safe of the goal for this long: the goal is unreachable, s"
     )
@@ -390,7 +390,7 @@ class RuntimeSettings(_Strict):
 
 
 # --------------------------------------------------------------------------- drivers
-class MavsdkSettings(_Strict):
+class MavsdkSettings(StrictModel):
     address: str = Field("udpin://0.0.0.0:14540", description="MAVSDK connection URL (udpin://, serial://...)")
     setpoint_mode: Literal["rates", "attitude", "motors"] = Field(
         "rates", description="what is streamed: body rates + thrust (PX4 >= 1.14), attitude + thrust, motors"
@@ -403,21 +403,21 @@ class MavsdkSettings(_Strict):
     )
 
 
-class RealsenseSettings(_Strict):
+class RealsenseSettings(StrictModel):
     serial: str | None = Field(None, description="device serial; null = the first D435i found")
     preset: str = Field("high_accuracy", description="'high_accuracy', 'default', or a path to a JSON preset")
     playback_file: Path | None = Field(None, description="play a .bag recording instead of a device")
     reconnect_s: float = Field(1.0, gt=0, description="retry period after a USB drop, s")
 
 
-class DriverSettings(_Strict):
+class DriverSettings(StrictModel):
     flight_controller: Literal["mock", "mavsdk"] = "mock"
     camera: Literal["mock", "realsense"] = "mock"
     mavsdk: MavsdkSettings = MavsdkSettings()
     realsense: RealsenseSettings = RealsenseSettings()
 
 
-class AutopilotSettings(_Strict):
+class AutopilotSettings(StrictModel):
     """What rnav requires of the autopilot's own failsafe, checked after connecting, before arming.
 
     If rnav dies (SIGKILL, a kernel panic, a power cut to the companion computer), nothing of
@@ -440,65 +440,7 @@ class AutopilotSettings(_Strict):
     )
 
 
-# --------------------------------------------------------------------------- simulator
-class SensorArtifacts(_Strict):
-    enabled: bool = True
-    depth_min_m: float = Field(0.2, ge=0)
-    depth_max_m: float = Field(3.0, gt=0, description="D435i range limit, m; beyond it depth is invalid")
-    noise_coeff_1_m: float = Field(0.01, ge=0, description="depth noise std = coeff * z^2, 1/m")
-    invalid_fraction: float = Field(0.02, ge=0, le=1, description="random invalid pixels")
-    edge_threshold_m: float = Field(0.3, ge=0, description="depth jumps larger than this invalidate both sides")
-    edge_width_px: int = Field(1, ge=0, le=5)
-
-
-class SimDepthNet(_Strict):
-    """The simulated depth network: affine-invariant inverse depth with the errors such networks have."""
-
-    scale_range: tuple[float, float] = (0.5, 2.0)
-    shift_range: tuple[float, float] = (-0.05, 0.05)
-    drift_per_s: float = Field(0.05, ge=0, description="random walk of scale and shift, fraction per sqrt(s)")
-    noise_std: float = Field(0.01, ge=0, description="relative noise on the inverse depth")
-    gamma: float = Field(0.9, gt=0, description="output = (scale/z)^gamma + shift: a mild non-affinity")
-    far_m: float = Field(80.0, gt=0, description="depth given to the sky, m")
-
-
-class SimSettings(_Strict):
-    physics_rate_hz: float = Field(1000.0, ge=500, le=10000, description="plant integration rate, Hz")
-    motor_time_constant_s: float = Field(0.02, ge=0, description="first-order motor lag, s (0 = none)")
-    rate_bandwidth_1_s: tuple[float, float, float] = Field(
-        (25.0, 25.0, 8.0),
-        description="the simulated autopilot's body-rate loop (roll, pitch, yaw), 1/s; with the motor lag "
-        "and sim.setpoint_delay_s its step response is PX4 SIH's (40-45 ms dead time, then tau 50-60 ms)",
-    )
-    setpoint_delay_s: float = Field(
-        0.035,
-        ge=0,
-        le=0.5,
-        description="dead time from an offboard setpoint's arrival to the simulated autopilot's rate loop "
-        "acting on it, s (PX4 SIH: 40-45 ms from its own rates setpoint to the body rates responding)",
-    )
-    drag_coeff_1_s: float = Field(0.1, ge=0, description="linear drag on the plant, 1/s")
-    wind_mean_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    wind_gust_std_m_s: float = Field(0.0, ge=0, description="gust strength (Ornstein-Uhlenbeck), m/s")
-    wind_gust_tau_s: float = Field(2.0, gt=0)
-    controller_mass_scale: float = Field(1.0, gt=0.5, lt=1.5, description="controller's mass / true mass")
-    state_noise_pos_m: float = Field(0.0, ge=0, description="noise on the reported position, m")
-    telemetry_rate_hz: float = Field(200.0, gt=0, description="state estimates from the mock autopilot, Hz")
-    artifacts: SensorArtifacts = SensorArtifacts()
-    depth_net: SimDepthNet = SimDepthNet()
-    offboard_loss_timeout_s: float = Field(
-        1.0, gt=0, description="COM_OF_LOSS_T of the mock autopilot before rnav checks it (PX4's default), s"
-    )
-    ground_impact_limit_m_s: float = Field(
-        1.5,
-        gt=0,
-        description="a touchdown faster than this (downward) is a crash into the ground, m/s "
-        "(the autopilot lands at 0.7, PX4's MPC_LAND_SPEED)",
-    )
-    time_limit_s: float = Field(120.0, gt=0, description="simulated flights end after this, s")
-
-
-class GeofenceSettings(_Strict):
+class GeofenceSettings(StrictModel):
     """The site's geofence: every uploaded mission must stay inside it."""
 
     max_distance_m: float = Field(200.0, gt=0, description="horizontal distance from take-off, m")
@@ -506,7 +448,7 @@ class GeofenceSettings(_Strict):
     min_altitude_m: float = Field(0.3, ge=0, description="lowest waypoint altitude, m")
 
 
-class ServiceSettings(_Strict):
+class ServiceSettings(StrictModel):
     """``rnav serve``: the HTTP API on the companion computer."""
 
     bind_host: str = Field("127.0.0.1", description="listen address; not loopback needs a token or mutual TLS")
@@ -527,7 +469,7 @@ class ServiceSettings(_Strict):
     watchdog_period_s: float = Field(1.0, gt=0, description="systemd watchdog ping period when healthy, s")
 
 
-class Settings(_Strict):
+class Settings(StrictModel):
     """All of rnav's settings (see config/*.yaml for the shipped profiles)."""
 
     camera: CameraSettings = CameraSettings()
@@ -592,6 +534,13 @@ class Settings(_Strict):
         """The simulated plant's true parameters."""
         return self.vehicle.quad_params(drag_coeff_1_s=self.sim.drag_coeff_1_s)
 
+    def sim_spec(self) -> SimSpec:
+        """What the simulator needs of these settings (:class:`sitl.settings.SimSpec`)."""
+        c = self.camera
+        return SimSpec(
+            self.sim, self.plant_quad(), c.camera_intrinsics(), c.camera_extrinsics(), self.vehicle.body_radius_m
+        )
+
     def digest(self) -> str:
         return hashlib.sha256(self.model_dump_json().encode()).hexdigest()[:12]
 
@@ -620,7 +569,7 @@ def resolve_profile(name_or_path: str | Path) -> Path:
 
 
 def load_settings(name_or_path: str | Path) -> Settings:
-    """Load a settings file over the defaults; raises :class:`app.yamlio.InputError`."""
+    """Load a settings file over the defaults; raises :class:`app.core.yamlio.InputError`."""
     path = resolve_profile(name_or_path)
     doc = read_yaml_file(path, "settings")
     settings: Settings = validate_document(Settings, doc, str(path), "settings")

@@ -20,7 +20,6 @@ import numpy as np
 
 from app import __version__
 from app import flight_truth as ft
-from app.clock import Clock, run
 from app.compose import Parts, build, flight_meta
 from app.core.control.nmpc import Nmpc
 from app.faults import Injector
@@ -28,6 +27,7 @@ from app.mission import Mission, MissionState
 from app.record import FlightRecorder, summarize
 from app.runtime import Outcome, Progress, Runtime
 from app.settings import Settings
+from drivers.clock import Clock, run
 from sitl.sim import Simulation
 from sitl.world import World
 

@@ -43,7 +43,6 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from app.clock import Clock
 from app.core.geometry import quat_to_euler
 from app.core.types import (
     AttitudeThrustSetpoint,
@@ -55,6 +54,7 @@ from app.core.types import (
     VehicleState,
 )
 from drivers.base import FlightControllerError
+from drivers.clock import Clock
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")

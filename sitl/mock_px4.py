@@ -58,8 +58,8 @@ from pymavlink import mavutil
 
 from app.core.geometry import quat_to_euler
 from app.core.types import FlightMode
-from app.settings import Settings
 from sitl.autopilot import CommandResult
+from sitl.settings import SimSpec
 from sitl.sim import Simulation
 from sitl.world import World
 
@@ -157,7 +157,7 @@ class MockPx4:
 
     Parameters
     ----------
-    settings, world, seed : the simulation.
+    spec, world, seed : the simulation (``Settings.sim_spec()``).
     target : where to send, ``host:port`` (PX4 SITL's onboard link: 127.0.0.1:14540).
     listen_port : local UDP port (PX4 SITL uses 14580); 0 = any.
     actuator_control : "apply" or "ignore" SET_ACTUATOR_CONTROL_TARGET (PX4 >= 1.14 ignores it).
@@ -166,7 +166,7 @@ class MockPx4:
 
     def __init__(
         self,
-        settings: Settings,
+        spec: SimSpec,
         world: World,
         seed: int = 0,
         target: str = "127.0.0.1:14540",
@@ -183,7 +183,7 @@ class MockPx4:
     ) -> None:
         os.environ.setdefault("MAVLINK20", "1")  # read when the connection picks its dialect
         self.mavutil = mavutil
-        self.sim = Simulation(settings, world, seed)
+        self.sim = Simulation(spec, world, seed)
         self.ap = self.sim.autopilot
         cfg = self.ap.cfg
         cfg.hover_thrust_norm = hover_thrust
@@ -199,7 +199,6 @@ class MockPx4:
         self._height_offset_m = height_offset_m
         self._height_walk = (height_walk_m_sqrt_s, 0.0, 0.0)  # (sigma, value m, last t s)
         self._height_noise_m = height_noise_m
-        self.settings = settings
         host, port = target.rsplit(":", 1)
         self.conn = mavutil.mavlink_connection(
             f"udpout:{host}:{port}", source_system=sysid, source_component=1, dialect="common", input=False
@@ -547,7 +546,7 @@ class MockPx4:
 
 
 def serve(
-    settings: Settings,
+    spec: SimSpec,
     world: World,
     seed: int,
     target: str,
@@ -557,7 +556,7 @@ def serve(
     actuator_control: str,
 ) -> None:
     """Entry point of ``rnav mock-px4``: serve until SIGTERM/SIGINT."""
-    px4 = MockPx4(settings, world, seed, target, listen_port, actuator_control, truth_log)
+    px4 = MockPx4(spec, world, seed, target, listen_port, actuator_control, truth_log)
     signal.signal(signal.SIGTERM, px4.stop)
     signal.signal(signal.SIGINT, px4.stop)
     log.info("mock PX4 sending to %s (world %s)", target, world.name)

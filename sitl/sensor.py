@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from app.settings import SensorArtifacts, SimDepthNet
+from sitl.settings import SensorArtifacts, SimDepthNet
 
 
 class NoiseBank:

@@ -14,11 +14,11 @@ import numpy as np
 
 from app.core.geometry import quat_to_rot
 from app.core.types import CameraIntrinsics, FloatArray, RgbdFrame, VehicleState
-from app.settings import Settings
 from sitl.autopilot import AutopilotConfig, SimAutopilot
 from sitl.physics import Plant, WindModel
 from sitl.render import Renderer
 from sitl.sensor import D435iModel, SimulatedDepthNet
+from sitl.settings import SimSpec
 from sitl.world import World
 
 
@@ -61,15 +61,16 @@ class Simulation:
 
     Parameters
     ----------
-    settings : rnav's settings (vehicle, camera, sim sections).
+    spec : what the simulator needs (``Settings.sim_spec()``: the sim settings, the true
+        vehicle, the camera).
     world : the obstacles.
     seed : fixes the sensor noise, the simulated network's distortion and the wind.
     """
 
-    def __init__(self, settings: Settings, world: World, seed: int = 0) -> None:
-        self.settings = settings
+    def __init__(self, spec: SimSpec, world: World, seed: int = 0) -> None:
+        self.spec = spec
         self.world = world
-        sim = settings.sim
+        sim = spec.sim
         self.rng = np.random.default_rng(seed)
         wind = None
         if sim.wind_gust_std_m_s > 0 or any(sim.wind_mean_m_s):
@@ -80,7 +81,7 @@ class Simulation:
                 np.random.default_rng(seed + 1),
             )
         self.plant = Plant(
-            settings.plant_quad(),
+            spec.plant,
             sim.physics_rate_hz,
             sim.motor_time_constant_s,
             rate_gains_1_s=sim.rate_bandwidth_1_s,
@@ -90,12 +91,12 @@ class Simulation:
             self.plant,
             AutopilotConfig(offboard_loss_timeout_s=sim.offboard_loss_timeout_s, setpoint_delay_s=sim.setpoint_delay_s),
         )
-        self.intrinsics: CameraIntrinsics = settings.camera.camera_intrinsics()
-        self.extrinsics = settings.camera.camera_extrinsics()
+        self.intrinsics: CameraIntrinsics = spec.intrinsics
+        self.extrinsics = spec.extrinsics
         self.renderer = Renderer(world, self.intrinsics)
         self.sensor = D435iModel(sim.artifacts, np.random.default_rng(seed + 2))
         self.depth_net = SimulatedDepthNet(sim.depth_net, np.random.default_rng(seed + 3))
-        self.collisions = CollisionMonitor(world, settings.vehicle.body_radius_m, sim.ground_impact_limit_m_s)
+        self.collisions = CollisionMonitor(world, spec.body_radius_m, sim.ground_impact_limit_m_s)
         self._noise_rng = np.random.default_rng(seed + 4)
         self.frames_rendered = 0
         self.render_ms: list[float] = []
@@ -124,7 +125,7 @@ class Simulation:
         """The autopilot's state estimate at ``t_s``: the truth plus configured noise."""
         self.advance_to(t_s)
         x = self.plant.x.copy()
-        s = self.settings.sim.state_noise_pos_m
+        s = self.spec.sim.state_noise_pos_m
         if s > 0:
             x[0:3] += s * self._noise_rng.standard_normal(3)
         return VehicleState.from_vector(t_s, x)

@@ -21,7 +21,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from app.core.types import FloatArray
-from app.yamlio import read_yaml_file, validate_document
+from app.core.yamlio import read_yaml_file, validate_document
 
 WORLDS_DIR = Path(__file__).resolve().parent / "worlds"
 MAX_OBSTACLES = 5000
@@ -300,7 +300,7 @@ def resolve_world(name_or_path: str | Path) -> Path:
 
 
 def load_world_file(name_or_path: str | Path) -> WorldFile:
-    """Read and validate a world file; raises :class:`app.yamlio.InputError`."""
+    """Read and validate a world file; raises :class:`app.core.yamlio.InputError`."""
     path = resolve_world(name_or_path)
     wf: WorldFile = validate_document(WorldFile, read_yaml_file(path, "world"), str(path), "world")
     return wf

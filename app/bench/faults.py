@@ -226,7 +226,9 @@ def bad_inputs(seed: int = 0, n_random: int = 150, n_mavlink: int = 600) -> dict
             else:
                 crashed += 1
                 findings.append(f"{kind}/{bad.category}: {verdict}")
-    px4 = MockPx4(load_settings("sim"), load_world("empty"), 0, target=f"127.0.0.1:{free_udp_port()}", listen_port=0)
+    px4 = MockPx4(
+        load_settings("sim").sim_spec(), load_world("empty"), 0, target=f"127.0.0.1:{free_udp_port()}", listen_port=0
+    )
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     mav_tried = mav_crashed = 0
     try:

@@ -41,7 +41,7 @@ def _frames(settings: Settings, world: str, n: int, seed: int) -> list[tuple[Rgb
     from sitl.sim import Simulation
     from sitl.world import load_world
 
-    sim = Simulation(settings, load_world(world), seed)
+    sim = Simulation(settings.sim_spec(), load_world(world), seed)
     rng = np.random.default_rng(seed)
     out = []
     for k in range(n):

@@ -1,7 +1,7 @@
 """The control loop: the synchronous control step at ``control_rate_hz``, its command applied.
 
 Each period: the newest state and status from the autopilot, :meth:`ControlStep.prepare`,
-the controller in the control lane (:meth:`~app.clock.Clock.offload`), and
+the controller in the control lane (:meth:`~drivers.clock.Clock.offload`), and
 :meth:`ControlStep.conclude`; then the command is carried out (the setpoint to the stream,
 a landing or a stop asked for on the request channel), the row recorded, and the progress
 towards the goal updated.
@@ -16,7 +16,6 @@ from typing import Any
 
 import numpy as np
 
-from app.clock import Clock
 from app.core.state_history import StateHistory
 from app.core.types import VehicleState
 from app.flight.control import CommandKind, ControlStep, StepContext
@@ -29,6 +28,7 @@ from app.mission import MissionState
 from app.record import FlightRecorder, control_row
 from app.supervisor import Action, GoalProgress, MissionLimits
 from drivers.base import FlightController
+from drivers.clock import Clock
 
 
 @dataclass

@@ -17,7 +17,6 @@ from typing import Any
 
 import numpy as np
 
-from app.clock import Clock
 from app.core.perception.completion import CompletionConfig
 from app.core.perception.depth_net import DepthNet
 from app.core.perception.pipeline import Perception, PerceptionConfig
@@ -29,6 +28,7 @@ from app.record import FlightRecorder
 from app.settings import Settings
 from drivers.aio import Timeout, wait_timeout
 from drivers.base import RgbdCamera
+from drivers.clock import Clock
 
 
 def build_perception(settings: Settings, intr: Any, extr: Any, seed: int = 0) -> Perception:

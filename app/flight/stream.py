@@ -5,12 +5,12 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
-from app.clock import Clock
 from app.core.types import Setpoint
 from app.flight.control import ControlStep
 from app.flight.faultlog import FaultLog
 from app.flight.requests import Requests
 from drivers.base import FlightController, FlightControllerError
+from drivers.clock import Clock
 
 
 class SetpointStream:

@@ -9,8 +9,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 
-from app.clock import Clock
 from app.core.types import CameraIntrinsics, RgbdFrame
+from drivers.clock import Clock
 from drivers.slot import LatestSlot
 from sitl.sim import Simulation
 

@@ -13,7 +13,6 @@ import contextlib
 import logging
 from collections.abc import Callable
 
-from app.clock import Clock
 from app.core.types import (
     AttitudeThrustSetpoint,
     FcStatus,
@@ -24,6 +23,7 @@ from app.core.types import (
     VehicleState,
 )
 from drivers.base import FlightControllerError
+from drivers.clock import Clock
 from sitl.autopilot import CommandResult
 from sitl.sim import Simulation
 

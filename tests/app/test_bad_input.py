@@ -19,9 +19,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from app.badinput import VALID_MISSION, VALID_SETTINGS, check_document, documents, mavlink_datagrams
+from app.core.yamlio import InputError, parse_yaml_text, validate_document
 from app.mission import Mission, parse_mission
 from app.settings import Settings
-from app.yamlio import InputError, parse_yaml_text, validate_document
 
 
 @pytest.mark.parametrize("kind", ["mission", "settings"])
@@ -128,7 +128,9 @@ def px4():
     from sitl.mock_px4 import MockPx4
     from sitl.world import load_world
 
-    p = MockPx4(load_settings("sim"), load_world("empty"), 0, target=f"127.0.0.1:{free_udp_port()}", listen_port=0)
+    p = MockPx4(
+        load_settings("sim").sim_spec(), load_world("empty"), 0, target=f"127.0.0.1:{free_udp_port()}", listen_port=0
+    )
     yield p
     p.conn.close()
 

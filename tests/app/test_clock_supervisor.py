@@ -9,8 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from app.clock import Clock, LockstepDeadlock, run
 from app.supervisor import Action, Inputs, Limits, decide
+from drivers.clock import Clock, LockstepDeadlock, run
 
 
 def test_lockstep_time_jumps_to_deadlines() -> None:

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
+from app.core.yamlio import InputError, parse_yaml_text
 from app.mission import load_mission, parse_mission
 from app.settings import Settings, load_settings
-from app.yamlio import InputError, parse_yaml_text
 from sitl.world import load_world_file
 
 GOOD_MISSION = """

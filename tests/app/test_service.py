@@ -19,11 +19,11 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 
-from app.clock import Clock
 from app.sdnotify import Notifier
 from app.service import Service, ServiceConfigError, check_service_settings, create_app, watchdog_loop
 from app.settings import Settings
 from app.store import Store
+from drivers.clock import Clock
 
 REPO = Path(__file__).resolve().parents[2]
 TOKEN = "0123456789abcdef-test-token"

@@ -6,10 +6,10 @@ import asyncio
 
 import numpy as np
 
-from app.clock import Clock, run
 from app.core.types import VehicleState
 from app.settings import load_settings
 from drivers.base import RgbdCamera
+from drivers.clock import Clock, run
 
 
 async def _exercise(cam: RgbdCamera, clock: Clock, n: int = 12) -> list:
@@ -48,7 +48,7 @@ def test_mock_camera_contract() -> None:
     s = load_settings("sim")
 
     async def main(clock: Clock) -> list:
-        sim = Simulation(s, load_world("forest"), 0)
+        sim = Simulation(s.sim_spec(), load_world("forest"), 0)
         sim.plant.x[2] = -1.5
         return await _exercise(MockCamera(sim, clock, s.camera.rate_hz), clock)
 

@@ -17,10 +17,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app.clock import Clock, run
 from app.core.types import FlightMode, RateThrustSetpoint
 from app.settings import load_settings
 from drivers.base import FlightController, FlightControllerError
+from drivers.clock import Clock, run
 from tests.contract.mavlink_helpers import mock_px4
 
 
@@ -100,7 +100,7 @@ def test_mock_drone_meets_the_contract() -> None:
     s = load_settings("sim")
 
     async def main(clock: Clock) -> dict[str, Any]:
-        sim = Simulation(s, load_world("empty"), 0)
+        sim = Simulation(s.sim_spec(), load_world("empty"), 0)
         return await exercise(MockDrone(sim, clock), clock)
 
     seen = run(main, lockstep=True)

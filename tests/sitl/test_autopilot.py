@@ -106,7 +106,7 @@ def test_start_clock_moves_the_time_origin_without_integrating_the_gap(ap: SimAu
 
 def _airborne_sim(ground_impact_limit_m_s: float = 1.5) -> tuple[Simulation, float]:
     s = Settings().with_overrides({"sim": {"ground_impact_limit_m_s": ground_impact_limit_m_s}})
-    sim = Simulation(s, load_world("empty"), seed=0)
+    sim = Simulation(s.sim_spec(), load_world("empty"), seed=0)
     ap = sim.autopilot
     ap.arm(0.0)
     ap.takeoff(0.0, 2.0)
@@ -208,7 +208,7 @@ def test_the_simulated_rate_response_is_as_late_as_px4_sihs() -> None:
     s = Settings()
     assert s.sim.rate_bandwidth_1_s == SIH_RATE_BANDWIDTH_1_S
     assert s.sim.setpoint_delay_s == SIH_SETPOINT_DELAY_S
-    sim = Simulation(s, load_world("empty"), seed=0)
+    sim = Simulation(s.sim_spec(), load_world("empty"), seed=0)
     ap = sim.autopilot
     ap.arm(0.0)
     ap.takeoff(0.0, 1.5)
