@@ -461,21 +461,24 @@ class Runtime:
 
     def _brake_for(self, hover_thrust: float) -> BrakeController:
         """The optimiser-free braking controller for the current model, never below the ground barrier's floor."""
-        return BrakeController(self.quad, hover_thrust, min_altitude_m=self.s.nmpc.min_altitude_m)
+        return BrakeController(
+            self.quad, hover_thrust, self.s.runtime.brake_decel_m_s2, min_altitude_m=self.s.nmpc.min_altitude_m
+        )
 
     def _preflight_note(self, msg: str) -> None:
         log.info("preflight: %s", msg)
         self.rec.event(self.clock.now(), "preflight", msg)
 
     async def _abort_brake_land(self, why: str, then: str = "land") -> None:
-        """Brake to a hover where the vehicle can stop (obstacles still constrained), hold 2 s,
+        """Brake to a hover where the vehicle can stop (obstacles still constrained), hold
+        ``runtime.abort_hold_s``,
         then land, or (``then="hold"``) hand over to the autopilot's position hold."""
         st = self.fc.state()
         if st is not None:  # hold where a brake stops, not at a hold point from before the flight
             self.reference.hold_at(st, self.ctl.stop_point(st) if self.ctl is not None else st.p_world_m)
         self.req.brake(why)
         self._set_state(MissionState.BRAKING, why)
-        await self.clock.sleep(2.0)
+        await self.clock.sleep(self.s.runtime.abort_hold_s)
         if then == "hold":
             self.req.stop(why)
             self.phase.in_offboard = False

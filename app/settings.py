@@ -359,7 +359,7 @@ class RuntimeSettings(StrictModel):
     )
     unsafe_mission_action: Literal["land", "hold"] = Field(
         "land",
-        description="after a goal found blocked or no progress: brake and hold 2 s, then land, "
+        description="after a goal found blocked or no progress: brake and hold runtime.abort_hold_s, then land, "
         "or hand over to the autopilot's hold",
     )
     detour_offset_m: float = Field(
@@ -370,8 +370,28 @@ class RuntimeSettings(StrictModel):
         "(breaks the CBF deadlock), m; 0 = never",
     )
     detour_stall_s: float = Field(1.0, gt=0, description="stopped this long in front of an obstacle: detour, s")
-    landed_timeout_s: float = Field(30.0, gt=0)
-    watchdog_rate_hz: float = Field(20.0, gt=0)
+    landed_timeout_s: float = Field(
+        30.0, gt=0, description="after the landing command, wait this long for the disarm, s"
+    )
+    bridge_max_s: float = Field(
+        0.5,
+        gt=0,
+        le=2.0,
+        description="a failed control step flies the newest plan shifted to now while that plan is younger "
+        "than this; older, the optimiser-free brake flies, s",
+    )
+    brake_decel_m_s2: float = Field(
+        5.0, gt=0, le=15.0, description="deceleration of the optimiser-free brake and of the stop point ahead, m/s^2"
+    )
+    max_state_jump_m: float = Field(
+        2.0,
+        gt=0,
+        description="a state estimate this far from the prediction of the previous one stops commanding (a reset "
+        "or a bad fix), m",
+    )
+    abort_hold_s: float = Field(
+        2.0, ge=0, description="an aborted mission brakes and holds this long before it lands (or hands over), s"
+    )
     gil_switch_interval_s: float = Field(
         0.0005,
         gt=0,

@@ -36,6 +36,7 @@ def supervisor_limits(settings: Settings) -> Limits:
         perception_hover_age_s=rt.perception_hover_age_s,
         perception_land_age_s=rt.perception_land_age_s,
         nmpc_fail_steps=rt.nmpc_fail_steps,
+        max_state_jump_m=rt.max_state_jump_m,
     )
 
 
@@ -83,7 +84,7 @@ def build_control_step(
         sigmoid=(s.nmpc.sigmoid_a, s.nmpc.sigmoid_b, s.nmpc.nu_min),
         point_memory_s=s.perception.point_memory_s,
         late_ms=s.nmpc.late_ms,
-        bridge_max_s=0.5,
+        bridge_max_s=rt.bridge_max_s,
         min_altitude_m=s.nmpc.min_altitude_m,
         setpoint_latency_s=s.vehicle.setpoint_latency_s,
         rates_sent=s.drivers.mavsdk.setpoint_mode == "rates" and cfg.rate_tau_s is not None,
