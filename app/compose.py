@@ -203,3 +203,36 @@ def flight_meta(settings: Settings, plan: Mission, outcome: Any, parts_sim: Any 
         ]
     meta.update(extra)
     return meta
+
+
+def flight_summary(
+    outcome: Any,
+    plan: Mission,
+    world_label: str,
+    mission_label: str,
+    wall_s: float,
+    lockstep: bool,
+    seed: int | None = None,
+    **extra: Any,
+) -> dict[str, Any]:
+    """The summary fields every flight has, whichever mode flew it (``summary.json``; the
+    record's own figures are added by :func:`app.record.summarize`). ``extra`` adds (or
+    replaces) the mode's own fields."""
+    sim_time = outcome.t_end_s - outcome.t_start_s
+    out: dict[str, Any] = {
+        "reached_goal": bool(outcome.reached_goal),
+        "mission_state": outcome.state.value,
+        "mission_reason": outcome.reason,
+        "faults": outcome.faults,
+        "sim_time_s": sim_time,
+        "time_to_goal_s": outcome.time_to_goal_s if outcome.reached_goal else None,
+        "wall_time_s": wall_s,
+        "world": world_label,
+        "mission": mission_label,
+        "cruise_speed_m_s": plan.cruise_speed_m_s,
+        "seed": seed,
+        "lockstep": lockstep,
+        "rnav_version": __version__,
+    }
+    out.update(extra)
+    return out

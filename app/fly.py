@@ -31,8 +31,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from app import __version__
-from app.compose import build, build_net, flight_meta
+from app.compose import build, build_net, flight_meta, flight_summary
 from app.mission import Mission
 from app.record import FlightRecorder, summarize
 from app.runtime import Outcome, Progress, Runtime
@@ -111,24 +110,18 @@ def fly(
     )
     summary = summarize(
         rec,
-        {
-            "reached_goal": outcome.reached_goal,
-            "collided": None,
-            "min_clearance_m": None,
-            "mission_state": outcome.state.value,
-            "mission_reason": outcome.reason,
-            "faults": outcome.faults,
-            "sim_time_s": outcome.t_end_s - outcome.t_start_s,
-            "wall_time_s": wall,
-            "wall_over_sim": None,
-            "world": world or "real",
-            "mission": mission_label or mission.name,
-            "cruise_speed_m_s": mission.cruise_speed_m_s,
-            "seed": None,
-            "lockstep": False,
-            "rnav_version": __version__,
-            "realtime": realtime_figures(rec, outcome, settings),
-        },
+        flight_summary(
+            outcome,
+            mission,
+            world or "real",
+            mission_label or mission.name,
+            wall,
+            False,
+            collided=None,
+            min_clearance_m=None,
+            wall_over_sim=None,
+            realtime=realtime_figures(rec, outcome, settings),
+        ),
     )
     rec.save(out_dir, summary)
     return summary, outcome

@@ -22,23 +22,18 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from app.core.control.fallback import BrakeController
-from app.core.control.latency import predict_state
 from app.core.control.nmpc import Nmpc
 from app.core.perception.depth_net import DepthNet
-from app.core.perception.ttc import RiskMemory
 from app.core.state_history import StateHistory
 from app.core.types import FlightMode, VehicleState
-from app.flight.build import build_control_step
+from app.flight.build import build_control_step, build_memory, mission_limits, warm_up_control
 from app.flight.control import ControlStep
 from app.flight.controllers import Controller
 from app.flight.faultlog import FaultLog
@@ -52,7 +47,7 @@ from app.mission import Mission, MissionState
 from app.preflight import ensure_autopilot, read_hover_thrust
 from app.record import FlightRecorder
 from app.settings import Settings
-from app.supervisor import GoalProgress, MissionLimits, mission_verdict
+from app.supervisor import GoalProgress, mission_verdict
 from drivers.base import FlightController, FlightControllerError, RgbdCamera
 from drivers.clock import Clock
 
@@ -131,14 +126,7 @@ class Runtime:
         cancel_action: str = "land",
         wrap_controller: Callable[[Controller], Controller] | None = None,
     ) -> None:
-        self.s, self.mission, self.fc, self.camera, self.net, self.clock = (
-            settings,
-            mission,
-            fc,
-            camera,
-            net,
-            clock,
-        )
+        self.s, self.mission, self.fc, self.camera, self.net, self.clock = settings, mission, fc, camera, net, clock
         self.rec, self.truth, self.truth_clearance, self.progress = recorder, truth, truth_clearance, progress
         self.connect_drivers = connect_drivers
         self.cancel_action = cancel_action
@@ -146,18 +134,8 @@ class Runtime:
         self.quad = settings.controller_quad()
         self.nmpc = nmpc if nmpc is not None else build_nmpc(settings)
         self.cfg = settings.nmpc_config()
-        if self.cfg.rate_tau_s is not None:  # the latency compensation's kernel, likewise
-            x = VehicleState.hover(0.0).as_vector()
-            predict_state(
-                x, 0.0, 0.01, np.zeros(1), self.cfg.inputs.hover(self.quad)[None], 0.005, self.quad, self.cfg.inputs
-            )
-        self.memory = RiskMemory(
-            settings.perception.point_memory_s,
-            self.cfg.max_points,
-            self.cfg.r_safe_m,
-            merge_m=settings.perception.point_merge_m,
-            keep_near_m=settings.perception.point_keep_near_m,
-        )
+        warm_up_control(self.cfg, self.quad)  # compile (or load) the kernels now, not in the first steps
+        self.memory = build_memory(settings)
         self.history = StateHistory(1.0)
         self.outcome = Outcome(MissionState.IDLE)
         self.faults = FaultLog(self.outcome.faults, recorder.event, clock.now)
@@ -167,13 +145,7 @@ class Runtime:
         # The hover thrust is the autopilot's (MPC_THR_HOVER, read before arming) unless pinned;
         # the brake is built again with it then.
         self.brake = self._brake_for(settings.vehicle.hover_thrust or 0.5)
-        self.mission_limits = MissionLimits(
-            goal_blocked_s=rt.goal_blocked_s,
-            no_progress_s=rt.no_progress_s,
-            time_limit_s=mission.time_limit_s or settings.runtime.mission_time_limit_s,
-            r_safe_m=settings.vehicle.r_safe_m,
-            goal_radius_m=mission.goal_radius_m,
-        )
+        self.mission_limits = mission_limits(settings, mission)
         self.phase = Phase()
         self.req = Requests()
         self.goal = GoalProgress(mission.path_m()[-1])
@@ -334,30 +306,42 @@ class Runtime:
             self._fault("land_failed", f"land command failed ({e}): the autopilot's offboard-loss failsafe remains")
 
     async def _run(self) -> None:
-        rt = self.s.runtime
-        m = self.mission
         self.outcome.t_start_s = self.clock.now()
+        await self._connect()
+        await self._preflight()
+        await self._take_off()
+        await self._start_offboard()
+        if await self._fly():
+            await self._finish()
+
+    async def _connect(self) -> None:
+        """Drivers up, the loops that run from the start (state feed, perception), a first frame."""
+        rt = self.s.runtime
         self._set_state(MissionState.CONNECTING)
         if self.connect_drivers:
             await self.fc.connect(rt.connect_timeout_s)
             await self.camera.start()
-        self._spawn(self._state_feed(), "state-feed")
+        self._spawn(self.perception.state_feed(self.fc), "state-feed")
         self._spawn(self.perception.raw_loop(), "perception-raw")
         if self.net is not None:
             self._spawn(self.perception.net_loop(), "perception-net")
         await self._wait(lambda: self.camera.latest() is not None, rt.connect_timeout_s, "camera")
 
+    async def _preflight(self) -> None:
+        """The autopilot's failsafe settings checked (and set), its hover thrust read."""
         await ensure_autopilot(self.fc, self.s.autopilot, self._preflight_note)
         hover = await read_hover_thrust(self.fc, self.s.vehicle, self._preflight_note)
         if hover.mismatch:
             self._fault("hover_thrust_mismatch", hover.reason)
         self._use_hover_thrust(hover.hover_thrust)
 
+    async def _take_off(self) -> None:
+        """Arm, the autopilot's take-off, until it holds at the mission's altitude."""
+        rt, alt_m = self.s.runtime, self.mission.takeoff_altitude_m
         self._set_state(MissionState.ARMING)
         await self.fc.arm()
         self._set_state(MissionState.TAKING_OFF)
-        await self.fc.takeoff(m.takeoff_altitude_m)
-
+        await self.fc.takeoff(alt_m)
         seen_takeoff = False
 
         def at_altitude() -> bool:
@@ -371,12 +355,12 @@ class Runtime:
             if st is None or mode != FlightMode.HOLD:
                 return False
             alt = -st.p_world_m[2]
-            return abs(alt - m.takeoff_altitude_m) < rt.takeoff_tolerance_m or (
-                seen_takeoff and alt > 0.5 * m.takeoff_altitude_m
-            )
+            return abs(alt - alt_m) < rt.takeoff_tolerance_m or (seen_takeoff and alt > 0.5 * alt_m)
 
         await self._wait(at_altitude, rt.takeoff_timeout_s, "takeoff")
 
+    async def _start_offboard(self) -> None:
+        """The control loop and the setpoint stream from where the vehicle holds, then OFFBOARD."""
         self._set_state(MissionState.STARTING_OFFBOARD)
         state = self.fc.state()
         assert state is not None
@@ -390,41 +374,40 @@ class Runtime:
         self.phase.in_offboard = True
         self.rec.event(self.clock.now(), "offboard", "started")
 
+    async def _fly(self) -> bool:
+        """Fly to the goal; True when it is reached. Otherwise the request or the verdict
+        that ended the flight has been acted on (landed, braked, handed over)."""
         self._set_state(MissionState.FLYING)
         t_fly = self.clock.now()
         self.outcome.t_offboard_s = t_fly
         self.goal.best_t_s = t_fly
-        lim = dataclasses.replace(
-            self.mission_limits, time_limit_s=m.time_limit_s or self.s.runtime.mission_time_limit_s
-        )
         while True:
             await self.clock.sleep(0.02)
-            now = self.clock.now()
             if self.req.stop_reason is not None:
                 self.outcome.state, self.outcome.reason = MissionState.ABORTED, self.req.stop_reason
                 await self._safe_exit(self.req.stop_reason)
-                return
+                return False
             if self.req.land_reason is not None:
                 await self._land(self.req.land_reason)
                 self.outcome.state, self.outcome.reason = MissionState.ABORTED, self.req.land_reason
-                return
+                return False
             if self.goal.reached:
-                break
-            verdict = mission_verdict(now, t_fly, self.goal, lim)
+                return True
+            verdict = mission_verdict(self.clock.now(), t_fly, self.goal, self.mission_limits)
             if verdict is not None:
                 self._fault(verdict.kind, verdict.detail)
-                if verdict.unsafe:
-                    await self._unsafe_mission(verdict.kind.replace("_", " "))
-                else:
-                    await self._abort_brake_land(verdict.kind.replace("_", " "))
-                return
+                why = verdict.kind.replace("_", " ")
+                await (self._unsafe_mission(why) if verdict.unsafe else self._abort_brake_land(why))
+                return False
 
+    async def _finish(self) -> None:
+        """At the goal: hold, then land (or, ``end: hold``, hand over to the autopilot's hold)."""
         st = self.fc.state()
         assert st is not None
         self.reference.hold_at(st, self.goal.goal_m)
         self._set_state(MissionState.HOLDING)
-        await self.clock.sleep(rt.hold_before_land_s)
-        if m.end == "hold":
+        await self.clock.sleep(self.s.runtime.hold_before_land_s)
+        if self.mission.end == "hold":
             await self.fc.stop_offboard()
             self.phase.in_offboard = False
             self.outcome.state = MissionState.DONE
@@ -499,14 +482,3 @@ class Runtime:
         await self.fc.land()  # the autopilot leaves offboard and lands
         with contextlib.suppress(FlightControllerError):
             await self._wait(lambda: not self.fc.status().armed, self.s.runtime.landed_timeout_s, "land")
-
-    async def _state_feed(self) -> None:
-        """Keeps the state history current for frame alignment between control steps."""
-        period = 1.0 / 200.0
-        t_next = self.clock.now()
-        while True:
-            t_next += period
-            await self.clock.sleep_until(t_next)
-            st = self.fc.state()
-            if st is not None:
-                self.history.add(st)

@@ -43,7 +43,7 @@ from fastapi.responses import FileResponse, JSONResponse
 from pydantic import BaseModel
 
 from app import __version__
-from app.compose import Parts, build, build_net, flight_meta
+from app.compose import Parts, build, build_net, flight_meta, flight_summary
 from app.core.control.nmpc import Nmpc
 from app.core.yamlio import FieldError, InputError, parse_yaml_text, validate_document
 from app.mission import Mission, MissionState
@@ -267,23 +267,18 @@ class Service:
                     except Exception as e:  # the autopilot's own failsafe remains; say so
                         log.error("abort: land command failed: %s", e)
                         outcome.faults.append("abort_land_failed")
-            extra = {
-                "reached_goal": outcome.reached_goal,
-                "mission_state": outcome.state.value,
-                "mission_reason": outcome.reason,
-                "faults": outcome.faults,
-                "mission": mission.name,
-                "mission_id": mission_id,
-                "flight_id": fid,
-                "world": s.service.sim_world if sim else "real",
-                "cruise_speed_m_s": mission.cruise_speed_m_s,
-                "sim_time_s": outcome.t_end_s - outcome.t_start_s,
-                "wall_time_s": time.perf_counter() - wall0,
-                "seed": None,
-                "rnav_version": __version__,
-                "collided": sim.collisions.collided if sim is not None else None,
-                "min_clearance_m": sim.collisions.min_clearance_m if sim is not None else None,
-            }
+            extra = flight_summary(
+                outcome,
+                mission,
+                s.service.sim_world if sim else "real",
+                mission.name,
+                time.perf_counter() - wall0,
+                False,
+                mission_id=mission_id,
+                flight_id=fid,
+                collided=sim.collisions.collided if sim is not None else None,
+                min_clearance_m=sim.collisions.min_clearance_m if sim is not None else None,
+            )
             rec.meta.update(flight_meta(s, mission, outcome, sim, mission=mission.name, mission_id=mission_id))
             self.last_flight = {"id": fid, "state": outcome.state.value, "reason": outcome.reason}
             summary = summarize(rec, extra)

@@ -8,6 +8,7 @@ simulated clock, as fast as the computer allows. ``realtime``: wall-clock pace.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import math
 import time
@@ -18,9 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from app import __version__
 from app import flight_truth as ft
-from app.compose import Parts, build, flight_meta
+from app.compose import Parts, build, flight_meta, flight_summary
 from app.core.control.nmpc import Nmpc
 from app.faults import Injector
 from app.mission import Mission, MissionState
@@ -60,8 +60,9 @@ def fly_simulated(
     """Fly ``mission`` in ``world``; returns the summary (not written to disk: see :func:`save`).
 
     ``setup(sim, drone, camera, runtime, clock)`` runs once the drivers and the runtime
-    exist, before the flight (tests use it to reach the mock drivers). ``stop_on_collision`` ends the flight at
-    the first contact (benchmarks: a collided flight has failed, flying on only costs time).
+    exist, before the flight (tests use it to reach the mock drivers). ``stop_on_collision``
+    ends the flight at the first contact (benchmarks: a collided flight has failed, flying on
+    only costs time).
     After an aborted mission the simulation runs on up to ``after_abort_s`` (until the
     autopilot disarms), so the autopilot's failsafe and any contact after the hand-over count.
     ``faults``: a fault injector (:mod:`app.faults`): its faulty network and controller are
@@ -71,57 +72,9 @@ def fly_simulated(
     wall0 = time.perf_counter()
     built: list[Parts] = []
 
-    async def main(clock: Clock) -> Outcome:
-        parts = build(settings, "sim", clock, world=world, seed=seed)
-        built.append(parts)
-        sim, drone, camera, net = parts.sim, parts.fc, parts.camera, parts.net
-        if faults is not None:
-            net = faults.wrap_net(net, settings, lockstep=not realtime)
-        rt = Runtime(
-            settings,
-            mission,
-            drone,
-            camera,
-            net,
-            clock,
-            rec,
-            truth=parts.truth,
-            truth_clearance=parts.truth_clearance,
-            progress=progress,
-            nmpc=nmpc,
-            wrap_controller=None if faults is None else faults.wrap_controller,
-        )
-        if faults is not None:
-            faults.start(sim, drone, camera, rt, clock)
-        if setup is not None:
-            setup(sim, drone, camera, rt, clock)
-        watcher = None
-        if stop_on_collision:
-
-            async def watch() -> None:
-                while not sim.collisions.collided:
-                    await clock.sleep(0.02)
-                rt.stop("collision (simulator)")
-
-            watcher = asyncio.get_running_loop().create_task(watch(), name="collision-watch")
-        try:
-            out = await rt.run()
-            if out.state == MissionState.ABORTED and not sim.collisions.collided:
-                # rnav handed the vehicle over mid-flight: the world goes on. Fly the
-                # autopilot's own response (hold, its failsafe, the pilot) until it is
-                # down or settled, so what happens after the hand-over is measured too.
-                t_end = clock.now() + after_abort_s
-                while clock.now() < t_end and sim.autopilot.armed:
-                    await clock.sleep(0.05)
-            return out
-        finally:
-            if watcher is not None:
-                watcher.cancel()
-            await camera.stop()
-            await drone.close()
-
+    opts = _Options(realtime, progress, nmpc, setup, stop_on_collision, after_abort_s, faults)
     outcome = run(
-        main,
+        functools.partial(_fly_in, settings, mission, world, seed, rec, built, opts),
         lockstep=not realtime,
         switch_interval_s=settings.runtime.gil_switch_interval_s,
         background_nice=settings.runtime.background_nice,
@@ -140,32 +93,106 @@ def fly_simulated(
         )
     )
     sim_time = outcome.t_end_s - outcome.t_start_s
+    c = sim.collisions
     summary = summarize(
         rec,
-        {
-            "reached_goal": bool(outcome.reached_goal and not sim.collisions.collided),
-            "collided": sim.collisions.collided,
-            "first_collision_t_s": sim.collisions.first_collision_t_s,
-            "min_clearance_m": sim.collisions.min_clearance_m,
-            "ground_impact_m_s": sim.collisions.ground_impact_m_s,
-            "mission_state": outcome.state.value,
-            "mission_reason": outcome.reason,
-            "faults": outcome.faults,
-            "sim_time_s": sim_time,
-            "time_to_goal_s": outcome.time_to_goal_s if outcome.reached_goal else None,
-            "wall_time_s": wall,
-            "wall_over_sim": wall / sim_time if sim_time > 0 else None,
-            "render_ms": _stats(sim.render_ms),
-            "world": world_label or world.name,
-            "mission": mission_label or mission.name,
-            "cruise_speed_m_s": mission.cruise_speed_m_s,
-            "seed": seed,
-            "lockstep": not realtime,
-            "rnav_version": __version__,
-        },
+        flight_summary(
+            outcome,
+            mission,
+            world_label or world.name,
+            mission_label or mission.name,
+            wall,
+            not realtime,
+            seed,
+            reached_goal=bool(outcome.reached_goal and not c.collided),
+            collided=c.collided,
+            first_collision_t_s=c.first_collision_t_s,
+            min_clearance_m=c.min_clearance_m,
+            ground_impact_m_s=c.ground_impact_m_s,
+            wall_over_sim=wall / sim_time if sim_time > 0 else None,
+            render_ms=_stats(sim.render_ms),
+        ),
     )
     summary.update(_truth_figures(rec, sim, world, mission, outcome, settings.vehicle.r_safe_m))
     return SimResult(summary, outcome, rec, sim)
+
+
+@dataclass(frozen=True)
+class _Options:
+    realtime: bool
+    progress: Callable[[Progress], None] | None
+    nmpc: Nmpc | None
+    setup: Callable[..., Any] | None
+    stop_on_collision: bool
+    after_abort_s: float
+    faults: Injector | None
+
+
+async def _fly_in(
+    settings: Settings,
+    mission: Mission,
+    world: World,
+    seed: int,
+    rec: FlightRecorder,
+    built: list[Parts],
+    o: _Options,
+    clock: Clock,
+) -> Outcome:
+    """The simulated flight on ``clock``: the parts from the composition root, the runtime."""
+    parts = build(settings, "sim", clock, world=world, seed=seed)
+    built.append(parts)
+    sim, drone, camera, net = parts.sim, parts.fc, parts.camera, parts.net
+    if o.faults is not None:
+        net = o.faults.wrap_net(net, settings, lockstep=not o.realtime)
+    rt = Runtime(
+        settings,
+        mission,
+        drone,
+        camera,
+        net,
+        clock,
+        rec,
+        truth=parts.truth,
+        truth_clearance=parts.truth_clearance,
+        progress=o.progress,
+        nmpc=o.nmpc,
+        wrap_controller=None if o.faults is None else o.faults.wrap_controller,
+    )
+    if o.faults is not None:
+        o.faults.start(sim, drone, camera, rt, clock)
+    if o.setup is not None:
+        o.setup(sim, drone, camera, rt, clock)
+    watcher = _collision_watch(sim, rt, clock) if o.stop_on_collision else None
+    try:
+        out = await rt.run()
+        if out.state == MissionState.ABORTED and not sim.collisions.collided:
+            await _after_hand_over(sim, clock, o.after_abort_s)
+        return out
+    finally:
+        if watcher is not None:
+            watcher.cancel()
+        await camera.stop()
+        await drone.close()
+
+
+def _collision_watch(sim: Simulation, rt: Runtime, clock: Clock) -> asyncio.Task[None]:
+    """Benchmarks: a collided flight has failed; stop it at the first contact."""
+
+    async def watch() -> None:
+        while not sim.collisions.collided:
+            await clock.sleep(0.02)
+        rt.stop("collision (simulator)")
+
+    return asyncio.get_running_loop().create_task(watch(), name="collision-watch")
+
+
+async def _after_hand_over(sim: Simulation, clock: Clock, limit_s: float) -> None:
+    """rnav handed the vehicle over mid-flight: the world goes on. Fly the autopilot's own
+    response (hold, its failsafe, the pilot) until it is down or settled (at most ``limit_s``),
+    so what happens after the hand-over is measured too."""
+    t_end = clock.now() + limit_s
+    while clock.now() < t_end and sim.autopilot.armed:
+        await clock.sleep(0.05)
 
 
 def _truth_figures(

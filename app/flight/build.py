@@ -2,18 +2,22 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from app.core.control.baselines import CbfQpFilter
 from app.core.control.detour import DetourConfig
 from app.core.control.fallback import BrakeController, TrackingGains
-from app.core.control.nmpc import Nmpc
+from app.core.control.latency import predict_state
+from app.core.control.nmpc import Nmpc, NmpcConfig
 from app.core.control.quad_model import QuadParams
 from app.core.perception.ttc import RiskMemory
+from app.core.types import VehicleState
 from app.flight.control import ControlStep, Episodes, Events
 from app.flight.controllers import Controller, NmpcController, OutputMap, TrackingController
 from app.flight.reference import Reference
 from app.mission import Mission
 from app.settings import Settings
-from app.supervisor import Limits
+from app.supervisor import Limits, MissionLimits
 
 
 def build_controller(
@@ -26,6 +30,33 @@ def build_controller(
     cfg = settings.nmpc_config()
     cbf = CbfQpFilter(cfg.r_safe_m, cfg.cbf_lambda) if kind == "cbf_qp" else None
     return TrackingController(kind, quad, settings.vehicle.hover_thrust or 0.5, gains, cbf)
+
+
+def build_memory(settings: Settings) -> RiskMemory:
+    """The short-term memory both perception loops feed and the control step reads."""
+    p, cfg = settings.perception, settings.nmpc_config()
+    return RiskMemory(
+        p.point_memory_s, cfg.max_points, cfg.r_safe_m, merge_m=p.point_merge_m, keep_near_m=p.point_keep_near_m
+    )
+
+
+def mission_limits(settings: Settings, mission: Mission) -> MissionLimits:
+    rt = settings.runtime
+    return MissionLimits(
+        goal_blocked_s=rt.goal_blocked_s,
+        no_progress_s=rt.no_progress_s,
+        time_limit_s=mission.time_limit_s or rt.mission_time_limit_s,
+        r_safe_m=settings.vehicle.r_safe_m,
+        goal_radius_m=mission.goal_radius_m,
+    )
+
+
+def warm_up_control(cfg: NmpcConfig, quad: QuadParams) -> None:
+    """Compile (or load from the cache) the control step's numba kernels before the flight:
+    the latency compensation's prediction (the NMPC's own are built with it)."""
+    if cfg.rate_tau_s is not None:
+        x = VehicleState.hover(0.0).as_vector()
+        predict_state(x, 0.0, 0.01, np.zeros(1), cfg.inputs.hover(quad)[None], 0.005, quad, cfg.inputs)
 
 
 def supervisor_limits(settings: Settings) -> Limits:

@@ -27,7 +27,7 @@ from app.flight.faultlog import FaultLog
 from app.record import FlightRecorder
 from app.settings import Settings
 from drivers.aio import Timeout, wait_timeout
-from drivers.base import RgbdCamera
+from drivers.base import FlightController, RgbdCamera
 from drivers.clock import Clock
 
 
@@ -91,6 +91,18 @@ class PerceptionLoops:
         self._empty_since: float | None = None
         self._blind_empty = False
         self._episode = faults.episode
+
+    async def state_feed(self, fc: FlightController, rate_hz: float = 200.0) -> None:
+        """Keeps the state history current between control steps (each frame is processed
+        with the state at its own time stamp)."""
+        period = 1.0 / rate_hz
+        t_next = self.clock.now()
+        while True:
+            t_next += period
+            await self.clock.sleep_until(t_next)
+            st = fc.state()
+            if st is not None:
+                self.history.add(st)
 
     def _fresh(self, frame: RgbdFrame, res: PerceptionResult, source: str) -> None:
         """Count ``res`` as perception unless the frame was blind: mostly corrupt depth, or
