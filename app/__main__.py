@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import itertools
 import logging
 import math
 import os
@@ -71,9 +72,41 @@ def _print_summary(s: dict[str, Any], folder: Path) -> None:
     print(f"  wrote            {folder}/summary.json, flight.csv, record.json, report.png")
 
 
-def cmd_sim(args: argparse.Namespace) -> int:
+def _progress_bar(mission: Any, quiet: bool) -> tuple[Any, Any]:
+    """A tqdm bar over the path's length, and the runtime's progress callback that moves it."""
     from tqdm import tqdm
 
+    path = mission.path_m()
+    total = float(sum(math.dist(a, b) for a, b in itertools.pairwise(path)))
+    bar = tqdm(
+        total=round(total, 1),
+        unit="m",
+        desc="flying",
+        disable=quiet,
+        file=sys.stderr,
+        bar_format="{desc} {percentage:3.0f}%|{bar:20}| {n:.1f}/{total:.1f} m {postfix}",
+    )
+
+    def progress(p: Any) -> None:
+        bar.n = round(max(0.0, min(total, total - p.dist_to_goal_m)), 1)
+        ttc = "inf" if not math.isfinite(p.min_ttc_s) else f"{p.min_ttc_s:.1f}s"
+        bar.set_postfix_str(f"t={p.t_s:5.1f}s {p.state.value:<9} v={p.speed_m_s:4.1f}m/s ttc={ttc} pts={p.n_points}")
+
+    return bar, progress
+
+
+def _link_latest(out: Path, run_name: str) -> None:
+    """``out/latest`` -> the newest run folder (where links work)."""
+    latest = out / "latest"
+    try:
+        if latest.is_symlink() or latest.exists():
+            latest.unlink()
+        latest.symlink_to(run_name)
+    except OSError:
+        pass
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
     from app.mission import load_mission
     from app.settings import load_settings
     from app.simulate import fly_simulated, save
@@ -93,7 +126,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     )
     if args.autopilot == "mavlink":
         from app.fly import fly_against_mock_px4
-        from app.report import report_folder
+        from app.records.report import report_folder
 
         folder = Path(args.out) / run_name
         summary = fly_against_mock_px4(
@@ -103,24 +136,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
             report_folder(folder)
         _print_summary(summary, folder)
         return 0 if summary["reached_goal"] and not summary["collided"] else 3
-    total = float(sum(math.dist(a, b) for a, b in zip(mission.path_m()[:-1], mission.path_m()[1:], strict=False)))
-    bar = tqdm(
-        total=round(total, 1),
-        unit="m",
-        desc="flying",
-        disable=args.quiet,
-        file=sys.stderr,
-        bar_format="{desc} {percentage:3.0f}%|{bar:20}| {n:.1f}/{total:.1f} m {postfix}",
-    )
-
-    def progress(p: Any) -> None:
-        done = max(0.0, min(total, total - p.dist_to_goal_m))
-        bar.n = round(done, 1)
-        ttc = "inf" if not math.isfinite(p.min_ttc_s) else f"{p.min_ttc_s:.1f}s"
-        bar.set_postfix_str(f"t={p.t_s:5.1f}s {p.state.value:<9} v={p.speed_m_s:4.1f}m/s ttc={ttc} pts={p.n_points}")
-        if args.quiet:
-            return
-
+    bar, progress = _progress_bar(mission, args.quiet)
     res = fly_simulated(
         settings,
         mission,
@@ -137,13 +153,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     )
     folder = Path(args.out) / run_name
     save(res, folder, report=not args.no_report)
-    latest = Path(args.out) / "latest"
-    try:
-        if latest.is_symlink() or latest.exists():
-            latest.unlink()
-        latest.symlink_to(run_name)
-    except OSError:
-        pass
+    _link_latest(Path(args.out), run_name)
     _print_summary(res.summary, folder)
     ok = res.summary["reached_goal"] and not res.summary["collided"]
     return 0 if ok else 3
@@ -152,7 +162,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 def cmd_fly(args: argparse.Namespace) -> int:
     from app.fly import fly
     from app.mission import load_mission
-    from app.report import report_folder
+    from app.records.report import report_folder
     from app.settings import load_settings
 
     settings = load_settings(args.config)
@@ -187,7 +197,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from app.service import ServiceConfigError, serve
+    from app.service.api import ServiceConfigError, serve
     from app.settings import load_settings
     from drivers.clock import run
 
@@ -258,7 +268,7 @@ def cmd_mission(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from app.report import load_record, render_report
+    from app.records.report import load_record, render_report
 
     folder = Path(args.record)
     if not (folder / "flight.csv").exists():
@@ -273,7 +283,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_perception(args: argparse.Namespace) -> int:
-    from app.perception_debug import run_debug
+    from app.records.perception_debug import run_debug
     from app.settings import load_settings
 
     settings = load_settings(args.config)
@@ -288,22 +298,22 @@ def cmd_perception(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "render":
-        from app.bench.render import run
+        from app.verify.bench.render import run
 
         run(args.json, frames=args.frames)
         return 0
     if args.what == "nmpc":
-        from app.bench.nmpc import run as run_n
+        from app.verify.bench.nmpc import run as run_n
 
         run_n(args.json, quick=args.quick)
         return 0
     if args.what == "perception":
-        from app.bench.perception import run as run_p
+        from app.verify.bench.perception import run as run_p
 
         run_p(args.json, quick=args.quick, network=not args.no_network)
         return 0
     if args.what == "flights":
-        from app.bench.flights import run as run_f
+        from app.verify.bench.flights import run as run_f
 
         only: dict[str, list[Any]] = {}
         for item in args.only:
@@ -317,12 +327,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
         run_f(args.json, args.out, args.workers, quick=args.quick, seeds=args.seeds, only=only, base_config=args.config)
         return 0
     if args.what == "golden":
-        from app.bench.golden import run as run_g
+        from app.verify.bench.golden import run as run_g
 
         out = args.out if args.out != "out/bench/flights" else "out/bench/golden"
         return run_g(Path(out), Path(args.check) if args.check else None, only=1 if args.quick else None)
     if args.what == "faults":
-        from app.bench.faults import run as run_faults
+        from app.verify.bench.faults import run as run_faults
 
         run_faults(
             args.json,
@@ -377,12 +387,7 @@ def parse_seeds(text: str) -> tuple[int, ...]:
     return tuple(range(lo, hi + 1))
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rnav", description="Reactive collision avoidance for PX4 quadrotors (CBF-NMPC).")
-    p.add_argument("--version", action="version", version=f"rnav {__version__}")
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-v info, -vv debug)")
-    sub = p.add_subparsers(dest="command", required=True)
-
+def _add_sim_parser(sub: Any) -> None:
     s = sub.add_parser("sim", help="fly a mission in the built-in simulator")
     s.add_argument(
         "--world",
@@ -407,6 +412,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_sim)
 
+
+def _add_fly_parser(sub: Any) -> None:
     f = sub.add_parser("fly", help="fly a mission on the real drivers (MAVSDK + RealSense)")
     f.add_argument("--mission", required=True, help="mission file or name in config/missions")
     f.add_argument("--config", default="default", help="settings file or profile (default, jetson, ...)")
@@ -424,6 +431,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("-q", "--quiet", action="store_true")
     f.set_defaults(func=cmd_fly)
 
+
+def _add_serve_parser(sub: Any) -> None:
     sv = sub.add_parser("serve", help="the companion-computer service: drivers, HTTP API, missions on command")
     sv.add_argument("--config", default="default", help="settings file or profile (jetson on the drone)")
     sv.add_argument("--host", default=None, help="override service.bind_host")
@@ -431,6 +440,8 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--data-dir", default=None, help="override service.data_dir")
     sv.set_defaults(func=cmd_serve)
 
+
+def _add_mission_parser(sub: Any) -> None:
     mi = sub.add_parser("mission", help="mission files on a running service")
     misub = mi.add_subparsers(dest="mission_command", required=True)
     up = misub.add_parser("upload", help="upload a mission YAML to `rnav serve`")
@@ -443,6 +454,8 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--key", default=None, help="client key (mutual TLS)")
     up.set_defaults(func=cmd_mission)
 
+
+def _add_perception_parser(sub: Any) -> None:
     pd = sub.add_parser("perception", help="the pipeline's intermediate images for one frame (like the paper's Fig. 2)")
     pd.add_argument("--world", default="forest", help="world to render the frame in")
     pd.add_argument("--pose", default="0,0,-1.5,0", help="north,east,down,yaw_deg[,pitch_deg] of the vehicle")
@@ -452,6 +465,8 @@ def build_parser() -> argparse.ArgumentParser:
     pd.add_argument("--out", default="out/perception", help="folder for perception.png and frame.npz")
     pd.set_defaults(func=cmd_perception)
 
+
+def _add_bench_parser(sub: Any) -> None:
     b = sub.add_parser("bench", help="benchmarks (print a table, write JSON)")
     b.add_argument(
         "what", choices=["render", "perception", "nmpc", "flights", "faults", "golden"], help="which benchmark"
@@ -486,6 +501,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.set_defaults(func=cmd_bench)
 
+
+def _add_mock_px4_parser(sub: Any) -> None:
     mp = sub.add_parser("mock-px4", help="a mock PX4 autopilot on MAVLink/UDP driving the simulator")
     mp.add_argument("--world", default="forest", help="world file or shipped name")
     mp.add_argument("--world-seed", type=int, default=None)
@@ -503,6 +520,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     mp.set_defaults(func=cmd_mock_px4)
 
+
+def _add_export_onnx_parser(sub: Any) -> None:
     ex = sub.add_parser("export-onnx", help="export a local Depth Anything V2 checkpoint to ONNX")
     ex.add_argument("--weights", required=True, help="checkpoint folder (save_pretrained) or .safetensors")
     ex.add_argument("--encoder", choices=["vits", "vitb", "vitl"], default="vits")
@@ -510,10 +529,28 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--out", required=True, help="the .onnx file to write")
     ex.set_defaults(func=cmd_export_onnx)
 
+
+def _add_report_parser(sub: Any) -> None:
     r = sub.add_parser("report", help="render a flight record's plots and summary")
     r.add_argument("record", help="a run folder (with flight.csv and record.json)")
     r.add_argument("--out", default=None, help="PNG to write (default: RECORD/report.png)")
     r.set_defaults(func=cmd_report)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rnav", description="Reactive collision avoidance for PX4 quadrotors (CBF-NMPC).")
+    p.add_argument("--version", action="version", version=f"rnav {__version__}")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-v info, -vv debug)")
+    sub = p.add_subparsers(dest="command", required=True)
+    _add_sim_parser(sub)
+    _add_fly_parser(sub)
+    _add_serve_parser(sub)
+    _add_mission_parser(sub)
+    _add_perception_parser(sub)
+    _add_bench_parser(sub)
+    _add_mock_px4_parser(sub)
+    _add_export_onnx_parser(sub)
+    _add_report_parser(sub)
     return p
 
 

@@ -216,7 +216,7 @@ def flight_summary(
     **extra: Any,
 ) -> dict[str, Any]:
     """The summary fields every flight has, whichever mode flew it (``summary.json``; the
-    record's own figures are added by :func:`app.record.summarize`). ``extra`` adds (or
+    record's own figures are added by :func:`app.records.record.summarize`). ``extra`` adds (or
     replaces) the mode's own fields."""
     sim_time = outcome.t_end_s - outcome.t_start_s
     out: dict[str, Any] = {

@@ -2,7 +2,7 @@
 
 ``rnav fly`` builds the drivers the settings name (MAVSDK + RealSense on the drone; the
 pose-rendering mock camera with ``--camera mock --world W`` when the autopilot is PX4 SITL
-or ``rnav mock-px4``), runs the same :class:`~app.runtime.Runtime` as the simulator on the
+or ``rnav mock-px4``), runs the same :class:`~app.flight.runtime.Runtime` as the simulator on the
 wall clock, and writes the flight record. SIGTERM and SIGINT cancel the mission: the
 runtime commands the autopilot's landing and waits for the disarm before the drivers close
 (a second signal exits at once, the autopilot still landing). rnav fly never exits leaving
@@ -32,14 +32,33 @@ from pathlib import Path
 from typing import Any
 
 from app.compose import build, build_net, flight_meta, flight_summary
+from app.flight.runtime import Outcome, Progress, Runtime
 from app.mission import Mission
-from app.record import FlightRecorder, summarize
-from app.runtime import Outcome, Progress, Runtime
+from app.records.record import FlightRecorder, summarize
 from app.settings import Settings
 from drivers.base import FlightController, RgbdCamera
 from drivers.clock import Clock, run
 
 log = logging.getLogger(__name__)
+
+
+def _cancel_on_signals(on: bool) -> None:
+    """SIGTERM and SIGINT cancel the current task (the mission: the runtime lands, then exits),
+    or (``on=False``) no longer."""
+    task = asyncio.current_task()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            if not on:
+                loop.remove_signal_handler(sig)
+                continue
+            loop.add_signal_handler(
+                sig,
+                lambda s=sig: (
+                    log.warning("signal %s: landing, then exiting", s.name),
+                    task.cancel() if task else None,
+                ),
+            )
 
 
 def fly(
@@ -65,17 +84,7 @@ def fly(
         rt = Runtime(settings, mission, fc, cam, parts.net, clock, rec, progress=progress)
         if setup is not None:
             setup(rt, fc, cam, clock)
-        task = asyncio.current_task()
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            with contextlib.suppress(NotImplementedError, RuntimeError):
-                loop.add_signal_handler(
-                    sig,
-                    lambda s=sig: (
-                        log.warning("signal %s: landing, then exiting", s.name),
-                        task.cancel() if task else None,
-                    ),
-                )
+        _cancel_on_signals(True)
         try:
             out = await rt.run()
             await rt.end_safe("rnav fly exits")
@@ -83,9 +92,7 @@ def fly(
         except asyncio.CancelledError:
             return rt.outcome
         finally:
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                with contextlib.suppress(NotImplementedError, RuntimeError):
-                    loop.remove_signal_handler(sig)
+            _cancel_on_signals(False)
             with contextlib.suppress(Exception):
                 await cam.stop()
             await fc.close()

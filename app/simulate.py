@@ -19,14 +19,14 @@ from typing import Any
 
 import numpy as np
 
-from app import flight_truth as ft
 from app.compose import Parts, build, flight_meta, flight_summary
 from app.core.control.nmpc import Nmpc
-from app.faults import Injector
+from app.flight.runtime import Outcome, Progress, Runtime
 from app.mission import Mission, MissionState
-from app.record import FlightRecorder, summarize
-from app.runtime import Outcome, Progress, Runtime
+from app.records import truth as ft
+from app.records.record import FlightRecorder, summarize
 from app.settings import Settings
+from app.verify.faults import Injector
 from drivers.clock import Clock, run
 from sitl.sim import Simulation
 from sitl.world import World
@@ -65,7 +65,7 @@ def fly_simulated(
     only costs time).
     After an aborted mission the simulation runs on up to ``after_abort_s`` (until the
     autopilot disarms), so the autopilot's failsafe and any contact after the hand-over count.
-    ``faults``: a fault injector (:mod:`app.faults`): its faulty network and controller are
+    ``faults``: a fault injector (:mod:`app.verify.faults`): its faulty network and controller are
     wrapped around the real ones, and it schedules its fault.
     """
     rec = FlightRecorder()
@@ -198,7 +198,7 @@ async def _after_hand_over(sim: Simulation, clock: Clock, limit_s: float) -> Non
 def _truth_figures(
     rec: FlightRecorder, sim: Simulation, world: World, mission: Mission, outcome: Outcome, r_safe_m: float
 ) -> dict[str, Any]:
-    """The ground truth's verdicts (:mod:`app.flight_truth`): contact by cause, the speed
+    """The ground truth's verdicts (:mod:`app.records.truth`): contact by cause, the speed
     flown while cruising, risk-point precision, false aborts."""
     goal = mission.path_m()[-1]
     fly = np.array([r == "flying" for r in rec.column("mission_state")], dtype=bool)
@@ -221,7 +221,7 @@ def _truth_figures(
 
 
 def _stats(xs: list[float]) -> dict[str, float]:
-    from app.record import _stats as s
+    from app.records.record import _stats as s
 
     return s(xs)
 
@@ -231,7 +231,7 @@ def save(result: SimResult, folder: Path, report: bool = True) -> Path:
     folder = Path(folder)
     result.recorder.save(folder, result.summary)
     if report:
-        from app.report import report_folder
+        from app.records.report import report_folder
 
         report_folder(folder)
     return folder

@@ -1,6 +1,6 @@
 """The runtime's clock: wall-clock or simulated lock-step, behind one interface.
 
-Every loop in :mod:`app.runtime` sleeps to absolute deadlines on ``loop.time()``. For a
+Every loop in :mod:`app.flight.runtime` sleeps to absolute deadlines on ``loop.time()``. For a
 lock-step simulation the event loop itself runs on virtual time
 (:class:`VirtualTimeLoop`): when every task is waiting for a timer, time jumps to the
 earliest deadline instead of blocking, so a flight runs as fast as the computation allows

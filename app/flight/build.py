@@ -15,9 +15,9 @@ from app.core.types import VehicleState
 from app.flight.control import ControlStep, Episodes, Events
 from app.flight.controllers import Controller, NmpcController, OutputMap, TrackingController
 from app.flight.reference import Reference
+from app.flight.supervisor import Limits, MissionLimits
 from app.mission import Mission
 from app.settings import Settings
-from app.supervisor import Limits, MissionLimits
 
 
 def build_controller(

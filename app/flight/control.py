@@ -29,7 +29,7 @@ from app.core.perception.ttc import RiskMemory
 from app.core.types import FcStatus, FlightMode, RateThrustSetpoint, Setpoint, VehicleState
 from app.flight.controllers import Controller, ControlRequest, ControlResult, OutputMap
 from app.flight.reference import Reference
-from app.supervisor import Action, Decision, Inputs, Limits, decide, vet
+from app.flight.supervisor import Action, Decision, Inputs, Limits, decide, vet
 
 #: ``(t_s, kind, detail, reasons)``: the step's events for the flight record.
 Events = Callable[..., None]

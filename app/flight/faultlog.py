@@ -6,7 +6,7 @@ import logging
 from collections.abc import Callable
 from typing import Any
 
-log = logging.getLogger("app.runtime")
+log = logging.getLogger("app.flight.runtime")
 
 
 class FaultLog:

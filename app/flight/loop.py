@@ -24,9 +24,9 @@ from app.flight.perceive import PerceptionLoops
 from app.flight.phase import Phase
 from app.flight.requests import Requests
 from app.flight.stream import SetpointStream
+from app.flight.supervisor import Action, GoalProgress, MissionLimits
 from app.mission import MissionState
-from app.record import FlightRecorder, control_row
-from app.supervisor import Action, GoalProgress, MissionLimits
+from app.records.record import FlightRecorder, control_row
 from drivers.base import FlightController
 from drivers.clock import Clock
 

@@ -24,7 +24,7 @@ from app.core.perception.ttc import RiskMemory, SelectorConfig
 from app.core.state_history import StateHistory
 from app.core.types import PerceptionResult, RgbdFrame
 from app.flight.faultlog import FaultLog
-from app.record import FlightRecorder
+from app.records.record import FlightRecorder
 from app.settings import Settings
 from drivers.aio import Timeout, wait_timeout
 from drivers.base import FlightController, RgbdCamera

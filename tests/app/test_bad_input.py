@@ -18,10 +18,10 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from app.badinput import VALID_MISSION, VALID_SETTINGS, check_document, documents, mavlink_datagrams
 from app.core.yamlio import InputError, parse_yaml_text, validate_document
 from app.mission import Mission, parse_mission
 from app.settings import Settings
+from app.verify.badinput import VALID_MISSION, VALID_SETTINGS, check_document, documents, mavlink_datagrams
 
 
 @pytest.mark.parametrize("kind", ["mission", "settings"])

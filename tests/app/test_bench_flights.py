@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.bench import flights as B
 from app.settings import load_settings
+from app.verify.bench import flights as B
 
 
 def test_scenarios_are_fixed_by_the_seed() -> None:

@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from app.supervisor import Action, Inputs, Limits, decide
+from app.flight.supervisor import Action, Inputs, Limits, decide
 from drivers.clock import Clock, LockstepDeadlock, run
 
 
@@ -122,7 +122,7 @@ def test_the_most_severe_reason_wins() -> None:
 
 
 def test_goal_blocked_when_a_risk_point_is_within_r_safe_of_it() -> None:
-    from app.supervisor import goal_blocked
+    from app.flight.supervisor import goal_blocked
 
     goal = np.array([10.0, 0.0, -1.5])
     assert not goal_blocked(goal, np.zeros((0, 3)), 0.5)

@@ -22,8 +22,8 @@ from app.flight.build import build_control_step
 from app.flight.control import CommandKind, ControlStep, StepContext
 from app.flight.controllers import ControlRequest, ControlResult, OutputMap
 from app.flight.requests import Requests
+from app.flight.supervisor import Action, GoalProgress, MissionLimits, mission_verdict
 from app.settings import Settings
-from app.supervisor import Action, GoalProgress, MissionLimits, mission_verdict
 from tests.missions import straight_north
 
 ALT = 1.5

@@ -13,9 +13,9 @@ import math
 
 import pytest
 
-from app.faults import FAULTS, Fault, injector, markers, reaction_s
 from app.settings import Settings, load_settings
 from app.simulate import SimResult, fly_simulated
+from app.verify.faults import FAULTS, Fault, injector, markers, reaction_s
 from sitl.world import load_world
 from tests.missions import straight_north
 
@@ -33,7 +33,7 @@ def _ap_events(res: SimResult) -> list[dict]:
 
 def _speed_at(res: SimResult, t_s: float) -> float:
     """Ground-truth speed in the flight record at ``t_s``, m/s."""
-    from app.record import COLUMNS
+    from app.records.record import COLUMNS
 
     i_t, i_v = COLUMNS.index("t_s"), [COLUMNS.index(c) for c in ("vn_m_s", "ve_m_s", "vd_m_s")]
     row = min(res.recorder.rows, key=lambda r: abs(r[i_t] - t_s))
@@ -85,7 +85,7 @@ def test_a_step_over_budget_but_not_late_is_flown() -> None:
     budget, charged to the simulated clock) are flown as they come, never bridged or failed."""
     import dataclasses
 
-    from app.faults import _controller
+    from app.verify.faults import _controller
 
     d = Settings().nmpc
     assert d.budget_ms < 8.0 < d.late_ms
@@ -181,7 +181,7 @@ def test_empty_depth_brakes_and_lands_when_configured() -> None:
 
 
 def test_bench_counts_only_the_collisions_a_fault_causes() -> None:
-    from app.bench.faults import _summarise
+    from app.verify.bench.faults import _summarise
 
     reference = {0: {"seed": 0, "collided": True}, 1: {"seed": 1, "collided": False}}
     rows = [
@@ -210,8 +210,8 @@ def test_reaction_is_zero_when_the_response_is_already_in_force() -> None:
 
 
 def test_the_bench_puts_the_unsafe_goal_inside_a_trunk_on_the_path() -> None:
-    from app.bench.faults import WORLD, goal_in_a_trunk
-    from app.bench.flights import scenario
+    from app.verify.bench.faults import WORLD, goal_in_a_trunk
+    from app.verify.bench.flights import scenario
 
     for seed in range(3):
         world, goal = scenario(WORLD, seed)

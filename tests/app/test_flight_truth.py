@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from app import flight_truth as ft
 from app.__main__ import parse_seeds
-from app.bench import flights as B
-from app.record import _ground_time
+from app.records import truth as ft
+from app.records.record import _ground_time
+from app.verify.bench import flights as B
 from sitl.world import WorldFile, build_world
 
 

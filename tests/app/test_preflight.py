@@ -8,7 +8,7 @@ import math
 
 import pytest
 
-from app.preflight import OFFBOARD_LOSS_PARAM, ensure_autopilot, hover_thrust_check, offboard_loss_check
+from app.flight.preflight import OFFBOARD_LOSS_PARAM, ensure_autopilot, hover_thrust_check, offboard_loss_check
 from app.settings import AutopilotSettings, Settings, VehicleSettings
 from app.simulate import fly_simulated
 from drivers.base import FlightControllerError

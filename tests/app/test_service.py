@@ -19,10 +19,10 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 
-from app.sdnotify import Notifier
-from app.service import Service, ServiceConfigError, check_service_settings, create_app, watchdog_loop
+from app.service.api import Service, ServiceConfigError, check_service_settings, create_app, watchdog_loop
+from app.service.sdnotify import Notifier
+from app.service.store import Store
 from app.settings import Settings
-from app.store import Store
 from drivers.clock import Clock
 
 REPO = Path(__file__).resolve().parents[2]

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from app.__main__ import main
-from app.record import COLUMNS
+from app.records.record import COLUMNS
 from app.settings import Settings
 from app.simulate import fly_simulated, save
 from sitl.world import WorldFile, build_world

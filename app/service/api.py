@@ -46,12 +46,12 @@ from app import __version__
 from app.compose import Parts, build, build_net, flight_meta, flight_summary
 from app.core.control.nmpc import Nmpc
 from app.core.yamlio import FieldError, InputError, parse_yaml_text, validate_document
+from app.flight.runtime import Runtime
 from app.mission import Mission, MissionState
-from app.record import FlightRecorder, summarize
-from app.runtime import Runtime
-from app.sdnotify import Notifier
+from app.records.record import FlightRecorder, summarize
+from app.service.sdnotify import Notifier
+from app.service.store import Store, UnknownId
 from app.settings import Settings
-from app.store import Store, UnknownId
 from drivers.base import FlightController, RgbdCamera
 from drivers.clock import Clock
 
@@ -183,7 +183,7 @@ class Service:
     def _warm_up(self) -> None:
         """Build the NMPC (compiled code from the cache) and compile the perception kernels."""
         from app.flight.perceive import build_perception
-        from app.runtime import build_nmpc
+        from app.flight.runtime import build_nmpc
 
         assert self.camera is not None
         s = self.settings
@@ -284,7 +284,7 @@ class Service:
             summary = summarize(rec, extra)
             await asyncio.to_thread(rec.save, folder, summary)
             try:
-                from app.report import report_folder
+                from app.records.report import report_folder
 
                 await asyncio.to_thread(report_folder, folder)
             except Exception as e:  # the record is what matters; the picture can be made later

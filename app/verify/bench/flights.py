@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from app import __version__
-from app.bench.common import machine, table, write_json
+from app.verify.bench.common import machine, table, write_json
 
 WORLD_TYPES = ("forest_sparse", "forest_medium", "forest_dense", "poles", "soccer_goal", "indoor")
 FOREST_DENSITY = {"forest_sparse": 0.05, "forest_medium": 0.1, "forest_dense": 0.2}
@@ -203,7 +203,7 @@ _NMPC_CACHE: dict[str, Any] = {}
 
 def fly_one(spec: FlightSpec, base_config: str = "sim") -> dict[str, Any]:
     """Fly one benchmark flight in this process; returns its JSON-ready result."""
-    from app.runtime import build_nmpc
+    from app.flight.runtime import build_nmpc
     from app.settings import load_settings
     from app.simulate import fly_simulated
 

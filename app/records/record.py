@@ -7,7 +7,7 @@ Every flight, real or simulated, writes a folder:
 - ``record.json``: settings, mission, world, events and faults, risk points per frame,
   perception timings;
 - ``summary.json``: the figures of the flight (see :func:`summarize`);
-- ``report.png``: the plots (:mod:`app.report`).
+- ``report.png``: the plots (:mod:`app.records.report`).
 
 Files are written to a temporary name and renamed, so a reader never sees half a file.
 """

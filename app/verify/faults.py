@@ -9,7 +9,7 @@ changes) show the response. :func:`reaction_s` measures the time from the inject
 to the first sign of the defined safe response.
 
 The process-level faults (SIGKILL, SIGTERM) need a separate autopilot process: see
-:mod:`app.bench.faults` and the contract tests against ``rnav mock-px4``.
+:mod:`app.verify.bench.faults` and the contract tests against ``rnav mock-px4``.
 """
 
 from __future__ import annotations

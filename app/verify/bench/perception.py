@@ -27,12 +27,12 @@ from typing import Any
 
 import numpy as np
 
-from app.bench.common import machine, pin_one_core, stats_ms, table, write_json
 from app.core.geometry import cam_to_world, euler_to_quat, quat_to_rot
 from app.core.perception.completion import CompletionConfig, DepthCompletion
 from app.core.types import CameraIntrinsics, RgbdFrame, VehicleState
 from app.flight.perceive import build_perception
 from app.settings import Settings
+from app.verify.bench.common import machine, pin_one_core, stats_ms, table, write_json
 
 RESOLUTIONS = ((160, 120), (320, 240), (640, 480))
 

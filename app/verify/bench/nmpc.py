@@ -25,11 +25,11 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from app.bench.common import machine, pin_one_core, stats_ms, table, write_json
 from app.core.control.nmpc import Nmpc, NmpcConfig, NmpcReference, nu_mask
 from app.core.control.quad_model import QuadParams, export_casadi_model, rk4_numpy
 from app.core.control.weights import sigmoid_nu
 from app.settings import Settings
+from app.verify.bench.common import machine, pin_one_core, stats_ms, table, write_json
 
 POLE = np.array([8.0, 0.1])
 POLE_R = 0.2

@@ -40,14 +40,14 @@ from app.flight.faultlog import FaultLog
 from app.flight.loop import IDLE_SNAPSHOT, ControlLoop, Progress
 from app.flight.perceive import PerceptionLoops
 from app.flight.phase import Phase
+from app.flight.preflight import ensure_autopilot, read_hover_thrust
 from app.flight.reference import Reference
 from app.flight.requests import Requests
 from app.flight.stream import SetpointStream
+from app.flight.supervisor import GoalProgress, mission_verdict
 from app.mission import Mission, MissionState
-from app.preflight import ensure_autopilot, read_hover_thrust
-from app.record import FlightRecorder
+from app.records.record import FlightRecorder
 from app.settings import Settings
-from app.supervisor import GoalProgress, mission_verdict
 from drivers.base import FlightController, FlightControllerError, RgbdCamera
 from drivers.clock import Clock
 

@@ -11,9 +11,9 @@ from typing import Any
 
 import numpy as np
 
-from app.bench.common import machine, pin_one_core, stats_ms, table, write_json
 from app.core.geometry import R_BODY_CAM_FORWARD
 from app.settings import Settings
+from app.verify.bench.common import machine, pin_one_core, stats_ms, table, write_json
 from sitl.render import Renderer
 from sitl.sensor import D435iModel, SimulatedDepthNet
 from sitl.world import load_world

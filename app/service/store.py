@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from app.mission import Mission, parse_mission
-from app.record import write_atomic
+from app.records.record import write_atomic
 
 ID_RE = re.compile(r"^[0-9a-f]{12}$")
 

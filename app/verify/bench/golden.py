@@ -78,9 +78,9 @@ def _fly_default(folder: Path) -> dict[str, Any]:
 
 
 def _fly_bench(key: tuple[str, float, str, str, int], folder: Path) -> dict[str, Any]:
-    from app.bench.flights import FlightSpec, mission_for, scenario, settings_for
     from app.settings import load_settings
     from app.simulate import fly_simulated, save
+    from app.verify.bench.flights import FlightSpec, mission_for, scenario, settings_for
 
     spec = FlightSpec(*key)
     settings = settings_for(spec, load_settings("sim"))
@@ -92,11 +92,11 @@ def _fly_bench(key: tuple[str, float, str, str, int], folder: Path) -> dict[str,
 
 
 def _fly_fault(name: str, seed: int, folder: Path) -> dict[str, Any]:
-    from app.bench.faults import MISSION_FAULTS, SPEED_M_S, WORLD, goal_in_a_trunk
-    from app.bench.flights import FlightSpec, mission_for, scenario, settings_for
-    from app.faults import FAULTS, injector
     from app.settings import load_settings
     from app.simulate import fly_simulated, save
+    from app.verify.bench.faults import MISSION_FAULTS, SPEED_M_S, WORLD, goal_in_a_trunk
+    from app.verify.bench.flights import FlightSpec, mission_for, scenario, settings_for
+    from app.verify.faults import FAULTS, injector
 
     spec = FlightSpec(WORLD, SPEED_M_S, "rnav", "nominal", seed)
     world, goal = scenario(WORLD, seed)

@@ -1,4 +1,4 @@
-"""``rnav bench faults``: every fault of :mod:`app.faults` over several seeds, and bad inputs.
+"""``rnav bench faults``: every fault of :mod:`app.verify.faults` over several seeds, and bad inputs.
 
 Each fault is injected 2 s into a flight through a medium-density forest at 3 m/s (the
 benchmark's ``forest_medium`` worlds), flown in lock-step (in real time for a fault marked
@@ -8,7 +8,7 @@ whether the mission ended as defined (recovered, or stopped safely). ``none`` is
 flights without a fault: the reference. The process faults (:data:`PROCESS_FAULTS`: SIGKILL,
 SIGKILL with the autopilot's failsafe timeout left at PX4's default, SIGTERM) are flown
 against ``rnav mock-px4`` in real time. A crash into the ground counts as a collision. Bad
-inputs: generated invalid missions and settings (:mod:`app.badinput`) through the real
+inputs: generated invalid missions and settings (:mod:`app.verify.badinput`) through the real
 loaders, and malformed MAVLink into the mock autopilot.
 Resumable: flights already in ``faults.jsonl`` are not flown again.
 """
@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from app.bench.common import machine, table, write_json
+from app.verify.bench.common import machine, table, write_json
 
 SPEED_M_S = 3.0
 WORLD = "forest_medium"
@@ -54,10 +54,10 @@ def goal_in_a_trunk(world: Any, goal: np.ndarray) -> np.ndarray:
 
 def fly_with_fault(name: str, seed: int) -> dict[str, Any]:
     """One flight with fault ``name`` (a control-path fault, a mission fault, or ``none``)."""
-    from app.bench.flights import FlightSpec, mission_for, scenario, settings_for
-    from app.faults import FAULTS, injector, reaction_s
     from app.settings import load_settings
     from app.simulate import fly_simulated
+    from app.verify.bench.flights import FlightSpec, mission_for, scenario, settings_for
+    from app.verify.faults import FAULTS, injector, reaction_s
 
     spec = FlightSpec(WORLD, SPEED_M_S, "rnav", "nominal", seed)
     settings = settings_for(spec, load_settings("sim"))
@@ -126,8 +126,8 @@ def fly_process_fault(name: str, seed: int) -> dict[str, Any]:
     sig = "sigterm" if name == "sigterm" else "sigkill"
     params = "ignore" if name == "sigkill_px4_default" else "set"
 
-    from app.bench.flights import FlightSpec, mission_for, scenario_file
     from app.fly import mock_px4_process, read_truth
+    from app.verify.bench.flights import FlightSpec, mission_for, scenario_file
 
     spec = FlightSpec(WORLD, SPEED_M_S, "rnav", "nominal", seed)
     wf, goal = scenario_file(WORLD, seed)
@@ -203,9 +203,9 @@ def fly_process_fault(name: str, seed: int) -> dict[str, Any]:
 # --------------------------------------------------------------------------- bad inputs
 def bad_inputs(seed: int = 0, n_random: int = 150, n_mavlink: int = 600) -> dict[str, Any]:
     """Generated invalid documents through the real loaders; malformed MAVLink into the mock."""
-    from app.badinput import check_document, documents, mavlink_datagrams
     from app.fly import free_udp_port
     from app.settings import load_settings
+    from app.verify.badinput import check_document, documents, mavlink_datagrams
     from sitl.mock_px4 import MockPx4
     from sitl.world import load_world
 
@@ -292,7 +292,7 @@ def run(
 ) -> dict[str, Any]:
     from tqdm import tqdm
 
-    from app.faults import FAULTS
+    from app.verify.faults import FAULTS
 
     names = ["none", *FAULTS, *MISSION_FAULTS]
     if quick:

@@ -1,0 +1,1 @@
+"""Flight records, their summaries, the plots and the ground truth's verdicts."""

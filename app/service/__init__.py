@@ -1,0 +1,1 @@
+"""rnav serve: the HTTP API, the mission store, systemd notifications."""

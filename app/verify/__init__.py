@@ -1,0 +1,1 @@
+"""What checks rnav: fault injection, generated bad input, the benchmarks."""
