@@ -113,9 +113,9 @@ def fly_with_fault(name: str, seed: int) -> dict[str, Any]:
 #: ``sigkill_px4_default`` is the comparison: rnav told not to touch the autopilot
 #: (``autopilot.params: ignore``), which then keeps PX4's default COM_OF_LOSS_T of 1 s.
 PROCESS_FAULTS = {
-    "sigkill": "the autopilot's offboard-loss failsafe (COM_OF_LOSS_T set to 0.3 s by rnav): hold, land",
+    "sigkill": "the autopilot's offboard-loss failsafe (COM_OF_LOSS_T set to 0.3 s by rnav): RTL, which lands",
     "sigkill_px4_default": "the same with PX4's default COM_OF_LOSS_T of 1 s (comparison, not rnav's setting)",
-    "sigterm": "rnav holds and hands over, exits",
+    "sigterm": "rnav commands the autopilot's landing, waits for the disarm, exits",
 }
 
 
@@ -183,7 +183,10 @@ def fly_process_fault(name: str, seed: int) -> dict[str, Any]:
     after = modes[modes.index("offboard") + 1 :] if "offboard" in modes else []
     leave = [t for t, m in truth["modes"] if t >= t_sig and m != "offboard"]
     react = (leave[0] - t_sig) if leave else math.inf
-    expected = ["hold", "land"] if sig == "sigkill" else ["hold"]
+    # What PX4 does (and the mock, row by row): without RC its offboard-loss failsafe is RTL,
+    # which lands; after SIGTERM rnav commands the landing. (The mode after the disarm is the
+    # autopilot's own.)
+    expected = ["return", "land"] if sig == "sigkill" else ["land"]
     return {
         "fault": name,
         "seed": seed,
