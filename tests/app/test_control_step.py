@@ -253,3 +253,21 @@ def test_the_step_that_starts_a_brake_already_solves_towards_the_stop_point(step
     rep = ctl.run(1.5, st2, _status(1.5), _ctx(perception_t_s=1.5))
     assert rep.action == Action.NORMAL
     assert ("replan" in [k for k, _ in events]) and np.linalg.norm(rep.p_ref_m - st2.p_world_m) < 0.5
+
+
+def test_the_nmpc_configs_defaults_are_the_settings(settings: Settings) -> None:
+    """NmpcConfig's defaults are rnav's defaults (no second set that disagrees); the one
+    exception is the input model: its default, None, is the paper's motor thrusts."""
+    import dataclasses
+
+    from app.core.control.nmpc import NmpcConfig
+
+    derived = settings.nmpc_config()
+    differ = [
+        f.name
+        for f in dataclasses.fields(NmpcConfig)
+        if f.default is not dataclasses.MISSING
+        and f.name not in ("rate_tau_s",)
+        and np.any(np.asarray(getattr(derived, f.name), dtype=object) != np.asarray(f.default, dtype=object))
+    ]
+    assert not differ, differ

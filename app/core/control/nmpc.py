@@ -105,8 +105,8 @@ class NmpcConfig:
 
     horizon_steps: int = 10
     horizon_s: float = 1.0
-    max_points: int = 10
-    rk4_substeps: int = 1
+    max_points: int = 20
+    rk4_substeps: int = 2
     q_pos: tuple[float, float, float] = (60.0, 60.0, 80.0)
     q_vel: tuple[float, float, float] = (8.0, 8.0, 8.0)
     q_att: tuple[float, float, float, float] = (20.0, 20.0, 20.0, 40.0)
@@ -115,7 +115,7 @@ class NmpcConfig:
     r_thrust: float = 0.05
     r_rate: float = 0.5
     rate_tau_s: tuple[float, float, float] | None = None
-    cbf_lambda: float = 2.0
+    cbf_lambda: float = 3.0
     r_safe_m: float = 0.5
     tilt_max_deg: float = 60.0
     rate_max_rad_s: tuple[float, float, float] = (8.0, 8.0, 1.5)
