@@ -143,7 +143,8 @@ async def _fly_in(
     built.append(parts)
     sim, drone, camera, net = parts.sim, parts.fc, parts.camera, parts.net
     if o.faults is not None:
-        net = o.faults.wrap_net(net, settings, lockstep=not o.realtime)
+        o.faults.bind(settings, lockstep=not o.realtime)
+        net = o.faults.wrap_net(net)
     rt = Runtime(
         settings,
         mission,

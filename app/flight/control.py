@@ -26,7 +26,7 @@ from app.core.control.output import rates_input
 from app.core.control.quad_model import QuadParams
 from app.core.control.weights import sigmoid_nu
 from app.core.perception.ttc import RiskMemory
-from app.core.types import FcStatus, FlightMode, RateThrustSetpoint, Setpoint, VehicleState
+from app.core.types import FcStatus, FlightMode, NmpcResult, RateThrustSetpoint, Setpoint, VehicleState
 from app.flight.controllers import Controller, ControlRequest, ControlResult, OutputMap
 from app.flight.reference import Reference
 from app.flight.supervisor import Action, Decision, Inputs, Limits, decide, vet
@@ -158,7 +158,7 @@ class ControlStep:
         self.min_ttc_s = math.inf
         self.n_points = 0
         self.last_result: ControlResult | None = None  # the newest result (status display)
-        self._plan: ControlResult | None = None  # the newest flown NMPC plan (bridging)
+        self._plan: NmpcResult | None = None  # the newest flown NMPC plan (bridging)
         self._plan_t = -math.inf
         self._prev_state: VehicleState | None = None
         # Rates commands sent (t, [collective N, rates rad/s]), for the latency compensation.
@@ -292,14 +292,14 @@ class ControlStep:
             return Command(CommandKind.NONE)
         if result is not None and result.ok and result.setpoint is not None:
             if result.plan is not None:
-                self._plan, self._plan_t = result, now
+                self._plan, self._plan_t = result.plan, now
             return Command(CommandKind.FLY, result.setpoint)
         return Command(CommandKind.NONE)
 
     def bridge(self, now: float) -> Setpoint:
         """The newest flown plan, shifted by the time since it was computed."""
-        assert self._plan is not None and self._plan.plan is not None
-        return self.output.shifted(now, self._plan.plan, now - self._plan_t)
+        assert self._plan is not None
+        return self.output.shifted(now, self._plan, now - self._plan_t)
 
     def bridgeable(self, setpoint_t_s: float) -> bool:
         """The setpoint of time ``setpoint_t_s`` came from a plan that can be bridged."""

@@ -10,6 +10,7 @@ in the control lane.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -81,14 +82,8 @@ class ControlResult:
 
     def failed(self, status: NmpcStatus = NmpcStatus.QP_FAILED) -> ControlResult:
         """This result refused (too late, not finite): nothing to fly, nothing to bridge from."""
-        plan = None if self.plan is None else _with_status(self.plan, status)
-        return ControlResult(status, None, plan, self.solve_ms, self.qp_iter, self.slack, self.nu)
-
-
-def _with_status(res: NmpcResult, status: NmpcStatus) -> NmpcResult:
-    return NmpcResult(
-        status, res.u0, res.x_pred, res.u_pred, res.slack, res.min_cbf_pred, res.solve_ms, res.qp_iter, res.nu
-    )
+        plan = None if self.plan is None else dataclasses.replace(self.plan, status=status)
+        return dataclasses.replace(self, status=status, setpoint=None, plan=plan)
 
 
 class Controller(Protocol):
@@ -136,21 +131,9 @@ class OutputMap:
     def shifted(self, now_s: float, res: NmpcResult, since_s: float) -> Setpoint:
         """The plan ``res``, computed ``since_s`` ago, shifted to now (the bridge)."""
         k = min(int(since_s / self.dt_s), len(res.u_pred) - 1)
-        shifted = NmpcResult(
-            res.status, res.u_pred[k], res.x_pred[k:], res.u_pred[k:], res.slack, res.min_cbf_pred, 0.0, 0, res.nu
-        )
-        if len(shifted.x_pred) < 2:
-            shifted = NmpcResult(
-                res.status,
-                res.u_pred[-1],
-                res.x_pred[-2:],
-                res.u_pred[-1:],
-                res.slack,
-                res.min_cbf_pred,
-                0.0,
-                0,
-                res.nu,
-            )
+        whole = len(res.x_pred) - k >= 2  # else the plan's last interval
+        x, u = (res.x_pred[k:], res.u_pred[k:]) if whole else (res.x_pred[-2:], res.u_pred[-1:])
+        shifted = dataclasses.replace(res, u0=u[0], x_pred=x, u_pred=u, solve_ms=0.0, qp_iter=0)
         return self(now_s, shifted)
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from typing import Any
 
 log = logging.getLogger("app.flight.runtime")
 
@@ -36,9 +35,3 @@ class FaultLog:
             self._active.discard(kind)
             log.info("fault %s cleared", kind)
             self.event(self.now(), "fault_end", kind, fault=kind)
-
-    def __call__(self, kind: str, detail: str) -> None:
-        self.fault(kind, detail)
-
-    def as_fields(self) -> dict[str, Any]:
-        return {"faults": list(self.faults), "active": sorted(self._active)}

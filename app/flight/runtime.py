@@ -41,7 +41,6 @@ from app.flight.loop import IDLE_SNAPSHOT, ControlLoop, Progress
 from app.flight.perceive import PerceptionLoops
 from app.flight.phase import Phase
 from app.flight.preflight import ensure_autopilot, read_hover_thrust
-from app.flight.reference import Reference
 from app.flight.requests import Requests
 from app.flight.stream import SetpointStream
 from app.flight.supervisor import GoalProgress, mission_verdict
@@ -150,7 +149,6 @@ class Runtime:
         self.req = Requests()
         self.goal = GoalProgress(mission.path_m()[-1])
         # Built after the take-off (:meth:`_start_control`), with the autopilot's hover thrust.
-        self.reference: Reference
         self.ctl: ControlStep | None = None
         self.control: ControlLoop | None = None
         self.wrap_controller = wrap_controller
@@ -193,8 +191,8 @@ class Runtime:
         )
         if self.wrap_controller is not None:
             ctl.controller = self.wrap_controller(ctl.controller)
-        self.ctl, self.reference, self.stream.ctl = ctl, ctl.reference, ctl
-        self.reference.start(state)
+        self.ctl, self.stream.ctl = ctl, ctl
+        ctl.reference.start(state)
         self.control = ControlLoop(
             ctl,
             self.fc,
@@ -403,8 +401,8 @@ class Runtime:
     async def _finish(self) -> None:
         """At the goal: hold, then land (or, ``end: hold``, hand over to the autopilot's hold)."""
         st = self.fc.state()
-        assert st is not None
-        self.reference.hold_at(st, self.goal.goal_m)
+        assert st is not None and self.ctl is not None
+        self.ctl.reference.hold_at(st, self.goal.goal_m)
         self._set_state(MissionState.HOLDING)
         await self.clock.sleep(self.s.runtime.hold_before_land_s)
         if self.mission.end == "hold":
@@ -454,11 +452,12 @@ class Runtime:
 
     async def _abort_brake_land(self, why: str, then: str = "land") -> None:
         """Brake to a hover where the vehicle can stop (obstacles still constrained), hold
-        ``runtime.abort_hold_s``,
-        then land, or (``then="hold"``) hand over to the autopilot's position hold."""
+        ``runtime.abort_hold_s``, then land, or (``then="hold"``) hand over to the autopilot's
+        position hold. Only in flight (the control step exists)."""
         st = self.fc.state()
+        assert self.ctl is not None
         if st is not None:  # hold where a brake stops, not at a hold point from before the flight
-            self.reference.hold_at(st, self.ctl.stop_point(st) if self.ctl is not None else st.p_world_m)
+            self.ctl.reference.hold_at(st, self.ctl.stop_point(st))
         self.req.brake(why)
         self._set_state(MissionState.BRAKING, why)
         await self.clock.sleep(self.s.runtime.abort_hold_s)

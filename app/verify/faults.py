@@ -121,11 +121,10 @@ class FaultyNet:
     ``slow`` (each inference takes twice ``deadline_s``; lock-step: charged to the simulated
     clock), ``nan`` (non-finite output); None: the network itself."""
 
-    def __init__(self, inner: DepthNet, deadline_s: float) -> None:
-        self.inner, self.deadline_s = inner, deadline_s
+    def __init__(self, inner: DepthNet, deadline_s: float, lockstep: bool) -> None:
+        self.inner, self.deadline_s, self.lockstep = inner, deadline_s, lockstep
         self.name, self.device = inner.name, inner.device
         self.mode: str | None = None
-        self.lockstep = True
 
     @property
     def sim_latency_s(self) -> float:
@@ -158,12 +157,11 @@ class FaultyController:
     with non-finite thrusts), ``slow`` (each step takes ``slow_ms`` more; lock-step: charged
     to the simulated clock); None: the controller itself."""
 
-    def __init__(self, inner: Controller, slow_ms: float) -> None:
-        self.inner, self.slow_ms = inner, slow_ms
+    def __init__(self, inner: Controller, slow_ms: float, lockstep: bool) -> None:
+        self.inner, self.slow_ms, self.lockstep = inner, slow_ms, lockstep
         self.name = inner.name
         self.mode: str | None = None
         self.since_s = -math.inf  # the time the mode was set, s
-        self.lockstep = True
 
     @property
     def sim_latency_s(self) -> float:
@@ -460,11 +458,11 @@ FAULTS: dict[str, Fault] = {
 class Injector:
     """Injects one fault into a simulated flight (``fly_simulated(faults=...)``).
 
-    The composition root wraps the depth network (:meth:`wrap_net`) and the flight's
-    controller (:meth:`wrap_controller`) in their faulty versions, which behave as the real
-    ones until the fault is applied; :meth:`start` schedules the fault ``after_s`` into the
-    offboard flight, for ``fault.duration_s`` (None: to the end). Nothing of the runtime is
-    patched.
+    The composition root binds it to the flight (:meth:`bind`), then wraps the depth network
+    (:meth:`wrap_net`) and the flight's controller (:meth:`wrap_controller`) in their faulty
+    versions, which behave as the real ones until the fault is applied; :meth:`start`
+    schedules the fault ``after_s`` into the offboard flight, for ``fault.duration_s`` (None:
+    to the end). Nothing of the runtime is patched.
     """
 
     def __init__(self, fault: Fault, after_s: float = 2.0) -> None:
@@ -472,21 +470,24 @@ class Injector:
         self.net: FaultyNet | None = None
         self.controller: FaultyController | None = None
         self.task: asyncio.Task[None] | None = None
-        self._lockstep = True
-        self._slow_ms = 0.0
+        self._flight: tuple[Any, bool] | None = None  # (settings, lock-step) of the flight
 
-    def wrap_net(self, net: DepthNet | None, settings: Any, lockstep: bool) -> DepthNet | None:
-        self._lockstep = lockstep
-        self._slow_ms = 1.5 * settings.nmpc.late_ms
+    def bind(self, settings: Any, lockstep: bool) -> None:
+        """The flight the wrappers are built for (its settings, its clock's kind)."""
+        self._flight = (settings, lockstep)
+
+    def wrap_net(self, net: DepthNet | None) -> DepthNet | None:
+        assert self._flight is not None, "bind() first"
+        settings, lockstep = self._flight
         if net is None:
             return None
-        self.net = FaultyNet(net, settings.perception.depth_net.deadline_ms / 1e3)
-        self.net.lockstep = lockstep
+        self.net = FaultyNet(net, settings.perception.depth_net.deadline_ms / 1e3, lockstep)
         return self.net
 
     def wrap_controller(self, controller: Controller) -> Controller:
-        self.controller = FaultyController(controller, self._slow_ms)
-        self.controller.lockstep = self._lockstep
+        assert self._flight is not None, "bind() first"
+        settings, lockstep = self._flight
+        self.controller = FaultyController(controller, 1.5 * settings.nmpc.late_ms, lockstep)
         return self.controller
 
     def start(self, sim: Any, drone: Any, camera: Any, rt: Any, clock: Any) -> None:
