@@ -21,6 +21,7 @@ from app.core.control.quad_model import GRAVITY_M_S2, QuadParams
 from app.core.geometry import camera_extrinsics
 from app.core.types import CameraExtrinsics, CameraIntrinsics
 from app.core.yamlio import StrictModel, read_yaml_file, validate_document
+from app.core.yamlio import resolve_profile as yamlio_resolve_profile
 from sitl.settings import SimSettings, SimSpec
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -582,10 +583,7 @@ def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
 
 def resolve_profile(name_or_path: str | Path) -> Path:
     """A settings file path, or the name of a shipped profile in config/ (``sim``, ``default``...)."""
-    p = Path(name_or_path)
-    if p.suffix in (".yaml", ".yml") or p.exists():
-        return p
-    return CONFIG_DIR / f"{name_or_path}.yaml"
+    return yamlio_resolve_profile(name_or_path, CONFIG_DIR)
 
 
 def load_settings(name_or_path: str | Path) -> Settings:

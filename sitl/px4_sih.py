@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from app.core.yamlio import resolve_profile
 from sitl.px4log import judge_ulog, newest_ulog
 from sitl.world import load_world
 
@@ -136,7 +137,9 @@ def fly_px4(
     if extra_config is not None:
         import yaml
 
-        merged = _merge(yaml.safe_load(_profile(config).read_text()) or {}, yaml.safe_load(extra_config))
+        merged = _merge(
+            yaml.safe_load(resolve_profile(config, REPO / "config").read_text()) or {}, yaml.safe_load(extra_config)
+        )
         p = out_dir / "config.yaml"
         p.write_text(yaml.safe_dump(merged))
         cfg = str(p)
@@ -170,14 +173,6 @@ def fly_px4(
     f = Flight(world, rc, summary, verdict, sig_t, disarm_after_rnav_s)
     (out_dir / "flight.json").write_text(json.dumps(f.__dict__, indent=1, default=str))
     return f
-
-
-def _profile(config: str) -> Path:
-    """``rnav --config``'s file: a path, or a shipped profile's name in config/ (as rnav resolves it)."""
-    p = Path(config)
-    if p.suffix in (".yaml", ".yml") or p.exists():
-        return p
-    return Path(__file__).resolve().parent.parent / "config" / f"{config}.yaml"
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

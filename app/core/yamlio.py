@@ -186,3 +186,11 @@ def validate_document(model: type[BaseModel], doc: Any, source: str, kind: str) 
         return model.model_validate_json(text, strict=True)
     except ValidationError as e:
         raise InputError(source, kind, pydantic_errors(e)) from e
+
+
+def resolve_profile(name_or_path: str | Path, config_dir: Path) -> Path:
+    """A settings file path, or the name of a profile in ``config_dir`` (``sim`` -> ``config_dir/sim.yaml``)."""
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml") or p.exists():
+        return p
+    return config_dir / f"{name_or_path}.yaml"

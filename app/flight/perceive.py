@@ -104,6 +104,14 @@ class PerceptionLoops:
             if st is not None:
                 self.history.add(st)
 
+    def _take(self, frame: RgbdFrame, res: PerceptionResult, source: str) -> None:
+        """A processed frame: its points into the memory and the record, its timing, its freshness."""
+        self.memory.add(frame.t_s, res.points)
+        self.rec.perception_ms.append(float(res.diagnostics.get("perception_ms", math.nan)))
+        if res.points:
+            self.rec.points(frame.t_s, res.points_world(), source)
+        self._fresh(frame, res, source)
+
     def _fresh(self, frame: RgbdFrame, res: PerceptionResult, source: str) -> None:
         """Count ``res`` as perception unless the frame was blind: mostly corrupt depth, or
         (if configured) no valid depth for longer than ``perception.empty_depth_blind_s``."""
@@ -142,11 +150,7 @@ class PerceptionLoops:
             if state is None:
                 continue
             res, _ = await self.clock.offload(self.raw.process, frame, state, None)
-            self.memory.add(frame.t_s, res.points)
-            self.rec.perception_ms.append(float(res.diagnostics.get("perception_ms", math.nan)))
-            if res.points:
-                self.rec.points(frame.t_s, res.points_world(), "raw")
-            self._fresh(frame, res, "raw")
+            self._take(frame, res, "raw")
 
     async def net_loop(self) -> None:
         """Whenever the network is free: the newest frame, completed, for long-range points."""
@@ -189,8 +193,4 @@ class PerceptionLoops:
             if state is None:
                 continue
             res, _ = await self.clock.offload(self.completed.process, frame, state, rel)
-            self.memory.add(frame.t_s, res.points)
-            self.rec.perception_ms.append(float(res.diagnostics.get("perception_ms", math.nan)))
-            if res.points:
-                self.rec.points(frame.t_s, res.points_world(), "completed")
-            self._fresh(frame, res, "completed")
+            self._take(frame, res, "completed")

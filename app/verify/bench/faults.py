@@ -52,20 +52,25 @@ def goal_in_a_trunk(world: Any, goal: np.ndarray) -> np.ndarray:
     return np.array([c[i, 0], c[i, 1], goal[2]])
 
 
-def fly_with_fault(name: str, seed: int) -> dict[str, Any]:
-    """One flight with fault ``name`` (a control-path fault, a mission fault, or ``none``)."""
-    from app.settings import load_settings
-    from app.simulate import fly_simulated
-    from app.verify.bench.flights import FlightSpec, mission_for, scenario, settings_for
-    from app.verify.faults import FAULTS, injector, reaction_s
+def fault_scenario(name: str, seed: int) -> tuple[Any, Any, Any, Any]:
+    """(settings, mission, world, fault or None) of one flight with fault ``name`` (a
+    control-path fault, a mission fault, or ``none``) in the bench's world and seed."""
+    from app.verify.bench.flights import FlightSpec, flight_inputs, mission_for
+    from app.verify.faults import FAULTS
 
     spec = FlightSpec(WORLD, SPEED_M_S, "rnav", "nominal", seed)
-    settings = settings_for(spec, load_settings("sim"))
-    world, goal = scenario(WORLD, seed)
-    mission = mission_for(spec, goal)
+    settings, mission, world, goal = flight_inputs(spec)
     if name in MISSION_FAULTS:  # unreachable without contact: within 0.3 m of a trunk's axis
         mission = mission_for(spec, goal_in_a_trunk(world, goal)).model_copy(update={"goal_radius_m": 0.3})
-    fault = FAULTS.get(name)
+    return settings, mission, world, FAULTS.get(name)
+
+
+def fly_with_fault(name: str, seed: int) -> dict[str, Any]:
+    """One flight with fault ``name`` (a control-path fault, a mission fault, or ``none``)."""
+    from app.simulate import fly_simulated
+    from app.verify.faults import injector, reaction_s
+
+    settings, mission, world, fault = fault_scenario(name, seed)
     t0 = time.perf_counter()
     try:
         res = fly_simulated(

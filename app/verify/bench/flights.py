@@ -201,16 +201,22 @@ def mission_for(spec: FlightSpec, goal: np.ndarray) -> Any:
 _NMPC_CACHE: dict[str, Any] = {}
 
 
+def flight_inputs(spec: FlightSpec, base_config: str = "sim") -> tuple[Any, Any, Any, np.ndarray]:
+    """(settings, mission, world, goal NED m (3,)) of one benchmark flight."""
+    from app.settings import load_settings
+
+    settings = settings_for(spec, load_settings(base_config))
+    world, goal = scenario(spec.world_type, spec.seed, spec.speed_m_s)
+    return settings, mission_for(spec, goal), world, goal
+
+
 def fly_one(spec: FlightSpec, base_config: str = "sim") -> dict[str, Any]:
     """Fly one benchmark flight in this process; returns its JSON-ready result."""
     from app.flight.runtime import build_nmpc
-    from app.settings import load_settings
     from app.simulate import fly_simulated
 
     t0 = time.perf_counter()
-    settings = settings_for(spec, load_settings(base_config))
-    world, goal = scenario(spec.world_type, spec.seed, spec.speed_m_s)
-    mission = mission_for(spec, goal)
+    settings, mission, world, goal = flight_inputs(spec, base_config)
     nkey = json.dumps([settings.nmpc.model_dump(mode="json"), settings.sim.controller_mass_scale], sort_keys=True)
     if nkey not in _NMPC_CACHE:
         _NMPC_CACHE[nkey] = build_nmpc(settings)

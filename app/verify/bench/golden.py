@@ -78,35 +78,25 @@ def _fly_default(folder: Path) -> dict[str, Any]:
 
 
 def _fly_bench(key: tuple[str, float, str, str, int], folder: Path) -> dict[str, Any]:
-    from app.settings import load_settings
     from app.simulate import fly_simulated, save
-    from app.verify.bench.flights import FlightSpec, mission_for, scenario, settings_for
+    from app.verify.bench.flights import FlightSpec, flight_inputs
 
     spec = FlightSpec(*key)
-    settings = settings_for(spec, load_settings("sim"))
-    world, goal = scenario(spec.world_type, spec.seed, spec.speed_m_s)
-    mission = mission_for(spec, goal)
+    settings, mission, world, _goal = flight_inputs(spec)
     res = fly_simulated(settings, mission, world, seed=spec.seed, stop_on_collision=True)
     save(res, folder, report=False)
     return res.summary
 
 
 def _fly_fault(name: str, seed: int, folder: Path) -> dict[str, Any]:
-    from app.settings import load_settings
     from app.simulate import fly_simulated, save
-    from app.verify.bench.faults import MISSION_FAULTS, SPEED_M_S, WORLD, goal_in_a_trunk
-    from app.verify.bench.flights import FlightSpec, mission_for, scenario, settings_for
-    from app.verify.faults import FAULTS, injector
+    from app.verify.bench.faults import fault_scenario
+    from app.verify.faults import injector
 
-    spec = FlightSpec(WORLD, SPEED_M_S, "rnav", "nominal", seed)
-    world, goal = scenario(WORLD, seed)
-    mission = mission_for(spec, goal)
-    if name in MISSION_FAULTS:
-        mission = mission_for(spec, goal_in_a_trunk(world, goal)).model_copy(update={"goal_radius_m": 0.3})
-    fault = FAULTS.get(name)
+    settings, mission, world, fault = fault_scenario(name, seed)
     assert fault is None or not fault.realtime, name
     res = fly_simulated(
-        settings_for(spec, load_settings("sim")),
+        settings,
         mission,
         world,
         seed=seed,
