@@ -9,16 +9,20 @@ field and the reason.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import BaseModel, Field, field_validator, model_validator
 
 from app.core.control.nmpc import NmpcConfig
 from app.core.control.quad_model import GRAVITY_M_S2, QuadParams
 from app.core.geometry import camera_extrinsics
+from app.core.perception.completion import CompletionConfig
+from app.core.perception.pipeline import PerceptionConfig
+from app.core.perception.ttc import SelectorConfig
 from app.core.types import CameraExtrinsics, CameraIntrinsics
 from app.core.yamlio import StrictModel, read_yaml_file, validate_document
 from app.core.yamlio import resolve_profile as yamlio_resolve_profile
@@ -26,6 +30,37 @@ from sitl.settings import SimSettings, SimSpec
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO_ROOT / "config"
+
+
+T = TypeVar("T")
+
+
+def derive(config: type[T], *sources: BaseModel, **given: Any) -> T:
+    """A core configuration (a dataclass) built from the settings, the one source of its values.
+
+    Each field is taken from ``given`` or else from the first of ``sources`` that has a field
+    (or a property: ``vehicle.r_safe_m``) of that name. A field no source gives is an error, as
+    is a ``given`` name the configuration lacks: the core configurations have no defaults of
+    their own, so nothing reaches a flight unset.
+    """
+    names = {f.name for f in dataclasses.fields(config)}  # type: ignore[arg-type]
+    if unknown := set(given) - names:
+        raise TypeError(f"{config.__name__} has no field {sorted(unknown)}")
+    values: dict[str, Any] = {}
+    for name in names:
+        if name in given:
+            values[name] = given[name]
+            continue
+        source = next((s for s in sources if _gives(s, name)), None)
+        if source is None:
+            raise TypeError(f"{config.__name__}.{name}: no setting gives it")
+        values[name] = getattr(source, name)
+    return config(**values)
+
+
+def _gives(settings: BaseModel, name: str) -> bool:
+    """Whether ``settings`` has a field or a derived value (a property) called ``name``."""
+    return name in type(settings).model_fields or isinstance(getattr(type(settings), name, None), property)
 
 
 # --------------------------------------------------------------------------- camera
@@ -516,44 +551,32 @@ class Settings(StrictModel):
         return self
 
     def nmpc_config(self) -> NmpcConfig:
+        """The NMPC's configuration: every field from these settings (``nmpc``, then ``vehicle``)."""
         n = self.nmpc
-        return NmpcConfig(
-            horizon_steps=n.horizon_steps,
-            horizon_s=n.horizon_s,
+        return derive(
+            NmpcConfig,
+            n,
+            self.vehicle,
             max_points=self.perception.max_points if n.max_points is None else n.max_points,
-            rk4_substeps=n.rk4_substeps,
-            q_pos=n.q_pos,
-            q_vel=n.q_vel,
-            q_att=n.q_att,
-            q_rate=n.q_rate,
-            terminal_scale=n.terminal_scale,
-            r_thrust=n.r_thrust,
-            r_rate=n.r_rate,
             rate_tau_s=self.vehicle.rate_time_constant_s if n.input_model == "rates" else None,
-            cbf_lambda=n.cbf_lambda,
-            r_safe_m=self.vehicle.r_safe_m,
-            tilt_max_deg=n.tilt_max_deg,
-            rate_max_rad_s=n.rate_max_rad_s,
-            speed_max_m_s=n.speed_max_m_s,
-            min_altitude_m=n.min_altitude_m,
-            max_altitude_m=n.max_altitude_m,
-            ground_lambda=n.ground_lambda,
-            ground_penalty=n.ground_penalty,
-            first_order_rows=n.first_order_rows,
-            nu_scales=n.nu_scales,
-            cbf_penalty=n.cbf_penalty,
-            bound_penalty=n.bound_penalty,
-            lm_regularisation=n.lm_regularisation,
-            qp_iter_limit=n.qp_iter_limit,
+        )
+
+    def perception_config(self) -> PerceptionConfig:
+        """The perception pipeline's configuration: every field from these settings."""
+        p = self.perception
+        return PerceptionConfig(
+            selector=derive(SelectorConfig, p, self.vehicle),
+            completion=derive(CompletionConfig, p.completion),
+            raw_depth_max_m=p.raw_depth_max_m,
         )
 
     def controller_quad(self) -> QuadParams:
-        """The controller's vehicle model (with the simulator's mass error, if any)."""
-        return self.vehicle.quad_params(mass_scale=self.sim.controller_mass_scale)
+        """The controller's vehicle model: ``vehicle`` alone (no simulator field reaches a real flight)."""
+        return self.vehicle.quad_params()
 
     def plant_quad(self) -> QuadParams:
-        """The simulated plant's true parameters."""
-        return self.vehicle.quad_params(drag_coeff_1_s=self.sim.drag_coeff_1_s)
+        """The simulated plant's true parameters (``vehicle`` with the simulator's drag and mass error)."""
+        return self.vehicle.quad_params(mass_scale=self.sim.plant_mass_scale, drag_coeff_1_s=self.sim.drag_coeff_1_s)
 
     def sim_spec(self) -> SimSpec:
         """What the simulator needs of these settings (:class:`sitl.settings.SimSpec`)."""

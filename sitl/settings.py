@@ -56,7 +56,13 @@ class SimSettings(StrictModel):
     wind_mean_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
     wind_gust_std_m_s: float = Field(0.0, ge=0, description="gust strength (Ornstein-Uhlenbeck), m/s")
     wind_gust_tau_s: float = Field(2.0, gt=0)
-    controller_mass_scale: float = Field(1.0, gt=0.5, lt=1.5, description="controller's mass / true mass")
+    plant_mass_scale: float = Field(
+        1.0,
+        gt=0.5,
+        lt=2.0,
+        description="the simulated vehicle's true mass / vehicle.mass_kg: a model error rnav does not know "
+        "(its NMPC keeps vehicle.mass_kg; same motors, so the thrust-to-weight ratio changes with it)",
+    )
     state_noise_pos_m: float = Field(0.0, ge=0, description="noise on the reported position, m")
     telemetry_rate_hz: float = Field(200.0, gt=0, description="state estimates from the mock autopilot, Hz")
     artifacts: SensorArtifacts = SensorArtifacts()

@@ -17,10 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from app.core.perception.completion import CompletionConfig
 from app.core.perception.depth_net import DepthNet
-from app.core.perception.pipeline import Perception, PerceptionConfig
-from app.core.perception.ttc import RiskMemory, SelectorConfig
+from app.core.perception.pipeline import Perception
+from app.core.perception.ttc import RiskMemory
 from app.core.state_history import StateHistory
 from app.core.types import PerceptionResult, RgbdFrame
 from app.flight.faultlog import FaultLog
@@ -32,35 +31,7 @@ from drivers.clock import Clock
 
 
 def build_perception(settings: Settings, intr: Any, extr: Any, seed: int = 0) -> Perception:
-    p = settings.perception
-    c = p.completion
-    cfg = PerceptionConfig(
-        selector=SelectorConfig(
-            pool_size_px=p.pool_size_px,
-            max_points=p.max_points,
-            size_m=settings.vehicle.size_m,
-            footprint_margin_m=p.footprint_margin_m,
-            footprint_center=p.footprint_center,
-            min_speed_m_s=p.min_speed_m_s,
-            max_ttc_s=p.max_ttc_s,
-            ground_ignore_m=p.ground_ignore_m,
-        ),
-        completion=CompletionConfig(
-            order=c.order,
-            space=c.space,
-            ema_alpha=c.ema_alpha,
-            robust=c.robust,
-            depth_min_m=c.depth_min_m,
-            depth_max_m=c.depth_max_m,
-            min_valid_px=c.min_valid_px,
-            max_fit_px=c.max_fit_px,
-            max_condition=c.max_condition,
-            keep_sensed=c.keep_sensed,
-            beyond_range=c.beyond_range,
-        ),
-        raw_depth_max_m=p.raw_depth_max_m,
-    )
-    return Perception(intr, extr, cfg, seed)
+    return Perception(intr, extr, settings.perception_config(), seed)
 
 
 class PerceptionLoops:

@@ -37,7 +37,8 @@ def test_settings_per_controller_and_condition() -> None:
     s = B.settings_for(B.FlightSpec("poles", 3.0, "rnav_fixed_weights", "no_net", 0), base)
     assert s.nmpc.adaptive_weights is False and s.perception.depth_net.backend == "none"
     s = B.settings_for(B.FlightSpec("poles", 3.0, "cbf_qp", "wind_mass", 1), base)
-    assert s.runtime.controller == "cbf_qp" and s.sim.wind_gust_std_m_s > 0 and s.sim.controller_mass_scale == 0.9
+    assert s.runtime.controller == "cbf_qp" and s.sim.wind_gust_std_m_s > 0
+    assert s.sim.plant_mass_scale == pytest.approx(1 / 0.9)
     s = B.settings_for(B.FlightSpec("poles", 3.0, "rnav", "nominal", 0), base)
     assert s == base
     with pytest.raises(ValueError, match="unknown controller"):

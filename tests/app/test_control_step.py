@@ -255,19 +255,21 @@ def test_the_step_that_starts_a_brake_already_solves_towards_the_stop_point(step
     assert ("replan" in [k for k, _ in events]) and np.linalg.norm(rep.p_ref_m - st2.p_world_m) < 0.5
 
 
-def test_the_nmpc_configs_defaults_are_the_settings(settings: Settings) -> None:
-    """NmpcConfig's defaults are rnav's defaults (no second set that disagrees); the one
-    exception is the input model: its default, None, is the paper's motor thrusts."""
+def test_the_core_configs_come_whole_from_the_settings(settings: Settings) -> None:
+    """The core configurations have no defaults: each field comes from a setting, a field no
+    setting gives (or a name the configuration lacks) is an error, not a silent default."""
     import dataclasses
 
     from app.core.control.nmpc import NmpcConfig
+    from app.settings import derive
 
-    derived = settings.nmpc_config()
-    differ = [
-        f.name
-        for f in dataclasses.fields(NmpcConfig)
-        if f.default is not dataclasses.MISSING
-        and f.name not in ("rate_tau_s",)
-        and np.any(np.asarray(getattr(derived, f.name), dtype=object) != np.asarray(f.default, dtype=object))
-    ]
-    assert not differ, differ
+    for cfg in (settings.nmpc_config(), settings.perception_config()):
+        assert all(f.default is dataclasses.MISSING for f in dataclasses.fields(cfg))
+    assert settings.nmpc_config().cbf_lambda == settings.nmpc.cbf_lambda
+    assert settings.nmpc_config().r_safe_m == settings.vehicle.r_safe_m
+    assert settings.perception_config().selector.size_m == settings.vehicle.size_m
+    assert settings.perception_config().completion.order == settings.perception.completion.order
+    with pytest.raises(TypeError, match="r_safe_m: no setting gives it"):
+        derive(NmpcConfig, settings.nmpc, rate_tau_s=None)
+    with pytest.raises(TypeError, match="no field"):
+        derive(NmpcConfig, settings.nmpc, settings.vehicle, rate_tau_s=None, max_points=20, typo=1)

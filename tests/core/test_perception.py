@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -20,8 +21,19 @@ from app.core.perception.completion import CompletionConfig, DepthCompletion
 from app.core.perception.pipeline import Perception, PerceptionConfig
 from app.core.perception.ttc import RiskMemory, RiskSelector, SelectorConfig, min_pool, ttc_map
 from app.core.types import CameraIntrinsics, RgbdFrame, RiskPoint, VehicleState
+from app.settings import Settings
 
 INTR = CameraIntrinsics(320, 240, 307.0, 307.0, 159.5, 119.5)
+#: The core configurations have no defaults: rnav's settings give them (the cases change a few).
+RNAV = Settings().perception_config()
+
+
+def completion_cfg(**changes: object) -> CompletionConfig:
+    return dataclasses.replace(RNAV.completion, **changes)  # type: ignore[arg-type]
+
+
+def selector_cfg(**changes: object) -> SelectorConfig:
+    return dataclasses.replace(RNAV.selector, **changes)  # type: ignore[arg-type]
 
 
 # ----------------------------------------------------------------------------- completion
@@ -30,7 +42,7 @@ def test_known_quadratic_relation_is_recovered_exactly(rng: np.random.Generator)
     true = 0.7 * rel**2 - 0.4 * rel + 1.3
     sensed = np.where(true < 2.2, true, 0.0).astype(np.float32)  # a range limit
     comp = DepthCompletion(
-        CompletionConfig(order=2, space="depth", ema_alpha=None, keep_sensed=False, depth_max_m=50.0, min_valid_px=50)
+        completion_cfg(order=2, space="depth", ema_alpha=None, keep_sensed=False, depth_max_m=50.0, min_valid_px=50)
     )
     res = comp.complete(sensed, rel)
     np.testing.assert_allclose(res.coeffs, [1.3, -0.4, 0.7], atol=1e-6)
@@ -42,9 +54,7 @@ def test_affine_inverse_depth_is_exact_in_disparity_space(rng: np.random.Generat
     rel = (2.0 / depth + 0.05).astype(np.float32)  # what a depth network gives, up to an affine map
     sensed = np.where(depth < 3.0, depth, 0.0).astype(np.float32)
     comp = DepthCompletion(
-        CompletionConfig(
-            order=1, space="disparity", ema_alpha=None, keep_sensed=False, depth_max_m=50.0, min_valid_px=50
-        )
+        completion_cfg(order=1, space="disparity", ema_alpha=None, keep_sensed=False, depth_max_m=50.0, min_valid_px=50)
     )
     res = comp.complete(sensed, rel)
     np.testing.assert_allclose(res.depth_m, depth, rtol=1e-4)
@@ -58,7 +68,7 @@ def test_beyond_the_far_limit_is_no_surface(rng: np.random.Generator) -> None:
     sensed = np.where(depth < 3.0, depth, 0.0).astype(np.float32)
     out = {}
     for mode in ("none", "clamp"):
-        cfg = CompletionConfig(order=1, ema_alpha=None, keep_sensed=False, min_valid_px=50, beyond_range=mode)
+        cfg = completion_cfg(order=1, ema_alpha=None, keep_sensed=False, min_valid_px=50, beyond_range=mode)
         out[mode] = DepthCompletion(cfg).complete(sensed, rel).depth_m
     far = depth >= 20.0 * 1.001
     assert far.sum() > 100
@@ -74,7 +84,7 @@ def test_masked_pixels_do_not_influence_the_fit(rng: np.random.Generator) -> Non
     true = (1.5 * rel + 0.5).astype(np.float32)
     sensed = true.copy()
     sensed[::2] = 0.0  # invalid rows
-    cfg = CompletionConfig(order=1, space="depth", ema_alpha=None, keep_sensed=False, depth_max_m=50.0)
+    cfg = completion_cfg(order=1, space="depth", ema_alpha=None, keep_sensed=False, depth_max_m=50.0)
     a = DepthCompletion(cfg).complete(sensed, rel)
     rel2 = rel.copy()
     rel2[::2] = 1e3  # garbage where the sensor had nothing
@@ -84,7 +94,7 @@ def test_masked_pixels_do_not_influence_the_fit(rng: np.random.Generator) -> Non
 
 
 def test_too_few_valid_pixels_keep_the_previous_fit(rng: np.random.Generator) -> None:
-    cfg = CompletionConfig(order=1, space="depth", ema_alpha=None, min_valid_px=300, depth_max_m=50.0)
+    cfg = completion_cfg(order=1, space="depth", ema_alpha=None, min_valid_px=300, depth_max_m=50.0)
     comp = DepthCompletion(cfg)
     rel = rng.uniform(0.2, 2.0, (60, 80)).astype(np.float32)
     first = comp.complete((2.0 * rel + 1).astype(np.float32), rel)
@@ -101,7 +111,7 @@ def test_too_few_valid_pixels_keep_the_previous_fit(rng: np.random.Generator) ->
 
 
 def test_ema_smooths_the_coefficients(rng: np.random.Generator) -> None:
-    comp = DepthCompletion(CompletionConfig(order=1, space="depth", ema_alpha=0.25, depth_max_m=50.0))
+    comp = DepthCompletion(completion_cfg(order=1, space="depth", ema_alpha=0.25, depth_max_m=50.0))
     rel = rng.uniform(0.2, 2.0, (60, 80)).astype(np.float32)
     comp.complete((1.0 * rel + 1).astype(np.float32), rel)
     res = comp.complete((3.0 * rel + 1).astype(np.float32), rel)
@@ -114,11 +124,11 @@ def test_robust_fits_ignore_outliers(robust: str, rng: np.random.Generator) -> N
     sensed = (2.0 * rel + 1.0).astype(np.float32)
     bad = rng.random(rel.shape) < 0.15
     sensed[bad] = rng.uniform(5, 10, bad.sum())
-    plain = DepthCompletion(CompletionConfig(order=1, space="depth", ema_alpha=None, depth_max_m=50.0)).complete(
+    plain = DepthCompletion(completion_cfg(order=1, space="depth", ema_alpha=None, depth_max_m=50.0)).complete(
         sensed, rel
     )
     rob = DepthCompletion(
-        CompletionConfig(
+        completion_cfg(
             order=1,
             space="depth",
             ema_alpha=None,
@@ -153,7 +163,7 @@ def test_receding_and_slow_pixels_are_not_threats() -> None:
 def test_a_hovering_vehicle_still_sees_what_is_ahead() -> None:
     """Below min_speed the selector takes the vehicle to creep along the optical axis: a
     pole 1 m in front of a hovering vehicle stays a risk point (TTC = depth / min_speed)."""
-    cfg = SelectorConfig(max_points=5, footprint_margin_m=0.3, min_speed_m_s=0.2)
+    cfg = selector_cfg(max_points=5, footprint_margin_m=0.3, min_speed_m_s=0.2, ground_ignore_m=None)
     sel = RiskSelector(INTR, camera_extrinsics(), cfg)
     depth = np.full((240, 320), 0.0, dtype=np.float32)  # nothing in range ...
     depth[:, 150:170] = 1.0  # ... but a pole straight ahead at 1 m
@@ -181,7 +191,13 @@ def test_size_filter_keeps_only_the_footprint() -> None:
     sel = RiskSelector(
         INTR,
         extr,
-        SelectorConfig(max_points=50, size_m=(0.4, 0.4), footprint_margin_m=0.0, footprint_center="principal_point"),
+        selector_cfg(
+            max_points=50,
+            size_m=(0.4, 0.4),
+            footprint_margin_m=0.0,
+            footprint_center="principal_point",
+            ground_ignore_m=None,
+        ),
     )
     depth = np.full((240, 320), 4.0, dtype=np.float32)
     pts, _ = sel.select(depth, np.array([0.0, 0.0, 2.0]), np.eye(3), np.zeros(3))
@@ -193,7 +209,9 @@ def test_size_filter_keeps_only_the_footprint() -> None:
 
 def test_velocity_centred_footprint_follows_the_velocity() -> None:
     extr = camera_extrinsics()
-    cfg = SelectorConfig(max_points=50, size_m=(0.4, 0.4), footprint_margin_m=0.0, footprint_center="velocity")
+    cfg = selector_cfg(
+        max_points=50, size_m=(0.4, 0.4), footprint_margin_m=0.0, footprint_center="velocity", ground_ignore_m=None
+    )
     sel = RiskSelector(INTR, extr, cfg)
     v_cam = np.array([1.0, 0.0, 2.0])  # 26.6 deg to the right
     uc, vc = sel.footprint_center(v_cam)
@@ -229,7 +247,15 @@ def test_selected_points_lie_on_the_pole(sim_settings) -> None:
     )
     view = Renderer(world, INTR).render(state.p_world_m, R_BODY_CAM_FORWARD)
     frame = RgbdFrame(0.0, 1, view.rgb, np.where(np.isfinite(view.depth_m), view.depth_m, 0).astype(np.float32), INTR)
-    perc = Perception(INTR, extr, PerceptionConfig(selector=SelectorConfig(max_points=10), raw_depth_max_m=20.0))
+    perc = Perception(
+        INTR,
+        extr,
+        PerceptionConfig(
+            selector_cfg(max_points=10, footprint_margin_m=0.3, ground_ignore_m=None),
+            completion_cfg(order=2, ema_alpha=None),
+            raw_depth_max_m=20.0,
+        ),
+    )
     res, _ = perc.process(frame, state, None)
     assert len(res.points) == 10
     ttcs = [p.ttc_s for p in res.points]
@@ -288,7 +314,7 @@ def test_kernels_match_the_array_formulation(rng: np.random.Generator) -> None:
 
 
 def test_broken_network_output_falls_back_to_sensed_depth(rng: np.random.Generator) -> None:
-    comp = DepthCompletion(CompletionConfig(order=1, space="disparity", ema_alpha=None))
+    comp = DepthCompletion(completion_cfg(order=1, space="disparity", ema_alpha=None))
     sensed = rng.uniform(0.5, 3.0, (60, 80)).astype(np.float32)
     rel = np.full((60, 80), np.nan, dtype=np.float32)
     res = comp.complete(sensed, rel)
@@ -301,7 +327,7 @@ def test_broken_network_output_falls_back_to_sensed_depth(rng: np.random.Generat
 def test_compiled_fit_and_completion_match_numpy(space: str, order: int, rng: np.random.Generator) -> None:
     from app.core.perception.completion import _fit_poly
 
-    comp = DepthCompletion(CompletionConfig(order=order, space=space, ema_alpha=None, min_valid_px=50))  # type: ignore[arg-type]
+    comp = DepthCompletion(completion_cfg(order=order, space=space, ema_alpha=None, min_valid_px=50))  # type: ignore[arg-type]
     rel = rng.uniform(0.1, 1.0, (48, 64)).astype(np.float32)
     sensed = rng.uniform(0.5, 8.0, (48, 64)).astype(np.float32)
     sensed[rng.random(sensed.shape) < 0.5] = 0.0

@@ -63,7 +63,8 @@ def nu_mask(nu_scales: str) -> FloatArray:
 
 @dataclass(frozen=True)
 class NmpcConfig:
-    """Shape and tuning of the OCP.
+    """Shape and tuning of the OCP; no defaults: rnav derives every field from its settings
+    (:meth:`app.settings.Settings.nmpc_config`).
 
     Attributes
     ----------
@@ -103,33 +104,33 @@ class NmpcConfig:
         HOCBF's safe set as a state constraint), so that a plan never leaves it.
     """
 
-    horizon_steps: int = 10
-    horizon_s: float = 1.0
-    max_points: int = 20
-    rk4_substeps: int = 2
-    q_pos: tuple[float, float, float] = (60.0, 60.0, 80.0)
-    q_vel: tuple[float, float, float] = (8.0, 8.0, 8.0)
-    q_att: tuple[float, float, float, float] = (20.0, 20.0, 20.0, 40.0)
-    q_rate: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    terminal_scale: float = 2.0
-    r_thrust: float = 0.05
-    r_rate: float = 0.5
-    rate_tau_s: tuple[float, float, float] | None = None
-    cbf_lambda: float = 3.0
-    r_safe_m: float = 0.5
-    tilt_max_deg: float = 60.0
-    rate_max_rad_s: tuple[float, float, float] = (8.0, 8.0, 1.5)
-    speed_max_m_s: float = 15.0
-    min_altitude_m: float = 0.5
-    max_altitude_m: float | None = None
-    ground_lambda: float = 2.0
-    ground_penalty: float = 1e5
-    first_order_rows: bool = True
-    nu_scales: str = "horizontal"
-    cbf_penalty: float = 1e4
-    bound_penalty: float = 1e3
-    lm_regularisation: float = 1e-6
-    qp_iter_limit: int = 200
+    horizon_steps: int
+    horizon_s: float
+    max_points: int
+    rk4_substeps: int
+    q_pos: tuple[float, float, float]
+    q_vel: tuple[float, float, float]
+    q_att: tuple[float, float, float, float]
+    q_rate: tuple[float, float, float]
+    terminal_scale: float
+    r_thrust: float
+    r_rate: float
+    rate_tau_s: tuple[float, float, float] | None
+    cbf_lambda: float
+    r_safe_m: float
+    tilt_max_deg: float
+    rate_max_rad_s: tuple[float, float, float]
+    speed_max_m_s: float
+    min_altitude_m: float
+    max_altitude_m: float | None
+    ground_lambda: float
+    ground_penalty: float
+    first_order_rows: bool
+    nu_scales: str
+    cbf_penalty: float
+    bound_penalty: float
+    lm_regularisation: float
+    qp_iter_limit: int
 
     @property
     def dt_s(self) -> float:

@@ -26,19 +26,20 @@ from app.core.types import FloatArray
 
 @dataclass(frozen=True)
 class CompletionConfig:
-    """See :class:`app.settings.CompletionSettings` for the meaning and units."""
+    """The depth completion's configuration; no defaults: rnav derives every field from its
+    settings (:class:`app.settings.CompletionSettings`, which gives the meaning and units)."""
 
-    order: int = 2
-    space: Literal["depth", "disparity"] = "disparity"
-    ema_alpha: float | None = None
-    robust: Literal["none", "irls", "ransac"] = "none"
-    depth_min_m: float = 0.1
-    depth_max_m: float = 20.0
-    min_valid_px: int = 300
-    max_fit_px: int = 4000
-    max_condition: float = 1e10
-    keep_sensed: bool = True
-    beyond_range: Literal["none", "clamp"] = "none"
+    order: int
+    space: Literal["depth", "disparity"]
+    ema_alpha: float | None
+    robust: Literal["none", "irls", "ransac"]
+    depth_min_m: float
+    depth_max_m: float
+    min_valid_px: int
+    max_fit_px: int
+    max_condition: float
+    keep_sensed: bool
+    beyond_range: Literal["none", "clamp"]
 
 
 @dataclass

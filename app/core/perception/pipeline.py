@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -23,9 +23,12 @@ from app.core.types import CameraExtrinsics, CameraIntrinsics, PerceptionResult,
 
 @dataclass(frozen=True)
 class PerceptionConfig:
-    selector: SelectorConfig = field(default_factory=SelectorConfig)
-    completion: CompletionConfig = field(default_factory=CompletionConfig)
-    raw_depth_max_m: float = 3.0
+    """The pipeline's configuration (no defaults: :meth:`app.settings.Settings.perception_config`);
+    ``raw_depth_max_m``: sensed depth beyond this is ignored, m."""
+
+    selector: SelectorConfig
+    completion: CompletionConfig
+    raw_depth_max_m: float
 
 
 @dataclass

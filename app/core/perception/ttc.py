@@ -35,14 +35,25 @@ from app.core.types import CameraExtrinsics, CameraIntrinsics, FloatArray, RiskP
 
 @dataclass(frozen=True)
 class SelectorConfig:
-    pool_size_px: int = 17
-    max_points: int = 10
-    size_m: tuple[float, float] = (0.35, 0.35)
-    footprint_margin_m: float = 0.3
-    footprint_center: Literal["principal_point", "velocity"] = "velocity"
-    min_speed_m_s: float = 0.2
-    max_ttc_s: float = 10.0
-    ground_ignore_m: float | None = None
+    """The risk-point selector's configuration; no defaults: rnav derives every field from its
+    settings (``perception`` and ``vehicle``, :meth:`app.settings.Settings.perception_config`).
+
+    pool_size_px : min-pooling cell size P, px.  max_points : K, points kept per frame.
+    size_m : (Qx, Qy) vehicle size with propellers, m.  footprint_margin_m : added to the half
+    size in the size filter, m.  footprint_center : the filter's centre (principal point or the
+    velocity's image).  min_speed_m_s : the slowest closing speed assumed, m/s.  max_ttc_s : larger
+    TTCs are no threat, s.  ground_ignore_m : points less than this above the take-off ground are
+    dropped, m (None: none are).
+    """
+
+    pool_size_px: int
+    max_points: int
+    size_m: tuple[float, float]
+    footprint_margin_m: float
+    footprint_center: Literal["principal_point", "velocity"]
+    min_speed_m_s: float
+    max_ttc_s: float
+    ground_ignore_m: float | None
 
 
 def ttc_map(depth_m: np.ndarray, rays: np.ndarray, v_cam_m_s: FloatArray, min_speed_m_s: float) -> np.ndarray:

@@ -173,7 +173,8 @@ def settings_for(spec: FlightSpec, base: Any) -> Any:
     if spec.condition == "wind_mass":
         put("sim", "wind_gust_std_m_s", 1.5)
         put("sim", "wind_mean_m_s", [0.0, 1.0, 0.0])
-        put("sim", "controller_mass_scale", 1.1 if spec.seed % 2 == 0 else 0.9)
+        # rnav's model 10 % heavier or lighter than the vehicle really is.
+        put("sim", "plant_mass_scale", 1 / 1.1 if spec.seed % 2 == 0 else 1 / 0.9)
     elif spec.condition == "no_net":
         over.setdefault("perception", {})["depth_net"] = {"backend": "none"}
     elif spec.condition != "nominal":
@@ -217,7 +218,7 @@ def fly_one(spec: FlightSpec, base_config: str = "sim") -> dict[str, Any]:
 
     t0 = time.perf_counter()
     settings, mission, world, goal = flight_inputs(spec, base_config)
-    nkey = json.dumps([settings.nmpc.model_dump(mode="json"), settings.sim.controller_mass_scale], sort_keys=True)
+    nkey = json.dumps([settings.nmpc.model_dump(mode="json"), settings.vehicle.model_dump(mode="json")], sort_keys=True)
     if nkey not in _NMPC_CACHE:
         _NMPC_CACHE[nkey] = build_nmpc(settings)
     res = fly_simulated(

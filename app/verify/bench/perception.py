@@ -20,6 +20,7 @@ accuracy of depth completion (a table like the paper's Table I).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 import time
@@ -28,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from app.core.geometry import cam_to_world, euler_to_quat, quat_to_rot
-from app.core.perception.completion import CompletionConfig, DepthCompletion
+from app.core.perception.completion import DepthCompletion
 from app.core.types import CameraIntrinsics, RgbdFrame, VehicleState
 from app.flight.perceive import build_perception
 from app.settings import Settings
@@ -217,7 +218,14 @@ def bench_accuracy(base: Settings, worlds: tuple[str, ...], frames: int) -> dict
             se, ar, se_far, ar_far = [], [], [], []
             for w in worlds:
                 comp = DepthCompletion(
-                    CompletionConfig(order=order, space=space, ema_alpha=None, keep_sensed=False, beyond_range="clamp")
+                    dataclasses.replace(
+                        base.perception_config().completion,
+                        order=order,
+                        space=space,
+                        ema_alpha=None,
+                        keep_sensed=False,
+                        beyond_range="clamp",
+                    )
                 )
                 for f, _, rel in data[w]:
                     r = comp.complete(f.depth_m, rel)
