@@ -16,6 +16,7 @@ from typing import Any
 from app import __version__
 from app.core.perception.depth_net import DepthNetError
 from app.core.yamlio import FieldError, InputError
+from app.records.summary import FlightSummary
 from drivers.base import CameraError, FlightControllerError
 
 log = logging.getLogger("rnav")
@@ -26,49 +27,42 @@ def _setup_logging(verbose: int) -> None:
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
 
-def _print_summary(s: dict[str, Any], folder: Path) -> None:
+def _print_summary(s: FlightSummary, folder: Path) -> None:
     def f(x: Any, fmt: str = ".2f") -> str:
         return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, fmt)
 
-    on_ground = s.get("ground_contact_s") or 0.0
+    on_ground = s.ground_contact_s
     verdict = (
         "COLLIDED"
-        if s["collided"]
+        if s.collided
         else f"TOUCHED the ground ({on_ground:.2f} s)"
         if on_ground > 0
-        else ("reached the goal" if s["reached_goal"] else "did NOT reach the goal")
+        else ("reached the goal" if s.reached_goal else "did NOT reach the goal")
     )
-    print(f"\n{s['world']} / {s['mission']} at {s['cruise_speed_m_s']:g} m/s, seed {s['seed']}: {verdict}")
-    print(f"  mission end      {s['mission_state']} {s.get('mission_reason', '')}".rstrip())
-    print(f"  min clearance    {f(s['min_clearance_m'])} m (body sphere to obstacle surfaces, ground truth)")
-    print(f"  min CBF h        {f(s['min_cbf'])} m^2")
-    if "min_height_m" in s:
-        print(f"  min height       {f(s['min_height_m'])} m above the take-off ground, {f(on_ground)} s on it")
-    if "achieved_speed_m_s" in s:
-        prec = s.get("risk_point_precision")
+    print(f"\n{s.world} / {s.mission} at {s.cruise_speed_m_s:g} m/s, seed {s.seed}: {verdict}")
+    print(f"  mission end      {s.mission_state} {s.mission_reason}".rstrip())
+    print(f"  min clearance    {f(s.min_clearance_m)} m (body sphere to obstacle surfaces, ground truth)")
+    print(f"  min CBF h        {f(s.min_cbf)} m^2")
+    print(f"  min height       {f(s.min_height_m)} m above the take-off ground, {f(on_ground)} s on it")
+    if s.achieved_speed_m_s is not None:
+        prec = s.risk_point_precision
         print(
-            f"  cruise speed     {f(s['achieved_speed_m_s'])} m/s flown (commanded {s['cruise_speed_m_s']:g}); "
+            f"  cruise speed     {f(s.achieved_speed_m_s)} m/s flown (commanded {s.cruise_speed_m_s:g}); "
             f"risk points on a real surface {f(None if prec is None else 100 * prec, '.0f')} %"
         )
-        if s.get("false_abort"):
+        if s.false_abort:
             print("  false abort      aborted as unsafe where the ground truth shows a free way")
     print(
-        f"  flight           {f(s['flight_time_s'], '.1f')} s, {f(s['path_length_m'], '.1f')} m, "
-        f"max {f(s['max_speed_m_s'])} m/s, mean {f(s['mean_speed_m_s'])} m/s"
+        f"  flight           {f(s.flight_time_s, '.1f')} s, {f(s.path_length_m, '.1f')} m, "
+        f"max {f(s.max_speed_m_s)} m/s, mean {f(s.mean_speed_m_s)} m/s"
     )
-    n, p = s["nmpc_ms"], s["perception_ms"]
-    print(
-        f"  NMPC step        median {f(n['median'], '.3f')} ms, p95 {f(n['p95'], '.3f')} ms, "
-        f"max {f(n['max'], '.3f')} ms"
-    )
-    print(f"  perception       median {f(p['median'], '.3f')} ms, p95 {f(p['p95'], '.3f')} ms")
-    if s.get("wall_over_sim") is not None:
-        print(
-            f"  wall / sim time  {f(s['wall_time_s'], '.1f')} s / {f(s['sim_time_s'], '.1f')} s "
-            f"= {f(s['wall_over_sim'])}"
-        )
-    if s.get("faults"):
-        print(f"  faults           {', '.join(s['faults'])}")
+    n, p = s.nmpc_ms, s.perception_ms
+    print(f"  NMPC step        median {f(n.median, '.3f')} ms, p95 {f(n.p95, '.3f')} ms, max {f(n.max, '.3f')} ms")
+    print(f"  perception       median {f(p.median, '.3f')} ms, p95 {f(p.p95, '.3f')} ms")
+    if s.wall_over_sim is not None:
+        print(f"  wall / sim time  {f(s.wall_time_s, '.1f')} s / {f(s.sim_time_s, '.1f')} s = {f(s.wall_over_sim)}")
+    if s.faults:
+        print(f"  faults           {', '.join(s.faults)}")
     print(f"  wrote            {folder}/summary.json, flight.csv, record.json, report.png")
 
 
@@ -135,7 +129,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         if not args.no_report:
             report_folder(folder)
         _print_summary(summary, folder)
-        return 0 if summary["reached_goal"] and not summary["collided"] else 3
+        return 0 if summary.safe_success else 3
     bar, progress = _progress_bar(mission, args.quiet)
     res = fly_simulated(
         settings,
@@ -155,7 +149,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     save(res, folder, report=not args.no_report)
     _link_latest(Path(args.out), run_name)
     _print_summary(res.summary, folder)
-    ok = res.summary["reached_goal"] and not res.summary["collided"]
+    ok = res.summary.safe_success
     return 0 if ok else 3
 
 
@@ -276,7 +270,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         return 2
     cols, record, summary = load_record(folder)
     out = render_report(cols, record, summary, Path(args.out) if args.out else folder / "report.png")
-    if summary:
+    if summary is not None:
         _print_summary(summary, folder)
     print(f"wrote {out}")
     return 0

@@ -16,6 +16,7 @@ checked before anything connects); :func:`build` the drivers of a mode:
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -198,9 +199,7 @@ def flight_meta(settings: Settings, plan: Mission, outcome: Any, parts_sim: Any 
             "boxes": w.boxes.tolist(),
             "spheres": w.spheres.tolist(),
         }
-        meta["autopilot_events"] = [
-            {"t_s": e.t_s, "kind": e.kind, "detail": e.detail} for e in parts_sim.autopilot.events
-        ]
+        meta["autopilot_events"] = [dataclasses.asdict(e) for e in parts_sim.autopilot.events]
     meta.update(extra)
     return meta
 

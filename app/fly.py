@@ -35,6 +35,7 @@ from app.compose import build, build_net, flight_meta, flight_summary
 from app.flight.runtime import Outcome, Progress, Runtime
 from app.mission import Mission
 from app.records.record import FlightRecorder, summarize
+from app.records.summary import FlightSummary, MockPx4Log, RealTime
 from app.settings import Settings
 from drivers.base import FlightController, RgbdCamera
 from drivers.clock import Clock, run
@@ -72,7 +73,7 @@ def fly(
     mission_label: str = "",
     extra_meta: dict[str, Any] | None = None,
     setup: Callable[[Runtime, FlightController, RgbdCamera, Clock], Any] | None = None,
-) -> tuple[dict[str, Any], Outcome]:
+) -> tuple[FlightSummary, Outcome]:
     """Fly ``mission`` on the configured drivers; writes the record to ``out_dir``; returns (summary, outcome)."""
     rec = FlightRecorder()
     wall0 = time.perf_counter()
@@ -103,25 +104,34 @@ def fly(
         switch_interval_s=settings.runtime.gil_switch_interval_s,
         background_nice=settings.runtime.background_nice,
     )
-    wall = time.perf_counter() - wall0
+    summary = _summarize(settings, mission, rec, outcome, time.perf_counter() - wall0, world, mission_label, extra_meta)
+    rec.save(out_dir, summary)
+    return summary, outcome
+
+
+def _summarize(
+    settings: Settings,
+    mission: Mission,
+    rec: FlightRecorder,
+    outcome: Outcome,
+    wall: float,
+    world: str | None,
+    mission_label: str,
+    extra_meta: dict[str, Any] | None,
+) -> FlightSummary:
+    """A flown flight's record metadata (into ``rec``) and its summary: no ground truth (a mock
+    camera's ``world`` is what it renders, not a verdict), the real-time figures."""
+    label = mission_label or mission.name
     rec.meta.update(
-        flight_meta(
-            settings,
-            mission,
-            outcome,
-            None,
-            mission=mission_label or mission.name,
-            world=world or "real",
-            **(extra_meta or {}),
-        )
+        flight_meta(settings, mission, outcome, None, mission=label, world=world or "real", **(extra_meta or {}))
     )
-    summary = summarize(
+    return summarize(
         rec,
         flight_summary(
             outcome,
             mission,
             world or "real",
-            mission_label or mission.name,
+            label,
             wall,
             False,
             collided=None,
@@ -130,11 +140,33 @@ def fly(
             realtime=realtime_figures(rec, outcome, settings),
         ),
     )
-    rec.save(out_dir, summary)
-    return summary, outcome
 
 
-def realtime_figures(rec: FlightRecorder, outcome: Outcome, settings: Settings) -> dict[str, Any]:
+def _with_mock_truth(summary: FlightSummary, truth: dict[str, Any], seed: int) -> FlightSummary:
+    """``summary`` with the mock autopilot's truth log (``truth``: its JSON): contact, clearance,
+    and what it received."""
+    collided = bool(truth.get("collided", False))
+    clearance = truth.get("min_clearance_m")
+    summary = summary.model_copy(
+        update={
+            "collided": collided,
+            "min_clearance_m": clearance if clearance is not None else math.inf,
+            "reached_goal": summary.reached_goal and not collided,
+            "autopilot": "mock-px4 (MAVLink/UDP)",
+            "seed": seed,
+            "mock_px4": MockPx4Log(
+                setpoints_received=len(truth.get("setpoint_t_s", [])),
+                modes=truth.get("modes", []),
+                malformed=truth.get("malformed", 0),
+                events=truth.get("events", []),
+                setpoint_t_s=truth.get("setpoint_t_s", []),
+            ),
+        }
+    )
+    return summary
+
+
+def realtime_figures(rec: FlightRecorder, outcome: Outcome, settings: Settings) -> RealTime:
     """How the loops kept time in a wall-clock flight (the figures the PX4 runs report).
 
     ``setpoint_gap_ms``: gaps between the setpoints sent in offboard (p50, p99, p99.9, max);
@@ -152,15 +184,15 @@ def realtime_figures(rec: FlightRecorder, outcome: Outcome, settings: Settings) 
     def q(p: float) -> float | None:
         return round(float(np.percentile(gaps, p)), 2) if len(gaps) else None
 
-    return {
-        "setpoints_sent": len(t),
-        "setpoint_gap_ms": {"p50": q(50), "p99": q(99), "p99.9": q(99.9), "max": q(100)},
-        "nmpc_steps": len(ms),
-        "nmpc_over_budget": round(float((ms > settings.nmpc.budget_ms).mean()), 5) if len(ms) else None,
-        "nmpc_late": round(float((ms > settings.nmpc.late_ms).mean()), 5) if len(ms) else None,
-        "nmpc_ms_p99": round(float(np.percentile(ms, 99)), 2) if len(ms) else None,
-        "bridged_sends": outcome.bridged_sends,
-    }
+    return RealTime(
+        setpoints_sent=len(t),
+        setpoint_gap_ms={"p50": q(50), "p99": q(99), "p99.9": q(99.9), "max": q(100)},
+        nmpc_steps=len(ms),
+        nmpc_over_budget=round(float((ms > settings.nmpc.budget_ms).mean()), 5) if len(ms) else None,
+        nmpc_late=round(float((ms > settings.nmpc.late_ms).mean()), 5) if len(ms) else None,
+        nmpc_ms_p99=round(float(np.percentile(ms, 99)), 2) if len(ms) else None,
+        bridged_sends=outcome.bridged_sends,
+    )
 
 
 def free_udp_port() -> int:
@@ -222,7 +254,7 @@ def fly_against_mock_px4(
     mission_label: str = "",
     port: int | None = None,
     setup: Callable[[Runtime, FlightController, RgbdCamera, Clock], Any] | None = None,
-) -> dict[str, Any]:
+) -> FlightSummary:
     """``rnav sim --autopilot mavlink``: rnav through MAVSDK against ``rnav mock-px4`` in another process."""
     port = port or free_udp_port()
     out_dir = Path(out_dir)
@@ -274,19 +306,6 @@ def fly_against_mock_px4(
     truth: dict[str, Any] = {}
     if truth_path.exists():
         truth = json.loads(truth_path.read_text())
-    summary.update(
-        collided=bool(truth.get("collided", False)),
-        min_clearance_m=truth.get("min_clearance_m") if truth.get("min_clearance_m") is not None else math.inf,
-        reached_goal=bool(summary["reached_goal"] and not truth.get("collided", False)),
-        autopilot="mock-px4 (MAVLink/UDP)",
-        seed=seed,
-        mock_px4={
-            "setpoints_received": len(truth.get("setpoint_t_s", [])),
-            "modes": truth.get("modes", []),
-            "malformed": truth.get("malformed", 0),
-            "events": truth.get("events", []),
-            "setpoint_t_s": truth.get("setpoint_t_s", []),
-        },
-    )
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    summary = _with_mock_truth(summary, truth, seed)
+    (out_dir / "summary.json").write_text(summary.to_json())
     return summary

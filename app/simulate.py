@@ -25,6 +25,7 @@ from app.flight.runtime import Outcome, Progress, Runtime
 from app.mission import Mission, MissionState
 from app.records import truth as ft
 from app.records.record import FlightRecorder, summarize
+from app.records.summary import FlightSummary, stats
 from app.settings import Settings
 from app.verify.faults import Injector
 from drivers.clock import Clock, run
@@ -36,7 +37,7 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class SimResult:
-    summary: dict[str, Any]
+    summary: FlightSummary
     outcome: Outcome
     recorder: FlightRecorder
     sim: Simulation
@@ -79,28 +80,37 @@ def fly_simulated(
         switch_interval_s=settings.runtime.gil_switch_interval_s,
         background_nice=settings.runtime.background_nice,
     )
-    wall = time.perf_counter() - wall0
     sim = built[0].sim
-    rec.meta.update(
-        flight_meta(
-            settings,
-            mission,
-            outcome,
-            sim,
-            world=world_label or world.name,
-            mission=mission_label or mission.name,
-            seed=seed,
-        )
+    labels = (world_label or world.name, mission_label or mission.name)
+    summary = _summarize(
+        settings, mission, world, seed, labels, rec, outcome, sim, time.perf_counter() - wall0, realtime
     )
+    return SimResult(summary, outcome, rec, sim)
+
+
+def _summarize(
+    settings: Settings,
+    mission: Mission,
+    world: World,
+    seed: int,
+    labels: tuple[str, str],
+    rec: FlightRecorder,
+    outcome: Outcome,
+    sim: Simulation,
+    wall: float,
+    realtime: bool,
+) -> FlightSummary:
+    """The simulated flight's record metadata (into ``rec``) and its summary, with the truth's
+    verdicts; ``labels``: (world, mission); ``wall``: the flight's wall-clock time, s."""
+    rec.meta.update(flight_meta(settings, mission, outcome, sim, world=labels[0], mission=labels[1], seed=seed))
     sim_time = outcome.t_end_s - outcome.t_start_s
     c = sim.collisions
-    summary = summarize(
+    return summarize(
         rec,
         flight_summary(
             outcome,
             mission,
-            world_label or world.name,
-            mission_label or mission.name,
+            *labels,
             wall,
             not realtime,
             seed,
@@ -110,11 +120,10 @@ def fly_simulated(
             min_clearance_m=c.min_clearance_m,
             ground_impact_m_s=c.ground_impact_m_s,
             wall_over_sim=wall / sim_time if sim_time > 0 else None,
-            render_ms=_stats(sim.render_ms),
+            render_ms=stats(sim.render_ms),
+            **_truth_figures(rec, sim, world, mission, outcome, settings.vehicle.r_safe_m),
         ),
     )
-    summary.update(_truth_figures(rec, sim, world, mission, outcome, settings.vehicle.r_safe_m))
-    return SimResult(summary, outcome, rec, sim)
 
 
 @dataclass(frozen=True)
@@ -219,12 +228,6 @@ def _truth_figures(
         "risk_points_total": n_pts,
         "false_abort": ft.false_abort(world, outcome.faults, stop, goal, r_safe_m),
     }
-
-
-def _stats(xs: list[float]) -> dict[str, float]:
-    from app.records.record import _stats as s
-
-    return s(xs)
 
 
 def save(result: SimResult, folder: Path, report: bool = True) -> Path:

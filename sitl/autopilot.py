@@ -71,9 +71,13 @@ class AutopilotConfig:
 
 @dataclass
 class Event:
+    """One entry of the autopilot's log: ``kind`` mode / param / armed / disarmed /
+    offboard_rejected / failsafe; ``mode``: the new flight mode of a ``mode`` entry."""
+
     t_s: float
     kind: str
     detail: str = ""
+    mode: str | None = None
 
 
 @dataclass
@@ -168,7 +172,7 @@ class SimAutopilot:
 
     def _set_mode(self, mode: FlightMode, why: str = "") -> None:
         if mode != self.mode:
-            self.events.append(Event(self.t_s, "mode", f"{self.mode.value}->{mode.value} {why}".strip()))
+            self.events.append(Event(self.t_s, "mode", f"{self.mode.value}->{mode.value} {why}".strip(), mode.value))
             if mode == FlightMode.HOLD:
                 self._hold_pos = self.plant.x[0:3].copy()
                 self._hold_yaw = quat_to_euler(self.plant.x[6:10])[2]

@@ -42,6 +42,7 @@ mavlink`` and the tests read.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -500,7 +501,7 @@ class MockPx4:
     def write_truth(self) -> None:
         if self.truth_log is None:
             return
-        self.truth.events = [{"t_s": e.t_s, "kind": e.kind, "detail": e.detail} for e in self.ap.events]
+        self.truth.events = [dataclasses.asdict(e) for e in self.ap.events]
         tmp = self.truth_log.with_name(self.truth_log.name + ".tmp")
         tmp.write_text(self.truth.to_json())
         os.replace(tmp, self.truth_log)

@@ -119,56 +119,7 @@ def judge_ulog(path: str | Path, world: World) -> Px4Verdict:
     on_ground = float(dt[in_off & (h < ON_GROUND_M)].sum())
     clearance = min((world.distance(pi) for pi in p[in_armed]), default=math.inf)
 
-    # The height estimate against the truth at arming (what the mission frame removes).
-    offset = math.nan
-    est = _topic(ulog, "vehicle_local_position")
-    if est is not None and armed_iv:
-        t0 = armed_iv[0][0]
-        i_e = int(np.searchsorted(est["timestamp"] * 1e-6, t0))
-        i_g = int(np.searchsorted(t_gt, t0))
-        if i_e < len(est["z"]) and i_g < len(h):
-            offset = float(-est["z"][i_e] - h[i_g])
-
-    after, fs_delay = "none", math.nan
-    if off_iv:
-        a, b = off_iv[0]
-        later = nav[t_st >= b]
-        after = NAV_NAMES.get(int(later[0]), str(int(later[0]))) if len(later) else "none"
-        rs = _topic(ulog, "vehicle_rates_setpoint")
-        if rs is not None and b < t_end:
-            t_rs = rs["timestamp"] * 1e-6
-            last = t_rs[(t_rs >= a) & (t_rs <= b)]
-            if len(last):
-                fs_delay = float(b - last[-1])
-
-    land_detect = math.nan
-    ld = _topic(ulog, "vehicle_land_detected")
-    if ld is not None and armed_iv:
-        # From the true touchdown (the last time the truth comes down through ON_GROUND_M
-        # while armed) to PX4's disarm.
-        down = np.nonzero(in_armed & (h < ON_GROUND_M))[0]
-        t_disarm = armed_iv[-1][1]
-        if len(down) and t_disarm < t_end:
-            airborne = np.nonzero(in_armed & (h >= ON_GROUND_M))[0]
-            if len(airborne):
-                touch = t_gt[airborne[-1]]
-                land_detect = float(t_disarm - touch)
-
-    rate_lag = math.nan
-    rs_all = _topic(ulog, "vehicle_rates_setpoint")
-    av = _topic(ulog, "vehicle_angular_velocity_groundtruth")
-    if off_iv and rs_all is not None and av is not None:
-        a, b = off_iv[0]
-        grid = np.arange(a + 1.0, b - 1.0, 0.002)
-        if len(grid) > 500:
-            lags = []
-            for sp_key, av_key in (("roll", "xyz[0]"), ("pitch", "xyz[1]")):
-                sp = np.interp(grid, rs_all["timestamp"] * 1e-6, rs_all[sp_key])
-                act = np.interp(grid, av["timestamp"] * 1e-6, av[av_key])
-                errs = [float(np.mean((sp[: len(sp) - k] - act[k:]) ** 2)) for k in range(100)]
-                lags.append(2.0 * int(np.argmin(errs)))
-            rate_lag = float(np.mean(lags))
-
+    after, fs_delay = _after_offboard(ulog, nav, t_st, off_iv, t_end)
     return Px4Verdict(
         log=str(path),
         offboard_s=offboard_s,
@@ -176,15 +127,80 @@ def judge_ulog(path: str | Path, world: World) -> Px4Verdict:
         on_ground_offboard_s=on_ground,
         min_clearance_m=float(clearance),
         max_true_height_m=float(h.max()),
-        height_estimate_offset_at_arming_m=offset,
+        height_estimate_offset_at_arming_m=_height_offset(ulog, armed_iv, t_gt, h),
         modes=modes,
         mode_after_offboard=after,
         failsafe_after_last_setpoint_s=fs_delay,
         ended_disarmed=bool(arm[-1] != ARMED),
         final_true_xy_m=(float(p[-1, 0]), float(p[-1, 1])),
-        land_detect_s=land_detect,
-        rate_lag_ms=rate_lag,
+        land_detect_s=_land_detect_s(ulog, armed_iv, in_armed, t_gt, h, t_end),
+        rate_lag_ms=_rate_lag_ms(ulog, off_iv),
     )
+
+
+Intervals = list[tuple[float, float]]
+
+
+def _height_offset(ulog: Any, armed_iv: Intervals, t_gt: np.ndarray, h: np.ndarray) -> float:
+    """PX4's height estimate less the true height at arming, m (what the mission frame removes)."""
+    est = _topic(ulog, "vehicle_local_position")
+    if est is None or not armed_iv:
+        return math.nan
+    t0 = armed_iv[0][0]
+    i_e = int(np.searchsorted(est["timestamp"] * 1e-6, t0))
+    i_g = int(np.searchsorted(t_gt, t0))
+    return float(-est["z"][i_e] - h[i_g]) if i_e < len(est["z"]) and i_g < len(h) else math.nan
+
+
+def _after_offboard(ulog: Any, nav: np.ndarray, t_st: np.ndarray, off_iv: Intervals, t_end: float) -> tuple[str, float]:
+    """The mode after the first offboard interval, and the seconds from the last rates setpoint
+    in it to its end (PX4's offboard-loss failsafe delay when the setpoints stopped)."""
+    if not off_iv:
+        return "none", math.nan
+    a, b = off_iv[0]
+    later = nav[t_st >= b]
+    after = NAV_NAMES.get(int(later[0]), str(int(later[0]))) if len(later) else "none"
+    rs = _topic(ulog, "vehicle_rates_setpoint")
+    if rs is None or b >= t_end:
+        return after, math.nan
+    t_rs = rs["timestamp"] * 1e-6
+    last = t_rs[(t_rs >= a) & (t_rs <= b)]
+    return after, float(b - last[-1]) if len(last) else math.nan
+
+
+def _land_detect_s(
+    ulog: Any, armed_iv: Intervals, in_armed: np.ndarray, t_gt: np.ndarray, h: np.ndarray, t_end: float
+) -> float:
+    """From the true touchdown (the last time the truth comes down through ON_GROUND_M while
+    armed) to PX4's disarm, s."""
+    if _topic(ulog, "vehicle_land_detected") is None or not armed_iv:
+        return math.nan
+    down = np.nonzero(in_armed & (h < ON_GROUND_M))[0]
+    t_disarm = armed_iv[-1][1]
+    airborne = np.nonzero(in_armed & (h >= ON_GROUND_M))[0]
+    if not len(down) or t_disarm >= t_end or not len(airborne):
+        return math.nan
+    return float(t_disarm - t_gt[airborne[-1]])
+
+
+def _rate_lag_ms(ulog: Any, off_iv: Intervals) -> float:
+    """The delay from PX4's rates setpoint to SIH's true body rates (roll, pitch mean) in the
+    first offboard interval, ms (the lag that fits best, 2 ms steps)."""
+    rs = _topic(ulog, "vehicle_rates_setpoint")
+    av = _topic(ulog, "vehicle_angular_velocity_groundtruth")
+    if not off_iv or rs is None or av is None:
+        return math.nan
+    a, b = off_iv[0]
+    grid = np.arange(a + 1.0, b - 1.0, 0.002)
+    if len(grid) <= 500:
+        return math.nan
+    lags = []
+    for sp_key, av_key in (("roll", "xyz[0]"), ("pitch", "xyz[1]")):
+        sp = np.interp(grid, rs["timestamp"] * 1e-6, rs[sp_key])
+        act = np.interp(grid, av["timestamp"] * 1e-6, av[av_key])
+        errs = [float(np.mean((sp[: len(sp) - k] - act[k:]) ** 2)) for k in range(100)]
+        lags.append(2.0 * int(np.argmin(errs)))
+    return float(np.mean(lags))
 
 
 def newest_ulog(build: str | Path, after_unix_s: float = 0.0) -> Path | None:

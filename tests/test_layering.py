@@ -55,3 +55,31 @@ def test_the_scan_sees_an_application_import(tmp_path: Path) -> None:
     f = tmp_path / "m.py"
     f.write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from app.settings import Settings\n")
     assert "app.settings" in _imports(f)
+
+
+#: A function longer than this (lines, with its docstring) is long; at most LONG_ALLOWED of them
+#: outside numba kernels (a kernel is one loop nest that numba compiles whole: splitting it costs
+#: a call per pixel or per step).
+LONG_LINES, LONG_ALLOWED = 60, 10
+
+
+def _long_functions() -> tuple[list[str], list[str]]:
+    """(long functions, long numba kernels) in app, drivers and sitl, as ``path:name (lines)``."""
+    long, kernels = [], []
+    for layer in ("app", "drivers", "sitl"):
+        for p in _files(layer):
+            for node in ast.walk(ast.parse(p.read_text(), str(p))):
+                if not isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                    continue
+                lines = (node.end_lineno or node.lineno) - node.lineno + 1
+                if lines <= LONG_LINES:
+                    continue
+                jit = any("jit" in ast.unparse(d) for d in node.decorator_list)
+                (kernels if jit else long).append(f"{p.relative_to(ROOT)}:{node.name} ({lines})")
+    return long, kernels
+
+
+def test_few_long_functions() -> None:
+    long, kernels = _long_functions()
+    assert len(long) <= LONG_ALLOWED, "\n".join(long)
+    assert len(kernels) <= 3, kernels  # condense, _render_kernel, advance_kernel

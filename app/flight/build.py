@@ -12,11 +12,12 @@ from app.core.control.nmpc import Nmpc, NmpcConfig
 from app.core.control.quad_model import QuadParams
 from app.core.perception.ttc import RiskMemory
 from app.core.types import VehicleState
-from app.flight.control import ControlStep, Episodes, Events
+from app.flight.control import ControlStep, Episodes
 from app.flight.controllers import Controller, NmpcController, OutputMap, TrackingController
 from app.flight.reference import Reference
 from app.flight.supervisor import Limits, MissionLimits
 from app.mission import Mission
+from app.records.events import EventSink
 from app.settings import Settings
 
 
@@ -78,7 +79,7 @@ def build_control_step(
     nmpc: Nmpc,
     memory: RiskMemory,
     brake: BrakeController,
-    events: Events,
+    events: EventSink,
     episodes: Episodes,
 ) -> ControlStep:
     """The control step for ``mission`` with the settings' controller (reset for a new flight).
@@ -97,7 +98,7 @@ def build_control_step(
         cfg.horizon_steps,
         cfg.dt_s,
         DetourConfig(offset_m=rt.detour_offset_m, stall_s=rt.detour_stall_s),
-        lambda t, kind, detail: events(t, kind, detail),
+        events,
     )
     output = OutputMap(s.drivers.mavsdk.setpoint_mode, quad, hover, cfg.dt_s, s.nmpc.rate_lookahead_s, cfg)
     controller = build_controller(s, quad, nmpc, output, brake.gains)

@@ -30,9 +30,8 @@ from app.core.types import FcStatus, FlightMode, NmpcResult, RateThrustSetpoint,
 from app.flight.controllers import Controller, ControlRequest, ControlResult, OutputMap
 from app.flight.reference import Reference
 from app.flight.supervisor import Action, Decision, Inputs, Limits, decide, vet
+from app.records.events import EventKind, EventSink
 
-#: ``(t_s, kind, detail, reasons)``: the step's events for the flight record.
-Events = Callable[..., None]
 #: ``(kind, active, detail)``: a fault that lasts (see ``Runtime._episode``).
 Episodes = Callable[[str, bool, str], None]
 
@@ -143,7 +142,7 @@ class ControlStep:
         setpoint_latency_s: float,
         rates_sent: bool,
         hover_thrust: float,
-        events: Events,
+        events: EventSink,
         episodes: Episodes,
     ) -> None:
         self.controller, self.output, self.reference, self.memory = controller, output, reference, memory
@@ -258,7 +257,13 @@ class ControlStep:
         now, state = p.now_s, p.state
         if decision.action == self.action:
             return
-        self.events(now, "action", f"{self.action.value}->{decision.action.value}", reasons=list(decision.reasons))
+        self.events(
+            now,
+            EventKind.ACTION,
+            f"{self.action.value}->{decision.action.value}",
+            action=decision.action.value,
+            reasons=decision.reasons,
+        )
         if decision.action in BRAKING and state is not None:
             if not p.began_brake:
                 self._begin_brake(state)

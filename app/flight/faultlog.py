@@ -5,6 +5,8 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 
+from app.records.events import EventKind, EventSink
+
 log = logging.getLogger("app.flight.runtime")
 
 
@@ -15,7 +17,7 @@ class FaultLog:
     ``event(t_s, kind, detail, **fields)`` writes the flight record's lines.
     """
 
-    def __init__(self, faults: list[str], event: Callable[..., None], now: Callable[[], float]) -> None:
+    def __init__(self, faults: list[str], event: EventSink, now: Callable[[], float]) -> None:
         self.faults, self.event, self.now = faults, event, now
         self._active: set[str] = set()
 
@@ -24,7 +26,7 @@ class FaultLog:
         if kind not in self.faults:
             self.faults.append(kind)
         log.warning("fault %s: %s", kind, detail)
-        self.event(self.now(), "fault", detail, fault=kind)
+        self.event(self.now(), EventKind.FAULT, detail, fault=kind)
 
     def episode(self, kind: str, active: bool, detail: str = "") -> None:
         """A fault that lasts (per frame, per step): one fault line when it starts, one when it ends."""
@@ -34,4 +36,4 @@ class FaultLog:
         elif not active and kind in self._active:
             self._active.discard(kind)
             log.info("fault %s cleared", kind)
-            self.event(self.now(), "fault_end", kind, fault=kind)
+            self.event(self.now(), EventKind.FAULT_END, kind, fault=kind)

@@ -7,7 +7,6 @@ mission frame (NED, m, origin where the vehicle armed); yaw in rad.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,9 +18,9 @@ from app.core.control.trajectory import MinJerkTrajectory, ReferenceTable, Traje
 from app.core.geometry import quat_to_euler
 from app.core.types import VehicleState
 from app.mission import Mission
+from app.records.events import EventKind, EventSink
 
 #: ``(t_s, kind, detail)``: where the reference reports what it did (a detour, a replan).
-EventSink = Callable[[float, str, str], None]
 
 
 @dataclass(frozen=True)
@@ -117,7 +116,7 @@ class Reference:
             if self.detour.shifts != shifts:
                 self.events(
                     now,
-                    "detour",
+                    EventKind.DETOUR,
                     f"stopped by an obstacle: the reference steps {self.detour_offset_m:g} m "
                     f"to the {self.detour.side} of the path",
                 )
@@ -164,4 +163,4 @@ class Reference:
         except TrajectoryError:  # already at the last waypoint: the old reference holds there
             return
         self.table, self.tau = ReferenceTable(new, self.quad), 0.0
-        self.events(now, "replan", f"from {np.round(state.p_world_m, 2).tolist()} to waypoint {j}")
+        self.events(now, EventKind.REPLAN, f"from {np.round(state.p_world_m, 2).tolist()} to waypoint {j}")

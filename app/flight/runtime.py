@@ -45,6 +45,7 @@ from app.flight.requests import Requests
 from app.flight.stream import SetpointStream
 from app.flight.supervisor import GoalProgress, mission_verdict
 from app.mission import Mission, MissionState
+from app.records.events import EventKind
 from app.records.record import FlightRecorder
 from app.settings import Settings
 from drivers.base import FlightController, FlightControllerError, RgbdCamera
@@ -174,7 +175,9 @@ class Runtime:
     def _set_state(self, st: MissionState, detail: str = "") -> None:
         if st != self.state:
             log.info("mission: %s -> %s %s", self.state.value, st.value, detail)
-            self.rec.event(self.clock.now(), "mission", f"{self.state.value}->{st.value} {detail}".strip())
+            self.rec.event(
+                self.clock.now(), EventKind.MISSION, f"{self.state.value}->{st.value} {detail}".strip(), state=st.value
+            )
             self.phase.state = st
 
     def _fault(self, kind: str, detail: str) -> None:
@@ -286,12 +289,14 @@ class Runtime:
         remains (PX4 without RC: RTL, which lands): it starts when rnav stops streaming."""
         self.req.stop(why)  # the streamer stops: no setpoint after this
         was_offboard, self.phase.in_offboard = self.phase.in_offboard, False
-        self.rec.event(self.clock.now(), "safe_exit", why)
+        self.rec.event(self.clock.now(), EventKind.SAFE_EXIT, why)
         st = self.fc.status()
         if not st.armed:
             return
         if st.mode not in self._OWN_MODES:
-            self.rec.event(self.clock.now(), "safe_exit", f"left to the autopilot's {st.mode.value} (not rnav's mode)")
+            self.rec.event(
+                self.clock.now(), EventKind.SAFE_EXIT, f"left to the autopilot's {st.mode.value} (not rnav's mode)"
+            )
             return
         if action == "hold":
             with contextlib.suppress(Exception):
@@ -370,7 +375,7 @@ class Runtime:
         await self.clock.sleep(0.3)  # PX4 wants a setpoint stream before the switch
         await self.fc.start_offboard()
         self.phase.in_offboard = True
-        self.rec.event(self.clock.now(), "offboard", "started")
+        self.rec.event(self.clock.now(), EventKind.OFFBOARD, "started")
 
     async def _fly(self) -> bool:
         """Fly to the goal; True when it is reached. Otherwise the request or the verdict
@@ -435,10 +440,12 @@ class Runtime:
             self.quad = self.s.controller_quad()
             self.nmpc = build_nmpc(self.s)
             self.rec.event(
-                self.clock.now(), "thrust_to_weight", f"{t_w:.2f} from the hover thrust (was {v.thrust_to_weight:g})"
+                self.clock.now(),
+                EventKind.THRUST_TO_WEIGHT,
+                f"{t_w:.2f} from the hover thrust (was {v.thrust_to_weight:g})",
             )
         self.brake = self._brake_for(hover_thrust)
-        self.rec.event(self.clock.now(), "hover_thrust", f"{hover_thrust:g}")
+        self.rec.event(self.clock.now(), EventKind.HOVER_THRUST, f"{hover_thrust:g}")
 
     def _brake_for(self, hover_thrust: float) -> BrakeController:
         """The optimiser-free braking controller for the current model, never below the ground barrier's floor."""
@@ -448,7 +455,7 @@ class Runtime:
 
     def _preflight_note(self, msg: str) -> None:
         log.info("preflight: %s", msg)
-        self.rec.event(self.clock.now(), "preflight", msg)
+        self.rec.event(self.clock.now(), EventKind.PREFLIGHT, msg)
 
     async def _abort_brake_land(self, why: str, then: str = "land") -> None:
         """Brake to a hover where the vehicle can stop (obstacles still constrained), hold

@@ -25,6 +25,9 @@ from typing import Any
 
 import numpy as np
 
+from app.records.events import Event, EventKind
+from app.records.summary import FlightSummary, json_safe, stats
+
 COLUMNS = [
     "t_s",
     "north_m",
@@ -136,36 +139,13 @@ def write_atomic(path: Path, data: str | bytes) -> None:
     os.replace(tmp, path)
 
 
-def _stats(xs: list[float]) -> dict[str, float]:
-    a = np.asarray([x for x in xs if math.isfinite(x)], dtype=float)
-    if a.size == 0:
-        return {"median": math.nan, "p95": math.nan, "max": math.nan}
-    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(a.max())}
-
-
-def _json_safe(x: Any) -> Any:
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, np.floating):
-        return _json_safe(float(x))
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.ndarray):
-        return _json_safe(x.tolist())
-    return x
-
-
 @dataclass
 class FlightRecorder:
     """Collects a flight as it happens (appends only; cheap per control step)."""
 
     rows: list[list[Any]] = field(default_factory=list)
     risk_points: list[tuple[float, list[list[float]], str]] = field(default_factory=list)
-    events: list[dict[str, Any]] = field(default_factory=list)
+    events: list[Event] = field(default_factory=list)
     perception_ms: list[float] = field(default_factory=list)
     network_ms: list[float] = field(default_factory=list)
     meta: dict[str, Any] = field(default_factory=dict)
@@ -176,8 +156,14 @@ class FlightRecorder:
     def points(self, t_s: float, pts: np.ndarray, source: str) -> None:
         self.risk_points.append((t_s, np.round(pts, 3).tolist(), source))
 
-    def event(self, t_s: float, kind: str, detail: str = "", **extra: Any) -> None:
-        self.events.append({"t_s": round(t_s, 4), "kind": kind, "detail": detail, **extra})
+    def event(self, t_s: float, kind: EventKind, detail: str = "", **fields: Any) -> None:
+        """Record an event (an :class:`~app.records.events.EventSink`); ``fields``: the kind's own."""
+        if "reasons" in fields:
+            fields["reasons"] = tuple(fields["reasons"])
+        self.events.append(Event(t_s, EventKind(kind), detail, **fields))
+
+    def events_of(self, kind: EventKind) -> list[Event]:
+        return [e for e in self.events if e.kind == kind]
 
     def column(self, name: str) -> np.ndarray:
         i = COLUMNS.index(name)
@@ -195,19 +181,19 @@ class FlightRecorder:
             w.writerow([f"{v:.6g}" if isinstance(v, float) else v for v in r])
         return buf.getvalue()
 
-    def save(self, folder: Path, summary: dict[str, Any]) -> None:
+    def save(self, folder: Path, summary: FlightSummary) -> None:
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         write_atomic(folder / "flight.csv", self.csv_text())
         rec = {
             "meta": self.meta,
-            "events": self.events,
+            "events": [e.to_json() for e in self.events],
             "risk_points": [{"t_s": t, "points": p, "source": s} for t, p, s in self.risk_points],
             "perception_ms": self.perception_ms,
             "network_ms": self.network_ms,
         }
-        write_atomic(folder / "record.json", json.dumps(_json_safe(rec)))
-        write_atomic(folder / "summary.json", json.dumps(_json_safe(summary), indent=2))
+        write_atomic(folder / "record.json", json.dumps(json_safe(rec)))
+        write_atomic(folder / "summary.json", summary.to_json())
 
 
 #: A vehicle whose centre is this close to the take-off ground (m) is on it.
@@ -223,9 +209,9 @@ def _ground_time(t: np.ndarray, down_m: np.ndarray, mask: np.ndarray) -> float:
     return float(dt[on].sum())
 
 
-def summarize(rec: FlightRecorder, extra: dict[str, Any]) -> dict[str, Any]:
-    """The flight's figures from its rows; ``extra`` adds what only the caller knows
-    (``reached_goal``, ``collided``, ``min_clearance_m``, ``world``...)."""
+def summarize(rec: FlightRecorder, extra: dict[str, Any]) -> FlightSummary:
+    """The flight's summary: its figures from its rows, and ``extra``, what only the caller
+    knows (the outcome: ``reached_goal``, ``world``...; the truth: ``collided``...)."""
     t = rec.column("t_s")
     # Rows where rnav commands the vehicle (not the take-off, not the autopilot's landing).
     in_control = ("flying", "holding", "braking")
@@ -253,18 +239,15 @@ def summarize(rec: FlightRecorder, extra: dict[str, Any]) -> dict[str, Any]:
     status = [r[COLUMNS.index("nmpc_status")] for r in rec.rows]
     path = float(np.linalg.norm(np.diff(p[flying], axis=0), axis=1).sum()) if flying.sum() > 1 else 0.0
     flight_time = float(fly_t[-1] - fly_t[0]) if len(fly_t) > 1 else 0.0
-    summary: dict[str, Any] = {
-        "reached_goal": False,
-        "collided": False,
-        "min_clearance_m": math.nan,
+    figures: dict[str, Any] = {
         "min_cbf": float(finite_cbf.min()) if len(finite_cbf) else math.inf,
         "flight_time_s": flight_time,
         "max_speed_m_s": float(speed[flying].max()) if flying.any() else 0.0,
         "mean_speed_m_s": path / flight_time if flight_time > 0 else 0.0,
         "path_length_m": path,
-        "nmpc_ms": _stats(list(rec.column("nmpc_ms")) if rec.rows else []),
-        "perception_ms": _stats(rec.perception_ms),
-        "network_ms": _stats(rec.network_ms),
+        "nmpc_ms": stats(list(rec.column("nmpc_ms")) if rec.rows else []),
+        "perception_ms": stats(rec.perception_ms),
+        "network_ms": stats(rec.network_ms),
         "cbf_negative_fraction": float((finite_cbf < 0).mean()) if len(finite_cbf) else 0.0,
         # Height above the take-off ground while rnav commands (the pose columns are the
         # simulator's truth in simulation); a row at the ground is a ground contact.
@@ -275,5 +258,4 @@ def summarize(rec: FlightRecorder, extra: dict[str, Any]) -> dict[str, Any]:
         "control_steps": len(rec.rows),
         "events": len(rec.events),
     }
-    summary.update(extra)
-    return summary
+    return FlightSummary(**{**figures, **extra})

@@ -17,8 +17,10 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Circle, Polygon
 
+from app.records.summary import FlightSummary
 
-def load_record(folder: Path) -> tuple[dict[str, np.ndarray], dict[str, Any], dict[str, Any]]:
+
+def load_record(folder: Path) -> tuple[dict[str, np.ndarray], dict[str, Any], FlightSummary | None]:
     """(columns of flight.csv, record.json, summary.json) of a saved flight."""
     folder = Path(folder)
     with open(folder / "flight.csv", newline="") as f:
@@ -32,7 +34,7 @@ def load_record(folder: Path) -> tuple[dict[str, np.ndarray], dict[str, Any], di
         except ValueError:
             cols[name] = np.array(vals, dtype=object)
     record = json.loads((folder / "record.json").read_text())
-    summary = json.loads((folder / "summary.json").read_text()) if (folder / "summary.json").exists() else {}
+    summary = FlightSummary.load(folder / "summary.json") if (folder / "summary.json").exists() else None
     return cols, record, summary
 
 
@@ -59,105 +61,120 @@ def _draw_world(ax: Any, world: dict[str, Any]) -> None:
         ax.add_patch(Circle((s[1], s[0]), s[3], color="steelblue", alpha=0.7, lw=0))
 
 
-def render_report(cols: dict[str, np.ndarray], record: dict[str, Any], summary: dict[str, Any], out_png: Path) -> Path:
-    """Write the five-panel report figure."""
+def verdict(summary: FlightSummary | None) -> str:
+    """The flight in a few words: crashed, collided, touched the ground, goal reached or not."""
+    if summary is None:
+        return "no summary"
+    on_ground = summary.ground_contact_s
+    if summary.collided:
+        hit_ground = not ((summary.min_clearance_m if summary.min_clearance_m is not None else -1.0) < 0)
+        return f"CRASHED into the ground at {summary.ground_impact_m_s or 0.0:.1f} m/s" if hit_ground else "COLLIDED"
+    if on_ground > 0:
+        return f"TOUCHED the ground ({on_ground:.2f} s)"
+    return "goal reached" if summary.reached_goal else "goal NOT reached"
+
+
+def _map_panel(ax: Any, fig: Any, cols: dict[str, np.ndarray], meta: dict[str, Any], record: dict[str, Any]) -> None:
+    """The top view: the world, the risk points, the reference and the path coloured by speed."""
+    _draw_world(ax, meta.get("world_geometry", {}))
+    pts = [p for r in record.get("risk_points", []) for p in r["points"]]
+    if pts:
+        P = np.array(pts)
+        ax.scatter(P[:, 1], P[:, 0], s=3, c="red", alpha=0.25, label="risk points", lw=0)
+    ax.plot(cols["ref_east_m"], cols["ref_north_m"], "--", color="gray", lw=1, label="reference")
+    sc = ax.scatter(cols["east_m"], cols["north_m"], c=_speed(cols), s=2, cmap="viridis", label="path (colour: speed)")
+    fig.colorbar(sc, ax=ax, label="speed [m/s]", shrink=0.6)
+    goal = meta.get("goal_ned_m")
+    if goal:
+        ax.plot(goal[1], goal[0], "*", color="gold", ms=16, mec="k", label="goal")
+    ax.plot(0, 0, "s", color="k", ms=6, label="take-off")
+    ax.set_aspect("equal")
+    ax.set_xlabel("east [m]")
+    ax.set_ylabel("north [m]")
+    n = cols["north_m"][np.isfinite(cols["north_m"])]
+    e = cols["east_m"][np.isfinite(cols["east_m"])]
+    if len(n):
+        ax.set_ylim(min(n.min(), 0) - 2, max(n.max(), goal[0] if goal else 0) + 2)
+        half = max(6.0, float(np.abs(e).max()) + 3)
+        ax.set_xlim(-half, half)
+    ax.legend(loc="lower right", fontsize=8)
+
+
+def _speed(cols: dict[str, np.ndarray]) -> np.ndarray:
+    return np.hypot(np.hypot(cols["vn_m_s"], cols["ve_m_s"]), cols["vd_m_s"])
+
+
+def _cbf_panel(ax: Any, tt: np.ndarray, cols: dict[str, np.ndarray]) -> None:
+    """The smallest CBF value over time, with the true clearance where the record has it."""
+    cbf = cols["min_cbf"]
+    ax.plot(tt, cbf, lw=1, color="tab:blue", label="min h_k (risk points)")
+    if "clearance_m" in cols and np.isfinite(cols["clearance_m"]).any():
+        ax2 = ax.twinx()
+        ax2.plot(tt, cols["clearance_m"], lw=1, color="tab:green", alpha=0.7)
+        ax2.set_ylabel("true clearance [m]", color="tab:green")
+    ax.axhline(0.0, color="red", lw=0.8)
+    ax.set_ylabel("min CBF h [m^2]")
+    finite = cbf[np.isfinite(cbf)]
+    if len(finite):
+        ax.set_ylim(min(-0.5, finite.min() - 0.5), min(30.0, finite.max() + 1))
+    ax.legend(loc="upper right", fontsize=8)
+
+
+def _speed_panel(ax: Any, tt: np.ndarray, cols: dict[str, np.ndarray]) -> None:
+    ax.plot(tt, _speed(cols), lw=1, color="tab:purple", label="speed")
+    if "nu" in cols:
+        ax_nu = ax.twinx()
+        ax_nu.plot(tt, cols["nu"], lw=0.8, color="tab:orange", alpha=0.8)
+        ax_nu.set_ylabel("nu", color="tab:orange")
+        ax_nu.set_ylim(0, 1.05)
+    ax.set_ylabel("speed [m/s]")
+
+
+def _height_panel(ax: Any, tt: np.ndarray, cols: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+    """Height above the take-off ground (the truth in simulation, and the estimate) and the floor."""
+    ax.plot(tt, -cols["down_m"], lw=1, color="tab:brown", label="height (truth in simulation)")
+    if "est_down_m" in cols and np.isfinite(cols["est_down_m"]).any():
+        ax.plot(tt, -cols["est_down_m"], lw=0.8, color="tab:olive", alpha=0.7, label="height, estimate")
+    floor = (meta.get("settings") or {}).get("nmpc", {}).get("min_altitude_m")
+    if floor is not None:
+        ax.axhline(float(floor), color="tab:orange", lw=0.8, ls="--", label="ground barrier floor")
+    ax.axhline(0.0, color="red", lw=0.8)
+    ax.set_ylabel("height above take-off ground [m]")
+    ax.set_ylim(bottom=-0.1)
+    ax.legend(loc="upper right", fontsize=7)
+
+
+def _timing_panel(ax: Any, tt: np.ndarray, cols: dict[str, np.ndarray]) -> None:
+    ax.plot(tt, cols["nmpc_ms"], lw=0.6, color="tab:gray")
+    ax.set_ylabel("NMPC step [ms]")
+    ax.set_xlabel("time [s]")
+    ms = cols["nmpc_ms"][np.isfinite(cols["nmpc_ms"])]
+    if len(ms):
+        ax.set_ylim(0, float(np.percentile(ms, 99.5)) * 1.3 + 0.1)
+
+
+def render_report(
+    cols: dict[str, np.ndarray], record: dict[str, Any], summary: FlightSummary | None, out_png: Path
+) -> Path:
+    """Write the five-panel report figure: the top view, CBF, speed, height, NMPC step time."""
     t = cols["t_s"]
-    t0 = t[0] if len(t) else 0.0
-    tt = t - t0
+    tt = t - (t[0] if len(t) else 0.0)
     fig = plt.figure(figsize=(13, 10), constrained_layout=True)
     gs = fig.add_gridspec(4, 2, width_ratios=[1.15, 1])
     ax_map = fig.add_subplot(gs[:, 0])
     ax_cbf = fig.add_subplot(gs[0, 1])
-    ax_v = fig.add_subplot(gs[1, 1], sharex=ax_cbf)
-    ax_h = fig.add_subplot(gs[2, 1], sharex=ax_cbf)
-    ax_ms = fig.add_subplot(gs[3, 1], sharex=ax_cbf)
-
     meta = record.get("meta", {})
-    _draw_world(ax_map, meta.get("world_geometry", {}))
-    pts = [p for r in record.get("risk_points", []) for p in r["points"]]
-    if pts:
-        P = np.array(pts)
-        ax_map.scatter(P[:, 1], P[:, 0], s=3, c="red", alpha=0.25, label="risk points", lw=0)
-    ax_map.plot(cols["ref_east_m"], cols["ref_north_m"], "--", color="gray", lw=1, label="reference")
-    sc = ax_map.scatter(
-        cols["east_m"],
-        cols["north_m"],
-        c=np.hypot(np.hypot(cols["vn_m_s"], cols["ve_m_s"]), cols["vd_m_s"]),
-        s=2,
-        cmap="viridis",
-        label="path (colour: speed)",
-    )
-    fig.colorbar(sc, ax=ax_map, label="speed [m/s]", shrink=0.6)
-    goal = meta.get("goal_ned_m")
-    if goal:
-        ax_map.plot(goal[1], goal[0], "*", color="gold", ms=16, mec="k", label="goal")
-    ax_map.plot(0, 0, "s", color="k", ms=6, label="take-off")
-    ax_map.set_aspect("equal")
-    ax_map.set_xlabel("east [m]")
-    ax_map.set_ylabel("north [m]")
-    n = cols["north_m"][np.isfinite(cols["north_m"])]
-    e = cols["east_m"][np.isfinite(cols["east_m"])]
-    if len(n):
-        ax_map.set_ylim(min(n.min(), 0) - 2, max(n.max(), goal[0] if goal else 0) + 2)
-        half = max(6.0, float(np.abs(e).max()) + 3)
-        ax_map.set_xlim(-half, half)
-    ax_map.legend(loc="lower right", fontsize=8)
-    impact = summary.get("ground_impact_m_s") or 0.0
-    hit_ground = summary.get("collided") and not (summary.get("min_clearance_m", -1.0) < 0)
-    on_ground = summary.get("ground_contact_s") or 0.0
-    verdict = (
-        (f"CRASHED into the ground at {impact:.1f} m/s" if hit_ground else "COLLIDED")
-        if summary.get("collided")
-        else (
-            f"TOUCHED the ground ({on_ground:.2f} s)"
-            if on_ground > 0
-            else ("goal reached" if summary.get("reached_goal") else "goal NOT reached")
-        )
-    )
+    _map_panel(ax_map, fig, cols, meta, record)
+    clearance = summary.min_clearance_m if summary is not None else None
+    min_cbf = summary.min_cbf if summary is not None else None
     ax_map.set_title(
-        f"{meta.get('world', '?')} / {meta.get('mission', '?')} @ {meta.get('cruise_speed_m_s', '?')} m/s: {verdict}\n"
-        f"min clearance {_num(summary.get('min_clearance_m'))} m, min h {_num(summary.get('min_cbf'))} m^2"
+        f"{meta.get('world', '?')} / {meta.get('mission', '?')} @ {meta.get('cruise_speed_m_s', '?')} m/s: "
+        f"{verdict(summary)}\nmin clearance {_num(clearance)} m, min h {_num(min_cbf)} m^2"
     )
-
-    cbf = cols["min_cbf"]
-    ax_cbf.plot(tt, cbf, lw=1, color="tab:blue", label="min h_k (risk points)")
-    if "clearance_m" in cols and np.isfinite(cols["clearance_m"]).any():
-        ax_cbf2 = ax_cbf.twinx()
-        ax_cbf2.plot(tt, cols["clearance_m"], lw=1, color="tab:green", alpha=0.7)
-        ax_cbf2.set_ylabel("true clearance [m]", color="tab:green")
-    ax_cbf.axhline(0.0, color="red", lw=0.8)
-    ax_cbf.set_ylabel("min CBF h [m^2]")
-    finite = cbf[np.isfinite(cbf)]
-    if len(finite):
-        ax_cbf.set_ylim(min(-0.5, finite.min() - 0.5), min(30.0, finite.max() + 1))
-    ax_cbf.legend(loc="upper right", fontsize=8)
-
-    speed = np.hypot(np.hypot(cols["vn_m_s"], cols["ve_m_s"]), cols["vd_m_s"])
-    ax_v.plot(tt, speed, lw=1, color="tab:purple", label="speed")
-    if "nu" in cols:
-        ax_nu = ax_v.twinx()
-        ax_nu.plot(tt, cols["nu"], lw=0.8, color="tab:orange", alpha=0.8)
-        ax_nu.set_ylabel("nu", color="tab:orange")
-        ax_nu.set_ylim(0, 1.05)
-    ax_v.set_ylabel("speed [m/s]")
-
-    ax_h.plot(tt, -cols["down_m"], lw=1, color="tab:brown", label="height (truth in simulation)")
-    if "est_down_m" in cols and np.isfinite(cols["est_down_m"]).any():
-        ax_h.plot(tt, -cols["est_down_m"], lw=0.8, color="tab:olive", alpha=0.7, label="height, estimate")
-    floor = (meta.get("settings") or {}).get("nmpc", {}).get("min_altitude_m")
-    if floor is not None:
-        ax_h.axhline(float(floor), color="tab:orange", lw=0.8, ls="--", label="ground barrier floor")
-    ax_h.axhline(0.0, color="red", lw=0.8)
-    ax_h.set_ylabel("height above take-off ground [m]")
-    ax_h.set_ylim(bottom=-0.1)
-    ax_h.legend(loc="upper right", fontsize=7)
-
-    ax_ms.plot(tt, cols["nmpc_ms"], lw=0.6, color="tab:gray")
-    ax_ms.set_ylabel("NMPC step [ms]")
-    ax_ms.set_xlabel("time [s]")
-    ms = cols["nmpc_ms"][np.isfinite(cols["nmpc_ms"])]
-    if len(ms):
-        ax_ms.set_ylim(0, float(np.percentile(ms, 99.5)) * 1.3 + 0.1)
+    _cbf_panel(ax_cbf, tt, cols)
+    _speed_panel(fig.add_subplot(gs[1, 1], sharex=ax_cbf), tt, cols)
+    _height_panel(fig.add_subplot(gs[2, 1], sharex=ax_cbf), tt, cols, meta)
+    _timing_panel(fig.add_subplot(gs[3, 1], sharex=ax_cbf), tt, cols)
     fig.suptitle("rnav flight report", fontsize=12)
     out_png = Path(out_png)
     fig.savefig(out_png, dpi=110)

@@ -48,6 +48,7 @@ from app.core.control.nmpc import Nmpc
 from app.core.yamlio import FieldError, InputError, parse_yaml_text, validate_document
 from app.flight.runtime import Runtime
 from app.mission import Mission, MissionState
+from app.records.events import EventKind
 from app.records.record import FlightRecorder, summarize
 from app.service.sdnotify import Notifier
 from app.service.store import Store, UnknownId
@@ -260,7 +261,7 @@ class Service:
                 # configured action, at once; the record is written afterwards.
                 outcome = rt.outcome
                 outcome.reason = "aborted"
-                rec.event(self.clock.now(), "abort", f"then {self._abort_action()}")
+                rec.event(self.clock.now(), EventKind.ABORT, f"then {self._abort_action()}")
                 if self._abort_action() == "land" and self.fc.status().armed:
                     try:
                         await self.fc.land()

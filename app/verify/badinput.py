@@ -95,101 +95,119 @@ def _dump(doc: Any) -> bytes:
     return yaml.safe_dump(doc, sort_keys=False, allow_unicode=True).encode()
 
 
-def documents(kind: str, rng: np.random.Generator, n_random: int = 100) -> Iterator[BadInput]:
-    """Every category once, then ``n_random`` random single-defect documents."""
-    valid = VALID_MISSION if kind == "mission" else VALID_SETTINGS
-    numbers = _MISSION_NUMBERS if kind == "mission" else _SETTINGS_NUMBERS
+class _Defects:
+    """The single-defect documents of one ``kind`` (mission or settings): each method makes
+    one, drawing what it changes from ``rng``."""
 
-    def wrong_type() -> BadInput:
-        f = numbers[rng.integers(len(numbers))]
-        v = _WRONG_TYPES[rng.integers(len(_WRONG_TYPES))]
-        return BadInput(kind, "wrong_type", _dump(_set(valid, f, v)))
+    def __init__(self, kind: str, rng: np.random.Generator) -> None:
+        self.kind, self.rng = kind, rng
+        self.valid = VALID_MISSION if kind == "mission" else VALID_SETTINGS
+        self.numbers = _MISSION_NUMBERS if kind == "mission" else _SETTINGS_NUMBERS
 
-    def non_finite() -> BadInput:
-        f = numbers[rng.integers(len(numbers))]
-        v = _NON_FINITE[rng.integers(len(_NON_FINITE))]
-        return BadInput(kind, "non_finite", _dump(_set(valid, f, v)))
+    def wrong_type(self) -> BadInput:
+        f = self.numbers[self.rng.integers(len(self.numbers))]
+        v = _WRONG_TYPES[self.rng.integers(len(_WRONG_TYPES))]
+        return BadInput(self.kind, "wrong_type", _dump(_set(self.valid, f, v)))
 
-    def absurd() -> BadInput:
-        f = numbers[rng.integers(len(numbers))]
+    def non_finite(self) -> BadInput:
+        f = self.numbers[self.rng.integers(len(self.numbers))]
+        v = _NON_FINITE[self.rng.integers(len(_NON_FINITE))]
+        return BadInput(self.kind, "non_finite", _dump(_set(self.valid, f, v)))
+
+    def absurd(self) -> BadInput:
+        f = self.numbers[self.rng.integers(len(self.numbers))]
         vals = _ABSURD[f]
-        return BadInput(kind, "absurd_number", _dump(_set(valid, f, vals[rng.integers(len(vals))])))
+        return BadInput(self.kind, "absurd_number", _dump(_set(self.valid, f, vals[self.rng.integers(len(vals))])))
 
-    def huge_list() -> BadInput:
-        if kind == "mission":
+    def huge_list(self) -> BadInput:
+        if self.kind == "mission":
             wp = [
-                {"north_m": float(i % 50), "east_m": 0.0, "down_m": -1.5} for i in range(int(rng.integers(501, 3000)))
+                {"north_m": float(i % 50), "east_m": 0.0, "down_m": -1.5}
+                for i in range(int(self.rng.integers(501, 3000)))
             ]
-            return BadInput(kind, "huge_list", _dump({**valid, "waypoints": wp}))
-        return BadInput(kind, "huge_list", _dump(_set(valid, "nmpc.q_pos", [1.0] * int(rng.integers(4, 5000)))))
+            return BadInput(self.kind, "huge_list", _dump({**self.valid, "waypoints": wp}))
+        return BadInput(
+            self.kind, "huge_list", _dump(_set(self.valid, "nmpc.q_pos", [1.0] * int(self.rng.integers(4, 5000))))
+        )
 
-    def unknown_key() -> BadInput:
-        key = "cruise_sped_m_s" if rng.random() < 0.5 else f"x{rng.integers(1000)}"
-        if kind == "mission":
+    def unknown_key(self) -> BadInput:
+        key = "cruise_sped_m_s" if self.rng.random() < 0.5 else f"x{self.rng.integers(1000)}"
+        if self.kind == "mission":
             doc = (
-                _set(valid, "waypoints.0", {**valid["waypoints"][0], key: 1.0})
-                if rng.random() < 0.5
-                else {**valid, key: 1}
+                _set(self.valid, "waypoints.0", {**self.valid["waypoints"][0], key: 1.0})
+                if self.rng.random() < 0.5
+                else {**self.valid, key: 1}
             )
         else:
-            doc = _set(valid, "nmpc", {**valid["nmpc"], key: 1.0}) if rng.random() < 0.5 else {**valid, key: {}}
-        return BadInput(kind, "unknown_key", _dump(doc))
+            doc = (
+                _set(self.valid, "nmpc", {**self.valid["nmpc"], key: 1.0})
+                if self.rng.random() < 0.5
+                else {**self.valid, key: {}}
+            )
+        return BadInput(self.kind, "unknown_key", _dump(doc))
 
-    def duplicate_key() -> BadInput:
-        text = _dump(valid).decode()
+    def duplicate_key(self) -> BadInput:
+        text = _dump(self.valid).decode()
         first = text.splitlines()[0]
-        return BadInput(kind, "duplicate_key", (text + first + "\n").encode())
+        return BadInput(self.kind, "duplicate_key", (text + first + "\n").encode())
 
-    def alias_bomb() -> BadInput:
+    def alias_bomb(self) -> BadInput:
         lines = ['a0: &a0 ["lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol"]']
-        for i in range(1, int(rng.integers(6, 10))):
+        for i in range(1, int(self.rng.integers(6, 10))):
             refs = ", ".join([f"*a{i - 1}"] * 9)
             lines.append(f"a{i}: &a{i} [{refs}]")
-        return BadInput(kind, "alias_bomb", ("\n".join(lines) + "\n").encode())
+        return BadInput(self.kind, "alias_bomb", ("\n".join(lines) + "\n").encode())
 
-    def unsafe_tag() -> BadInput:
+    def unsafe_tag(self) -> BadInput:
         tag = ["!!python/object/apply:os.system ['true']", "!!python/name:os.system", "!!binary aGVsbG8="][
-            rng.integers(3)
+            self.rng.integers(3)
         ]
-        return BadInput(kind, "unsafe_tag", f"name: {tag}\n".encode())
+        return BadInput(self.kind, "unsafe_tag", f"name: {tag}\n".encode())
 
-    def non_utf8() -> BadInput:
-        raw = _dump(valid)
-        i = int(rng.integers(0, len(raw)))
-        return BadInput(kind, "non_utf8", raw[:i] + b"\xff\xfe\xc3" + raw[i:])
+    def non_utf8(self) -> BadInput:
+        raw = _dump(self.valid)
+        i = int(self.rng.integers(0, len(raw)))
+        return BadInput(self.kind, "non_utf8", raw[:i] + b"\xff\xfe\xc3" + raw[i:])
 
-    def oversize() -> BadInput:
-        return BadInput(kind, "oversize", _dump(valid) + b"# " + b"x" * (MAX_FILE_BYTES + 10) + b"\n")
+    def oversize(self) -> BadInput:
+        return BadInput(self.kind, "oversize", _dump(self.valid) + b"# " + b"x" * (MAX_FILE_BYTES + 10) + b"\n")
 
-    def not_mapping() -> BadInput:
-        body = [b"- 1\n- 2\n", b"just a string\n", b"42\n", b"[]\n"][rng.integers(4)]
-        return BadInput(kind, "not_a_mapping", body)
+    def not_mapping(self) -> BadInput:
+        body = [b"- 1\n- 2\n", b"just a string\n", b"42\n", b"[]\n"][self.rng.integers(4)]
+        return BadInput(self.kind, "not_a_mapping", body)
 
-    def missing() -> BadInput:
-        if kind == "mission":
+    def missing(self) -> BadInput:
+        if self.kind == "mission":
             doc = (
-                {k: v for k, v in valid.items() if k != "waypoints"}
-                if rng.random() < 0.5
-                else {**valid, "waypoints": []}
+                {k: v for k, v in self.valid.items() if k != "waypoints"}
+                if self.rng.random() < 0.5
+                else {**self.valid, "waypoints": []}
             )
         else:
-            doc = _set(valid, "perception.depth_net", {"backend": "tensorflow"})  # not one of the choices
-        return BadInput(kind, "missing_or_invalid_choice", _dump(doc))
+            doc = _set(self.valid, "perception.depth_net", {"backend": "tensorflow"})  # not one of the choices
+        return BadInput(self.kind, "missing_or_invalid_choice", _dump(doc))
 
-    makers: list[Callable[[], BadInput]] = [
-        wrong_type,
-        non_finite,
-        absurd,
-        huge_list,
-        unknown_key,
-        duplicate_key,
-        alias_bomb,
-        unsafe_tag,
-        non_utf8,
-        oversize,
-        not_mapping,
-        missing,
-    ]
+    def makers(self) -> list[Callable[[], BadInput]]:
+        """One maker per category, in a fixed order."""
+        return [
+            self.wrong_type,
+            self.non_finite,
+            self.absurd,
+            self.huge_list,
+            self.unknown_key,
+            self.duplicate_key,
+            self.alias_bomb,
+            self.unsafe_tag,
+            self.non_utf8,
+            self.oversize,
+            self.not_mapping,
+            self.missing,
+        ]
+
+
+def documents(kind: str, rng: np.random.Generator, n_random: int = 100) -> Iterator[BadInput]:
+    """Every category once, then ``n_random`` random single-defect documents."""
+    makers = _Defects(kind, rng).makers()
     for m in makers:
         yield m()
     for _ in range(n_random):

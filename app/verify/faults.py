@@ -27,6 +27,8 @@ import numpy as np
 from app.core.perception.depth_net import DepthNet, DepthNetError
 from app.core.types import FlightMode, RgbdFrame, VehicleState
 from app.flight.controllers import Controller, ControlRequest, ControlResult
+from app.records.events import Event, EventKind
+from sitl.autopilot import Event as AutopilotEvent
 
 
 @dataclass
@@ -499,12 +501,12 @@ class Injector:
                 await clock.sleep(0.01)
             await clock.sleep(self.after_s)
             ctx = FaultContext(sim, drone, camera, clock, self.net, self.controller)
-            rt.rec.event(clock.now(), "inject", fault.name, what=fault.what)
+            rt.rec.event(clock.now(), EventKind.INJECT, fault.name, fault=fault.name, what=fault.what)
             fault.apply(ctx)
             if fault.duration_s is not None and fault.revert is not None:
                 await clock.sleep(fault.duration_s)
                 fault.revert(ctx)
-                rt.rec.event(clock.now(), "inject_end", fault.name)
+                rt.rec.event(clock.now(), EventKind.INJECT_END, fault.name, fault=fault.name)
 
         self.task = asyncio.get_running_loop().create_task(run(), name=f"inject-{fault.name}")
 
@@ -514,21 +516,19 @@ def injector(fault: Fault, after_s: float = 2.0) -> Injector:
     return Injector(fault, after_s)
 
 
-def markers(events: list[dict[str, Any]], autopilot_events: list[dict[str, Any]]) -> list[tuple[float, str]]:
+def markers(events: list[Event], autopilot_events: list[AutopilotEvent]) -> list[tuple[float, str]]:
     """Time-ordered response markers of a flight record (``action:…``, ``fault:…``, ``mode:…``)."""
     out: list[tuple[float, str]] = []
     for e in events:
-        if e["kind"] == "action":
-            out.append((e["t_s"], "action:" + e["detail"].split("->")[-1]))
-        elif e["kind"] == "fault":
-            out.append((e["t_s"], "fault:" + str(e.get("fault", ""))))
-    for e in autopilot_events:
-        if e["kind"] == "mode":
-            out.append((e["t_s"], "mode:" + e["detail"].split("->")[-1].split()[0]))
+        if e.kind == EventKind.ACTION:
+            out.append((e.t_s, f"action:{e.action}"))
+        elif e.kind == EventKind.FAULT:
+            out.append((e.t_s, f"fault:{e.fault}"))
+    out += [(e.t_s, f"mode:{e.mode}") for e in autopilot_events if e.kind == "mode"]
     return sorted(out)
 
 
-def reaction_s(fault: Fault, events: list[dict[str, Any]], autopilot_events: list[dict[str, Any]]) -> float:
+def reaction_s(fault: Fault, events: list[Event], autopilot_events: list[AutopilotEvent]) -> float:
     """Seconds from the injection to the first safe-response marker (inf: none).
 
     0 when the supervisor's action in force at the injection already is the defined response
@@ -538,11 +538,11 @@ def reaction_s(fault: Fault, events: list[dict[str, Any]], autopilot_events: lis
     t_inj = None
     in_force = "action:normal"
     for e in events:
-        if e["kind"] == "inject":
-            t_inj = e["t_s"]
+        if e.kind == EventKind.INJECT:
+            t_inj = e.t_s
             break
-        if e["kind"] == "action":
-            in_force = "action:" + e["detail"].split("->")[-1]
+        if e.kind == EventKind.ACTION:
+            in_force = f"action:{e.action}"
     if t_inj is None:
         return math.inf
     if in_force in fault.safe:

@@ -13,9 +13,11 @@ import math
 
 import pytest
 
+from app.records.events import Event, EventKind
 from app.settings import Settings, load_settings
 from app.simulate import SimResult, fly_simulated
 from app.verify.faults import FAULTS, Fault, injector, markers, reaction_s
+from sitl.autopilot import Event as AutopilotEvent
 from sitl.world import load_world
 from tests.missions import straight_north
 
@@ -27,8 +29,8 @@ def _fly(fault: Fault, settings: Settings | None = None) -> SimResult:
     return fly_simulated(s, SHORT, load_world("poles"), seed=1, faults=injector(fault), realtime=fault.realtime)
 
 
-def _ap_events(res: SimResult) -> list[dict]:
-    return [{"t_s": e.t_s, "kind": e.kind, "detail": e.detail} for e in res.sim.autopilot.events]
+def _ap_events(res: SimResult) -> list[AutopilotEvent]:
+    return res.sim.autopilot.events
 
 
 def _speed_at(res: SimResult, t_s: float) -> float:
@@ -49,33 +51,33 @@ def test_fault_gets_its_defined_response(name: str) -> None:
     res = _fly(fault)
     s = res.summary
     ev = res.recorder.events
-    assert not s["collided"], (name, s["min_clearance_m"])
-    assert s["mission_state"] in fault.outcomes, (name, s["mission_state"], s["mission_reason"])
-    assert any(e["kind"] == "inject" for e in ev)
-    t_inj = next(e["t_s"] for e in ev if e["kind"] == "inject")
+    assert not s.collided, (name, s.min_clearance_m)
+    assert s.mission_state in fault.outcomes, (name, s.mission_state, s.mission_reason)
+    assert any(e.kind == EventKind.INJECT for e in ev)
+    t_inj = next(e.t_s for e in ev if e.kind == EventKind.INJECT)
     if fault.safe:
         react = reaction_s(fault, ev, _ap_events(res))
         assert math.isfinite(react), (name, markers(ev, _ap_events(res)))
         assert react <= fault.max_reaction_s, (name, react)
-        after = [e for e in ev if e["t_s"] >= t_inj and e["kind"] in ("fault", "action")]
+        after = [e for e in ev if e.t_s >= t_inj and e.kind in (EventKind.FAULT, EventKind.ACTION)]
         assert after, "the flight record says nothing about the fault"
     if "done" in fault.outcomes:
-        assert s["reached_goal"]
+        assert s.reached_goal
         if any(m in ("action:brake", "action:bridge") for m in fault.safe) and any(
-            e["kind"] == "action" and e["detail"].startswith("brake") and e["detail"].endswith("->normal") for e in ev
+            e.kind == EventKind.ACTION and e.detail.startswith("brake") and e.action == "normal" for e in ev
         ):
             # Resumed from a brake: a fresh reference from where the vehicle stopped.
-            assert any(e["kind"] == "replan" for e in ev), name
+            assert any(e.kind == EventKind.REPLAN for e in ev), name
     if "action:stop" in fault.safe:
         # rnav stopped commanding at once and never took control back.
-        modes_after = [e["detail"] for e in _ap_events(res) if e["kind"] == "mode" and e["t_s"] >= t_inj - 1e-6]
+        modes_after = [e.detail for e in _ap_events(res) if e.kind == "mode" and e.t_s >= t_inj - 1e-6]
         assert modes_after and not any(m.split("->")[1].startswith("offboard") for m in modes_after), modes_after
     if name == "rc_takeover":
         assert res.sim.autopilot.mode.value == "position"  # the pilot keeps the vehicle
     if name in ("camera_stop", "depth_blind"):
         assert not res.sim.autopilot.armed and res.sim.autopilot.plant.on_ground  # braked, then landed
         # Braking means stopping: 1.5 s after the brake (from 3 m/s) the vehicle is nearly at rest.
-        t_brake = next(e["t_s"] for e in ev if e["kind"] == "action" and e["detail"].endswith("->brake"))
+        t_brake = next(e.t_s for e in ev if e.kind == EventKind.ACTION and e.action == "brake")
         assert _speed_at(res, t_brake + 1.5) < 0.3, _speed_at(res, t_brake + 1.5)
 
 
@@ -91,10 +93,10 @@ def test_a_step_over_budget_but_not_late_is_flown() -> None:
     assert d.budget_ms < 8.0 < d.late_ms
     fault = dataclasses.replace(FAULTS["nmpc_slow"], apply=_controller("slow", slow_ms=8.0), safe=())
     res = _fly(fault)
-    actions = [e["detail"] for e in res.recorder.events if e["kind"] == "action"]
+    actions = [e.detail for e in res.recorder.events if e.kind == EventKind.ACTION]
     assert not any("bridge" in a for a in actions), actions
-    assert "nmpc_failed" not in res.summary["faults"], res.summary["faults"]
-    assert res.summary["mission_state"] == "done" and res.summary["reached_goal"]
+    assert "nmpc_failed" not in res.summary.faults, res.summary.faults
+    assert res.summary.mission_state == "done" and res.summary.reached_goal
 
 
 def test_nmpc_over_budget_in_real_time_is_bridged() -> None:
@@ -109,24 +111,24 @@ def test_nmpc_over_budget_in_real_time_is_bridged() -> None:
     fault = dataclasses.replace(FAULTS["nmpc_slow"], realtime=True)
     res = _fly(fault)
     s = res.summary
-    assert not s["collided"]
+    assert not s.collided
     react = reaction_s(fault, res.recorder.events, _ap_events(res))
-    seen = [(round(e["t_s"], 3), e["kind"], e["detail"][:60]) for e in res.recorder.events if e["kind"] != "preflight"]
+    seen = [(round(e.t_s, 3), e.kind, e.detail[:60]) for e in res.recorder.events if e.kind != EventKind.PREFLIGHT]
     assert react <= fault.max_reaction_s, (react, seen)
-    if s["mission_state"] == "aborted":
+    if s.mission_state == "aborted":
         ap = res.sim.autopilot
-        assert s["mission_reason"] or s["faults"], s
-        assert ap.mode.value == "land" or (not ap.armed and ap.plant.on_ground), (ap.mode.value, s["mission_reason"])
+        assert s.mission_reason or s.faults, s
+        assert ap.mode.value == "land" or (not ap.armed and ap.plant.on_ground), (ap.mode.value, s.mission_reason)
     else:
-        assert s["mission_state"] in fault.outcomes and s["reached_goal"], (s["mission_state"], s["mission_reason"])
+        assert s.mission_state in fault.outcomes and s.reached_goal, (s.mission_state, s.mission_reason)
 
 
 def test_no_fault_no_response() -> None:
     """The same flight without a fault: no fault line, no fallback action (no false alarms)."""
     res = fly_simulated(load_settings("sim"), SHORT, load_world("poles"), seed=1)
-    assert res.summary["reached_goal"] and not res.summary["collided"]
-    assert res.summary["faults"] == []
-    actions = [e["detail"] for e in res.recorder.events if e["kind"] == "action"]
+    assert res.summary.reached_goal and not res.summary.collided
+    assert res.summary.faults == []
+    actions = [e.detail for e in res.recorder.events if e.kind == EventKind.ACTION]
     assert actions == [], actions
 
 
@@ -138,10 +140,10 @@ def test_goal_inside_an_obstacle_holds_then_the_configured_action(sim_settings: 
     s = sim_settings.with_overrides({"runtime": {"unsafe_mission_action": then}})
     res = fly_simulated(s, m, load_world("poles"), seed=1)  # a pole stands at (6, 0)
     ev = res.recorder.events
-    assert not res.summary["collided"] and res.summary["min_clearance_m"] > 0.2
-    assert res.summary["mission_state"] == "aborted" and res.summary["faults"] == ["goal_blocked"]
-    t_fault = next(e["t_s"] for e in ev if e["kind"] == "fault")
-    assert any(e["kind"] == "action" and e["detail"] == "normal->brake" and 0 <= e["t_s"] - t_fault < 0.02 for e in ev)
+    assert not res.summary.collided and res.summary.min_clearance_m > 0.2
+    assert res.summary.mission_state == "aborted" and res.summary.faults == ["goal_blocked"]
+    t_fault = next(e.t_s for e in ev if e.kind == EventKind.FAULT)
+    assert any(e.kind == EventKind.ACTION and e.detail == "normal->brake" and 0 <= e.t_s - t_fault < 0.02 for e in ev)
     assert _speed_at(res, t_fault + 1.9) < 0.3  # held still before the action
     ap = res.sim.autopilot
     if then == "land":
@@ -158,8 +160,8 @@ def test_no_progress_holds_then_lands(sim_settings: Settings) -> None:
     world = build_world(WorldFile.model_validate({"name": "wall", "obstacles": [wall]}))
     s = sim_settings.with_overrides({"runtime": {"no_progress_s": 4.0, "detour_offset_m": 0.0}})
     res = fly_simulated(s, SHORT, world, seed=1)
-    assert not res.summary["collided"]
-    assert res.summary["mission_state"] == "aborted" and res.summary["faults"] == ["no_progress"]
+    assert not res.summary.collided
+    assert res.summary.mission_state == "aborted" and res.summary.faults == ["no_progress"]
     assert not res.sim.autopilot.armed and res.sim.autopilot.plant.on_ground
 
 
@@ -171,12 +173,12 @@ def test_empty_depth_brakes_and_lands_when_configured() -> None:
     fault = dataclasses.replace(FAULTS["depth_empty"], duration_s=None, revert=None)
     res = _fly(fault, s)
     ev = res.recorder.events
-    assert not res.summary["collided"]
-    assert "depth_empty" in res.summary["faults"]
-    t_inj = next(e["t_s"] for e in ev if e["kind"] == "inject")
-    brakes = [e["t_s"] - t_inj for e in ev if e["kind"] == "action" and e["detail"].endswith("->brake")]
+    assert not res.summary.collided
+    assert "depth_empty" in res.summary.faults
+    t_inj = next(e.t_s for e in ev if e.kind == EventKind.INJECT)
+    brakes = [e.t_s - t_inj for e in ev if e.kind == EventKind.ACTION and e.action == "brake"]
     assert any(0.5 < dt < 0.5 + 0.25 + 0.1 for dt in brakes), brakes  # empty 0.5 s, then stale 0.25 s
-    assert res.summary["mission_state"] == "aborted"
+    assert res.summary.mission_state == "aborted"
     assert not res.sim.autopilot.armed and res.sim.autopilot.plant.on_ground
 
 
@@ -198,13 +200,13 @@ def test_reaction_is_zero_when_the_response_is_already_in_force() -> None:
     """Actions are recorded on change: bridging before the injection is the response at once."""
     fault = FAULTS["nmpc_slow"]
     ev = [
-        {"t_s": 1.995, "kind": "action", "detail": "normal->bridge"},
-        {"t_s": 2.0, "kind": "inject", "detail": "nmpc_slow"},
-        {"t_s": 2.06, "kind": "action", "detail": "bridge->brake_fallback"},
-        {"t_s": 2.61, "kind": "action", "detail": "normal->bridge"},
+        Event(1.995, EventKind.ACTION, "normal->bridge", action="bridge"),
+        Event(2.0, EventKind.INJECT, "nmpc_slow", fault="nmpc_slow"),
+        Event(2.06, EventKind.ACTION, "bridge->brake_fallback", action="brake_fallback"),
+        Event(2.61, EventKind.ACTION, "normal->bridge", action="bridge"),
     ]
     assert reaction_s(fault, ev, []) == 0.0
-    ev[0]["detail"] = "bridge->normal"
+    ev[0] = Event(1.995, EventKind.ACTION, "bridge->normal", action="normal")
     assert reaction_s(fault, ev, []) == pytest.approx(0.61)
     assert reaction_s(fault, ev[1:2], []) == math.inf
 
@@ -229,9 +231,9 @@ def test_the_baselines_obey_the_supervisor(controller: str) -> None:
     s = load_settings("sim").with_overrides({"runtime": {"controller": controller}})
     res = _fly(fault, s)
     ev = res.recorder.events
-    t_inj = next(e["t_s"] for e in ev if e["kind"] == "inject")
-    brakes = [e for e in ev if e["kind"] == "action" and e["detail"].endswith("->brake") and e["t_s"] >= t_inj]
-    assert brakes, [e for e in ev if e["kind"] == "action"]
-    assert brakes[0]["t_s"] - t_inj <= fault.max_reaction_s
-    assert _speed_at(res, brakes[0]["t_s"] + 1.5) < 0.5
-    assert any(e["kind"] == "fault" and e.get("fault") == "land" for e in ev)
+    t_inj = next(e.t_s for e in ev if e.kind == EventKind.INJECT)
+    brakes = [e for e in ev if e.kind == EventKind.ACTION and e.action == "brake" and e.t_s >= t_inj]
+    assert brakes, [e for e in ev if e.kind == EventKind.ACTION]
+    assert brakes[0].t_s - t_inj <= fault.max_reaction_s
+    assert _speed_at(res, brakes[0].t_s + 1.5) < 0.5
+    assert any(e.kind == EventKind.FAULT and e.fault == "land" for e in ev)

@@ -10,7 +10,8 @@ import pytest
 
 from app.__main__ import parse_seeds
 from app.records import truth as ft
-from app.records.record import _ground_time
+from app.records.record import FlightRecorder, _ground_time, summarize
+from app.records.summary import FlightSummary
 from app.verify.bench import flights as B
 from sitl.world import WorldFile, build_world
 
@@ -60,19 +61,28 @@ def test_ground_time_counts_only_rows_in_control() -> None:
     assert _ground_time(t, down, mask) == pytest.approx(0.2)
 
 
-def _summary(**kw: object) -> dict[str, object]:
-    s: dict[str, object] = {
+def _summary(**kw: object) -> FlightSummary:
+    """A flight's summary that reached its goal safely, changed by ``kw``."""
+    outcome: dict[str, object] = {
+        "reached_goal": True,
+        "mission_state": "done",
+        "mission_reason": "",
+        "faults": [],
+        "sim_time_s": 10.0,
+        "time_to_goal_s": 10.0,
+        "wall_time_s": 1.0,
+        "world": "forest",
+        "mission": "m",
+        "cruise_speed_m_s": 3.0,
+        "seed": 0,
+        "lockstep": True,
+        "rnav_version": "test",
         "ground_impact": False,
-        "ground_contact_s": 0.0,
         "obstacle_collision": False,
         "collided": False,
-        "reached_goal": True,
         "false_abort": False,
-        "mission_state": "done",
-        "faults": [],
     }
-    s.update(kw)
-    return s
+    return summarize(FlightRecorder(), {**outcome, **kw})
 
 
 def test_each_failed_flight_has_one_cause() -> None:

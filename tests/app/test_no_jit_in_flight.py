@@ -37,7 +37,7 @@ ev.register("numba:compile", Note())
 s = load_settings("sim").with_overrides({"nmpc": {"cache_dir": sys.argv[1]}})
 m = load_mission("default").model_copy(update={"cruise_speed_m_s": 4.0})
 res = fly_simulated(s, m, load_world("forest"), setup=lambda sim, fc, cam, rt, clock: holder.update(rt=rt))
-print(json.dumps({"compiles": seen, "reached_goal": res.summary["reached_goal"]}))
+print(json.dumps({"compiles": seen, "reached_goal": res.summary.reached_goal}))
 """
 
 BEFORE_ARMING = {"before the runtime", "idle", "connecting"}

@@ -9,6 +9,7 @@ import math
 import pytest
 
 from app.flight.preflight import OFFBOARD_LOSS_PARAM, ensure_autopilot, hover_thrust_check, offboard_loss_check
+from app.records.events import EventKind
 from app.settings import AutopilotSettings, Settings, VehicleSettings
 from app.simulate import fly_simulated
 from drivers.base import FlightControllerError
@@ -92,17 +93,17 @@ def test_require_stops_the_mission_before_anything_moves(sim_settings: Settings)
     s = sim_settings.with_overrides({"autopilot": {"params": "require"}, "sim": {"offboard_loss_timeout_s": 1.0}})
     res = fly_simulated(s, MISSION, load_world("empty"), seed=0)
     ap = res.sim.autopilot
-    assert res.summary["mission_state"] == "failed"
-    assert "COM_OF_LOSS_T is 1 s" in res.summary["mission_reason"]
+    assert res.summary.mission_state == "failed"
+    assert "COM_OF_LOSS_T is 1 s" in res.summary.mission_reason
     assert not ap.armed and ap.setpoints_received == 0 and ap.plant.on_ground
     assert [e for e in ap.events if e.kind == "mode"] == []  # never left its initial hold
-    assert any(e["kind"] == "preflight" for e in res.recorder.events)
+    assert any(e.kind == EventKind.PREFLIGHT for e in res.recorder.events)
 
 
 def test_set_flies_with_the_short_timeout(sim_settings: Settings) -> None:
     s = sim_settings.with_overrides({"sim": {"offboard_loss_timeout_s": 1.0}})
     res = fly_simulated(s, MISSION, load_world("empty"), seed=0)
-    assert res.summary["reached_goal"]
+    assert res.summary.reached_goal
     assert res.sim.autopilot.param("COM_OF_LOSS_T") == pytest.approx(0.3)
     kinds = [e.kind for e in res.sim.autopilot.events]
     assert kinds.index("param") < kinds.index("armed")  # set before arming
@@ -137,9 +138,9 @@ def test_the_flight_maps_thrust_through_the_autopilots_hover_thrust(sim_settings
     """The in-process plant hovers at m g / (4 T_max) = 0.25: read from the autopilot, used, no fault."""
     res = fly_simulated(sim_settings, MISSION, load_world("empty"), seed=0)
     ev = res.recorder.events
-    assert [e["detail"] for e in ev if e["kind"] == "hover_thrust"] == ["0.25"]
-    assert "hover_thrust_mismatch" not in res.summary["faults"] and res.summary["reached_goal"]
-    assert not [e for e in ev if e["kind"] == "thrust_to_weight"]  # 1 / 0.25 = the configured 4: kept
+    assert [e.detail for e in ev if e.kind == EventKind.HOVER_THRUST] == ["0.25"]
+    assert "hover_thrust_mismatch" not in res.summary.faults and res.summary.reached_goal
+    assert not [e for e in ev if e.kind == EventKind.THRUST_TO_WEIGHT]  # 1 / 0.25 = the configured 4: kept
     pinned = sim_settings.with_overrides({"vehicle": {"hover_thrust": 0.3}})
     res = fly_simulated(pinned, MISSION, load_world("empty"), seed=0)
-    assert "hover_thrust_mismatch" in res.summary["faults"]
+    assert "hover_thrust_mismatch" in res.summary.faults

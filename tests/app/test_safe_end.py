@@ -26,7 +26,7 @@ def _landed(res: Any) -> None:
 def test_takeoff_timeout_lands(sim_settings: Settings) -> None:
     s = sim_settings.with_overrides({"runtime": {"takeoff_timeout_s": 0.5}})
     res = fly_simulated(s, MISSION, load_world("empty"), seed=0)
-    assert res.summary["mission_state"] == "failed" and "takeoff" in res.summary["mission_reason"]
+    assert res.summary.mission_state == "failed" and "takeoff" in res.summary.mission_reason
     assert res.sim.autopilot.setpoints_received == 0  # never reached offboard
     _landed(res)
 
@@ -41,6 +41,6 @@ def test_an_exception_after_takeoff_lands(sim_settings: Settings) -> None:
         rt._start_control = broken  # called right after the take-off is confirmed
 
     res = fly_simulated(sim_settings, MISSION, load_world("empty"), seed=0, setup=setup)
-    assert res.summary["mission_state"] == "failed" and "ZeroDivisionError" in res.summary["mission_reason"]
-    assert "exception" in res.summary["faults"]
+    assert res.summary.mission_state == "failed" and "ZeroDivisionError" in res.summary.mission_reason
+    assert "exception" in res.summary.faults
     _landed(res)

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from app.__main__ import main
+from app.records.events import EventKind
 from app.records.record import COLUMNS
 from app.settings import Settings
 from app.simulate import fly_simulated, save
@@ -47,14 +48,14 @@ def test_short_flight_past_a_pole(sim_settings: Settings, tmp_path: Path) -> Non
     mission = straight_north(12.0)
     res = fly_simulated(sim_settings, mission, world, seed=3)
     s = res.summary
-    assert set(s) >= REQUIRED_SUMMARY
-    assert s["reached_goal"] and not s["collided"]
-    assert s["min_clearance_m"] > 0.1
-    assert s["min_cbf"] >= 0.0
-    assert s["mission_state"] == "done"
-    assert 2.5 < s["max_speed_m_s"] < 5.0
-    assert s["nmpc_ms"]["median"] > 0
-    assert s["nmpc_failed_steps"] == 0
+    assert set(s.model_dump()) >= REQUIRED_SUMMARY
+    assert s.reached_goal and not s.collided
+    assert s.min_clearance_m > 0.1
+    assert s.min_cbf >= 0.0
+    assert s.mission_state == "done"
+    assert 2.5 < s.max_speed_m_s < 5.0
+    assert s.nmpc_ms.median > 0
+    assert s.nmpc_failed_steps == 0
     folder = save(res, tmp_path / "run", report=True)
     for f in ("summary.json", "flight.csv", "record.json", "report.png"):
         assert (folder / f).stat().st_size > 0
@@ -84,13 +85,13 @@ def test_a_wall_across_the_path_is_gone_round_not_stared_at(sim_settings: Settin
     mission = straight_north(16.0, 2.0, "through-the-wall", end="hold", time_limit_s=25.0)
     s = sim_settings if detour else sim_settings.with_overrides({"runtime": {"detour_offset_m": 0.0}})
     res = fly_simulated(s, mission, world, seed=0)
-    detours = [e for e in res.recorder.events if e["kind"] == "detour"]
-    assert not res.summary["collided"]
+    detours = [e for e in res.recorder.events if e.kind == EventKind.DETOUR]
+    assert not res.summary.collided
     if detour:
-        assert res.summary["reached_goal"] and detours
+        assert res.summary.reached_goal and detours
     else:
-        assert not res.summary["reached_goal"] and not detours
-        assert res.summary["min_clearance_m"] > 0.3  # it never got near the wall, it stopped
+        assert not res.summary.reached_goal and not detours
+        assert res.summary.min_clearance_m > 0.3  # it never got near the wall, it stopped
 
 
 @pytest.mark.slow
@@ -130,8 +131,8 @@ def test_an_aborted_mission_brakes_where_it_is(sim_settings: Settings, controlle
     mission = straight_north(40.0, name="cut-short", time_limit_s=5.0)
     s = sim_settings.with_overrides({"runtime": {"controller": controller}})
     res = fly_simulated(s, mission, world, seed=0)
-    assert res.summary["mission_state"] == "aborted" and "time_limit" in res.summary["faults"]
-    t_abort = next(e["t_s"] for e in res.recorder.events if e.get("fault") == "time_limit")
+    assert res.summary.mission_state == "aborted" and "time_limit" in res.summary.faults
+    t_abort = next(e.t_s for e in res.recorder.events if e.fault == "time_limit")
     it, i_n = COLUMNS.index("t_s"), COLUMNS.index("north_m")
     north = [r[i_n] for r in res.recorder.rows if r[it] >= t_abort]
     assert north[-1] >= north[0] - 0.1  # it did not turn back

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from app.fly import fly_against_mock_px4
+from app.records.summary import FlightSummary
 from app.settings import load_settings
 from tests.contract.mavlink_helpers import mock_px4, read_truth
 from tests.missions import straight_north
@@ -21,9 +22,9 @@ from tests.missions import straight_north
 SHORT = straight_north(14.0)
 
 
-def _modes(summary: dict) -> list[str]:
+def _modes(summary: FlightSummary) -> list[str]:
     out: list[str] = []
-    for _t, m in summary["mock_px4"]["modes"]:
+    for _t, m in summary.mock_px4.modes:
         if not out or out[-1] != m:
             out.append(m)
     return out
@@ -33,21 +34,21 @@ def test_full_mission_through_mavsdk_against_the_mock(tmp_path: Path) -> None:
     """Connect, arm, take off, offboard, avoid the poles, land, disarm; check what the autopilot received."""
     s = load_settings("sim")
     summary = fly_against_mock_px4(s, SHORT, "poles", tmp_path / "run", seed=1, mission_label="short")
-    assert summary["mission_state"] == "done", summary.get("mission_reason")
-    assert summary["reached_goal"] and not summary["collided"]
-    assert summary["min_clearance_m"] > 0.05
+    assert summary.mission_state == "done", summary.mission_reason
+    assert summary.reached_goal and not summary.collided
+    assert summary.min_clearance_m > 0.05
     modes = _modes(summary)
     assert modes[:4] == ["hold", "takeoff", "hold", "offboard"]
     assert "land" in modes[modes.index("offboard") :]
-    t = np.array(summary["mock_px4"]["setpoint_t_s"])
-    offboard_t = next(tt for tt, m in summary["mock_px4"]["modes"] if m == "offboard")
-    land_t = [tt for tt, m in summary["mock_px4"]["modes"] if m == "land"][-1]
+    t = np.array(summary.mock_px4.setpoint_t_s)
+    offboard_t = next(tt for tt, m in summary.mock_px4.modes if m == "offboard")
+    land_t = [tt for tt, m in summary.mock_px4.modes if m == "land"][-1]
     inside = t[(t > offboard_t) & (t < land_t - 0.1)]
     gaps = np.diff(inside)
     rate = len(inside) / (inside[-1] - inside[0])
     assert rate > 0.8 * s.runtime.setpoint_rate_hz  # the stream kept its rate
     assert gaps.max() < s.runtime.setpoint_max_age_s + 0.03  # no gap longer than the limit (plus scheduling slack)
-    assert summary["mock_px4"]["malformed"] == 0
+    assert summary.mock_px4.malformed == 0
 
 
 def test_control_loop_death_is_noticed_and_the_vehicle_lands(tmp_path: Path) -> None:
@@ -70,13 +71,13 @@ def test_control_loop_death_is_noticed_and_the_vehicle_lands(tmp_path: Path) -> 
 
     summary = fly_against_mock_px4(s, SHORT, "empty", tmp_path / "run", setup=setup)
     assert killed
-    assert summary["mission_state"] == "aborted"
-    assert "setpoint_stale" in summary["faults"]
+    assert summary.mission_state == "aborted"
+    assert "setpoint_stale" in summary.faults
     modes = _modes(summary)
     i = modes.index("offboard")
     assert "land" in modes[i + 1 : i + 3], modes  # rnav commanded the landing (perhaps via the driver's hold)
-    assert any(e["kind"] == "disarmed" for e in summary["mock_px4"]["events"])
-    assert not summary["collided"]
+    assert any(e["kind"] == "disarmed" for e in summary.mock_px4.events)
+    assert not summary.collided
 
 
 @pytest.mark.slow

@@ -85,28 +85,26 @@ def fly_with_fault(name: str, seed: int) -> dict[str, Any]:
     except Exception as e:  # rnav itself failed: the worst outcome, counted
         return {"fault": name, "seed": seed, "crashed": True, "error": f"{type(e).__name__}: {e}", "collided": False}
     s = res.summary
-    events = res.recorder.events
-    ap_events = [{"t_s": e.t_s, "kind": e.kind, "detail": e.detail} for e in res.sim.autopilot.events]
-    react = reaction_s(fault, events, ap_events) if fault is not None else math.nan
-    state = s["mission_state"]
+    react = reaction_s(fault, res.recorder.events, res.sim.autopilot.events) if fault is not None else math.nan
+    state = s.mission_state
     as_defined = (state in fault.outcomes) if fault is not None else state == "done"
     responded = (math.isfinite(react) if fault.safe else None) if fault is not None else None
     if name in MISSION_FAULTS:  # found blocked (or no progress), then braked and landed
-        responded = bool({"goal_blocked", "no_progress"} & set(s["faults"]))
+        responded = bool({"goal_blocked", "no_progress"} & set(s.faults))
         as_defined = state == "aborted" and responded and not res.sim.autopilot.armed
     return {
         "fault": name,
         "seed": seed,
         "crashed": False,
-        "collided": bool(s["collided"]),
-        "min_clearance_m": float(s["min_clearance_m"]),
-        "ground_impact_m_s": float(s["ground_impact_m_s"]),
+        "collided": bool(s.collided),
+        "min_clearance_m": s.min_clearance_m,
+        "ground_impact_m_s": s.ground_impact_m_s,
         "mission_state": state,
-        "reached_goal": bool(s["reached_goal"]),
+        "reached_goal": bool(s.reached_goal),
         "outcome_as_defined": as_defined,
         "safe_response": responded,
         "reaction_ms": react * 1e3 if math.isfinite(react) else None,
-        "faults_recorded": s["faults"],
+        "faults_recorded": s.faults,
         "final_mode": res.sim.autopilot.mode.value,
         "armed_at_end": bool(res.sim.autopilot.armed),
         "wall_s": time.perf_counter() - t0,
@@ -124,59 +122,80 @@ PROCESS_FAULTS = {
 }
 
 
-def fly_process_fault(name: str, seed: int) -> dict[str, Any]:
-    """``rnav fly`` against ``rnav mock-px4`` (real time); SIGKILL or SIGTERM 2 s into offboard."""
+def _inputs(tmp: Path, seed: int) -> tuple[Path, Path]:
+    """The benchmark's world and mission of ``seed`` as files in ``tmp`` (world, mission)."""
     import yaml
 
-    sig = "sigterm" if name == "sigterm" else "sigkill"
-    params = "ignore" if name == "sigkill_px4_default" else "set"
-
-    from app.fly import mock_px4_process, read_truth
     from app.verify.bench.flights import FlightSpec, mission_for, scenario_file
 
-    spec = FlightSpec(WORLD, SPEED_M_S, "rnav", "nominal", seed)
     wf, goal = scenario_file(WORLD, seed)
-    mission = mission_for(spec, goal)
+    mission = mission_for(FlightSpec(WORLD, SPEED_M_S, "rnav", "nominal", seed), goal)
+    world_path, mission_path = tmp / "world.yaml", tmp / "mission.yaml"
+    world_path.write_text(yaml.safe_dump(wf.model_dump(mode="json"), sort_keys=False))
+    mission_path.write_text(yaml.safe_dump(mission.model_dump(mode="json", exclude_none=True), sort_keys=False))
+    return world_path, mission_path
+
+
+def _rnav_fly(tmp: Path, world: Path, mission: Path, port: int, params: str) -> subprocess.Popen[bytes]:
+    """``rnav fly`` in its own process against the mock autopilot on ``port``."""
+    cfg = tmp / "cfg.yaml"
+    cfg.write_text(
+        "drivers: {flight_controller: mavsdk, camera: mock, "
+        f"mavsdk: {{address: 'udpin://127.0.0.1:{port}'}}}}\n"
+        "perception: {depth_net: {backend: simulated}}\n"
+        f"autopilot: {{params: {params}}}\n"
+    )
+    return subprocess.Popen(
+        [
+            *(sys.executable, "-m", "app", "fly", "--mission", str(mission), "--config", str(cfg)),
+            *("--camera", "mock", "--world", str(world), "--out", str(tmp / "f")),
+            *("-q", "--no-report"),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=(tmp / "fly.err").open("w"),  # a file: a pipe nobody reads would block rnav
+    )
+
+
+def _signal_in_offboard(proc: subprocess.Popen[bytes], truth_path: Path, sig: str) -> tuple[int, float] | None:
+    """Signal ``proc`` 2 s after the autopilot entered offboard; (exit code, the signal's Unix
+    time), or None when rnav ended before offboard."""
+    from app.fly import read_truth
+
+    t_end = time.monotonic() + 90
+    while time.monotonic() < t_end and proc.poll() is None:
+        time.sleep(0.1)
+        if truth_path.exists() and any(m == "offboard" for _t, m in read_truth(truth_path)["modes"]):
+            break
+    if proc.poll() is not None:
+        return None
+    time.sleep(2.0)
+    t_sig_unix = time.time()
+    proc.send_signal(signal.SIGKILL if sig == "sigkill" else signal.SIGTERM)
+    try:
+        rc = proc.wait(20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        rc = -999
+    return rc, t_sig_unix
+
+
+def fly_process_fault(name: str, seed: int) -> dict[str, Any]:
+    """``rnav fly`` against ``rnav mock-px4`` (real time); SIGKILL or SIGTERM 2 s into offboard."""
+    from app.fly import mock_px4_process, read_truth
+
+    sig = "sigterm" if name == "sigterm" else "sigkill"
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="rnav-fault-") as tmp_s:
         tmp = Path(tmp_s)
-        world_path = tmp / "world.yaml"
-        world_path.write_text(yaml.safe_dump(wf.model_dump(mode="json"), sort_keys=False))
-        mission_path = tmp / "mission.yaml"
-        mission_path.write_text(yaml.safe_dump(mission.model_dump(mode="json", exclude_none=True), sort_keys=False))
+        world_path, mission_path = _inputs(tmp, seed)
         with mock_px4_process(tmp, world=str(world_path), seed=seed) as (port, truth_path):
-            cfg = tmp / "cfg.yaml"
-            cfg.write_text(
-                "drivers: {flight_controller: mavsdk, camera: mock, "
-                f"mavsdk: {{address: 'udpin://127.0.0.1:{port}'}}}}\n"
-                "perception: {depth_net: {backend: simulated}}\n"
-                f"autopilot: {{params: {params}}}\n"
-            )
-            proc = subprocess.Popen(
-                [
-                    *(sys.executable, "-m", "app", "fly", "--mission", str(mission_path), "--config", str(cfg)),
-                    *("--camera", "mock", "--world", str(world_path), "--out", str(tmp / "f")),
-                    *("-q", "--no-report"),
-                ],
-                stdout=subprocess.DEVNULL,
-                stderr=(tmp / "fly.err").open("w"),  # a file: a pipe nobody reads would block rnav
-            )
-            t_end = time.monotonic() + 90
-            while time.monotonic() < t_end and proc.poll() is None:
-                time.sleep(0.1)
-                if truth_path.exists() and any(m == "offboard" for _t, m in read_truth(truth_path)["modes"]):
-                    break
-            if proc.poll() is not None:
+            params = "ignore" if name == "sigkill_px4_default" else "set"
+            proc = _rnav_fly(tmp, world_path, mission_path, port, params)
+            ended = _signal_in_offboard(proc, truth_path, sig)
+            if ended is None:
                 err = (tmp / "fly.err").read_text()[-300:]
                 return {"fault": name, "seed": seed, "crashed": True, "error": f"rnav fly ended before offboard: {err}"}
-            time.sleep(2.0)
-            t_sig_unix = time.time()
-            proc.send_signal(signal.SIGKILL if sig == "sigkill" else signal.SIGTERM)
-            try:
-                rc = proc.wait(20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                rc = -999
+            rc, t_sig_unix = ended
             time.sleep(7.0)  # the autopilot's failsafe (COM_OF_LOSS_T), its hold and landing
             truth = read_truth(truth_path)
     # The mock's clock starts at its started_unix_s: the signal's time on that clock.
@@ -290,35 +309,38 @@ def _summarise(rows: list[dict[str, Any]], reference: dict[int, dict[str, Any]])
     }
 
 
-def run(
-    json_path: str | Path | None,
-    quick: bool = False,
-    seeds: int | Sequence[int] | None = None,
-    out_dir: str | Path = "out/bench/faults",
-    processes: bool = True,
-    only: list[str] | None = None,
-) -> dict[str, Any]:
-    from tqdm import tqdm
+#: The faults of ``--quick``: one of each kind of part.
+QUICK = (
+    "none",
+    "camera_stall",
+    "depth_nan",
+    "net_raises",
+    "nmpc_fail_long",
+    "state_stale",
+    "rc_takeover",
+    "goal_in_obstacle",
+)
 
+
+def _jobs(
+    quick: bool, seeds: int | Sequence[int] | None, only: list[str] | None, processes: bool
+) -> tuple[list[tuple[str, int]], list[int]]:
+    """The (fault, seed) flights to fly, the in-process ones first; and the seeds."""
     from app.verify.faults import FAULTS
 
-    names = ["none", *FAULTS, *MISSION_FAULTS]
-    if quick:
-        names = [
-            *("none", "camera_stall", "depth_nan", "net_raises", "nmpc_fail_long", "state_stale", "rc_takeover"),
-            "goal_in_obstacle",
-        ]
+    names = list(QUICK) if quick else ["none", *FAULTS, *MISSION_FAULTS]
     if only:
         names = [n for n in names if n in only]
     seed_list = list(range(seeds or (1 if quick else 3))) if seeds is None or isinstance(seeds, int) else list(seeds)
-    n_seeds = len(seed_list)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    jobs = [(n, s) for n in names for s in seed_list]
     procs = [n for n in PROCESS_FAULTS if (n in only if only else not quick and processes)]
-    proc_jobs = [(n, s) for n in procs for s in seed_list]
-    # Resumable: flights already in faults.jsonl (same fault, seed) are not flown again.
-    log_path = out / "faults.jsonl"
+    return [(n, s) for n in [*names, *procs] for s in seed_list], seed_list
+
+
+def _fly_all(jobs: list[tuple[str, int]], log_path: Path) -> dict[str, list[dict[str, Any]]]:
+    """Fly ``jobs``, appending each result to ``log_path``; resumable: flights already in the
+    log (same fault, seed) are not flown again."""
+    from tqdm import tqdm
+
     done: dict[tuple[str, int], dict[str, Any]] = {}
     if log_path.exists():
         for line in log_path.read_text().splitlines():
@@ -327,7 +349,7 @@ def run(
                 done[(r["fault"], int(r["seed"]))] = r
     rows: dict[str, list[dict[str, Any]]] = {}
     with log_path.open("a") as f:
-        for name, seed in tqdm(jobs + proc_jobs, unit="flight", dynamic_ncols=True):
+        for name, seed in tqdm(jobs, unit="flight", dynamic_ncols=True):
             if (name, seed) in done:
                 r = done[(name, seed)]
             else:
@@ -335,17 +357,30 @@ def run(
                 f.write(json.dumps(r, default=str) + "\n")
                 f.flush()
             rows.setdefault(name, []).append(r)
-    reference = {int(r["seed"]): r for r in rows.get("none", [])}
-    faults = {name: _summarise(rs, reference) for name, rs in rows.items()}
-    bad = bad_inputs(0, 40 if quick else 150, 200 if quick else 600)
-    table_rows = [
+    return rows
+
+
+def _table(faults: dict[str, dict[str, Any]]) -> str:
+    """One line per fault: its defined response, collisions, crashes, responses, reaction times."""
+    from app.verify.faults import FAULTS
+
+    def response(name: str) -> str:
+        return (
+            FAULTS[name].response
+            if name in FAULTS
+            else (PROCESS_FAULTS | MISSION_FAULTS).get(name, "reference: no fault")
+        )
+
+    def responds(name: str) -> bool:
+        return name != "none" and (name not in FAULTS or FAULTS[name].safe)
+
+    def ms(x: float | None) -> str:
+        return "-" if x is None else f"{x:.0f}"
+
+    rows = [
         [
             name,
-            (
-                FAULTS[name].response
-                if name in FAULTS
-                else (PROCESS_FAULTS | MISSION_FAULTS).get(name, "reference: no fault")
-            )[:60],
+            response(name)[:60],
             d["flights"],
             d["collisions"],
             d["collisions_caused"] if name != "none" else "-",
@@ -354,26 +389,33 @@ def run(
             if name != "none" and (name not in FAULTS or FAULTS[name].safe)
             else "-",
             f"{d['outcome_as_defined']}/{d['flights']}",
-            "-" if d["reaction_ms_median"] is None else f"{d['reaction_ms_median']:.0f}",
-            "-" if d["reaction_ms_max"] is None else f"{d['reaction_ms_max']:.0f}",
+            ms(d["reaction_ms_median"]),
+            ms(d["reaction_ms_max"]),
         ]
         for name, d in faults.items()
     ]
-    text = table(
-        table_rows,
-        [
-            "fault",
-            "defined response",
-            "flights",
-            "collisions",
-            "caused",
-            "crashes",
-            "responded",
-            "as defined",
-            "react med ms",
-            "react max ms",
-        ],
-    )
+    head = ["fault", "defined response", "flights", "collisions", "caused", "crashes", "responded", "as defined"]
+    return table(rows, [*head, "react med ms", "react max ms"])
+
+
+def run(
+    json_path: str | Path | None,
+    quick: bool = False,
+    seeds: int | Sequence[int] | None = None,
+    out_dir: str | Path = "out/bench/faults",
+    processes: bool = True,
+    only: list[str] | None = None,
+) -> dict[str, Any]:
+    """Fly every fault (``quick``: :data:`QUICK`) on ``seeds``, and the bad-input campaign; prints
+    the table, writes ``table.txt``, ``faults.jsonl`` (one line per flight) and the JSON."""
+    jobs, seed_list = _jobs(quick, seeds, only, processes)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = _fly_all(jobs, out / "faults.jsonl")
+    reference = {int(r["seed"]): r for r in rows.get("none", [])}
+    faults = {name: _summarise(rs, reference) for name, rs in rows.items()}
+    bad = bad_inputs(0, 40 if quick else 150, 200 if quick else 600)
+    text = _table(faults)
     print(text)
     print(
         f"bad inputs: {bad['tried']} tried, {bad['rejected']} rejected or ignored, {bad['crashed']} crashed, "
@@ -384,7 +426,7 @@ def run(
         "machine": machine(),
         "world": WORLD,
         "speed_m_s": SPEED_M_S,
-        "seeds": n_seeds,
+        "seeds": len(seed_list),
         "faults": faults,
         "bad_inputs": {k: bad[k] for k in ("tried", "rejected", "crashed")}
         | {k: bad[k] for k in ("accepted_invalid", "documents", "mavlink", "categories", "findings")},

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from app import __version__
+from app.records.summary import FlightSummary
 from app.verify.bench.common import machine, table, write_json
 
 WORLD_TYPES = ("forest_sparse", "forest_medium", "forest_dense", "poles", "soccer_goal", "indoor")
@@ -240,27 +241,27 @@ def fly_one(spec: FlightSpec, base_config: str = "sim") -> dict[str, Any]:
         "cause": cause,
         "collided": cause in ("ground", "obstacle"),
         "timeout": cause == "timeout",
-        "ground_contact_s": _num(s["ground_contact_s"]),
-        "min_height_m": _num(s["min_height_m"]),
-        "achieved_speed_m_s": _num(s["achieved_speed_m_s"]),
-        "risk_point_precision": _num(s["risk_point_precision"]),
-        "false_abort": bool(s["false_abort"]),
-        "min_clearance_m": _num(s["min_clearance_m"]),
-        "ground_impact_m_s": _num(s["ground_impact_m_s"]),
-        "time_to_goal_s": _num(s.get("time_to_goal_s")),
-        "cbf_negative_fraction": _num(s["cbf_negative_fraction"]),
-        "min_cbf": _num(s["min_cbf"]),
-        "solve_ms_median": _num(s["nmpc_ms"].get("median")),
-        "solve_ms_p95": _num(s["nmpc_ms"].get("p95")),
-        "solve_ms_max": _num(s["nmpc_ms"].get("max")),
-        "nmpc_failed_steps": s["nmpc_failed_steps"],
-        "max_speed_m_s": _num(s["max_speed_m_s"]),
-        "mission_state": s["mission_state"],
-        "mission_reason": s["mission_reason"],
-        "faults": s["faults"],
+        "ground_contact_s": _num(s.ground_contact_s),
+        "min_height_m": _num(s.min_height_m),
+        "achieved_speed_m_s": _num(s.achieved_speed_m_s),
+        "risk_point_precision": _num(s.risk_point_precision),
+        "false_abort": bool(s.false_abort),
+        "min_clearance_m": _num(s.min_clearance_m),
+        "ground_impact_m_s": _num(s.ground_impact_m_s),
+        "time_to_goal_s": _num(s.time_to_goal_s),
+        "cbf_negative_fraction": _num(s.cbf_negative_fraction),
+        "min_cbf": _num(s.min_cbf),
+        "solve_ms_median": _num(s.nmpc_ms.median),
+        "solve_ms_p95": _num(s.nmpc_ms.p95),
+        "solve_ms_max": _num(s.nmpc_ms.max),
+        "nmpc_failed_steps": s.nmpc_failed_steps,
+        "max_speed_m_s": _num(s.max_speed_m_s),
+        "mission_state": s.mission_state,
+        "mission_reason": s.mission_reason,
+        "faults": s.faults,
         "goal_distance_m": float(np.linalg.norm(goal[:2])),
         "obstacles": world.n_obstacles,
-        "sim_time_s": _num(s["sim_time_s"]),
+        "sim_time_s": _num(s.sim_time_s),
         "wall_s": time.perf_counter() - t0,
     }
 
@@ -272,17 +273,17 @@ def fly_one(spec: FlightSpec, base_config: str = "sim") -> dict[str, Any]:
 CAUSES = ("none", "ground", "obstacle", "false_abort", "abort", "timeout")
 
 
-def failure_cause(s: dict[str, Any]) -> str:
+def failure_cause(s: FlightSummary) -> str:
     """The flight's failure cause (one of :data:`CAUSES`) from its summary."""
-    if s["ground_impact"] or (s["ground_contact_s"] or 0.0) > 0.0:
+    if s.ground_impact or s.ground_contact_s > 0.0:
         return "ground"
-    if s["obstacle_collision"] or s["collided"]:
+    if s.obstacle_collision or s.collided:
         return "obstacle"
-    if s["reached_goal"]:
+    if s.reached_goal:
         return "none"
-    if s["false_abort"]:
+    if s.false_abort:
         return "false_abort"
-    if s["mission_state"] == "aborted" and "time_limit" not in s["faults"]:
+    if s.mission_state == "aborted" and "time_limit" not in s.faults:
         return "abort"
     return "timeout"
 
@@ -494,15 +495,32 @@ def _save(fig: Any, path: Path) -> Path:
     return path
 
 
-def plot(cs: Sequence[dict[str, Any]], results: Sequence[dict[str, Any]], out_dir: Path) -> list[Path]:
-    """success_vs_speed.png (per world type, per controller; conditions on their own panel) and
-    clearance.png (min clearance per flight, per controller and speed, nominal, all worlds)."""
-    import matplotlib
+#: Each controller's marker and its small offset in speed, so that equal rates (common: 3 seeds
+#: give 0, 1/3, 2/3, 1) do not hide each other.
+_STYLE = {
+    c: (m, (i - (len(CONTROLLERS) - 1) / 2) * 0.15) for i, (c, m) in enumerate(zip(CONTROLLERS, "osD^", strict=False))
+}
 
-    matplotlib.use("Agg")
+
+def _rate_line(ax: Any, pts: list[tuple[float, float]], ctrl: str, **kw: Any) -> None:
+    """Success rate against speed of one controller (nothing when ``pts`` is empty)."""
+    if pts:
+        marker, dx = _STYLE.get(ctrl, ("o", 0.0))
+        xs, ys = zip(*sorted(pts), strict=True)
+        ax.plot([x + dx for x in xs], ys, marker=marker, **kw)
+
+
+def _rate_axes(ax: Any, title: str) -> None:
+    ax.set_title(title)
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_xlabel("cruise speed, m/s")
+    ax.grid(alpha=0.3)
+
+
+def _plot_success(cs: Sequence[dict[str, Any]], out_png: Path) -> Path:
+    """success_vs_speed.png: per world type and controller (nominal); the conditions on their own panel."""
     import matplotlib.pyplot as plt
 
-    paths = []
     nominal = [c for c in cs if c["condition"] == "nominal"]
     worlds = [w for w in WORLD_TYPES if any(c["world_type"] == w for c in nominal)]
     conds = [c for c in cs if c["condition"] != "nominal"]
@@ -510,50 +528,33 @@ def plot(cs: Sequence[dict[str, Any]], results: Sequence[dict[str, Any]], out_di
     ncol = min(3, panels)
     nrow = math.ceil(panels / ncol)
     fig, axes = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 3.4 * nrow), squeeze=False)
-    # Controllers are drawn slightly apart in speed, with their own marker, so equal rates
-    # (common: 3 seeds give 0, 1/3, 2/3, 1) do not hide each other.
-    style = {
-        c: (m, (i - (len(CONTROLLERS) - 1) / 2) * 0.15)
-        for i, (c, m) in enumerate(zip(CONTROLLERS, "osD^", strict=False))
-    }
     for ax, w in zip(axes.flat, worlds, strict=False):
         for ctrl in CONTROLLERS:
-            pts = sorted(
+            pts = [
                 (c["speed_m_s"], c["success_rate"]) for c in nominal if c["world_type"] == w and c["controller"] == ctrl
-            )
-            if pts:
-                marker, dx = style.get(ctrl, ("o", 0.0))
-                xs, ys = zip(*pts, strict=True)
-                ax.plot([x + dx for x in xs], ys, marker=marker, label=ctrl)
-        ax.set_title(w)
-        ax.set_ylim(-0.05, 1.05)
-        ax.set_xlabel("cruise speed, m/s")
+            ]
+            _rate_line(ax, pts, ctrl, label=ctrl)
+        _rate_axes(ax, w)
         ax.set_ylabel("success rate")
-        ax.grid(alpha=0.3)
     if conds:
         ax = axes.flat[len(worlds)]
-        cond_worlds = {x["world_type"] for x in conds}
         for ctrl, cond in sorted({(c["controller"], c["condition"]) for c in conds}):
-            pts = sorted(
-                (c["speed_m_s"], c["success_rate"])
-                for c in conds
-                if c["controller"] == ctrl and c["condition"] == cond and c["world_type"] in cond_worlds
-            )
-            if pts:
-                marker, dx = style.get(ctrl, ("o", 0.0))
-                xs, ys = zip(*pts, strict=True)
-                ls = "--" if cond == "wind_mass" else ":"
-                ax.plot([x + dx for x in xs], ys, marker=marker, linestyle=ls, label=f"{ctrl} {cond}")
-        ax.set_title("conditions (" + ", ".join(sorted({c["world_type"] for c in conds})) + ")")
-        ax.set_ylim(-0.05, 1.05)
-        ax.set_xlabel("cruise speed, m/s")
-        ax.grid(alpha=0.3)
+            pts = [
+                (c["speed_m_s"], c["success_rate"]) for c in conds if c["controller"] == ctrl and c["condition"] == cond
+            ]
+            _rate_line(ax, pts, ctrl, linestyle="--" if cond == "wind_mass" else ":", label=f"{ctrl} {cond}")
+        _rate_axes(ax, "conditions (" + ", ".join(sorted({c["world_type"] for c in conds})) + ")")
         ax.legend(fontsize=7)
     for ax in list(axes.flat)[panels:]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=8)
     fig.suptitle("rnav bench flights: success (goal reached, no obstacle or ground contact)")
-    paths.append(_save(fig, out_dir / "success_vs_speed.png"))
+    return _save(fig, out_png)
+
+
+def _plot_clearance(results: Sequence[dict[str, Any]], out_png: Path) -> Path:
+    """clearance.png: min clearance per flight, per controller and speed (nominal, all worlds)."""
+    import matplotlib.pyplot as plt
 
     speeds = sorted({r["speed_m_s"] for r in results})
     fig, axes = plt.subplots(1, len(speeds), figsize=(3.2 * len(speeds), 3.6), squeeze=False, sharey=True)
@@ -578,8 +579,15 @@ def plot(cs: Sequence[dict[str, Any]], results: Sequence[dict[str, Any]], out_di
         ax.tick_params(axis="x", labelsize=7)
     axes.flat[0].set_ylabel("min clearance per flight, m (< 0: contact)")
     fig.suptitle("clearance, nominal condition, all worlds")
-    paths.append(_save(fig, out_dir / "clearance.png"))
-    return paths
+    return _save(fig, out_png)
+
+
+def plot(cs: Sequence[dict[str, Any]], results: Sequence[dict[str, Any]], out_dir: Path) -> list[Path]:
+    """success_vs_speed.png and clearance.png (see :func:`_plot_success`, :func:`_plot_clearance`)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    return [_plot_success(cs, out_dir / "success_vs_speed.png"), _plot_clearance(results, out_dir / "clearance.png")]
 
 
 def run(

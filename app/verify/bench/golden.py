@@ -23,6 +23,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from app.records.summary import FlightSummary
+
 #: Wall-clock measurements: they differ from run to run and say nothing of the behaviour.
 WALL_COLUMNS = ("nmpc_ms",)
 
@@ -66,7 +68,7 @@ def behaviour_digest(csv_text: str) -> str:
     return hashlib.sha256(out.getvalue().encode()).hexdigest()
 
 
-def _fly_default(folder: Path) -> dict[str, Any]:
+def _fly_default(folder: Path) -> FlightSummary:
     from app.mission import load_mission
     from app.settings import load_settings
     from app.simulate import fly_simulated, save
@@ -77,7 +79,7 @@ def _fly_default(folder: Path) -> dict[str, Any]:
     return res.summary
 
 
-def _fly_bench(key: tuple[str, float, str, str, int], folder: Path) -> dict[str, Any]:
+def _fly_bench(key: tuple[str, float, str, str, int], folder: Path) -> FlightSummary:
     from app.simulate import fly_simulated, save
     from app.verify.bench.flights import FlightSpec, flight_inputs
 
@@ -88,7 +90,7 @@ def _fly_bench(key: tuple[str, float, str, str, int], folder: Path) -> dict[str,
     return res.summary
 
 
-def _fly_fault(name: str, seed: int, folder: Path) -> dict[str, Any]:
+def _fly_fault(name: str, seed: int, folder: Path) -> FlightSummary:
     from app.simulate import fly_simulated, save
     from app.verify.bench.faults import fault_scenario
     from app.verify.faults import injector
@@ -129,9 +131,9 @@ def run(out: Path, check: Path | None = None, only: int | None = None) -> int:
         manifest[name] = {
             "digest": behaviour_digest((folder / "flight.csv").read_text()),
             "rows": sum(1 for _ in (folder / "flight.csv").open()) - 1,
-            "mission_state": summary["mission_state"],
-            "reached_goal": bool(summary["reached_goal"]),
-            "min_clearance_m": summary["min_clearance_m"],
+            "mission_state": summary.mission_state,
+            "reached_goal": bool(summary.reached_goal),
+            "min_clearance_m": summary.min_clearance_m,
         }
     out.mkdir(parents=True, exist_ok=True)
     (out / "golden.json").write_text(json.dumps(manifest, indent=1) + "\n")
