@@ -57,6 +57,11 @@ class AutopilotConfig:
     rtl_alt_m: float = 5.0
     rtl_speed_m_s: float = 5.0
     hover_thrust_norm: float | None = None  # None: m g / (4 T_max)
+    #: the motors' true thrust per offboard command / the nominal (what MPC_THR_HOVER implies),
+    #: and its fall per minute armed (battery sag); the autopilot's own modes compensate (PX4's
+    #: hover-thrust estimator), offboard thrust commands do not
+    thrust_scale: float = 1.0
+    battery_sag_per_min: float = 0.0
     mode_after_disarm: str = "hold"  # hold | previous
     takeoff_speed_m_s: float = 1.5
     land_speed_m_s: float = 0.7
@@ -109,6 +114,7 @@ class SimAutopilot:
         self.plant.t_s = t0_s
         self.mode = FlightMode.HOLD
         self.armed = False
+        self._armed_t = 0.0
         self.events: list[Event] = []
         self.off = _Offboard()
         self._hold_pos = plant.x[0:3].copy()
@@ -152,12 +158,19 @@ class SimAutopilot:
         p = self.plant.params
         return p.mass_kg * GRAVITY_M_S2 / (4.0 * p.motor_thrust_max_N)
 
+    @property
+    def thrust_scale(self) -> float:
+        """The offboard thrust's true scale now (:attr:`AutopilotConfig.thrust_scale`, less the sag)."""
+        minutes = (self.t_s - self._armed_t) / 60.0 if self.armed else 0.0
+        return self.cfg.thrust_scale * max(1.0 - self.cfg.battery_sag_per_min * minutes, 0.5)
+
     def _thrust_N(self, thrust_norm: float) -> float:
-        """Collective thrust (N) for a normalised offboard thrust: linear through the hover point."""
+        """Collective thrust (N) for a normalised offboard thrust: linear through the hover point,
+        times the true thrust scale."""
         t_max = 4.0 * self.plant.params.motor_thrust_max_N
         if self.cfg.hover_thrust_norm is None:
-            return thrust_norm * t_max
-        return min(thrust_norm / self.cfg.hover_thrust_norm * self._weight, t_max)
+            return min(thrust_norm * t_max * self.thrust_scale, t_max)
+        return min(thrust_norm / self.cfg.hover_thrust_norm * self._weight * self.thrust_scale, t_max)
 
     def state(self) -> VehicleState:
         return VehicleState.from_vector(self.t_s, self.plant.x)
@@ -193,6 +206,7 @@ class SimAutopilot:
             return CommandResult.DENIED
         self.armed = True
         self.plant.armed = True
+        self._armed_t = t_s
         self._home = self.plant.x[0:3].copy()
         self._ground_since = None
         self._set_mode(FlightMode.HOLD)
@@ -381,7 +395,7 @@ class SimAutopilot:
             return
         if offboard and self.off.kind == "motors":
             self.plant.mode = MODE_MOTORS
-            self.plant.motor_cmd_N[:] = self.off.motors_norm * self.plant.params.motor_thrust_max_N
+            self.plant.motor_cmd_N[:] = self.off.motors_norm * self.plant.params.motor_thrust_max_N * self.thrust_scale
             self._thrust_sp_N = float(self.plant.motor_cmd_N.sum())
             return
         if offboard and self.off.kind == "attitude":

@@ -259,11 +259,11 @@ class MockPx4:
 
     # ------------------------------------------------------------------ sending
     def estimate(self) -> np.ndarray:
-        """The state as this autopilot reports it (13,): the truth with PX4's height error
-        (offset + random walk + white noise, NED down, m)."""
-        x = self.sim.plant.x.copy()
-        sigma, walk, t_last = self._height_walk
+        """The state as this autopilot reports it (13,): the simulation's estimate (``sim.estimate``,
+        the truth when ideal) with PX4's height error (offset + random walk + white noise, NED down, m)."""
         now = self.now()
+        x = self.sim.estimator.estimate(now, self.sim.plant.x.copy())
+        sigma, walk, t_last = self._height_walk
         walk += sigma * math.sqrt(max(now - t_last, 0.0)) * float(self._rng.standard_normal())
         self._height_walk = (sigma, walk, now)
         x[2] += -self._height_offset_m + walk + self._height_noise_m * float(self._rng.standard_normal())

@@ -15,10 +15,11 @@ import numpy as np
 from app.core.geometry import quat_to_rot
 from app.core.types import CameraIntrinsics, FloatArray, RgbdFrame, VehicleState
 from sitl.autopilot import AutopilotConfig, SimAutopilot
+from sitl.estimate import EstimateModel
 from sitl.physics import Plant, WindModel
 from sitl.render import Renderer
 from sitl.sensor import D435iModel, SimulatedDepthNet
-from sitl.settings import SimSpec
+from sitl.settings import SimSpec, plant_params, realized
 from sitl.world import World
 
 
@@ -70,7 +71,8 @@ class Simulation:
     def __init__(self, spec: SimSpec, world: World, seed: int = 0) -> None:
         self.spec = spec
         self.world = world
-        sim = spec.sim
+        #: the settings this flight simulates (``sim.realism`` drawn for ``seed``)
+        self.settings = sim = realized(spec.sim, seed)
         self.rng = np.random.default_rng(seed)
         wind = None
         if sim.wind_gust_std_m_s > 0 or any(sim.wind_mean_m_s):
@@ -81,7 +83,7 @@ class Simulation:
                 np.random.default_rng(seed + 1),
             )
         self.plant = Plant(
-            spec.plant,
+            plant_params(spec.vehicle, sim),
             sim.physics_rate_hz,
             sim.motor_time_constant_s,
             rate_gains_1_s=sim.rate_bandwidth_1_s,
@@ -89,7 +91,12 @@ class Simulation:
         )
         self.autopilot = SimAutopilot(
             self.plant,
-            AutopilotConfig(offboard_loss_timeout_s=sim.offboard_loss_timeout_s, setpoint_delay_s=sim.setpoint_delay_s),
+            AutopilotConfig(
+                offboard_loss_timeout_s=sim.offboard_loss_timeout_s,
+                setpoint_delay_s=sim.setpoint_delay_s,
+                thrust_scale=sim.thrust_scale,
+                battery_sag_per_min=sim.battery_sag_per_min,
+            ),
         )
         self.intrinsics: CameraIntrinsics = spec.intrinsics
         self.extrinsics = spec.extrinsics
@@ -97,7 +104,9 @@ class Simulation:
         self.sensor = D435iModel(sim.artifacts, np.random.default_rng(seed + 2))
         self.depth_net = SimulatedDepthNet(sim.depth_net, np.random.default_rng(seed + 3))
         self.collisions = CollisionMonitor(world, spec.body_radius_m, sim.ground_impact_limit_m_s)
-        self._noise_rng = np.random.default_rng(seed + 4)
+        self.estimator = EstimateModel(sim.estimate, np.random.default_rng(seed + 4))
+        #: the camera link's jitter and drops (:class:`drivers.mock.camera.MockCamera`)
+        self.camera_rng = np.random.default_rng(seed + 5)
         self.frames_rendered = 0
         self.render_ms: list[float] = []
 
@@ -122,13 +131,11 @@ class Simulation:
         return self.autopilot.state()
 
     def estimate(self, t_s: float) -> VehicleState:
-        """The autopilot's state estimate at ``t_s``: the truth plus configured noise."""
+        """The autopilot's state estimate delivered at ``t_s`` (:class:`sitl.estimate.EstimateModel`:
+        the truth, or late, noisy and biased as ``sim.estimate`` says); stamped ``t_s``, as a
+        receiver stamps it (the lag is not known to rnav)."""
         self.advance_to(t_s)
-        x = self.plant.x.copy()
-        s = self.spec.sim.state_noise_pos_m
-        if s > 0:
-            x[0:3] += s * self._noise_rng.standard_normal(3)
-        return VehicleState.from_vector(t_s, x)
+        return VehicleState.from_vector(t_s, self.estimator.estimate(t_s, self.plant.x.copy()))
 
     def camera_pose(self) -> tuple[FloatArray, FloatArray]:
         """(p_world_cam, R_world_cam) of the camera now."""

@@ -56,15 +56,26 @@ class MockCamera(_SlotCamera):
     sim : the simulation (shared with the mock drone).
     clock : the runtime's clock.
     rate_hz : frame rate, Hz.
-    latency_s : exposure-to-delivery delay, s.
+    latency_s : exposure-to-delivery delay, s; ``jitter_s``: uniform 0..jitter_s added per frame.
+    drop_fraction : frames lost on the link (rendered, never delivered).
     """
 
     task_name = "mock-camera"
 
-    def __init__(self, sim: Simulation, clock: Clock, rate_hz: float = 60.0, latency_s: float = 0.01) -> None:
+    def __init__(
+        self,
+        sim: Simulation,
+        clock: Clock,
+        rate_hz: float = 60.0,
+        latency_s: float = 0.01,
+        jitter_s: float = 0.0,
+        drop_fraction: float = 0.0,
+    ) -> None:
         super().__init__(clock, 1.0 / rate_hz)
         self.sim = sim
-        self.latency_s = latency_s
+        self.latency_s, self.jitter_s, self.drop_fraction = latency_s, jitter_s, drop_fraction
+        self.dropped = 0
+        self._last_at = -float("inf")
         # Fault hooks: frames stop (paused) or are held back and released together (burst).
         self.paused = False
         self.extra_delay_s = 0.0
@@ -85,7 +96,15 @@ class MockCamera(_SlotCamera):
             frame = self.sim.capture(t_next, self._seq)
             if self.transform is not None:
                 frame = self.transform(frame)
-            delay = self.latency_s + self.extra_delay_s
+            if self.drop_fraction > 0 and self.sim.camera_rng.random() < self.drop_fraction:
+                self.dropped += 1  # lost on the link: rnav never sees it
+                continue
+            jitter = self.jitter_s * self.sim.camera_rng.random() if self.jitter_s > 0 else 0.0
+            delay = self.latency_s + jitter + self.extra_delay_s
+            now = self.clock.now()
+            if now + delay < self._last_at:  # in order, as a camera's link delivers
+                delay = self._last_at - now
+            self._last_at = now + delay
             if delay > 0:
                 asyncio.get_running_loop().call_later(delay, self._slot.put, frame)
             else:

@@ -55,6 +55,36 @@ def test_mock_camera_contract() -> None:
     _check(run(main, lockstep=True), 60.0)
 
 
+def test_mock_camera_latency_jitter_and_drops() -> None:
+    """Frames keep their exposure stamps and arrive 40-50 ms later; a fifth of them never arrive."""
+    from drivers.mock.camera import MockCamera
+    from sitl.sim import Simulation
+    from sitl.world import load_world
+
+    s = load_settings("sim")
+
+    async def main(clock: Clock) -> tuple[list, int]:
+        sim = Simulation(s.sim_spec(), load_world("forest"), 0)
+        sim.plant.x[2] = -1.5
+        cam = MockCamera(sim, clock, 60.0, latency_s=0.04, jitter_s=0.01, drop_fraction=0.2)
+        await cam.start()
+        got, seq = [], 0
+        while len(got) < 60:
+            f = await cam.wait_frame(seq, timeout_s=1.0)
+            assert f is not None
+            seq = f.seq
+            got.append((f.seq, f.t_s, clock.now()))
+        await cam.stop()
+        return got, cam.dropped
+
+    got, dropped = run(main, lockstep=True)
+    ages = np.array([t_recv - t for _, t, t_recv in got])
+    assert ages.min() >= 0.04 - 1e-9 and ages.max() <= 0.05 + 1e-9 and ages.std() > 1e-3
+    seqs = np.array([q for q, _, _ in got])
+    lost = int(seqs[-1] - seqs[0] + 1 - len(seqs))
+    assert dropped >= lost > 5  # about a fifth of ~75 frames
+
+
 def test_pose_camera_renders_at_the_reported_pose() -> None:
     from drivers.mock.camera import PoseCamera
     from sitl.world import load_world
