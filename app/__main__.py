@@ -39,7 +39,8 @@ def _print_summary(s: FlightSummary, folder: Path) -> None:
         if on_ground > 0
         else ("reached the goal" if s.reached_goal else "did NOT reach the goal")
     )
-    print(f"\n{s.world} / {s.mission} at {s.cruise_speed_m_s:g} m/s, seed {s.seed}: {verdict}")
+    how = f", {s.realism}" if s.realism else ""
+    print(f"\n{s.world} / {s.mission} at {s.cruise_speed_m_s:g} m/s, seed {s.seed}{how}: {verdict}")
     print(f"  mission end      {s.mission_state} {s.mission_reason}".rstrip())
     print(f"  min clearance    {f(s.min_clearance_m)} m (body sphere to obstacle surfaces, ground truth)")
     print(f"  min CBF h        {f(s.min_cbf)} m^2")
@@ -107,6 +108,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from sitl.world import load_world
 
     settings = load_settings(args.config)
+    if "realism" not in settings.sim.model_fields_set:  # the file's own choice stands
+        settings = settings.with_overrides({"sim": {"realism": "ideal" if args.ideal else "realistic"}})
     mission = load_mission(args.mission)
     if args.speed is not None:
         if not 0 < args.speed <= 15:
@@ -124,7 +127,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
         folder = Path(args.out) / run_name
         summary = fly_against_mock_px4(
-            settings, mission, args.world, folder, seed=args.seed, config=args.config, mission_label=label_mission
+            settings, mission, args.world, folder, seed=args.seed, mission_label=label_mission
         )
         if not args.no_report:
             report_folder(folder)
@@ -390,7 +393,15 @@ def _add_sim_parser(sub: Any) -> None:
     )
     s.add_argument("--mission", default="default", help="mission file or name in config/missions")
     s.add_argument("--config", default="sim", help="settings file or profile name in config/ (default: sim)")
-    s.add_argument("--seed", type=int, default=0, help="sensor noise, network distortion and wind")
+    s.add_argument(
+        "--seed", type=int, default=0, help="sensor noise, network distortion, wind and the realistic errors' draw"
+    )
+    s.add_argument(
+        "--ideal",
+        action="store_true",
+        help="the ideal simulator: the true state, a prompt camera, the plant as modelled (default: realistic, "
+        "sim.realism; a settings file that sets sim.realism decides)",
+    )
     s.add_argument("--world-seed", type=int, default=None, help="replace the forest generators' seed")
     s.add_argument("--out", default="out", help="parent folder of the run folder (default: out)")
     s.add_argument("--run-name", default=None, help="name of the run folder (default: time-world-speed-seed)")

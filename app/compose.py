@@ -87,7 +87,14 @@ def _simulated(settings: Settings, clock: Clock, world: Any, seed: int, net: Dep
     body_r = sim.collisions.body_radius_m
     return Parts(
         MockDrone(sim, clock, settings.sim.telemetry_rate_hz),
-        MockCamera(sim, clock, settings.camera.rate_hz),
+        MockCamera(
+            sim,
+            clock,
+            settings.camera.rate_hz,
+            sim.settings.camera_latency_s,
+            sim.settings.camera_jitter_s,
+            sim.settings.camera_drop_fraction,
+        ),
         net if net is not None else build_net(settings, sim.depth_net),
         sim,
         truth=sim.truth,

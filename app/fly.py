@@ -31,6 +31,8 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from app.compose import build, build_net, flight_meta, flight_summary
 from app.flight.runtime import Outcome, Progress, Runtime
 from app.mission import Mission
@@ -249,17 +251,19 @@ def fly_against_mock_px4(
     world: str,
     out_dir: Path,
     seed: int = 0,
-    config: str = "sim",
     progress: Callable[[Progress], None] | None = None,
     mission_label: str = "",
     port: int | None = None,
     setup: Callable[[Runtime, FlightController, RgbdCamera, Clock], Any] | None = None,
 ) -> FlightSummary:
-    """``rnav sim --autopilot mavlink``: rnav through MAVSDK against ``rnav mock-px4`` in another process."""
+    """``rnav sim --autopilot mavlink``: rnav through MAVSDK against ``rnav mock-px4`` in another
+    process, which simulates what ``settings`` say (written to ``out_dir/mock_px4_settings.yaml``)."""
     port = port or free_udp_port()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     truth_path = out_dir / "mock_px4_truth.json"
+    config = out_dir / "mock_px4_settings.yaml"
+    config.write_text(yaml.safe_dump(settings.model_dump(mode="json", exclude_unset=True), sort_keys=False))
     s = settings.with_overrides(
         {
             "drivers": {
@@ -277,7 +281,7 @@ def fly_against_mock_px4(
         "--world",
         world,
         "--config",
-        config,
+        str(config),
         "--seed",
         str(seed),
         "--target",

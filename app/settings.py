@@ -26,7 +26,7 @@ from app.core.perception.ttc import SelectorConfig
 from app.core.types import CameraExtrinsics, CameraIntrinsics
 from app.core.yamlio import StrictModel, read_yaml_file, validate_document
 from app.core.yamlio import resolve_profile as yamlio_resolve_profile
-from sitl.settings import SimSettings, SimSpec
+from sitl.settings import SimSettings, SimSpec, plant_params
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO_ROOT / "config"
@@ -61,6 +61,23 @@ def derive(config: type[T], *sources: BaseModel, **given: Any) -> T:
 def _gives(settings: BaseModel, name: str) -> bool:
     """Whether ``settings`` has a field or a derived value (a property) called ``name``."""
     return name in type(settings).model_fields or isinstance(getattr(type(settings), name, None), property)
+
+
+class HoverEstimateSettings(StrictModel):
+    """The online hover-thrust estimate (:mod:`app.core.control.hover`): the autopilot's
+    MPC_THR_HOVER is where it starts, the vertical acceleration each thrust command makes
+    corrects it (a thrust-scale or mass error, the battery's sag)."""
+
+    enabled: bool = Field(True, description="estimate the hover thrust in flight; false: MPC_THR_HOVER throughout")
+    window_s: float = Field(0.1, gt=0.02, le=1, description="one measurement per window of this length, s")
+    delay_s: float = Field(
+        0.06, ge=0, le=0.3, description="from a thrust command to the thrust it makes (the link, PX4, the motors), s"
+    )
+    vel_noise_m_s: float = Field(0.03, gt=0, le=1, description="the velocity estimate's noise it assumes, m/s")
+    process_noise_1_s: float = Field(0.01, gt=0, le=1, description="the hover thrust's drift it allows, per sqrt(s)")
+    initial_std: float = Field(0.1, gt=0, le=0.5, description="uncertainty of MPC_THR_HOVER, normalised thrust")
+    gate_sigma: float = Field(3.0, gt=1, description="innovations beyond this many standard deviations are dropped")
+    bounds: tuple[float, float] = Field((0.1, 0.9), description="the estimate stays within these")
 
 
 # --------------------------------------------------------------------------- camera
@@ -225,6 +242,7 @@ class VehicleSettings(StrictModel):
         description="normalised thrust that hovers (PX4's MPC_THR_HOVER); linear thrust map through it. "
         "null = read MPC_THR_HOVER from the autopilot before arming (a pinned value that differs is reported)",
     )
+    hover_estimate: HoverEstimateSettings = HoverEstimateSettings()
     thrust_from_hover: bool = Field(
         True,
         description="the controller's full thrust follows from the hover thrust in use: 1 / hover_thrust "
@@ -575,22 +593,28 @@ class Settings(StrictModel):
         return self.vehicle.quad_params()
 
     def plant_quad(self) -> QuadParams:
-        """The simulated plant's true parameters (``vehicle`` with the simulator's drag and mass error)."""
-        return self.vehicle.quad_params(mass_scale=self.sim.plant_mass_scale, drag_coeff_1_s=self.sim.drag_coeff_1_s)
+        """The simulated plant's true parameters, ideal realism (``vehicle`` with the simulator's
+        drag and mass error: :func:`sitl.settings.plant_params`)."""
+        return plant_params(self.vehicle.quad_params(), self.sim)
 
     def sim_spec(self) -> SimSpec:
         """What the simulator needs of these settings (:class:`sitl.settings.SimSpec`)."""
         c = self.camera
         return SimSpec(
-            self.sim, self.plant_quad(), c.camera_intrinsics(), c.camera_extrinsics(), self.vehicle.body_radius_m
+            self.sim,
+            self.vehicle.quad_params(),
+            c.camera_intrinsics(),
+            c.camera_extrinsics(),
+            self.vehicle.body_radius_m,
         )
 
     def digest(self) -> str:
         return hashlib.sha256(self.model_dump_json().encode()).hexdigest()[:12]
 
     def with_overrides(self, overrides: dict[str, Any]) -> Settings:
-        """A copy with nested overrides applied and validated again."""
-        data = _deep_merge(self.model_dump(mode="json"), overrides)
+        """A copy with nested overrides applied and validated again (what was set stays set, what
+        was left to its default stays so: ``sim.realism`` draws only what no one set)."""
+        data = _deep_merge(self.model_dump(mode="json", exclude_unset=True), overrides)
         return Settings.model_validate(data)
 
 

@@ -119,6 +119,7 @@ def _summarize(
             first_collision_t_s=c.first_collision_t_s,
             min_clearance_m=c.min_clearance_m,
             ground_impact_m_s=c.ground_impact_m_s,
+            realism=sim.settings.realism,
             wall_over_sim=wall / sim_time if sim_time > 0 else None,
             render_ms=stats(sim.render_ms),
             **_truth_figures(rec, sim, world, mission, outcome, settings.vehicle.r_safe_m),

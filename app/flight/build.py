@@ -7,6 +7,7 @@ import numpy as np
 from app.core.control.baselines import CbfQpFilter
 from app.core.control.detour import DetourConfig
 from app.core.control.fallback import BrakeController, TrackingGains
+from app.core.control.hover import HoverEstimatorConfig, HoverFeed, HoverThrustEstimator
 from app.core.control.latency import predict_state
 from app.core.control.nmpc import Nmpc, NmpcConfig
 from app.core.control.quad_model import QuadParams
@@ -18,7 +19,7 @@ from app.flight.reference import Reference
 from app.flight.supervisor import Limits, MissionLimits
 from app.mission import Mission
 from app.records.events import EventSink
-from app.settings import Settings
+from app.settings import Settings, derive
 
 
 def build_controller(
@@ -123,4 +124,17 @@ def build_control_step(
         hover_thrust=hover,
         events=events,
         episodes=episodes,
+        hover_estimator=hover_estimator(s, hover),
+    )
+
+
+def hover_estimator(settings: Settings, hover: float) -> tuple[HoverThrustEstimator, HoverFeed] | None:
+    """The online hover-thrust estimate, starting at ``hover`` (None: ``vehicle.hover_estimate``
+    off, or a setpoint mode without a normalised thrust)."""
+    h = settings.vehicle.hover_estimate
+    if not h.enabled or settings.drivers.mavsdk.setpoint_mode not in ("rates", "attitude"):
+        return None
+    return (
+        HoverThrustEstimator(hover, derive(HoverEstimatorConfig, h)),
+        HoverFeed(h.window_s, h.delay_s, h.vel_noise_m_s),
     )

@@ -102,13 +102,17 @@ class Controller(Protocol):
         """One step. Never raises for a failed solve: the status says so."""
         ...
 
+    def use_hover_thrust(self, hover_thrust: float) -> None:
+        """Map thrust through ``hover_thrust`` (normalised) from the next step on (the online estimate)."""
 
-@dataclass(frozen=True)
+
+@dataclass
 class OutputMap:
     """The NMPC's plan -> the setpoint the autopilot takes (``drivers.mavsdk.setpoint_mode``).
 
-    ``hover_thrust`` maps thrust to PX4's normalised thrust; ``lookahead_s`` reads the rates
-    a little ahead along the plan (``nmpc.rate_lookahead_s``).
+    ``hover_thrust`` maps thrust to PX4's normalised thrust (the online estimate replaces it:
+    :meth:`ControlStep.use_hover_thrust`); ``lookahead_s`` reads the rates a little ahead along
+    the plan (``nmpc.rate_lookahead_s``).
     """
 
     mode: str
@@ -149,6 +153,9 @@ class NmpcController:
     def reset(self) -> None:
         self.nmpc.reset()
 
+    def use_hover_thrust(self, hover_thrust: float) -> None:
+        self.output.hover_thrust = hover_thrust
+
     def solve(self, req: ControlRequest) -> ControlResult:
         res = self.nmpc.step(req.t_plan_s, req.x_plan, req.ref, req.nu, req.points_m)
         sp = self.output(req.now_s, res) if res.ok else None
@@ -168,6 +175,9 @@ class TrackingController:
 
     def reset(self) -> None:
         pass
+
+    def use_hover_thrust(self, hover_thrust: float) -> None:
+        self.hover_thrust = hover_thrust
 
     def solve(self, req: ControlRequest) -> ControlResult:
         t0 = time.perf_counter()

@@ -100,6 +100,7 @@ class FlightSummary(_Schema):
     risk_points_total: int | None = None
     false_abort: bool | None = None
     # The mode's own.
+    realism: str | None = None  # the simulator's: ideal or realistic (sim.realism)
     wall_over_sim: float | None = None
     render_ms: Stats | None = None
     realtime: RealTime | None = None

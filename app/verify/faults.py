@@ -172,6 +172,9 @@ class FaultyController:
     def reset(self) -> None:
         self.inner.reset()
 
+    def use_hover_thrust(self, hover_thrust: float) -> None:
+        self.inner.use_hover_thrust(hover_thrust)
+
     def solve(self, req: ControlRequest) -> ControlResult:
         # A step of a time before the injection is not faulty (it may start in the control
         # lane just after the injection).

@@ -46,7 +46,11 @@ def test_settings_per_controller_and_condition() -> None:
     specs = B.Grid().specs()
     assert len({s.key for s in specs}) == len(specs)
     assert {s.condition for s in specs} == set(B.CONDITIONS)
-    assert all(s.world_type == "forest_medium" for s in specs if s.condition != "nominal")
+    assert all(s.world_type == "forest_medium" for s in specs if s.condition not in B.FULL_CONDITIONS)
+    full = {(s.world_type, s.controller) for s in specs if s.condition == "realistic"}
+    assert full == {(s.world_type, s.controller) for s in specs if s.condition == "nominal"}
+    s = B.settings_for(B.FlightSpec("poles", 3.0, "rnav", "realistic_no_hte", 0), base)
+    assert s.sim.realism == "realistic" and not s.vehicle.hover_estimate.enabled
 
 
 SPECS = [

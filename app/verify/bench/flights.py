@@ -36,7 +36,12 @@ WORLD_TYPES = ("forest_sparse", "forest_medium", "forest_dense", "poles", "socce
 FOREST_DENSITY = {"forest_sparse": 0.05, "forest_medium": 0.1, "forest_dense": 0.2}
 SPEEDS = (1.0, 3.0, 5.0, 7.0, 10.0)
 CONTROLLERS = ("rnav", "rnav_fixed_weights", "cbf_qp", "tracking")
-CONDITIONS = ("nominal", "wind_mass", "no_net")
+#: nominal: the ideal simulator; realistic: ``sim.realism: realistic`` (the estimate, the camera
+#: link, the plant's errors, wind: sitl.settings.REALISTIC, drawn per seed); realistic_no_hte: the
+#: same without rnav's hover-thrust estimate (the ablation); wind_mass, no_net as named.
+CONDITIONS = ("nominal", "realistic", "realistic_no_hte", "wind_mass", "no_net")
+#: The conditions flown for every world type and controller.
+FULL_CONDITIONS = ("nominal", "realistic")
 ALTITUDE_M = 1.5
 
 
@@ -57,8 +62,8 @@ class FlightSpec:
 
 @dataclass(frozen=True)
 class Grid:
-    """Which flights to fly. ``conditions`` other than nominal are flown on ``condition_worlds``
-    by ``condition_controllers`` only (the full product would triple the run)."""
+    """Which flights to fly. Conditions other than :data:`FULL_CONDITIONS` are flown on
+    ``condition_worlds`` by ``condition_controllers`` only (the full product would multiply the run)."""
 
     world_types: tuple[str, ...] = WORLD_TYPES
     speeds: tuple[float, ...] = SPEEDS
@@ -71,14 +76,9 @@ class Grid:
     def specs(self) -> list[FlightSpec]:
         out = []
         for cond in self.conditions:
-            worlds = (
-                self.world_types if cond == "nominal" else [w for w in self.world_types if w in self.condition_worlds]
-            )
-            ctrls = (
-                self.controllers
-                if cond == "nominal"
-                else [c for c in self.controllers if c in self.condition_controllers]
-            )
+            full = cond in FULL_CONDITIONS
+            worlds = self.world_types if full else [w for w in self.world_types if w in self.condition_worlds]
+            ctrls = self.controllers if full else [c for c in self.controllers if c in self.condition_controllers]
             for w in worlds:
                 for v in self.speeds:
                     for c in ctrls:
@@ -176,6 +176,10 @@ def settings_for(spec: FlightSpec, base: Any) -> Any:
         put("sim", "wind_mean_m_s", [0.0, 1.0, 0.0])
         # rnav's model 10 % heavier or lighter than the vehicle really is.
         put("sim", "plant_mass_scale", 1 / 1.1 if spec.seed % 2 == 0 else 1 / 0.9)
+    elif spec.condition in ("realistic", "realistic_no_hte"):
+        put("sim", "realism", "realistic")
+        if spec.condition == "realistic_no_hte":
+            over.setdefault("vehicle", {})["hover_estimate"] = {"enabled": False}
     elif spec.condition == "no_net":
         over.setdefault("perception", {})["depth_net"] = {"backend": "none"}
     elif spec.condition != "nominal":
