@@ -11,13 +11,16 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from app import __version__
 from app.core.perception.depth_net import DepthNetError
 from app.core.yamlio import FieldError, InputError
 from app.records.summary import FlightSummary
 from drivers.base import CameraError, FlightControllerError
+
+if TYPE_CHECKING:
+    from app.settings import Settings
 
 log = logging.getLogger("rnav")
 
@@ -101,15 +104,21 @@ def _link_latest(out: Path, run_name: str) -> None:
         pass
 
 
+def with_realism(settings: Settings, ideal: bool) -> Settings:
+    """``rnav sim``'s simulator: realistic unless ``--ideal``; a settings file that sets
+    ``sim.realism`` decides itself."""
+    if "realism" in settings.sim.model_fields_set:
+        return settings
+    return settings.with_overrides({"sim": {"realism": "ideal" if ideal else "realistic"}})
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     from app.mission import load_mission
     from app.settings import load_settings
     from app.simulate import fly_simulated, save
     from sitl.world import load_world
 
-    settings = load_settings(args.config)
-    if "realism" not in settings.sim.model_fields_set:  # the file's own choice stands
-        settings = settings.with_overrides({"sim": {"realism": "ideal" if args.ideal else "realistic"}})
+    settings = with_realism(load_settings(args.config), args.ideal)
     mission = load_mission(args.mission)
     if args.speed is not None:
         if not 0 < args.speed <= 15:

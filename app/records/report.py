@@ -142,6 +142,10 @@ def _height_panel(ax: Any, tt: np.ndarray, cols: dict[str, np.ndarray], meta: di
     ax.set_ylabel("height above take-off ground [m]")
     ax.set_ylim(bottom=-0.1)
     ax.legend(loc="upper right", fontsize=7)
+    if "hover_thrust" in cols and np.isfinite(cols["hover_thrust"]).any():
+        ax2 = ax.twinx()  # the thrust mapping's hover thrust (the online estimate)
+        ax2.plot(tt, cols["hover_thrust"], lw=0.8, color="tab:gray", alpha=0.8)
+        ax2.set_ylabel("hover thrust", color="tab:gray")
 
 
 def _timing_panel(ax: Any, tt: np.ndarray, cols: dict[str, np.ndarray]) -> None:

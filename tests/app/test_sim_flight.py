@@ -103,10 +103,22 @@ def test_default_mission_from_the_command_line(tmp_path: Path, capsys: pytest.Ca
     assert rc == 0
     s = json.loads((tmp_path / "default" / "summary.json").read_text())
     assert s["world"] == "forest" and s["mission"] == "default" and s["cruise_speed_m_s"] == 3.0
+    assert s["realism"] == "realistic"  # rnav sim's default: the estimate, the camera link, the plant's errors
     assert s["reached_goal"] and not s["collided"]
     assert s["min_cbf"] >= 0.0
     assert (tmp_path / "default" / "report.png").exists()
     assert (tmp_path / "latest").resolve() == (tmp_path / "default").resolve()
+
+
+def test_rnav_sim_is_realistic_unless_told(tmp_path: Path) -> None:
+    from app.__main__ import with_realism
+    from app.settings import load_settings
+
+    assert with_realism(load_settings("sim"), ideal=False).sim.realism == "realistic"
+    assert with_realism(load_settings("sim"), ideal=True).sim.realism == "ideal"
+    f = tmp_path / "mine.yaml"
+    f.write_text("sim: {realism: ideal}\n")
+    assert with_realism(load_settings(f), ideal=False).sim.realism == "ideal"  # the file decides
 
 
 def test_cli_help_and_bad_input(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
