@@ -83,3 +83,15 @@ def test_few_long_functions() -> None:
     long, kernels = _long_functions()
     assert len(long) <= LONG_ALLOWED, "\n".join(long)
     assert len(kernels) <= 3, kernels  # condense, _render_kernel, advance_kernel
+
+
+def test_no_long_class_outside_the_core() -> None:
+    long = [
+        f"{p.relative_to(ROOT)}:{node.name} ({(node.end_lineno or 0) - node.lineno + 1})"
+        for layer in ("app", "drivers", "sitl")
+        for p in _files(layer)
+        if "app/core" not in str(p.relative_to(ROOT))
+        for node in ast.walk(ast.parse(p.read_text(), str(p)))
+        if isinstance(node, ast.ClassDef) and (node.end_lineno or 0) - node.lineno + 1 > 400
+    ]
+    assert not long, long

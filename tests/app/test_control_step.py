@@ -255,6 +255,15 @@ def test_the_step_that_starts_a_brake_already_solves_towards_the_stop_point(step
     assert ("replan" in [k for k, _ in events]) and np.linalg.norm(rep.p_ref_m - st2.p_world_m) < 0.5
 
 
+def test_no_simulator_field_reaches_the_controllers_model(settings: Settings) -> None:
+    """The simulator's mass error is the plant's (sim.plant_mass_scale), never the NMPC's: a real
+    flight with a sim profile flies rnav's vehicle settings (the named change of the redesign)."""
+    heavy = settings.with_overrides({"sim": {"plant_mass_scale": 1.2, "drag_coeff_1_s": 0.3}})
+    assert heavy.controller_quad() == settings.controller_quad()
+    assert heavy.plant_quad().mass_kg == pytest.approx(1.2 * settings.vehicle.mass_kg)
+    assert heavy.plant_quad().drag_coeff_1_s == 0.3
+
+
 def test_the_core_configs_come_whole_from_the_settings(settings: Settings) -> None:
     """The core configurations have no defaults: each field comes from a setting, a field no
     setting gives (or a name the configuration lacks) is an error, not a silent default."""
