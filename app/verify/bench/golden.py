@@ -36,6 +36,8 @@ BENCH_FLIGHTS: tuple[tuple[str, float, str, str, int], ...] = (
     ("forest_dense", 7.0, "rnav", "nominal", 3),
     ("poles", 10.0, "rnav", "nominal", 0),
     ("forest_medium", 7.0, "rnav", "wind_mass", 0),
+    ("forest_medium", 5.0, "rnav", "realistic", 1),
+    ("poles", 7.0, "cbf_qp", "realistic", 2),
     ("forest_medium", 5.0, "rnav_fixed_weights", "nominal", 0),
     ("forest_medium", 7.0, "cbf_qp", "nominal", 0),
     ("forest_dense", 7.0, "cbf_qp", "nominal", 3),
