@@ -78,6 +78,9 @@ class HoverEstimateSettings(StrictModel):
     initial_std: float = Field(0.1, gt=0, le=0.5, description="uncertainty of MPC_THR_HOVER, normalised thrust")
     gate_sigma: float = Field(3.0, gt=1, description="innovations beyond this many standard deviations are dropped")
     bounds: tuple[float, float] = Field((0.1, 0.9), description="the estimate stays within these")
+    max_change: float = Field(
+        0.3, gt=0, le=1, description="and within this fraction of MPC_THR_HOVER either way (it corrects, not replaces)"
+    )
 
 
 # --------------------------------------------------------------------------- camera

@@ -10,7 +10,7 @@ import pytest
 from app.core.control.hover import HoverEstimatorConfig, HoverFeed, HoverThrustEstimator
 from app.core.control.quad_model import GRAVITY_M_S2 as G
 
-CFG = HoverEstimatorConfig(process_noise_1_s=0.01, initial_std=0.1, gate_sigma=3.0, bounds=(0.1, 0.9))
+CFG = HoverEstimatorConfig(process_noise_1_s=0.01, initial_std=0.1, gate_sigma=3.0, bounds=(0.1, 0.9), max_change=0.3)
 
 
 def test_one_update_by_hand() -> None:
@@ -42,9 +42,14 @@ def test_outliers_are_gated_and_bounds_hold() -> None:
     assert est.hover == 0.5 and est.rejected == 1
     assert not est.update(0.01, 0.0, 0.25)  # no thrust, no information
     assert not est.update(math.nan, 0.0, 0.25)
-    wild = HoverThrustEstimator(0.5, HoverEstimatorConfig(1.0, 1.0, 100.0, (0.1, 0.9)))
-    wild.update(0.9, -9.0, 0.01)
-    assert 0.1 <= wild.hover <= 0.9
+    wild = HoverThrustEstimator(0.5, HoverEstimatorConfig(1.0, 1.0, 100.0, (0.1, 0.9), 0.3))
+    for _ in range(20):  # "the vehicle falls on full thrust": it may correct by 30 %, no more
+        wild.update(0.9, -9.0, 0.01)
+    assert wild.hover == pytest.approx(0.65)
+    wild = HoverThrustEstimator(0.5, HoverEstimatorConfig(1.0, 1.0, 100.0, (0.1, 0.9), 0.3))
+    for _ in range(20):  # "it shoots up on a tenth of the thrust"
+        wild.update(0.1, 30.0, 0.01)
+    assert wild.hover == pytest.approx(0.35)
 
 
 def test_the_feed_pairs_each_window_with_the_commands_that_made_it() -> None:

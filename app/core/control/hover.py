@@ -35,12 +35,15 @@ class HoverEstimatorConfig:
     initial_std : standard deviation of the starting value (the autopilot's MPC_THR_HOVER).
     gate_sigma : innovations larger than this many standard deviations are not fused.
     bounds : the estimate stays within (low, high).
+    max_change : and within this fraction of the starting value either way (a wrong estimate
+        scales every thrust command: it may correct MPC_THR_HOVER, not replace it).
     """
 
     process_noise_1_s: float
     initial_std: float
     gate_sigma: float
     bounds: tuple[float, float]
+    max_change: float
 
 
 class HoverThrustEstimator:
@@ -49,6 +52,10 @@ class HoverThrustEstimator:
     def __init__(self, hover_thrust: float, cfg: HoverEstimatorConfig) -> None:
         self.cfg = cfg
         self.hover = float(np.clip(hover_thrust, *cfg.bounds))
+        self.limits = (
+            max(cfg.bounds[0], self.hover * (1.0 - cfg.max_change)),
+            min(cfg.bounds[1], self.hover * (1.0 + cfg.max_change)),
+        )
         self.var = cfg.initial_std**2
         self.fused = 0
         self.rejected = 0
@@ -72,7 +79,7 @@ class HoverThrustEstimator:
             self.rejected += 1
             return False
         K = self.var * H / S
-        self.hover = float(np.clip(h + K * innovation, *self.cfg.bounds))
+        self.hover = float(np.clip(h + K * innovation, *self.limits))
         self.var = max((1.0 - K * H) * self.var, 1e-8)
         self.fused += 1
         return True
