@@ -511,7 +511,8 @@ def _rate_line(ax: Any, pts: list[tuple[float, float]], ctrl: str, **kw: Any) ->
     if pts:
         marker, dx = _STYLE.get(ctrl, ("o", 0.0))
         xs, ys = zip(*sorted(pts), strict=True)
-        ax.plot([x + dx for x in xs], ys, marker=marker, **kw)
+        color = f"C{CONTROLLERS.index(ctrl)}" if ctrl in CONTROLLERS else None
+        ax.plot([x + dx for x in xs], ys, marker=marker, color=color, **kw)
 
 
 def _rate_axes(ax: Any, title: str) -> None:
@@ -522,32 +523,33 @@ def _rate_axes(ax: Any, title: str) -> None:
 
 
 def _plot_success(cs: Sequence[dict[str, Any]], out_png: Path) -> Path:
-    """success_vs_speed.png: per world type and controller (nominal); the conditions on their own panel."""
+    """success_vs_speed.png: per world type and controller, nominal (solid) and realistic
+    (dashed); the other conditions on their own panel, per world."""
     import matplotlib.pyplot as plt
 
-    nominal = [c for c in cs if c["condition"] == "nominal"]
-    worlds = [w for w in WORLD_TYPES if any(c["world_type"] == w for c in nominal)]
-    conds = [c for c in cs if c["condition"] != "nominal"]
+    full = [c for c in cs if c["condition"] in FULL_CONDITIONS]
+    worlds = [w for w in WORLD_TYPES if any(c["world_type"] == w for c in full)]
+    conds = [c for c in cs if c["condition"] not in FULL_CONDITIONS]
     panels = len(worlds) + (1 if conds else 0)
     ncol = min(3, panels)
     nrow = math.ceil(panels / ncol)
     fig, axes = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 3.4 * nrow), squeeze=False)
     for ax, w in zip(axes.flat, worlds, strict=False):
         for ctrl in CONTROLLERS:
-            pts = [
-                (c["speed_m_s"], c["success_rate"]) for c in nominal if c["world_type"] == w and c["controller"] == ctrl
-            ]
-            _rate_line(ax, pts, ctrl, label=ctrl)
+            for cond, ls in zip(FULL_CONDITIONS, ("-", "--"), strict=True):
+                mine = [c for c in full if c["world_type"] == w and c["controller"] == ctrl and c["condition"] == cond]
+                label = ctrl if cond == "nominal" else f"{ctrl} {cond}"
+                _rate_line(ax, [(c["speed_m_s"], c["success_rate"]) for c in mine], ctrl, linestyle=ls, label=label)
         _rate_axes(ax, w)
         ax.set_ylabel("success rate")
     if conds:
         ax = axes.flat[len(worlds)]
-        for ctrl, cond in sorted({(c["controller"], c["condition"]) for c in conds}):
-            pts = [
-                (c["speed_m_s"], c["success_rate"]) for c in conds if c["controller"] == ctrl and c["condition"] == cond
-            ]
-            _rate_line(ax, pts, ctrl, linestyle="--" if cond == "wind_mass" else ":", label=f"{ctrl} {cond}")
-        _rate_axes(ax, "conditions (" + ", ".join(sorted({c["world_type"] for c in conds})) + ")")
+        for ctrl, cond, w in sorted({(c["controller"], c["condition"], c["world_type"]) for c in conds}):
+            mine = [c for c in conds if (c["controller"], c["condition"], c["world_type"]) == (ctrl, cond, w)]
+            ls = "--" if cond == "wind_mass" else ":"
+            pts = [(c["speed_m_s"], c["success_rate"]) for c in mine]
+            _rate_line(ax, pts, ctrl, linestyle=ls, label=f"{ctrl} {cond} ({w})")
+        _rate_axes(ax, "other conditions")
         ax.legend(fontsize=7)
     for ax in list(axes.flat)[panels:]:
         ax.axis("off")
