@@ -111,10 +111,15 @@ def quat_to_euler(q: FloatArray) -> tuple[float, float, float]:
     return roll, pitch, yaw
 
 
+def cos_tilt(q: FloatArray) -> float:
+    """cos of the angle between body down and world down (R_wb[2, 2] of the unit quaternion ``q``)."""
+    _w, x, y, _z = q
+    return float(1.0 - 2.0 * (x * x + y * y))
+
+
 def tilt_rad(q: FloatArray) -> float:
     """Angle between body down and world down, rad."""
-    _w, x, y, _z = q
-    return math.acos(max(-1.0, min(1.0, 1 - 2 * (x * x + y * y))))
+    return math.acos(max(-1.0, min(1.0, cos_tilt(q))))
 
 
 def camera_extrinsics(pitch_up_deg: float = 0.0, t_body_cam_m: FloatArray | None = None) -> CameraExtrinsics:

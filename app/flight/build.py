@@ -7,7 +7,7 @@ import numpy as np
 from app.core.control.baselines import CbfQpFilter
 from app.core.control.detour import DetourConfig
 from app.core.control.fallback import BrakeController, TrackingGains
-from app.core.control.hover import HoverEstimatorConfig, HoverFeed, HoverThrustEstimator
+from app.core.control.hover import HoverEstimatorConfig, HoverFeed, HoverThrustEstimator, OnlineHoverThrust
 from app.core.control.latency import predict_state
 from app.core.control.nmpc import Nmpc, NmpcConfig
 from app.core.control.quad_model import QuadParams
@@ -128,13 +128,12 @@ def build_control_step(
     )
 
 
-def hover_estimator(settings: Settings, hover: float) -> tuple[HoverThrustEstimator, HoverFeed] | None:
+def hover_estimator(settings: Settings, hover: float) -> OnlineHoverThrust | None:
     """The online hover-thrust estimate, starting at ``hover`` (None: ``vehicle.hover_estimate``
     off, or a setpoint mode without a normalised thrust)."""
     h = settings.vehicle.hover_estimate
     if not h.enabled or settings.drivers.mavsdk.setpoint_mode not in ("rates", "attitude"):
         return None
-    return (
-        HoverThrustEstimator(hover, derive(HoverEstimatorConfig, h)),
-        HoverFeed(h.window_s, h.delay_s, h.vel_noise_m_s),
+    return OnlineHoverThrust(
+        HoverThrustEstimator(hover, derive(HoverEstimatorConfig, h)), HoverFeed(h.window_s, h.delay_s, h.vel_noise_m_s)
     )

@@ -20,12 +20,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from app.core.control.fallback import BrakeController, stop_point
-from app.core.control.hover import HoverFeed, HoverThrustEstimator
+from app.core.control.hover import OnlineHoverThrust
 from app.core.control.latency import predict_state
 from app.core.control.nmpc import NmpcConfig
 from app.core.control.output import rates_input
 from app.core.control.quad_model import QuadParams
 from app.core.control.weights import sigmoid_nu
+from app.core.geometry import cos_tilt
 from app.core.perception.ttc import RiskMemory
 from app.core.types import FcStatus, FlightMode, NmpcResult, RateThrustSetpoint, Setpoint, VehicleState
 from app.flight.controllers import Controller, ControlRequest, ControlResult, OutputMap
@@ -146,7 +147,7 @@ class ControlStep:
         hover_thrust: float,
         events: EventSink,
         episodes: Episodes,
-        hover_estimator: tuple[HoverThrustEstimator, HoverFeed] | None = None,
+        hover_estimator: OnlineHoverThrust | None = None,
     ) -> None:
         self.controller, self.output, self.reference, self.memory = controller, output, reference, memory
         self.brake, self.limits, self.cfg, self.quad = brake, limits, cfg, quad
@@ -156,7 +157,6 @@ class ControlStep:
         self.hover_thrust = hover_thrust
         #: the online hover-thrust estimate and what feeds it (None: the autopilot's value throughout)
         self.hover_estimator = hover_estimator
-        self._hover_t: float | None = None
         self.events, self.episodes = events, episodes
         self.action = Action.NORMAL
         self.fail_streak = 0
@@ -181,8 +181,11 @@ class ControlStep:
                     np.linalg.norm(state.p_world_m - (prev.p_world_m + prev.v_world_m_s * (state.t_s - prev.t_s)))
                 )
             self._prev_state = state
-            if ctx.in_offboard and ctx.commanding and state.is_finite():
-                self._estimate_hover(state)
+            est = self.hover_estimator
+            if est is not None and ctx.in_offboard and ctx.commanding and state.is_finite():
+                hover = est.state(state.t_s, -float(state.v_world_m_s[2]))
+                if hover is not None:
+                    self.use_hover_thrust(hover)
         if state is None or not state.is_finite():
             return Pending(now, state, status, ctx, jump, np.zeros((0, 3)), np.full(3, math.nan), None)
         # The supervisor's decision on what is known before the solve (brake or not), so that
@@ -236,7 +239,7 @@ class ControlStep:
                 # Only near hover: in a hard manoeuvre the thrust's direction changes within the
                 # command's delay, and the measured acceleration is not the model's (a window with
                 # such a step is not fused: see HoverFeed).
-                self.hover_estimator[1].command(now, cmd.setpoint.thrust_norm * _cos_tilt(state))
+                self.hover_estimator.command(now, cmd.setpoint.thrust_norm * cos_tilt(state.q_wxyz))
         return StepReport(result, decision.action, cmd, p.points_m, p.p_ref_m, self.min_ttc_s, self.hover_thrust)
 
     def run(self, now: float, state: VehicleState | None, status: FcStatus, ctx: StepContext) -> StepReport:
@@ -252,19 +255,6 @@ class ControlStep:
         self.output.hover_thrust = hover_thrust
         self.controller.use_hover_thrust(hover_thrust)
         self.brake.hover_thrust = hover_thrust
-
-    def _estimate_hover(self, state: VehicleState) -> None:
-        """Fuse the newest window of thrust commands and vertical acceleration (if one ended)."""
-        if self.hover_estimator is None:
-            return
-        est, feed = self.hover_estimator
-        m = feed.state(state.t_s, -float(state.v_world_m_s[2]))
-        if m is None:
-            return
-        est.predict(0.0 if self._hover_t is None else state.t_s - self._hover_t)
-        self._hover_t = state.t_s
-        if est.update(*m):
-            self.use_hover_thrust(est.hover)
 
     def _inputs(
         self, now: float, state: VehicleState | None, status: FcStatus, ctx: StepContext, jump_m: float, ok: bool
@@ -361,16 +351,12 @@ class ControlStep:
         return t1, predict_state(x, state.t_s, t1, cmd_t, cmd_u, lat, self.quad, self.cfg.inputs)
 
 
-def _cos_tilt(state: VehicleState) -> float:
-    """cos of the angle between the body's thrust axis and the vertical (R_wb[2, 2])."""
-    _w, x, y, _z = state.q_wxyz
-    return float(1.0 - 2.0 * (x * x + y * y))
-
-
 #: The hover-thrust estimate learns from steps flown this close to level (cos of the tilt), and
 #: with body rates below this (rad/s).
 STEADY_COS_TILT, STEADY_RATE_RAD_S = math.cos(math.radians(20.0)), 0.5
 
 
 def _steady(state: VehicleState) -> bool:
-    return _cos_tilt(state) > STEADY_COS_TILT and float(np.linalg.norm(state.omega_body_rad_s)) < STEADY_RATE_RAD_S
+    return (
+        cos_tilt(state.q_wxyz) > STEADY_COS_TILT and float(np.linalg.norm(state.omega_body_rad_s)) < STEADY_RATE_RAD_S
+    )

@@ -100,10 +100,6 @@ class HoverFeed:
         self._cmd: collections.deque[tuple[float, float]] = collections.deque(maxlen=2048)
         self._start: tuple[float, float] | None = None  # (t, v_up) at the window's start
 
-    def reset(self) -> None:
-        self._cmd.clear()
-        self._start = None
-
     def command(self, t_s: float, thrust_z: float) -> None:
         """A thrust command was sent at ``t_s`` (its vertical part, normalised)."""
         self._cmd.append((t_s, thrust_z))
@@ -119,11 +115,33 @@ class HoverFeed:
             return None
         self._start = (t_s, v_up_m_s)
         a, b = t0 - self.delay_s, t_s - self.delay_s
-        ts = [t for t, _ in self._cmd if a - self.window_s <= t < b]
-        cmds = [u for t, u in self._cmd if a <= t < b]
+        window = [(t, u) for t, u in self._cmd if a - self.window_s <= t < b]
+        ts = [t for t, _ in window]
+        cmds = [u for t, u in window if t >= a]
         if len(cmds) < 3 or not ts or ts[0] > a or max(np.diff([*ts, b])) > 0.25 * self.window_s:
             return None  # the window is not covered by commands (the autopilot flew, or a gap)
         dt = t_s - t0
         accel = (v_up_m_s - v0) / dt
         var = 2.0 * (self.vel_noise_m_s / dt) ** 2 + 0.05**2  # the velocity noise at both ends, the model's
         return float(np.mean(cmds)), accel, var
+
+
+class OnlineHoverThrust:
+    """The estimate and its feed as a flight uses them: :meth:`command` for each thrust command
+    sent, :meth:`state` for each velocity estimate, which returns the new hover thrust when a
+    window's measurement was fused (None otherwise)."""
+
+    def __init__(self, estimator: HoverThrustEstimator, feed: HoverFeed) -> None:
+        self.estimator, self.feed = estimator, feed
+        self._t_s: float | None = None  # the last measurement's time
+
+    def command(self, t_s: float, thrust_z: float) -> None:
+        self.feed.command(t_s, thrust_z)
+
+    def state(self, t_s: float, v_up_m_s: float) -> float | None:
+        m = self.feed.state(t_s, v_up_m_s)
+        if m is None:
+            return None
+        self.estimator.predict(0.0 if self._t_s is None else t_s - self._t_s)
+        self._t_s = t_s
+        return self.estimator.hover if self.estimator.update(*m) else None
