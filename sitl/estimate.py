@@ -28,17 +28,13 @@ class EstimateModel:
     def __init__(self, cfg: EstimateSettings, rng: np.random.Generator) -> None:
         self.cfg, self.rng = cfg, rng
         self._past: collections.deque[tuple[float, FloatArray]] = collections.deque()
-        self.bias_m = np.zeros(3)
-        self.bias_m[2] = -cfg.height_bias_m * (1.0 if rng.random() < 0.5 else -1.0)  # NED: down
         self._t_last: float | None = None
-        c = cfg
-        #: all zero: the estimate is the truth (and no random numbers are drawn)
-        self.ideal = (
-            not any(
-                (c.delay_s, c.pos_noise_m, c.vel_noise_m_s, c.att_noise_rad, c.rate_noise_rad_s, c.bias_walk_m_sqrt_s)
-            )
-            and not c.height_bias_m
-        )
+        errors = (cfg.delay_s, cfg.pos_noise_m, cfg.vel_noise_m_s, cfg.att_noise_rad, cfg.rate_noise_rad_s)
+        #: every error zero: the estimate is the truth (and no random number is drawn)
+        self.ideal = not any((*errors, cfg.bias_walk_m_sqrt_s, cfg.height_bias_m))
+        self.bias_m = np.zeros(3)
+        if cfg.height_bias_m:
+            self.bias_m[2] = -cfg.height_bias_m * (1.0 if rng.random() < 0.5 else -1.0)  # NED: down
 
     def estimate(self, t_s: float, x_true: FloatArray) -> FloatArray:
         """The estimate delivered at ``t_s`` of the truth ``x_true`` (13,) at ``t_s``."""

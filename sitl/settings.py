@@ -155,21 +155,14 @@ def realized(sim: SimSettings, seed: int) -> SimSettings:
     def draw(v: Any) -> Any:
         return float(rng.uniform(*v)) if isinstance(v, tuple) else v
 
-    over: dict[str, Any] = {}
-    for name, v in REALISTIC.items():
-        if name == "estimate":
-            given = sim.estimate.model_fields_set
-            over["estimate"] = sim.estimate.model_copy(
-                update={k: draw(x) for k, x in v.items() if k not in given}  # draws in a fixed order
-            )
-        elif name == "wind_speed_m_s":
-            speed, heading = draw(v), float(rng.uniform(0.0, 2.0 * np.pi))
-            if "wind_mean_m_s" not in sim.model_fields_set:
-                over["wind_mean_m_s"] = (float(speed * np.cos(heading)), float(speed * np.sin(heading)), 0.0)
-        elif name not in sim.model_fields_set:
-            over[name] = draw(v)
-        else:
-            draw(v)  # the same stream whatever is set
+    # Every value drawn, in a fixed order, whatever the settings set: a seed's draws stay the same.
+    drawn = {n: {k: draw(x) for k, x in v.items()} if isinstance(v, dict) else draw(v) for n, v in REALISTIC.items()}
+    speed, heading = drawn.pop("wind_speed_m_s"), float(rng.uniform(0.0, 2.0 * np.pi))
+    drawn["wind_mean_m_s"] = (float(speed * np.cos(heading)), float(speed * np.sin(heading)), 0.0)
+    estimate = drawn.pop("estimate")
+    over = {k: v for k, v in drawn.items() if k not in sim.model_fields_set}
+    given = sim.estimate.model_fields_set
+    over["estimate"] = sim.estimate.model_copy(update={k: v for k, v in estimate.items() if k not in given})
     return sim.model_copy(update=over)
 
 
