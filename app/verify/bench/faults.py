@@ -27,7 +27,7 @@ import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -52,9 +52,18 @@ def goal_in_a_trunk(world: Any, goal: np.ndarray) -> np.ndarray:
     return np.array([c[i, 0], c[i, 1], goal[2]])
 
 
-def fault_scenario(name: str, seed: int) -> tuple[Any, Any, Any, Any]:
-    """(settings, mission, world, fault or None) of one flight with fault ``name`` (a
-    control-path fault, a mission fault, or ``none``) in the bench's world and seed."""
+class Scenario(NamedTuple):
+    """One flight of the fault bench: its settings, mission, world and fault (None: no fault)."""
+
+    settings: Any
+    mission: Any
+    world: Any
+    fault: Any
+
+
+def fault_scenario(name: str, seed: int) -> Scenario:
+    """The :class:`Scenario` of one flight with fault ``name`` (a control-path fault, a mission
+    fault, or ``none``) in the bench's world and seed."""
     from app.verify.bench.flights import FlightSpec, flight_inputs, mission_for
     from app.verify.faults import FAULTS
 
@@ -62,26 +71,36 @@ def fault_scenario(name: str, seed: int) -> tuple[Any, Any, Any, Any]:
     settings, mission, world, goal = flight_inputs(spec)
     if name in MISSION_FAULTS:  # unreachable without contact: within 0.3 m of a trunk's axis
         mission = mission_for(spec, goal_in_a_trunk(world, goal)).model_copy(update={"goal_radius_m": 0.3})
-    return settings, mission, world, FAULTS.get(name)
+    return Scenario(settings, mission, world, FAULTS.get(name))
+
+
+def fly_scenario(scenario: Scenario, seed: int) -> Any:
+    """The :class:`~app.simulate.SimResult` of a :func:`fault_scenario`: its fault injected,
+    ended at the first contact, in real time if the fault is a real-time one."""
+    from app.simulate import fly_simulated
+    from app.verify.faults import injector
+
+    settings, mission, world, fault = scenario
+    return fly_simulated(
+        settings,
+        mission,
+        world,
+        seed=seed,
+        faults=injector(fault) if fault is not None else None,
+        stop_on_collision=True,
+        realtime=fault.realtime if fault is not None else False,
+    )
 
 
 def fly_with_fault(name: str, seed: int) -> dict[str, Any]:
     """One flight with fault ``name`` (a control-path fault, a mission fault, or ``none``)."""
-    from app.simulate import fly_simulated
-    from app.verify.faults import injector, reaction_s
+    from app.verify.faults import reaction_s
 
-    settings, mission, world, fault = fault_scenario(name, seed)
+    scenario = fault_scenario(name, seed)
+    fault = scenario.fault
     t0 = time.perf_counter()
     try:
-        res = fly_simulated(
-            settings,
-            mission,
-            world,
-            seed=seed,
-            faults=injector(fault) if fault is not None else None,
-            stop_on_collision=True,
-            realtime=fault.realtime if fault is not None else False,
-        )
+        res = fly_scenario(scenario, seed)
     except Exception as e:  # rnav itself failed: the worst outcome, counted
         return {"fault": name, "seed": seed, "crashed": True, "error": f"{type(e).__name__}: {e}", "collided": False}
     s = res.summary

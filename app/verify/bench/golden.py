@@ -93,20 +93,12 @@ def _fly_bench(key: tuple[str, float, str, str, int], folder: Path) -> FlightSum
 
 
 def _fly_fault(name: str, seed: int, folder: Path) -> FlightSummary:
-    from app.simulate import fly_simulated, save
-    from app.verify.bench.faults import fault_scenario
-    from app.verify.faults import injector
+    from app.simulate import save
+    from app.verify.bench.faults import fault_scenario, fly_scenario
 
-    settings, mission, world, fault = fault_scenario(name, seed)
-    assert fault is None or not fault.realtime, name
-    res = fly_simulated(
-        settings,
-        mission,
-        world,
-        seed=seed,
-        faults=injector(fault) if fault is not None else None,
-        stop_on_collision=True,
-    )
+    scenario = fault_scenario(name, seed)
+    assert scenario.fault is None or not scenario.fault.realtime, name
+    res = fly_scenario(scenario, seed)
     save(res, folder, report=False)
     return res.summary
 
