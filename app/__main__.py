@@ -35,15 +35,8 @@ def _print_summary(s: FlightSummary, folder: Path) -> None:
         return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, fmt)
 
     on_ground = s.ground_contact_s
-    verdict = (
-        "COLLIDED"
-        if s.collided
-        else f"TOUCHED the ground ({on_ground:.2f} s)"
-        if on_ground > 0
-        else ("reached the goal" if s.reached_goal else "did NOT reach the goal")
-    )
     how = f", {s.realism}" if s.realism else ""
-    print(f"\n{s.world} / {s.mission} at {s.cruise_speed_m_s:g} m/s, seed {s.seed}{how}: {verdict}")
+    print(f"\n{s.world} / {s.mission} at {s.cruise_speed_m_s:g} m/s, seed {s.seed}{how}: {s.verdict()}")
     print(f"  mission end      {s.mission_state} {s.mission_reason}".rstrip())
     print(f"  min clearance    {f(s.min_clearance_m)} m (body sphere to obstacle surfaces, ground truth)")
     print(f"  min CBF h        {f(s.min_cbf)} m^2")

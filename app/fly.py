@@ -149,7 +149,7 @@ def _with_mock_truth(summary: FlightSummary, truth: dict[str, Any], seed: int) -
     and what it received."""
     collided = bool(truth.get("collided", False))
     clearance = truth.get("min_clearance_m")
-    summary = summary.model_copy(
+    return summary.model_copy(
         update={
             "collided": collided,
             "min_clearance_m": clearance if clearance is not None else math.inf,
@@ -165,7 +165,6 @@ def _with_mock_truth(summary: FlightSummary, truth: dict[str, Any], seed: int) -
             ),
         }
     )
-    return summary
 
 
 def realtime_figures(rec: FlightRecorder, outcome: Outcome, settings: Settings) -> RealTime:

@@ -164,9 +164,6 @@ class FlightRecorder:
             fields["reasons"] = tuple(fields["reasons"])
         self.events.append(Event(t_s, EventKind(kind), detail, **fields))
 
-    def events_of(self, kind: EventKind) -> list[Event]:
-        return [e for e in self.events if e.kind == kind]
-
     def column(self, name: str) -> np.ndarray:
         i = COLUMNS.index(name)
         vals = [r[i] for r in self.rows]

@@ -61,19 +61,6 @@ def _draw_world(ax: Any, world: dict[str, Any]) -> None:
         ax.add_patch(Circle((s[1], s[0]), s[3], color="steelblue", alpha=0.7, lw=0))
 
 
-def verdict(summary: FlightSummary | None) -> str:
-    """The flight in a few words: crashed, collided, touched the ground, goal reached or not."""
-    if summary is None:
-        return "no summary"
-    on_ground = summary.ground_contact_s
-    if summary.collided:
-        hit_ground = not ((summary.min_clearance_m if summary.min_clearance_m is not None else -1.0) < 0)
-        return f"CRASHED into the ground at {summary.ground_impact_m_s or 0.0:.1f} m/s" if hit_ground else "COLLIDED"
-    if on_ground > 0:
-        return f"TOUCHED the ground ({on_ground:.2f} s)"
-    return "goal reached" if summary.reached_goal else "goal NOT reached"
-
-
 def _map_panel(ax: Any, fig: Any, cols: dict[str, np.ndarray], meta: dict[str, Any], record: dict[str, Any]) -> None:
     """The top view: the world, the risk points, the reference and the path coloured by speed."""
     _draw_world(ax, meta.get("world_geometry", {}))
@@ -171,9 +158,10 @@ def render_report(
     _map_panel(ax_map, fig, cols, meta, record)
     clearance = summary.min_clearance_m if summary is not None else None
     min_cbf = summary.min_cbf if summary is not None else None
+    verdict = summary.verdict() if summary is not None else "no summary"
     ax_map.set_title(
         f"{meta.get('world', '?')} / {meta.get('mission', '?')} @ {meta.get('cruise_speed_m_s', '?')} m/s: "
-        f"{verdict(summary)}\nmin clearance {_num(clearance)} m, min h {_num(min_cbf)} m^2"
+        f"{verdict}\nmin clearance {_num(clearance)} m, min h {_num(min_cbf)} m^2"
     )
     _cbf_panel(ax_cbf, tt, cols)
     _speed_panel(fig.add_subplot(gs[1, 1], sharex=ax_cbf), tt, cols)

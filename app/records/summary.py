@@ -109,6 +109,16 @@ class FlightSummary(_Schema):
     mission_id: str | None = None
     flight_id: str | None = None
 
+    def verdict(self) -> str:
+        """The flight in a few words: crashed into the ground, collided, touched the ground,
+        reached the goal or not (the CLI's summary line and the report's title)."""
+        if self.collided:
+            hit_ground = not ((self.min_clearance_m if self.min_clearance_m is not None else -1.0) < 0)
+            return f"CRASHED into the ground at {self.ground_impact_m_s or 0.0:.1f} m/s" if hit_ground else "COLLIDED"
+        if self.ground_contact_s > 0:
+            return f"TOUCHED the ground ({self.ground_contact_s:.2f} s)"
+        return "reached the goal" if self.reached_goal else "did NOT reach the goal"
+
     @property
     def safe_success(self) -> bool:
         """Reached the goal without a contact (a flight with no truth: the goal alone)."""

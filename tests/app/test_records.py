@@ -40,7 +40,7 @@ def test_events_carry_their_fields_and_survive_the_record(tmp_path: Path) -> Non
         rec.event(4.0, "no_such_kind")  # type: ignore[arg-type]
     with pytest.raises(TypeError):
         rec.event(4.0, EventKind.FAULT, "x", severity="high")  # a field no event has
-    assert [e.kind for e in rec.events_of(EventKind.ACTION)] == [EventKind.ACTION]
+    assert [e.kind for e in rec.events if e.kind == EventKind.ACTION] == [EventKind.ACTION]
     assert rec.events[0].reasons == ("risk_points_stale",)
     rec.save(tmp_path, summarize(rec, OUTCOME))
     saved = json.loads((tmp_path / "record.json").read_text())["events"]
@@ -84,3 +84,13 @@ def test_stats_ignore_non_finite_samples() -> None:
     st = stats([1.0, 2.0, math.nan, math.inf, 3.0])
     assert (st.median, st.max) == (2.0, 3.0) and st.p95 == pytest.approx(np.percentile([1, 2, 3], 95))
     assert stats([]).median is None
+
+
+def test_the_verdict_names_the_worst_that_happened() -> None:
+    def v(**kw: object) -> str:
+        return summarize(FlightRecorder(), {**OUTCOME, **kw}).verdict()
+
+    assert v(collided=False) == "reached the goal"
+    assert v(reached_goal=False, collided=False) == "did NOT reach the goal"
+    assert v(collided=True, min_clearance_m=-0.1) == "COLLIDED"
+    assert v(collided=True, min_clearance_m=0.4, ground_impact_m_s=3.0) == "CRASHED into the ground at 3.0 m/s"
