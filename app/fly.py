@@ -261,6 +261,9 @@ def fly_against_mock_px4(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     truth_path = out_dir / "mock_px4_truth.json"
+    from app.simulate import told_the_link_delay
+
+    settings = told_the_link_delay(settings, seed)
     config = out_dir / "mock_px4_settings.yaml"
     config.write_text(yaml.safe_dump(settings.model_dump(mode="json", exclude_unset=True), sort_keys=False))
     s = settings.with_overrides(

@@ -83,6 +83,32 @@ class HoverEstimateSettings(StrictModel):
     )
 
 
+class DisturbanceEstimateSettings(StrictModel):
+    """Offset-free tracking (:mod:`app.core.control.disturbance`): what the NMPC's model lacks, a
+    constant external acceleration (wind, an attitude error) and a linear drag, from the model's
+    residual, as a parameter of the NMPC's model and of the baselines' acceleration command."""
+
+    enabled: bool = Field(True, description="estimate the disturbance in flight; false: plan without it")
+    window_s: float = Field(0.2, gt=0.02, le=1, description="one residual per window of this length, s")
+    delay_s: float = Field(
+        0.06, ge=0, le=0.3, description="from a thrust command to the thrust it makes (the link, PX4, the motors), s"
+    )
+    force_std_m_s2: float = Field(0.3, gt=0, le=5, description="prior uncertainty of each force component, m/s^2")
+    force_walk_m_s2_sqrt_s: float = Field(0.05, gt=0, le=5, description="how fast the force may change, per sqrt(s)")
+    drag_std_1_s: float = Field(0.2, gt=0, le=2, description="prior uncertainty of the drag the model lacks, 1/s")
+    drag_walk_1_s_sqrt_s: float = Field(0.01, gt=0, le=1, description="how fast the drag may change, per sqrt(s)")
+    residual_std_m_s2: float = Field(
+        0.4, gt=0, le=10, description="a window's residual noise (the velocity estimate's, the model's), m/s^2"
+    )
+    max_m_s2: float = Field(1.5, gt=0, le=5, description="the force's norm stays within this, m/s^2")
+    drag_bounds_1_s: tuple[float, float] = Field(
+        (0.0, 0.4), description="the drag the model lacks stays within these, 1/s (0: never less than the model's)"
+    )
+    vertical: bool = Field(
+        False, description="estimate the vertical force too (by default the hover-thrust estimate's job)"
+    )
+
+
 # --------------------------------------------------------------------------- camera
 class IntrinsicsSettings(StrictModel):
     """Pinhole intrinsics at the configured resolution (the real driver reads them from the device)."""
@@ -246,6 +272,16 @@ class VehicleSettings(StrictModel):
         "null = read MPC_THR_HOVER from the autopilot before arming (a pinned value that differs is reported)",
     )
     hover_estimate: HoverEstimateSettings = HoverEstimateSettings()
+    disturbance_estimate: DisturbanceEstimateSettings = DisturbanceEstimateSettings()
+    estimate_delay_s: float = Field(
+        0.0,
+        ge=0,
+        le=0.2,
+        description="how old the autopilot's state estimate is when it arrives, s (measure it on your link: "
+        "PX4's EKF2 output predictor delivers a current estimate, the link adds a few ms); frames are placed "
+        "with the state of their exposure time and the NMPC plans from the state predicted from the "
+        "estimate's own time. Unset in simulation: the simulated estimate's delay",
+    )
     thrust_from_hover: bool = Field(
         True,
         description="the controller's full thrust follows from the hover thrust in use: 1 / hover_thrust "

@@ -29,6 +29,7 @@ from app.records.summary import FlightSummary, stats
 from app.settings import Settings
 from app.verify.faults import Injector
 from drivers.clock import Clock, run
+from sitl.settings import realized
 from sitl.sim import Simulation
 from sitl.world import World
 
@@ -69,6 +70,7 @@ def fly_simulated(
     ``faults``: a fault injector (:mod:`app.verify.faults`): its faulty network and controller are
     wrapped around the real ones, and it schedules its fault.
     """
+    settings = told_the_link_delay(settings, seed)
     rec = FlightRecorder()
     wall0 = time.perf_counter()
     built: list[Parts] = []
@@ -86,6 +88,16 @@ def fly_simulated(
         settings, mission, world, seed, labels, rec, outcome, sim, time.perf_counter() - wall0, realtime
     )
     return SimResult(summary, outcome, rec, sim)
+
+
+def told_the_link_delay(settings: Settings, seed: int) -> Settings:
+    """rnav told the simulated estimate's delay (``vehicle.estimate_delay_s``), as a user measures
+    their autopilot link's once, unless the settings set it themselves (the bench's latency
+    ablation sets 0). The ideal simulator has none: nothing changes."""
+    if "estimate_delay_s" in settings.vehicle.model_fields_set:
+        return settings
+    delay = realized(settings.sim, seed).estimate.delay_s
+    return settings.with_overrides({"vehicle": {"estimate_delay_s": delay}}) if delay else settings
 
 
 def _summarize(

@@ -6,6 +6,7 @@ import numpy as np
 
 from app.core.control.baselines import CbfQpFilter
 from app.core.control.detour import DetourConfig
+from app.core.control.disturbance import DisturbanceConfig, DisturbanceEstimator
 from app.core.control.fallback import BrakeController, TrackingGains
 from app.core.control.hover import HoverEstimatorConfig, HoverFeed, HoverThrustEstimator, OnlineHoverThrust
 from app.core.control.latency import predict_state
@@ -125,7 +126,18 @@ def build_control_step(
         events=events,
         episodes=episodes,
         hover_estimator=hover_estimator(s, hover),
+        disturbance=disturbance_estimator(s, quad),
+        estimate_delay_s=s.vehicle.estimate_delay_s,
     )
+
+
+def disturbance_estimator(settings: Settings, quad: QuadParams) -> DisturbanceEstimator | None:
+    """The external-acceleration estimate on the controller's model ``quad`` (None:
+    ``vehicle.disturbance_estimate`` off, or a setpoint mode other than rates + thrust)."""
+    d = settings.vehicle.disturbance_estimate
+    if not d.enabled or settings.drivers.mavsdk.setpoint_mode != "rates":
+        return None
+    return DisturbanceEstimator(quad, derive(DisturbanceConfig, d))
 
 
 def hover_estimator(settings: Settings, hover: float) -> OnlineHoverThrust | None:

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.core.control.disturbance import NO_DISTURBANCE, Disturbance, DisturbanceEstimator
 from app.core.control.fallback import BrakeController, stop_point
 from app.core.control.hover import OnlineHoverThrust
 from app.core.control.latency import predict_state
@@ -109,6 +110,7 @@ class StepReport:
     p_ref_m: np.ndarray
     min_ttc_s: float
     hover_thrust: float  # the normalised hover thrust the thrust mapping used (the online estimate)
+    disturbance: Disturbance  # what the controller planned with beyond its model (the online estimate)
 
 
 class ControlStep:
@@ -148,6 +150,8 @@ class ControlStep:
         events: EventSink,
         episodes: Episodes,
         hover_estimator: OnlineHoverThrust | None = None,
+        disturbance: DisturbanceEstimator | None = None,
+        estimate_delay_s: float = 0.0,
     ) -> None:
         self.controller, self.output, self.reference, self.memory = controller, output, reference, memory
         self.brake, self.limits, self.cfg, self.quad = brake, limits, cfg, quad
@@ -157,6 +161,11 @@ class ControlStep:
         self.hover_thrust = hover_thrust
         #: the online hover-thrust estimate and what feeds it (None: the autopilot's value throughout)
         self.hover_estimator = hover_estimator
+        #: the external-acceleration estimate (None: the NMPC plans without one)
+        self.disturbance = disturbance
+        self.disturbance_in_use = NO_DISTURBANCE
+        #: how old a state estimate is on arrival, s (the NMPC predicts from its own time)
+        self.estimate_delay_s = estimate_delay_s
         self.events, self.episodes = events, episodes
         self.action = Action.NORMAL
         self.fail_streak = 0
@@ -186,6 +195,17 @@ class ControlStep:
                 hover = est.state(state.t_s, -float(state.v_world_m_s[2]))
                 if hover is not None:
                     self.use_hover_thrust(hover)
+            dist = self.disturbance
+            if dist is not None and ctx.in_offboard and ctx.commanding and state.is_finite() and _steady(state):
+                d = dist.state(state.t_s - self.estimate_delay_s, state.v_world_m_s, state.q_wxyz)
+                if d is not None:
+                    self.use_disturbance(d)
+            elif dist is not None:
+                # As the hover-thrust estimate: only near level, steady flight. In a hard manoeuvre
+                # (or chattering against a wall) the thrust's direction turns within the command's
+                # delay and the residual is the rate loop's lag, not a force: fused, it grew a
+                # phantom push of 0.1 m/s^2 that walked the vehicle into a wall (test_faults).
+                dist.interrupt()
         if state is None or not state.is_finite():
             return Pending(now, state, status, ctx, jump, np.zeros((0, 3)), np.full(3, math.nan), None)
         # The supervisor's decision on what is known before the solve (brake or not), so that
@@ -235,12 +255,23 @@ class ControlStep:
         if cmd.setpoint is not None and not ctx.stopping and isinstance(cmd.setpoint, RateThrustSetpoint):
             self._cmd_t.append(now)
             self._cmd_u.append(rates_input(cmd.setpoint, self.quad, self.hover_thrust))
+            if self.disturbance is not None:
+                self.disturbance.command(now, float(self._cmd_u[-1][0]))
             if self.hover_estimator is not None and state is not None and ctx.in_offboard and _steady(state):
                 # Only near hover: in a hard manoeuvre the thrust's direction changes within the
                 # command's delay, and the measured acceleration is not the model's (a window with
                 # such a step is not fused: see HoverFeed).
                 self.hover_estimator.command(now, cmd.setpoint.thrust_norm * cos_tilt(state.q_wxyz))
-        return StepReport(result, decision.action, cmd, p.points_m, p.p_ref_m, self.min_ttc_s, self.hover_thrust)
+        return StepReport(
+            result,
+            decision.action,
+            cmd,
+            p.points_m,
+            p.p_ref_m,
+            self.min_ttc_s,
+            self.hover_thrust,
+            self.disturbance_in_use,
+        )
 
     def run(self, now: float, state: VehicleState | None, status: FcStatus, ctx: StepContext) -> StepReport:
         """:meth:`prepare`, :meth:`solve`, :meth:`conclude` in one call."""
@@ -255,6 +286,12 @@ class ControlStep:
         self.output.hover_thrust = hover_thrust
         self.controller.use_hover_thrust(hover_thrust)
         self.brake.hover_thrust = hover_thrust
+
+    def use_disturbance(self, d: Disturbance) -> None:
+        """Plan with the disturbance ``d`` from now on: the controller and the latency
+        compensation alike."""
+        self.disturbance_in_use = d
+        self.controller.use_disturbance(d)
 
     def _inputs(
         self, now: float, state: VehicleState | None, status: FcStatus, ctx: StepContext, jump_m: float, ok: bool
@@ -340,15 +377,19 @@ class ControlStep:
 
     def _planning_state(self, now: float, state: VehicleState, in_offboard: bool) -> tuple[float, np.ndarray]:
         """(time, state (13,)) the NMPC plans from: with ``vehicle.setpoint_latency_s`` and the
-        rates model sending rates, the estimate predicted to when this step's setpoint takes
-        effect (its age plus the dead time), under the commands already sent; else the estimate."""
+        rates model sending rates, the estimate predicted from its own time (its arrival less
+        ``vehicle.estimate_delay_s``) to when this step's setpoint takes effect (the dead time
+        ahead), under the commands already sent and the external acceleration; else the estimate."""
         lat = self.setpoint_latency_s
         x = state.as_vector()
         if lat <= 0.0 or not self.rates_sent or not self._cmd_t or not in_offboard:
             return state.t_s, x
         t1 = now + lat
         cmd_t, cmd_u = np.fromiter(self._cmd_t, float), np.array(self._cmd_u)
-        return t1, predict_state(x, state.t_s, t1, cmd_t, cmd_u, lat, self.quad, self.cfg.inputs)
+        t0 = state.t_s - self.estimate_delay_s
+        return t1, predict_state(
+            x, t0, t1, cmd_t, cmd_u, lat, self.quad, self.cfg.inputs, disturbance=self.disturbance_in_use
+        )
 
 
 #: The hover-thrust estimate learns from steps flown this close to level (cos of the tilt), and

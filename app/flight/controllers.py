@@ -19,6 +19,7 @@ from typing import Protocol
 import numpy as np
 
 from app.core.control.baselines import CbfQpFilter
+from app.core.control.disturbance import NO_DISTURBANCE, Disturbance
 from app.core.control.fallback import TrackingGains, tracking_setpoint
 from app.core.control.nmpc import Nmpc, NmpcConfig, NmpcReference
 from app.core.control.output import attitude_thrust_setpoint, motor_setpoint, rate_thrust_setpoint
@@ -105,6 +106,10 @@ class Controller(Protocol):
     def use_hover_thrust(self, hover_thrust: float) -> None:
         """Map thrust through ``hover_thrust`` (normalised) from the next step on (the online estimate)."""
 
+    def use_disturbance(self, d: Disturbance) -> None:
+        """Plan with the disturbance ``d`` from the next step on (the online estimate,
+        :mod:`app.core.control.disturbance`)."""
+
 
 @dataclass
 class OutputMap:
@@ -156,6 +161,9 @@ class NmpcController:
     def use_hover_thrust(self, hover_thrust: float) -> None:
         self.output.hover_thrust = hover_thrust
 
+    def use_disturbance(self, d: Disturbance) -> None:
+        self.nmpc.set_disturbance(d)
+
     def solve(self, req: ControlRequest) -> ControlResult:
         res = self.nmpc.step(req.t_plan_s, req.x_plan, req.ref, req.nu, req.points_m)
         sp = self.output(req.now_s, res) if res.ok else None
@@ -172,12 +180,16 @@ class TrackingController:
         self, name: str, quad: QuadParams, hover_thrust: float, gains: TrackingGains, cbf: CbfQpFilter | None
     ) -> None:
         self.name, self.quad, self.hover_thrust, self.gains, self.cbf = name, quad, hover_thrust, gains, cbf
+        self.disturbance = NO_DISTURBANCE  # what the model lacks: the command subtracts it
 
     def reset(self) -> None:
         pass
 
     def use_hover_thrust(self, hover_thrust: float) -> None:
         self.hover_thrust = hover_thrust
+
+    def use_disturbance(self, d: Disturbance) -> None:
+        self.disturbance = d
 
     def solve(self, req: ControlRequest) -> ControlResult:
         t0 = time.perf_counter()
@@ -189,6 +201,9 @@ class TrackingController:
             acc = self.cbf.filter(st.p_world_m, st.v_world_m_s, acc, req.points_m)
             slack = self.cbf.last_slack
             ok = math.isfinite(slack)
+        # The filter bounds the acceleration the vehicle gets; the thrust makes it less the
+        # external acceleration that comes anyway.
+        acc = acc - self.disturbance.accel(st.v_world_m_s)
         sp, _ = tracking_setpoint(
             req.now_s, st, tr.p_m, tr.v_m_s, tr.a_m_s2, tr.yaw_rad, self.quad, self.hover_thrust, g, acc_override=acc
         )

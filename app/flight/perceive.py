@@ -54,6 +54,8 @@ class PerceptionLoops:
     ) -> None:
         self.s, self.camera, self.net, self.clock = settings, camera, net, clock
         self.history, self.memory, self.rec, self.faults = history, memory, rec, faults
+        # The history holds estimates by arrival; the one of a frame's exposure arrives this much later.
+        self.estimate_delay_s = settings.vehicle.estimate_delay_s
         extr = settings.camera.camera_extrinsics()
         self.raw = build_perception(settings, camera.intrinsics, extr)
         self.completed = build_perception(settings, camera.intrinsics, extr)
@@ -117,7 +119,7 @@ class PerceptionLoops:
             if frame is None:
                 continue
             seq = frame.seq
-            state = self.history.at(frame.t_s)
+            state = self.history.at(frame.t_s + self.estimate_delay_s)
             if state is None:
                 continue
             res, _ = await self.clock.offload(self.raw.process, frame, state, None)
@@ -160,7 +162,7 @@ class PerceptionLoops:
             if not finite:
                 continue
             self.rec.network_ms.append((self.clock.now() - t0) * 1e3 if self.clock.lockstep is False else latency * 1e3)
-            state = self.history.at(frame.t_s)
+            state = self.history.at(frame.t_s + self.estimate_delay_s)
             if state is None:
                 continue
             res, _ = await self.clock.offload(self.completed.process, frame, state, rel)

@@ -108,7 +108,14 @@ def _cbf_panel(ax: Any, tt: np.ndarray, cols: dict[str, np.ndarray]) -> None:
 
 
 def _speed_panel(ax: Any, tt: np.ndarray, cols: dict[str, np.ndarray]) -> None:
-    ax.plot(tt, _speed(cols), lw=1, color="tab:purple", label="speed")
+    ax.plot(tt, _speed(cols), lw=1, color="tab:purple", label="speed [m/s]")
+    if "dist_drag_1_s" in cols and np.isfinite(cols["dist_drag_1_s"]).any():
+        # The disturbance estimate at the vehicle's velocity: |f - c v|, m/s^2.
+        f = np.stack([cols[f"dist_{a}_m_s2"] for a in ("north", "east", "down")], axis=1)
+        v = np.stack([cols[k] for k in ("vn_m_s", "ve_m_s", "vd_m_s")], axis=1)
+        d = np.linalg.norm(f - cols["dist_drag_1_s"][:, None] * v, axis=1)
+        ax.plot(tt, d, lw=0.8, color="tab:cyan", label="disturbance estimate |f - c v| [m/s^2]")
+        ax.legend(loc="upper left", fontsize=7)
     if "nu" in cols:
         ax_nu = ax.twinx()
         ax_nu.plot(tt, cols["nu"], lw=0.8, color="tab:orange", alpha=0.8)

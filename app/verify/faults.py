@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from app.core.control.disturbance import Disturbance
 from app.core.perception.depth_net import DepthNet, DepthNetError
 from app.core.types import FlightMode, RgbdFrame, VehicleState
 from app.flight.controllers import Controller, ControlRequest, ControlResult
@@ -174,6 +175,9 @@ class FaultyController:
 
     def use_hover_thrust(self, hover_thrust: float) -> None:
         self.inner.use_hover_thrust(hover_thrust)
+
+    def use_disturbance(self, d: Disturbance) -> None:
+        self.inner.use_disturbance(d)
 
     def solve(self, req: ControlRequest) -> ControlResult:
         # A step of a time before the injection is not faulty (it may start in the control

@@ -51,6 +51,15 @@ def test_settings_per_controller_and_condition() -> None:
     assert full == {(s.world_type, s.controller) for s in specs if s.condition == "nominal"}
     s = B.settings_for(B.FlightSpec("poles", 3.0, "rnav", "realistic_no_hte", 0), base)
     assert s.sim.realism == "realistic" and not s.vehicle.hover_estimate.enabled
+    assert s.vehicle.disturbance_estimate.enabled and s.vehicle.setpoint_latency_s > 0
+    s = B.settings_for(B.FlightSpec("poles", 3.0, "rnav", "realistic_no_dist", 0), base)
+    assert s.vehicle.hover_estimate.enabled and not s.vehicle.disturbance_estimate.enabled
+    s = B.settings_for(B.FlightSpec("poles", 3.0, "rnav", "realistic_no_latency", 0), base)
+    assert s.vehicle.setpoint_latency_s == 0 and s.vehicle.estimate_delay_s == 0
+    assert s.vehicle.disturbance_estimate.enabled
+    s = B.settings_for(B.FlightSpec("poles", 3.0, "rnav", "realistic_no_comp", 0), base)
+    v = s.vehicle
+    assert not (v.hover_estimate.enabled or v.disturbance_estimate.enabled or v.setpoint_latency_s)
 
 
 SPECS = [

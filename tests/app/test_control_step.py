@@ -44,6 +44,12 @@ class Scripted:
     def reset(self) -> None:
         pass
 
+    def use_hover_thrust(self, hover_thrust: float) -> None:
+        pass
+
+    def use_disturbance(self, d: Any) -> None:
+        self.disturbance = d
+
     def solve(self, req: ControlRequest) -> ControlResult:
         self.calls += 1
         q = self.output.quad
@@ -282,3 +288,31 @@ def test_the_core_configs_come_whole_from_the_settings(settings: Settings) -> No
         derive(NmpcConfig, settings.nmpc, rate_tau_s=None)
     with pytest.raises(TypeError, match="no field"):
         derive(NmpcConfig, settings.nmpc, settings.vehicle, rate_tau_s=None, max_points=20, typo=1)
+
+
+def test_the_plan_starts_from_the_estimates_own_time(step: Any) -> None:
+    """An estimate ``vehicle.estimate_delay_s`` old on arrival is predicted from its own time: at
+    2 m/s north, 20 ms more of prediction puts the planning state 4 cm further north."""
+    ctl, _, _ = step
+    _fly(ctl, 0.0)
+    st = _state(0.005, v_north=2.0)
+    plans = {}
+    for delay in (0.0, 0.02):
+        ctl.estimate_delay_s = delay
+        p = ctl.prepare(0.005, st, _status(0.005), _ctx(perception_t_s=0.005))
+        plans[delay] = p.request.x_plan
+    assert plans[0.02][0] - plans[0.0][0] == pytest.approx(0.04, abs=2e-3)
+
+
+def test_the_disturbance_estimate_reaches_the_controller(step: Any) -> None:
+    """Hover commands while the estimates accelerate 0.5 m/s^2 north: the force the step
+    learns goes to the controller and into the record's report."""
+    ctl, scripted, _ = step
+    assert ctl.disturbance is not None
+    rep = None
+    for k in range(200):  # 1 s
+        t = k * 0.005
+        s = _state(t, north=0.25 * t * t, v_north=0.5 * t)
+        rep = ctl.run(t, s, _status(t), _ctx(perception_t_s=t))
+    assert rep is not None and rep.disturbance.force_m_s2[0] > 0.1
+    assert scripted.disturbance is rep.disturbance

@@ -48,3 +48,18 @@ def test_the_height_holds_while_the_battery_sags() -> None:
     res = _fly({"battery_sag_per_min": 0.2}, estimate=True)  # 20 %/min: 7 % over the flight
     assert res.summary.reached_goal
     assert np.abs(_height_error(res, 1.0)).max() < 0.15
+
+
+def test_rnav_is_told_the_simulated_links_delay_unless_its_settings_say() -> None:
+    """As a user measures their link's delay once: the realistic simulator's estimate delay
+    becomes ``vehicle.estimate_delay_s``; the ideal one has none; a value set is kept."""
+    from app.settings import load_settings
+    from app.simulate import told_the_link_delay
+    from sitl.settings import realized
+
+    s = load_settings("sim")
+    assert told_the_link_delay(s, 0) == s
+    real = s.with_overrides({"sim": {"realism": "realistic"}})
+    assert told_the_link_delay(real, 3).vehicle.estimate_delay_s == realized(real.sim, 3).estimate.delay_s > 0
+    pinned = real.with_overrides({"vehicle": {"estimate_delay_s": 0.0}})
+    assert told_the_link_delay(pinned, 3).vehicle.estimate_delay_s == 0.0

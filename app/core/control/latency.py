@@ -18,20 +18,22 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from app.core.control.disturbance import Disturbance
 from app.core.control.quad_model import GRAVITY_M_S2, InputModel, QuadParams
 from app.core.types import FloatArray
 
 
 @nb.njit(cache=True, nogil=False)  # keeps the GIL: see condensing.condense
-def _deriv(x, u, mass, tau, drag, out):  # pragma: no cover - compiled
-    # quad_model's rates input model: u = [collective thrust N, body-rate command rad/s].
+def _deriv(x, u, mass, tau, drag, dist, out):  # pragma: no cover - compiled
+    # quad_model's rates input model: u = [collective thrust N, body-rate command rad/s];
+    # dist: [f (3,), c], the NMPC's model adds f - c v (NED, m/s^2).
     qw, qx, qy, qz = x[6], x[7], x[8], x[9]
     wx, wy, wz = x[10], x[11], x[12]
     a = u[0] / mass
     out[0], out[1], out[2] = x[3], x[4], x[5]
-    out[3] = -a * 2 * (qx * qz + qw * qy) - drag * x[3]
-    out[4] = -a * 2 * (qy * qz - qw * qx) - drag * x[4]
-    out[5] = -a * (1 - 2 * (qx * qx + qy * qy)) + GRAVITY_M_S2 - drag * x[5]
+    out[3] = -a * 2 * (qx * qz + qw * qy) - (drag + dist[3]) * x[3] + dist[0]
+    out[4] = -a * 2 * (qy * qz - qw * qx) - (drag + dist[3]) * x[4] + dist[1]
+    out[5] = -a * (1 - 2 * (qx * qx + qy * qy)) + GRAVITY_M_S2 - (drag + dist[3]) * x[5] + dist[2]
     out[6] = 0.5 * (-qx * wx - qy * wy - qz * wz)
     out[7] = 0.5 * (qw * wx + qy * wz - qz * wy)
     out[8] = 0.5 * (qw * wy - qx * wz + qz * wx)
@@ -42,7 +44,7 @@ def _deriv(x, u, mass, tau, drag, out):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=False)  # keeps the GIL: see condensing.condense
-def _predict(x0, t0, t1, cmd_t, cmd_u, n_cmd, dead, u_default, mass, tau, drag, max_step):  # pragma: no cover
+def _predict(x0, t0, t1, cmd_t, cmd_u, n_cmd, dead, u_default, mass, tau, drag, dist, max_step):  # pragma: no cover
     x = x0.copy()
     k1, k2, k3, k4, xt = np.empty(13), np.empty(13), np.empty(13), np.empty(13), np.empty(13)
     t = t0
@@ -58,16 +60,16 @@ def _predict(x0, t0, t1, cmd_t, cmd_u, n_cmd, dead, u_default, mass, tau, drag, 
                 nxt = min(nxt, cmd_t[i] + dead)  # the next command takes over then
                 break
         h = min(max_step, t1 - t, max(nxt - t, 1e-6))
-        _deriv(x, u, mass, tau, drag, k1)
+        _deriv(x, u, mass, tau, drag, dist, k1)
         for s in range(13):
             xt[s] = x[s] + 0.5 * h * k1[s]
-        _deriv(xt, u, mass, tau, drag, k2)
+        _deriv(xt, u, mass, tau, drag, dist, k2)
         for s in range(13):
             xt[s] = x[s] + 0.5 * h * k2[s]
-        _deriv(xt, u, mass, tau, drag, k3)
+        _deriv(xt, u, mass, tau, drag, dist, k3)
         for s in range(13):
             xt[s] = x[s] + h * k3[s]
-        _deriv(xt, u, mass, tau, drag, k4)
+        _deriv(xt, u, mass, tau, drag, dist, k4)
         for s in range(13):
             x[s] += h / 6.0 * (k1[s] + 2 * k2[s] + 2 * k3[s] + k4[s])
         n = np.sqrt(x[6] ** 2 + x[7] ** 2 + x[8] ** 2 + x[9] ** 2)
@@ -87,6 +89,7 @@ def predict_state(
     params: QuadParams,
     inputs: InputModel,
     max_step_s: float = 0.005,
+    disturbance: Disturbance | None = None,
 ) -> FloatArray:
     """The state (13,) at ``t1_s`` from the estimate ``x0`` (13,) at ``t0_s``, under the commands sent.
 
@@ -98,6 +101,7 @@ def predict_state(
         ``t - dead_time_s`` (before the first: the first).
     dead_time_s : from sending a command to the autopilot acting on it, s.
     inputs : must be the ``rates`` model (ValueError otherwise).
+    disturbance : what the NMPC's model adds (None: nothing).
     """
     if inputs.rate_tau_s is None:
         raise ValueError("latency compensation needs the rates input model")
@@ -116,5 +120,6 @@ def predict_state(
         params.mass_kg,
         np.asarray(inputs.rate_tau_s, dtype=float),
         params.drag_coeff_1_s,
+        np.zeros(4) if disturbance is None else disturbance.as_vector(),
         float(max_step_s),
     )

@@ -39,6 +39,7 @@ import numpy as np
 
 from app.core.control.codegen import CodegenError, CompiledFunction, InterpretedFunction, compile_function
 from app.core.control.condensing import condense, expand
+from app.core.control.disturbance import Disturbance
 from app.core.control.quad_model import InputModel, QuadParams, export_casadi_model
 from app.core.types import FloatArray, NmpcResult, NmpcStatus
 
@@ -159,32 +160,36 @@ class NmpcReference:
 def build_linearisation(quad: QuadParams, cfg: NmpcConfig) -> ca.Function:
     """The CasADi function that rolls the model out and linearises it along the way.
 
-    Inputs: ``x0`` (13), ``ubar`` (4N: the inputs to linearise about).
+    Inputs: ``x0`` (13), ``ubar`` (4N: the inputs to linearise about), ``d`` (4: what the model
+    adds to its translational dynamics, ``f - c v``, constant over the horizon; see
+    :meth:`Nmpc.set_disturbance`).
     Outputs (dense, column-major): ``X`` (13 x (N+1): the rollout, node 0 = x0),
     ``A`` (13 x 13N: d x_{j+1} / d x_j, blocks side by side), ``B`` (13 x 4N: d x_{j+1} / d u_j),
     ``acc`` (3 x N: the NED acceleration at nodes 1..N, node N under u_{N-1}),
     ``dacc_dx`` (3 x 13N) and ``dacc_du`` (3 x 4N) its Jacobians.
     """
     N = cfg.horizon_steps
-    model = export_casadi_model(quad, cfg.dt_s, cfg.rk4_substeps, cfg.inputs)
+    model = export_casadi_model(quad, cfg.dt_s, cfg.rk4_substeps, cfg.inputs, disturbance=True)
     xs = ca.SX.sym("x", NX)
     us = ca.SX.sym("u", NU)
-    xn = model.f_disc(xs, us)
-    step = ca.Function("step_jac", [xs, us], [xn, ca.jacobian(xn, xs), ca.jacobian(xn, us)], {"cse": True})
-    acc = model.accel(xs, us)
-    acc_fn = ca.Function("acc_jac", [xs, us], [acc, ca.jacobian(acc, xs), ca.jacobian(acc, us)], {"cse": True})
+    ds = ca.SX.sym("d", 4)
+    xn = model.f_disc(xs, us, ds)
+    step = ca.Function("step_jac", [xs, us, ds], [xn, ca.jacobian(xn, xs), ca.jacobian(xn, us)], {"cse": True})
+    acc = model.accel(xs, us, ds)
+    acc_fn = ca.Function("acc_jac", [xs, us, ds], [acc, ca.jacobian(acc, xs), ca.jacobian(acc, us)], {"cse": True})
 
     x0 = ca.MX.sym("x0", NX)
     ubar = ca.MX.sym("ubar", NU * N)
+    d = ca.MX.sym("d", 4)
     X, As, Bs, accs, dax, dau = [x0], [], [], [], [], []
     for j in range(N):
-        x_next, A, B = step(X[j], ubar[NU * j : NU * (j + 1)])
+        x_next, A, B = step(X[j], ubar[NU * j : NU * (j + 1)], d)
         X.append(x_next)
         As.append(A)
         Bs.append(B)
     for j in range(1, N + 1):
         ju = min(j, N - 1)
-        a, da_dx, da_du = acc_fn(X[j], ubar[NU * ju : NU * (ju + 1)])
+        a, da_dx, da_du = acc_fn(X[j], ubar[NU * ju : NU * (ju + 1)], d)
         accs.append(a)
         dax.append(da_dx)
         dau.append(da_du)
@@ -198,9 +203,9 @@ def build_linearisation(quad: QuadParams, cfg: NmpcConfig) -> ca.Function:
     ]
     return ca.Function(
         "rnav_rti_lin",
-        [x0, ubar],
+        [x0, ubar, d],
         [ca.densify(o) for o in outs],
-        ["x0", "ubar"],
+        ["x0", "ubar", "d"],
         ["X", "A", "B", "acc", "dacc_dx", "dacc_du"],
     )
 
@@ -247,6 +252,7 @@ class Nmpc:
         self._lin_out = self._fn.outputs  # X, A, B, acc, dax, dau (column-major, see build_linearisation)
         self._x0_in = self._fn.inputs[0][:, 0]
         self._u_in = self._fn.inputs[1][:, 0]
+        self._d_in = self._fn.inputs[2][:, 0]  # the disturbance [f (3), c] (zero until set)
 
         # Condensing buffers (see condensing.condense).
         self._G = np.zeros((N, NX, nz))
@@ -293,6 +299,20 @@ class Nmpc:
     def hover_input(self) -> FloatArray:
         """(4,) the input that hovers, in this NMPC's input model."""
         return self._u_hover.copy()
+
+    @property
+    def disturbance(self) -> Disturbance:
+        """What the model adds to its translational dynamics (zero unless set)."""
+        return Disturbance(self._d_in[0:3].copy(), float(self._d_in[3]))
+
+    def set_disturbance(self, d: Disturbance) -> None:
+        """Plan with ``d`` (a constant external acceleration and a linear drag the model lacks:
+        the online estimate of :mod:`app.core.control.disturbance`) over the whole horizon.
+        ValueError for a non-finite value (the previous one stays)."""
+        v = d.as_vector()
+        if not np.isfinite(v).all():
+            raise ValueError(f"disturbance must be finite, got {v}")
+        self._d_in[:] = v
 
     def reset(self, u_guess: FloatArray | None = None) -> None:
         """Forget the previous solution (e.g. on entering offboard); default guess: hover."""

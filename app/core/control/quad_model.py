@@ -201,6 +201,9 @@ class CasadiModel:
 
     ``f_cont(x, u) -> xdot``, ``f_disc(x, u) -> x_next`` over ``dt_s`` with ``rk4_steps``
     RK4 sub-steps, and ``accel(x, u) -> a_world`` (3,), the translational acceleration.
+    Exported with ``disturbance=True``, each takes a third input ``d`` (4,): ``[f (3,), c]``, the
+    translational dynamics gain ``f - c v`` (a constant external acceleration, NED m/s^2, and a
+    linear drag, 1/s: :class:`app.core.control.disturbance.Disturbance`).
     """
 
     f_cont: ca.Function
@@ -212,11 +215,15 @@ class CasadiModel:
 
 
 def export_casadi_model(
-    params: QuadParams, dt_s: float, rk4_steps: int = 1, inputs: InputModel = MOTORS
+    params: QuadParams, dt_s: float, rk4_steps: int = 1, inputs: InputModel = MOTORS, disturbance: bool = False
 ) -> CasadiModel:
-    """Build the CasADi functions of the model (pure: no state, no side effects)."""
+    """Build the CasADi functions of the model (pure: no state, no side effects).
+
+    ``disturbance``: the functions take a third input, ``d`` (4,) (see :class:`CasadiModel`)."""
     x = ca.SX.sym("x", 13)
     u = ca.SX.sym("u", 4)
+    d = ca.SX.sym("d", 4)
+    args, names = ([x, u, d], ["x", "u", "d"]) if disturbance else ([x, u], ["x", "u"])
     if inputs.rate_tau_s is None:
         wrench = ca.mtimes(ca.DM(allocation_matrix(params)), u)
     else:
@@ -231,6 +238,8 @@ def export_casadi_model(
     )
     if params.drag_coeff_1_s:
         acc = acc - params.drag_coeff_1_s * x[3:6]
+    if disturbance:
+        acc = acc + d[0:3] - d[3] * x[3:6]
     qdot = 0.5 * ca.vertcat(
         -qx * wx - qy * wy - qz * wz,
         qw * wx + qy * wz - qz * wy,
@@ -248,16 +257,17 @@ def export_casadi_model(
         tau = inputs.rate_tau_s
         wdot = ca.vertcat((u[1] - wx) / tau[0], (u[2] - wy) / tau[1], (u[3] - wz) / tau[2])
     xdot = ca.vertcat(x[3:6], acc, qdot, wdot)
-    f_cont = ca.Function("f_cont", [x, u], [xdot], ["x", "u"], ["xdot"])
-    accel = ca.Function("accel", [x, u], [acc], ["x", "u"], ["a"])
+    f_cont = ca.Function("f_cont", args, [xdot], names, ["xdot"])
+    accel = ca.Function("accel", args, [acc], names, ["a"])
+    extra = args[2:]
 
     h = dt_s / rk4_steps
     xk = x
     for _ in range(rk4_steps):
-        k1 = f_cont(xk, u)
-        k2 = f_cont(xk + 0.5 * h * k1, u)
-        k3 = f_cont(xk + 0.5 * h * k2, u)
-        k4 = f_cont(xk + h * k3, u)
+        k1 = f_cont(xk, u, *extra)
+        k2 = f_cont(xk + 0.5 * h * k1, u, *extra)
+        k3 = f_cont(xk + 0.5 * h * k2, u, *extra)
+        k4 = f_cont(xk + h * k3, u, *extra)
         xk = xk + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-    f_disc = ca.Function("f_disc", [x, u], [xk], ["x", "u"], ["x_next"])
+    f_disc = ca.Function("f_disc", args, [xk], names, ["x_next"])
     return CasadiModel(f_cont=f_cont, f_disc=f_disc, accel=accel, dt_s=dt_s)

@@ -37,9 +37,35 @@ FOREST_DENSITY = {"forest_sparse": 0.05, "forest_medium": 0.1, "forest_dense": 0
 SPEEDS = (1.0, 3.0, 5.0, 7.0, 10.0)
 CONTROLLERS = ("rnav", "rnav_fixed_weights", "cbf_qp", "tracking")
 #: nominal: the ideal simulator; realistic: ``sim.realism: realistic`` (the estimate, the camera
-#: link, the plant's errors, wind: sitl.settings.REALISTIC, drawn per seed); realistic_no_hte: the
-#: same without rnav's hover-thrust estimate (the ablation); wind_mass, no_net as named.
-CONDITIONS = ("nominal", "realistic", "realistic_no_hte", "wind_mass", "no_net")
+#: link, the plant's errors, wind: sitl.settings.REALISTIC, drawn per seed); the ablations, each
+#: realistic without one of rnav's compensations (:data:`ABLATIONS`); wind_mass, no_net as named.
+CONDITIONS = (
+    "nominal",
+    "realistic",
+    "realistic_no_hte",
+    "realistic_no_dist",
+    "realistic_no_latency",
+    "realistic_no_comp",
+    "wind_mass",
+    "no_net",
+)
+#: The realistic ablations: the settings each turns off. no_hte: the online hover-thrust estimate;
+#: no_dist: the external-acceleration estimate (offset-free tracking); no_latency: the latency
+#: compensation (the plan starts from the estimate as it is, not predicted to when the setpoint
+#: acts); no_comp: all three.
+ABLATIONS: dict[str, dict[str, Any]] = {
+    "realistic_no_hte": {"vehicle": {"hover_estimate": {"enabled": False}}},
+    "realistic_no_dist": {"vehicle": {"disturbance_estimate": {"enabled": False}}},
+    "realistic_no_latency": {"vehicle": {"setpoint_latency_s": 0.0, "estimate_delay_s": 0.0}},
+    "realistic_no_comp": {
+        "vehicle": {
+            "hover_estimate": {"enabled": False},
+            "disturbance_estimate": {"enabled": False},
+            "setpoint_latency_s": 0.0,
+            "estimate_delay_s": 0.0,
+        }
+    },
+}
 #: The conditions flown for every world type and controller.
 FULL_CONDITIONS = ("nominal", "realistic")
 ALTITUDE_M = 1.5
@@ -176,10 +202,10 @@ def settings_for(spec: FlightSpec, base: Any) -> Any:
         put("sim", "wind_mean_m_s", [0.0, 1.0, 0.0])
         # rnav's model 10 % heavier or lighter than the vehicle really is.
         put("sim", "plant_mass_scale", 1 / 1.1 if spec.seed % 2 == 0 else 1 / 0.9)
-    elif spec.condition in ("realistic", "realistic_no_hte"):
+    elif spec.condition == "realistic" or spec.condition in ABLATIONS:
         put("sim", "realism", "realistic")
-        if spec.condition == "realistic_no_hte":
-            over.setdefault("vehicle", {})["hover_estimate"] = {"enabled": False}
+        for key, value in ABLATIONS.get(spec.condition, {}).get("vehicle", {}).items():
+            put("vehicle", key, value)
     elif spec.condition == "no_net":
         over.setdefault("perception", {})["depth_net"] = {"backend": "none"}
     elif spec.condition != "nominal":
