@@ -204,7 +204,8 @@ class ControlStep:
                 # As the hover-thrust estimate: only near level, steady flight. In a hard manoeuvre
                 # (or chattering against a wall) the thrust's direction turns within the command's
                 # delay and the residual is the rate loop's lag, not a force: fused, it grew a
-                # phantom push of 0.1 m/s^2 that walked the vehicle into a wall (test_faults).
+                # phantom 0.1 m/s^2 push while the NMPC chattered at the wall of
+                # tests/app/test_faults.py::test_no_progress_holds_then_lands.
                 dist.interrupt()
         if state is None or not state.is_finite():
             return Pending(now, state, status, ctx, jump, np.zeros((0, 3)), np.full(3, math.nan), None)
