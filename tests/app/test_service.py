@@ -414,13 +414,22 @@ def test_serve_end_to_end_with_the_mock_autopilot_and_camera(tmp_path: Path) -> 
             _poll(client, lambda st: st.get("mission", {}).get("state") == "flying", 60)
             time.sleep(1.0)
             assert client.post("/abort").json() == {"aborted": True}
-            st = _poll(client, lambda st: st["service"] == "ready" and st["vehicle"]["mode"] == "land", 10)
+            # Ready while the autopilot lands, or (a slow machine's polls miss that window: the
+            # mock, like PX4, leaves LAND for HOLD after the disarm) already down.
+            st = _poll(
+                client,
+                lambda st: st["service"] == "ready" and (st["vehicle"]["mode"] == "land" or not st["vehicle"]["armed"]),
+                10,
+            )
             assert st["last_flight"] == {"id": fid2, "state": "aborted", "reason": "aborted"}
-            st = _poll(client, lambda st: not st["vehicle"]["armed"], 30)  # landed and disarmed
+            st = _poll(client, lambda st: not st["vehicle"]["armed"] and not st["vehicle"]["in_air"], 30)
             rec2 = client.get(f"/flights/{fid2}").json()
             assert rec2["summary"]["mission_state"] == "aborted" and not rec2["summary"]["collided"]
-            kinds = [e["kind"] for e in rec2["record"]["events"]]
+            events = rec2["record"]["events"]
+            kinds = [e["kind"] for e in events]
             assert "safe_exit" in kinds and "abort" in kinds
+            # The abort handed the vehicle to the autopilot's landing (service.abort_action).
+            assert any(e["kind"] == "abort" and "land" in e["detail"] for e in events), events
             assert client.post("/abort").json() == {"aborted": False}  # nothing left to abort
         assert _stop(proc) == 0
         assert "STOPPING=1" in fake.drain()
