@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.core.control.quad_model import GRAVITY_M_S2, QuadParams
+from app.core.control.quad_model import QuadParams, translational_accel
 from app.core.types import FloatArray
 
 
@@ -90,17 +90,9 @@ class DisturbanceConfig:
 
 
 def model_accel(quad: QuadParams, v_m_s: FloatArray, q_wxyz: FloatArray, thrust_N: float) -> FloatArray:
-    """(3,) the model's translational acceleration, NED m/s^2: thrust ``thrust_N`` along the body's
-    up axis (attitude ``q_wxyz``, body FRD to NED), gravity, the model's linear drag at ``v_m_s``."""
-    qw, qx, qy, qz = (float(c) for c in q_wxyz)
-    a = thrust_N / quad.mass_kg
-    return np.array(
-        [
-            -a * 2 * (qx * qz + qw * qy),
-            -a * 2 * (qy * qz - qw * qx),
-            -a * (1 - 2 * (qx * qx + qy * qy)) + GRAVITY_M_S2,
-        ]
-    ) - quad.drag_coeff_1_s * np.asarray(v_m_s, dtype=float)
+    """(3,) the model's translational acceleration, NED m/s^2 (still air): see
+    :func:`app.core.control.quad_model.translational_accel`."""
+    return translational_accel(quad, v_m_s, q_wxyz, thrust_N)
 
 
 class DisturbanceEstimator:

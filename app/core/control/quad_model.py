@@ -137,6 +137,32 @@ def motors_from_wrench(params: QuadParams, thrust_N: float, torque_Nm: FloatArra
     return np.linalg.solve(allocation_matrix(params), np.concatenate([[thrust_N], torque_Nm]))
 
 
+def translational_accel(
+    params: QuadParams,
+    v_m_s: FloatArray,
+    q_wxyz: FloatArray,
+    thrust_N: float,
+    wind_world_m_s: FloatArray | None = None,
+) -> FloatArray:
+    """(3,) the model's translational acceleration, NED m/s^2: collective thrust ``thrust_N`` along
+    the body's up axis (attitude ``q_wxyz`` (4,), body FRD to NED), gravity, and the linear drag
+    on the velocity ``v_m_s`` (3,) relative to the wind (NED m/s; None: still air)."""
+    qw, qx, qy, qz = (float(c) for c in q_wxyz)
+    T = thrust_N / params.mass_kg
+    # Body -z in the world: third column of R(q), negated.
+    acc = np.array(
+        [
+            -T * 2 * (qx * qz + qw * qy),
+            -T * 2 * (qy * qz - qw * qx),
+            -T * (1 - 2 * (qx * qx + qy * qy)) + GRAVITY_M_S2,
+        ]
+    )
+    if params.drag_coeff_1_s:
+        wind = np.zeros(3) if wind_world_m_s is None else wind_world_m_s
+        acc = acc - params.drag_coeff_1_s * (np.asarray(v_m_s, dtype=float) - wind)
+    return acc
+
+
 def dynamics_numpy(
     x: FloatArray,
     u: FloatArray,
@@ -148,18 +174,7 @@ def dynamics_numpy(
     wrench = allocation_matrix(params) @ u if inputs.rate_tau_s is None else np.r_[u[0], 0.0, 0.0, 0.0]
     qw, qx, qy, qz = x[6:10]
     wx, wy, wz = x[10:13]
-    T = wrench[0] / params.mass_kg
-    # Body -z in the world: third column of R(q), negated.
-    acc = np.array(
-        [
-            -T * 2 * (qx * qz + qw * qy),
-            -T * 2 * (qy * qz - qw * qx),
-            -T * (1 - 2 * (qx * qx + qy * qy)) + GRAVITY_M_S2,
-        ]
-    )
-    if params.drag_coeff_1_s:
-        wind = np.zeros(3) if wind_world_m_s is None else wind_world_m_s
-        acc = acc - params.drag_coeff_1_s * (x[3:6] - wind)
+    acc = translational_accel(params, x[3:6], x[6:10], wrench[0], wind_world_m_s)
     qdot = 0.5 * np.array(
         [
             -qx * wx - qy * wy - qz * wz,

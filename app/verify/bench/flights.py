@@ -204,8 +204,9 @@ def settings_for(spec: FlightSpec, base: Any) -> Any:
         put("sim", "plant_mass_scale", 1 / 1.1 if spec.seed % 2 == 0 else 1 / 0.9)
     elif spec.condition == "realistic" or spec.condition in ABLATIONS:
         put("sim", "realism", "realistic")
-        for key, value in ABLATIONS.get(spec.condition, {}).get("vehicle", {}).items():
-            put("vehicle", key, value)
+        for section, values in ABLATIONS.get(spec.condition, {}).items():
+            for key, value in values.items():
+                put(section, key, value)
     elif spec.condition == "no_net":
         over.setdefault("perception", {})["depth_net"] = {"backend": "none"}
     elif spec.condition != "nominal":
