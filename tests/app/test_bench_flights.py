@@ -110,3 +110,50 @@ def test_a_cut_line_is_flown_again(tmp_path: Path) -> None:
     p = tmp_path / "flights.jsonl"
     p.write_text(json.dumps({"key": "a", "success": True}) + "\n" + '{"key": "b", "succ')
     assert set(B.load_done(p)) == {"a"}
+
+
+def test_a_worker_ends_with_its_killed_parent(tmp_path: Path) -> None:
+    """A parent killed by SIGKILL (the pool's shutdown never runs): its child, watching with
+    exit_with_parent, ends instead of flying on as an orphan."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    pid_file = tmp_path / "child.pid"
+    child = (
+        "import os, time, pathlib; from app.verify.bench.flights import exit_with_parent; "
+        f"exit_with_parent(0.05); pathlib.Path({str(pid_file)!r}).write_text(str(os.getpid())); time.sleep(120)"
+    )
+    parent = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            f"import subprocess, sys, time; subprocess.Popen([sys.executable, '-c', {child!r}]); time.sleep(120)",
+        ]
+    )
+    try:
+        for _ in range(600):  # the child is up (importing rnav takes a few seconds on a loaded machine)
+            if pid_file.exists() and pid_file.read_text():
+                break
+            time.sleep(0.1)
+        child_pid = int(pid_file.read_text())
+        os.kill(child_pid, 0)  # alive while its parent is
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+        stat = Path(f"/proc/{child_pid}/stat")
+        for _ in range(300):
+            try:
+                os.kill(child_pid, 0)
+            except ProcessLookupError:
+                break
+            if stat.exists() and stat.read_text().split(")")[-1].split()[0] == "Z":
+                break  # exited; a PID 1 that does not reap leaves it a zombie
+            time.sleep(0.1)
+        else:
+            os.kill(child_pid, signal.SIGKILL)
+            pytest.fail("the child outlived its parent by 30 s")
+    finally:
+        if parent.poll() is None:
+            parent.kill()

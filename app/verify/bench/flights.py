@@ -326,8 +326,30 @@ def _num(x: Any) -> float | None:
     return x if math.isfinite(x) else None
 
 
+def exit_with_parent(poll_s: float = 0.5) -> None:
+    """End this process soon after its parent is gone.
+
+    A worker of the process pool outlives a parent killed by a signal (SIGTERM, SIGKILL: the
+    pool's shutdown never runs) and flies on, unseen, holding a core: measured, two such
+    workers flew for 50 min beside the next benchmark. A daemon thread polls the parent's pid
+    every ``poll_s`` s and exits the process when it has changed (the orphan was re-parented).
+    """
+    import threading
+
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def _worker_init(counter: Any) -> None:
-    """One core per worker (the solve times are per core), one thread per library."""
+    """One core per worker (the solve times are per core), one thread per library; the worker
+    ends with its parent (:func:`exit_with_parent`)."""
+    exit_with_parent()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     with counter.get_lock():
         i = counter.value
