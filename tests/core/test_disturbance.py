@@ -14,11 +14,10 @@ from app.core.control.disturbance import (
     Disturbance,
     DisturbanceConfig,
     DisturbanceEstimator,
-    model_accel,
 )
 from app.core.control.latency import predict_state
 from app.core.control.nmpc import Nmpc, NmpcReference
-from app.core.control.quad_model import GRAVITY_M_S2, InputModel, QuadParams, rk4_numpy
+from app.core.control.quad_model import GRAVITY_M_S2, InputModel, QuadParams, rk4_numpy, translational_accel
 
 P = dataclasses.replace(QuadParams(), drag_coeff_1_s=0.0)
 CFG = DisturbanceConfig(
@@ -65,7 +64,9 @@ def test_tilted_at_rest_the_residual_is_the_missing_force() -> None:
     phi = math.radians(5.0)
     q = _rolled(5.0)
     np.testing.assert_allclose(
-        model_accel(P, np.zeros(3), q, HOVER_N / math.cos(phi)), [0.0, GRAVITY_M_S2 * math.tan(phi), 0.0], atol=1e-12
+        translational_accel(P, np.zeros(3), q, HOVER_N / math.cos(phi)),
+        [0.0, GRAVITY_M_S2 * math.tan(phi), 0.0],
+        atol=1e-12,
     )
     out = _feed(DisturbanceEstimator(P, CFG), 10.0, lambda t: np.zeros(3), q=q, thrust_N=HOVER_N / math.cos(phi))
     west = -GRAVITY_M_S2 * math.tan(phi)

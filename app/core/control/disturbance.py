@@ -89,12 +89,6 @@ class DisturbanceConfig:
     vertical: bool
 
 
-def model_accel(quad: QuadParams, v_m_s: FloatArray, q_wxyz: FloatArray, thrust_N: float) -> FloatArray:
-    """(3,) the model's translational acceleration, NED m/s^2 (still air): see
-    :func:`app.core.control.quad_model.translational_accel`."""
-    return translational_accel(quad, v_m_s, q_wxyz, thrust_N)
-
-
 class DisturbanceEstimator:
     """The :class:`Disturbance` and its covariance (see the module docstring).
 
@@ -152,7 +146,7 @@ class DisturbanceEstimator:
         if thrust is None or not (np.isfinite(v).all() and np.isfinite(q_wxyz).all()):
             self._start = None  # the autopilot flies (or a bad sample): no residual over it
             return None
-        a_model = model_accel(self.quad, v, q_wxyz, thrust)
+        a_model = translational_accel(self.quad, v, q_wxyz, thrust)
         if self._start is None or gap:
             self._restart(t_s, v, None)
         t0, v0 = self._start  # type: ignore[misc]
