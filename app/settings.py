@@ -482,6 +482,21 @@ class RuntimeSettings(StrictModel):
         description="a state estimate this far from the prediction of the previous one stops commanding (a reset "
         "or a bad fix), m",
     )
+    ground_contact_s: float = Field(
+        1.0,
+        gt=0,
+        description="held on the ground this long while commanding a climb (below ground_contact_height_m, "
+        "the thrust sent at least ground_contact_thrust_ratio x hover, not rising): land, s",
+    )
+    ground_contact_height_m: float = Field(
+        0.35,
+        ge=0,
+        description="below this estimated height above the take-off ground the vehicle may be on the ground, m "
+        "(under nmpc.min_altitude_m, over the estimate's drift)",
+    )
+    ground_contact_thrust_ratio: float = Field(
+        1.25, gt=1.0, le=5.0, description="a thrust sent this many times the hover thrust asks for a climb"
+    )
     abort_hold_s: float = Field(
         2.0, ge=0, description="an aborted mission brakes and holds this long before it lands (or hands over), s"
     )

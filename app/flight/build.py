@@ -17,7 +17,7 @@ from app.core.types import VehicleState
 from app.flight.control import ControlStep, Episodes
 from app.flight.controllers import Controller, NmpcController, OutputMap, TrackingController
 from app.flight.reference import Reference
-from app.flight.supervisor import Limits, MissionLimits
+from app.flight.supervisor import GroundWatch, Limits, MissionLimits
 from app.mission import Mission
 from app.records.events import EventSink
 from app.settings import Settings, derive
@@ -71,6 +71,7 @@ def supervisor_limits(settings: Settings) -> Limits:
         perception_land_age_s=rt.perception_land_age_s,
         nmpc_fail_steps=rt.nmpc_fail_steps,
         max_state_jump_m=rt.max_state_jump_m,
+        ground_contact_s=rt.ground_contact_s,
     )
 
 
@@ -128,6 +129,7 @@ def build_control_step(
         hover_estimator=hover_estimator(s, hover),
         disturbance=disturbance_estimator(s, quad),
         estimate_delay_s=s.vehicle.estimate_delay_s,
+        ground=GroundWatch(rt.ground_contact_height_m, rt.ground_contact_thrust_ratio),
     )
 
 

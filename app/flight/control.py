@@ -32,7 +32,7 @@ from app.core.perception.ttc import RiskMemory
 from app.core.types import FcStatus, FlightMode, NmpcResult, RateThrustSetpoint, Setpoint, VehicleState
 from app.flight.controllers import Controller, ControlRequest, ControlResult, OutputMap
 from app.flight.reference import Reference
-from app.flight.supervisor import Action, Decision, Inputs, Limits, decide, vet
+from app.flight.supervisor import Action, Decision, GroundWatch, Inputs, Limits, decide, vet
 from app.records.events import EventKind, EventSink
 
 #: ``(kind, active, detail)``: a fault that lasts (see ``Runtime._episode``).
@@ -152,6 +152,7 @@ class ControlStep:
         hover_estimator: OnlineHoverThrust | None = None,
         disturbance: DisturbanceEstimator | None = None,
         estimate_delay_s: float = 0.0,
+        ground: GroundWatch | None = None,
     ) -> None:
         self.controller, self.output, self.reference, self.memory = controller, output, reference, memory
         self.brake, self.limits, self.cfg, self.quad = brake, limits, cfg, quad
@@ -167,6 +168,10 @@ class ControlStep:
         #: how old a state estimate is on arrival, s (the NMPC predicts from its own time)
         self.estimate_delay_s = estimate_delay_s
         self.events, self.episodes = events, episodes
+        #: notices the vehicle held on the ground while commanded to climb (lands)
+        self.ground = ground if ground is not None else GroundWatch()
+        self.grounded_s = 0.0
+        self._thrust_ratio = math.nan  # the last thrust sent over the hover thrust (NaN: none)
         self.action = Action.NORMAL
         self.fail_streak = 0
         self.min_ttc_s = math.inf
@@ -190,23 +195,9 @@ class ControlStep:
                     np.linalg.norm(state.p_world_m - (prev.p_world_m + prev.v_world_m_s * (state.t_s - prev.t_s)))
                 )
             self._prev_state = state
-            est = self.hover_estimator
-            if est is not None and ctx.in_offboard and ctx.commanding and state.is_finite():
-                hover = est.state(state.t_s, -float(state.v_world_m_s[2]))
-                if hover is not None:
-                    self.use_hover_thrust(hover)
-            dist = self.disturbance
-            if dist is not None and ctx.in_offboard and ctx.commanding and state.is_finite() and _steady(state):
-                d = dist.state(state.t_s - self.estimate_delay_s, state.v_world_m_s, state.q_wxyz)
-                if d is not None:
-                    self.use_disturbance(d)
-            elif dist is not None:
-                # As the hover-thrust estimate: only near level, steady flight. In a hard manoeuvre
-                # (or chattering against a wall) the thrust's direction turns within the command's
-                # delay and the residual is the rate loop's lag, not a force: fused, it grew a
-                # phantom 0.1 m/s^2 push while the NMPC chattered at the wall of
-                # tests/app/test_faults.py::test_no_progress_holds_then_lands.
-                dist.interrupt()
+            self._observe(now, state, ctx)
+        else:
+            self._observe_nothing()
         if state is None or not state.is_finite():
             return Pending(now, state, status, ctx, jump, np.zeros((0, 3)), np.full(3, math.nan), None)
         # The supervisor's decision on what is known before the solve (brake or not), so that
@@ -253,12 +244,21 @@ class ControlStep:
         decision = decide(self._inputs(now, state, p.status, ctx, p.jump_m, ok), self.limits)
         self._transition(p, decision)
         cmd = self._command(now, state, decision, result)
+        sp = cmd.setpoint
+        if sp is not None and not ctx.stopping:  # the autopilot flies the last one sent until the next
+            self._thrust_ratio = getattr(sp, "thrust_norm", math.nan) / self.hover_thrust
         if cmd.setpoint is not None and not ctx.stopping and isinstance(cmd.setpoint, RateThrustSetpoint):
             self._cmd_t.append(now)
             self._cmd_u.append(rates_input(cmd.setpoint, self.quad, self.hover_thrust))
             if self.disturbance is not None:
                 self.disturbance.command(now, float(self._cmd_u[-1][0]))
-            if self.hover_estimator is not None and state is not None and ctx.in_offboard and _steady(state):
+            if (
+                self.hover_estimator is not None
+                and state is not None
+                and ctx.in_offboard
+                and _steady(state)
+                and -float(state.p_world_m[2]) >= self.ground.height_m
+            ):
                 # Only near hover: in a hard manoeuvre the thrust's direction changes within the
                 # command's delay, and the measured acceleration is not the model's (a window with
                 # such a step is not fused: see HoverFeed).
@@ -294,6 +294,40 @@ class ControlStep:
         self.disturbance_in_use = d
         self.controller.use_disturbance(d)
 
+    def _observe(self, now: float, state: VehicleState, ctx: StepContext) -> None:
+        """Feed the estimates (hover thrust, disturbance) and the ground watch with ``state``."""
+        flying = ctx.in_offboard and ctx.commanding and state.is_finite()
+        if not flying:
+            self._observe_nothing()
+        # On the ground (or near it) the ground carries part of the weight: neither estimate
+        # learns there (a vehicle held on the ground at full thrust would teach the hover
+        # estimate a hover thrust that hides it from the ground watch).
+        airborne = flying and -float(state.p_world_m[2]) >= self.ground.height_m
+        est = self.hover_estimator
+        if est is not None and airborne:
+            hover = est.state(state.t_s, -float(state.v_world_m_s[2]))
+            if hover is not None:
+                self.use_hover_thrust(hover)
+        dist = self.disturbance
+        if dist is not None and airborne and _steady(state):
+            d = dist.state(state.t_s - self.estimate_delay_s, state.v_world_m_s, state.q_wxyz)
+            if d is not None:
+                self.use_disturbance(d)
+        elif dist is not None:
+            # As the hover-thrust estimate: only near level, steady flight. In a hard manoeuvre
+            # (or chattering against a wall) the thrust's direction turns within the command's
+            # delay and the residual is the rate loop's lag, not a force: fused, it grew a
+            # phantom 0.1 m/s^2 push while the NMPC chattered at the wall of
+            # tests/app/test_faults.py::test_no_progress_holds_then_lands.
+            dist.interrupt()
+        if flying:
+            h, v_up = -float(state.p_world_m[2]), -float(state.v_world_m_s[2])
+            self.grounded_s = self.ground.update(now, h, v_up, self._thrust_ratio)
+
+    def _observe_nothing(self) -> None:
+        self.ground.reset()
+        self.grounded_s = 0.0
+
     def _inputs(
         self, now: float, state: VehicleState | None, status: FcStatus, ctx: StepContext, jump_m: float, ok: bool
     ) -> Inputs:
@@ -309,6 +343,7 @@ class ControlStep:
             link_ok=status.connected,
             pilot_override=pilot,
             brake_requested=ctx.brake_requested,
+            grounded_s=self.grounded_s,
         )
 
     def _begin_brake(self, state: VehicleState) -> None:

@@ -11,7 +11,8 @@ answer is one of:
   last known obstacles constrained (perception stale past ``perception_hover_age_s``, or the
   mission asked for it); if the NMPC itself keeps failing, the optimiser-free
   :class:`~app.core.control.fallback.BrakeController` brakes instead (``BRAKE_FALLBACK``).
-- ``LAND``: perception stale past ``perception_land_age_s``: hand over to the autopilot's
+- ``LAND``: perception stale past ``perception_land_age_s``, or the vehicle held on the
+  ground while rnav commands a climb (:class:`GroundWatch`): hand over to the autopilot's
   landing.
 - ``STOP``: stop commanding at once, because rnav cannot command safely (state estimate
   stale or not finite, autopilot link lost) or must not (the pilot switched mode): the
@@ -49,6 +50,7 @@ class Limits:
     perception_land_age_s: float = 2.0
     nmpc_fail_steps: int = 10
     max_state_jump_m: float = 2.0
+    ground_contact_s: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -67,6 +69,8 @@ class Inputs:
     link_ok : the autopilot's heartbeat is current.
     pilot_override : the flight mode was changed by someone else while rnav was in control.
     brake_requested : the mission (abort, no progress) asks to brake.
+    grounded_s : how long the vehicle has been held on the ground while rnav commands a
+        climb (:class:`GroundWatch`), s.
     """
 
     now_s: float
@@ -79,6 +83,7 @@ class Inputs:
     link_ok: bool = True
     pilot_override: bool = False
     brake_requested: bool = False
+    grounded_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -108,6 +113,8 @@ def decide(inp: Inputs, lim: Limits) -> Decision:
         # A late estimate (a busy core, a delayed packet): fly the previous solution until
         # a fresh one comes; only an estimate older than state_stop_age_s stops commanding.
         return Decision(Action.BRIDGE, (f"state estimate {s_age * 1e3:.0f} ms old",))
+    if inp.grounded_s > lim.ground_contact_s:
+        return Decision(Action.LAND, (f"on the ground for {inp.grounded_s:.1f} s while commanding a climb",))
     p_age = age(inp.now_s, inp.perception_t_s)
     if p_age > lim.perception_land_age_s:
         return Decision(Action.LAND, (f"no perception for {p_age:.1f} s",))
@@ -125,6 +132,42 @@ def decide(inp: Inputs, lim: Limits) -> Decision:
     if brake:
         return Decision(Action.BRAKE, tuple(reasons))
     return Decision(Action.NORMAL)
+
+
+@dataclass
+class GroundWatch:
+    """Notices the vehicle held on the ground while rnav commands it to climb.
+
+    A vehicle on its side in the grass, pinned under a branch or with a failing motor does not
+    rise however hard it is asked: against PX4 SIH one lay on the ground for 19 s at full
+    thrust, its rates swinging between the limits, while the NMPC kept commanding (the
+    estimate at the floor). The autopilot's own land detector does not see it (it wants low
+    thrust). Held means: the estimate lower than ``height_m`` above the take-off ground,
+    rising slower than ``v_up_m_s``, and the last collective thrust sent at least
+    ``thrust_ratio`` times the hover thrust (a climb of at least ``(thrust_ratio - 1) g`` asked
+    for). :meth:`update` answers how long that has lasted; the supervisor lands once it
+    exceeds :attr:`Limits.ground_contact_s`.
+    """
+
+    height_m: float = 0.35
+    thrust_ratio: float = 1.25
+    v_up_m_s: float = 0.3
+    since_s: float | None = None
+
+    def update(self, now_s: float, height_m: float, v_up_m_s: float, thrust_ratio: float) -> float:
+        """``height_m`` above the take-off ground and ``v_up_m_s`` (up positive) from the
+        estimate, ``thrust_ratio`` the last thrust sent over the hover thrust (NaN: none sent):
+        seconds held so far (0 when not held)."""
+        held = height_m < self.height_m and v_up_m_s < self.v_up_m_s and thrust_ratio >= self.thrust_ratio
+        if not held:
+            self.since_s = None
+            return 0.0
+        if self.since_s is None:
+            self.since_s = now_s
+        return now_s - self.since_s
+
+    def reset(self) -> None:
+        self.since_s = None
 
 
 def vet(result: ControlResult, took_ms: float, late_ms: float) -> ControlResult:

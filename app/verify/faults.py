@@ -227,6 +227,13 @@ def _stale(ctx: FaultContext) -> None:
     ctx.drone.telemetry_paused = True
 
 
+def _thrust_loss(ctx: FaultContext) -> None:
+    # A damaged propeller or a failing motor: full offboard thrust lifts 0.84 of the weight
+    # (the NMPC believes 2x), and the vehicle settles to the ground (0.6 m/s, not a crash).
+    ap = ctx.sim.autopilot
+    ap.cfg = dataclasses.replace(ap.cfg, thrust_scale=0.42 * ap.cfg.thrust_scale)
+
+
 def _link(ctx: FaultContext) -> None:
     ctx.drone.link_lost = True
 
@@ -441,6 +448,17 @@ FAULTS: dict[str, Fault] = {
             ("aborted",),
             _state_transform(_nan_state),
             max_reaction_s=0.1,
+        ),
+        Fault(
+            "thrust_loss",
+            "the motors lose 58 % of their thrust: full thrust lifts 0.84 of the weight, the vehicle "
+            "settles to the ground and stays there, rnav still commanding a climb",
+            "on the ground for runtime.ground_contact_s while commanding a climb: land (the autopilot "
+            "lands and disarms)",
+            ("action:land",),
+            ("aborted",),
+            _thrust_loss,
+            max_reaction_s=4.0,  # 1.5 m down at 0.16 g, then runtime.ground_contact_s
         ),
         Fault(
             "link_lost",

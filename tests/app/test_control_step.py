@@ -40,6 +40,7 @@ class Scripted:
         self.solve_ms = 1.0
         self.nan = False
         self.calls = 0
+        self.thrust_over_weight = 1.0  # the plan's collective thrust over the weight
 
     def reset(self) -> None:
         pass
@@ -53,7 +54,8 @@ class Scripted:
     def solve(self, req: ControlRequest) -> ControlResult:
         self.calls += 1
         q = self.output.quad
-        u = np.array([q.mass_kg * 9.81, 0.1 * self.calls, 0.0, 0.0])  # collective N, rates: a marker per call
+        # collective N, rates: a marker per call
+        u = np.array([self.thrust_over_weight * q.mass_kg * 9.81, 0.1 * self.calls, 0.0, 0.0])
         x = np.tile(req.x_plan, (self.n + 1, 1))
         if self.nan:
             x[3, 0] = math.nan
@@ -62,10 +64,10 @@ class Scripted:
         return ControlResult(self.status, sp, plan, self.solve_ms, 3, 0.0, req.nu)
 
 
-def _state(t: float, north: float = 0.0, v_north: float = 0.0) -> VehicleState:
+def _state(t: float, north: float = 0.0, v_north: float = 0.0, alt: float = ALT, v_up: float = 0.0) -> VehicleState:
     s = VehicleState.hover(t)
-    s.p_world_m[:] = [north, 0.0, -ALT]
-    s.v_world_m_s[:] = [v_north, 0.0, 0.0]
+    s.p_world_m[:] = [north, 0.0, -alt]
+    s.v_world_m_s[:] = [v_north, 0.0, -v_up]
     return s
 
 
@@ -195,6 +197,38 @@ def test_a_brake_holds_at_the_stop_point_ahead(step: Any) -> None:
     assert ctl.action == Action.BRAKE
     hold = ctl.reference.hold_point
     assert hold is not None and hold[0] > st.p_world_m[0] + 1.0  # ahead, where a brake stops
+
+
+def _hold(ctl: ControlStep, seconds: float, alt: float, v_up: float = 0.0) -> list[Any]:
+    """Steps at 200 Hz for ``seconds`` with the vehicle held at ``alt`` (m), rising at ``v_up``."""
+    reps = []
+    for k in range(int(seconds * 200)):
+        t = 1.0 + k / 200
+        reps.append(ctl.run(t, _state(t, alt=alt, v_up=v_up), _status(t), _ctx(perception_t_s=t)))
+    return reps
+
+
+def test_held_on_the_ground_while_commanding_a_climb_lands(step: Any) -> None:
+    ctl, sc, _ = step
+    sc.thrust_over_weight = 1.6  # the plan asks for 0.6 g up
+    reps = _hold(ctl, ctl.limits.ground_contact_s + 0.2, alt=0.05)
+    assert reps[0].action == Action.NORMAL
+    assert reps[-1].action == Action.LAND and reps[-1].command.kind == CommandKind.LAND
+    assert "on the ground" in reps[-1].command.reason
+    t_land = next(k for k, r in enumerate(reps) if r.action == Action.LAND) / 200
+    assert ctl.limits.ground_contact_s <= t_land <= ctl.limits.ground_contact_s + 0.02
+
+
+@pytest.mark.parametrize(
+    ("alt", "v_up", "thrust_over_weight"),
+    [(ALT, 0.0, 1.6), (0.05, 1.0, 1.6), (0.05, 0.0, 1.0)],
+    ids=["in_the_air", "rising", "hover_thrust"],
+)
+def test_the_ground_watch_lets_a_vehicle_fly(step: Any, alt: float, v_up: float, thrust_over_weight: float) -> None:
+    ctl, sc, _ = step
+    sc.thrust_over_weight = thrust_over_weight
+    reps = _hold(ctl, 2.0 * ctl.limits.ground_contact_s, alt=alt, v_up=v_up)
+    assert all(r.action == Action.NORMAL for r in reps)
 
 
 def test_the_cbf_filter_baseline_is_under_the_same_supervisor(sim_settings: Settings) -> None:

@@ -132,3 +132,45 @@ def test_a_60_ms_stall_mid_flight_is_bridged(px4_build: Path, tmp_path: Path, wh
     assert "setpoint_stale" not in outcome.faults and "stop" not in outcome.faults, outcome.faults
     assert outcome.state.value == "done" and outcome.reached_goal
     assert not math.isnan(outcome.t_goal_s)
+
+
+def test_held_on_the_ground_by_lost_thrust_rnav_lands(px4_build: Path, tmp_path: Path) -> None:
+    """SIH's motors lose 58 % of their thrust 3 s into offboard (``SIH_T_MAX`` 5 -> 2.1 N, set
+    over rnav's own link: full thrust lifts 0.86 of the weight): the vehicle settles to the
+    ground; rnav notices it is held there while commanding a climb and lands; PX4 disarms."""
+    from app.fly import fly
+    from app.mission import load_mission
+    from app.settings import load_settings
+    from sitl.px4_sih import wait_px4
+    from sitl.px4log import judge_ulog, newest_ulog
+    from sitl.world import load_world
+
+    weakened: list[float] = []
+
+    def setup(rt: Any, fc: Any, cam: Any, clock: Any) -> None:
+        async def weaken() -> None:
+            while rt.state.value != "flying":  # noqa: ASYNC110 - polling the runtime's public state
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(3.0)
+            await fc.set_param("SIH_T_MAX", 2.1)
+            weakened.append(time.monotonic())
+
+        asyncio.get_running_loop().create_task(weaken())
+
+    t0 = time.time()
+    with px4_sih(px4_build, tmp_path / "px4.log"):
+        _summary, outcome = fly(
+            load_settings("sim_mavlink"),
+            load_mission("default"),
+            tmp_path / "flight",
+            camera="mock",
+            world="empty",
+            setup=setup,
+        )
+        wait_px4("disarmed", 60.0)
+    assert weakened
+    assert outcome.state.value == "aborted" and "on the ground" in outcome.reason, (outcome.state, outcome.reason)
+    ulg = newest_ulog(px4_build, t0)
+    assert ulg is not None
+    v = judge_ulog(ulg, load_world("empty")).as_dict()
+    assert "land" in v["modes"] and v["ended_disarmed"], v
