@@ -74,6 +74,10 @@ def test_fault_gets_its_defined_response(name: str) -> None:
         assert modes_after and not any(m.split("->")[1].startswith("offboard") for m in modes_after), modes_after
     if name == "rc_takeover":
         assert res.sim.autopilot.mode.value == "position"  # the pilot keeps the vehicle
+    if name == "thrust_loss":
+        # Landed because it was held on the ground, not for anything else, and disarmed there.
+        assert any(e.kind == EventKind.FAULT and "on the ground" in e.detail for e in ev)
+        assert not res.sim.autopilot.armed and res.sim.autopilot.plant.on_ground
     if name in ("camera_stop", "depth_blind"):
         assert not res.sim.autopilot.armed and res.sim.autopilot.plant.on_ground  # braked, then landed
         # Braking means stopping: 1.5 s after the brake (from 3 m/s) the vehicle is nearly at rest.
@@ -99,6 +103,7 @@ def test_a_step_over_budget_but_not_late_is_flown() -> None:
     assert res.summary.mission_state == "done" and res.summary.reached_goal
 
 
+@pytest.mark.realtime
 def test_nmpc_over_budget_in_real_time_is_bridged() -> None:
     """The same fault on the wall clock: the steps really take 10 ms (time.sleep) and the
     budget is checked against the measured solve time. The simulator shares the 2 cores in
