@@ -19,6 +19,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import casadi as ca
 import numpy as np
 
 from app.core.control.quad_model import GRAVITY_M_S2, QuadParams, allocation_matrix, motors_from_wrench
@@ -52,42 +53,56 @@ def _quintic_spline(knots: FloatArray, times: FloatArray) -> FloatArray:
 
     Rest-to-rest: zero velocity and acceleration at both ends. Segment i is
     ``sum_k c[i, k] tau^k`` with ``tau = t - times[i]``.
+
+    The 6M x 6M system has at most 12 entries a row: it is built as triplets and solved
+    sparse (CasADi's CSparse), a few ms for M = 150 where the dense solve took 50 ms: a replan
+    after a brake runs inside the control step.
     """
     M = len(knots) - 1
     n = 6 * M
-    Amat = np.zeros((n, n))
-    rhs = np.zeros((n, 3))
-    row = 0
+    T = np.diff(np.asarray(times, dtype=float))  # (M,)
+    seg = np.arange(M)
+    blocks: list[tuple[np.ndarray, np.ndarray, FloatArray]] = []  # (rows (r,), segments (r,), coefficients (r, 6))
 
-    def deriv_row(tau: float, order: int) -> FloatArray:
-        r = np.zeros(6)
-        for k in range(order, 6):
-            r[k] = math.factorial(k) / math.factorial(k - order) * tau ** (k - order)
-        return r
+    def rows_at(r0: int, count: int) -> np.ndarray:
+        return np.arange(r0, r0 + count, dtype=float)
 
-    for i in range(M):
-        T = times[i + 1] - times[i]
-        Amat[row, 6 * i : 6 * i + 6] = deriv_row(0.0, 0)
-        rhs[row] = knots[i]
-        row += 1
-        Amat[row, 6 * i : 6 * i + 6] = deriv_row(T, 0)
-        rhs[row] = knots[i + 1]
-        row += 1
+    # Positions: each segment starts at knot i and ends at knot i + 1 (rows 2i, 2i + 1).
+    blocks.append((2.0 * seg, seg, _deriv_rows(np.zeros(M), 0)))
+    blocks.append((2.0 * seg + 1, seg, _deriv_rows(T, 0)))
+    # Rest at both ends: velocity and acceleration zero (rows 2M .. 2M + 3).
+    r = 2 * M
     for order in (1, 2):
-        Amat[row, 0:6] = deriv_row(0.0, order)
-        row += 1
-        T = times[M] - times[M - 1]
-        Amat[row, 6 * (M - 1) : 6 * M] = deriv_row(T, order)
-        row += 1
-    for i in range(M - 1):
-        T = times[i + 1] - times[i]
-        for order in (1, 2, 3, 4):
-            Amat[row, 6 * i : 6 * i + 6] = deriv_row(T, order)
-            Amat[row, 6 * (i + 1) : 6 * (i + 2)] = -deriv_row(0.0, order)
-            row += 1
-    assert row == n
-    coef: FloatArray = np.asarray(np.linalg.solve(Amat, rhs), dtype=np.float64).reshape(M, 6, 3)
+        blocks.append((rows_at(r, 1), np.array([0]), _deriv_rows(np.zeros(1), order)))
+        blocks.append((rows_at(r + 1, 1), np.array([M - 1]), _deriv_rows(T[-1:], order)))
+        r += 2
+    # C4 at the interior knots: derivatives 1..4 of segment i at its end = of i + 1 at its start.
+    inner = seg[:-1]
+    for order in (1, 2, 3, 4):
+        rr = r + 4.0 * inner + (order - 1)
+        blocks.append((rr, inner, _deriv_rows(T[:-1], order)))
+        blocks.append((rr, inner + 1, -_deriv_rows(np.zeros(M - 1), order)))
+    rows = np.concatenate([np.repeat(b[0], 6) for b in blocks]).astype(int)
+    cols = np.concatenate([(6 * b[1][:, None] + np.arange(6)[None, :]).ravel() for b in blocks])
+    vals = np.concatenate([b[2].ravel() for b in blocks])
+    nz = vals != 0.0
+    A = ca.DM.triplet(rows[nz].tolist(), cols[nz].tolist(), ca.DM(vals[nz]), n, n)
+    rhs = np.zeros((n, 3))
+    rhs[0 : 2 * M : 2] = knots[:-1]
+    rhs[1 : 2 * M : 2] = knots[1:]
+    coef: FloatArray = np.asarray(ca.solve(A, ca.DM(rhs), "csparse"), dtype=np.float64).reshape(M, 6, 3)
     return coef
+
+
+def _deriv_rows(tau: FloatArray, order: int) -> FloatArray:
+    """(n, 6): the ``order``-th derivative of ``sum_k c_k tau^k`` as coefficients of c_0..c_5."""
+    k = np.arange(6)
+    fac = np.array([_FACT[kk] / _FACT[kk - order] if kk >= order else 0.0 for kk in k])
+    pw = np.maximum(k - order, 0)
+    return fac[None, :] * np.asarray(tau, dtype=float)[:, None] ** pw[None, :]
+
+
+_FACT = [math.factorial(k) for k in range(6)]
 
 
 def _speed_profile(
@@ -227,6 +242,26 @@ class MinJerkTrajectory:
             return y0 + blend * (yaw - y0), dblend * (yaw - y0)
         return float(yaw), 0.0
 
+    def yaw_batch(self, t_s: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """:meth:`_yaw` at times ``t_s`` (n,): (yaw rad (n,), yaw rate rad/s (n,))."""
+        t = np.clip(np.asarray(t_s, dtype=float), 0.0, self._times[-1])
+        i = np.clip(np.searchsorted(self._times, t, side="right") - 1, 0, len(self._knot_leg) - 1)
+        leg = self._knot_leg[i]
+        yaw = self._leg_yaw[leg].astype(float)
+        rate = np.zeros_like(t)
+        prev_leg = np.where(i > 0, self._knot_leg[np.maximum(i - 1, 0)], -1)
+        blend_here = (leg > 0) & ((i == 0) | (prev_leg != leg))
+        if blend_here.any():
+            b = np.nonzero(blend_here)[0]
+            ib = i[b]
+            T = self._times[ib + 1] - self._times[ib]
+            sb = (t[b] - self._times[ib]) / T
+            y0 = self._leg_yaw[leg[b] - 1]
+            dy = yaw[b] - y0
+            yaw[b] = y0 + sb * sb * (3 - 2 * sb) * dy
+            rate[b] = 6 * sb * (1 - sb) / T * dy
+        return yaw, rate
+
     def sample(self, t_s: float) -> FlatSample:
         """Flat outputs at time ``t_s`` after the start (held at the ends)."""
         p, v, a, j, s = self._eval(t_s, 4)
@@ -335,19 +370,14 @@ class ReferenceTable:
         p, v, a, j = traj.derivatives(self.t_s, 3)
         inside = (self.t_s > 0.0) & (self.t_s < traj.duration_s)
         v, a, j = (np.where(inside[:, None], d, 0.0) for d in (v, a, j))
-        yaw = np.empty(n)
-        yaw_rate = np.empty(n)
-        for i, t in enumerate(self.t_s):
-            yaw[i], yaw_rate[i] = traj._yaw(float(t))
+        yaw, yaw_rate = traj.yaw_batch(self.t_s)
         self.x, T = flat_states(p, v, a, j, yaw, yaw_rate, params)
         self.a: FloatArray = np.asarray(a, dtype=float)
-        # Keep consecutive quaternions on the same hemisphere so interpolation is smooth.
-        sign = np.ones(n)
-        for i in range(1, n):
-            if self.x[i, 6:10] @ self.x[i - 1, 6:10] * sign[i - 1] < 0:
-                sign[i] = -sign[i - 1]
-            else:
-                sign[i] = sign[i - 1]
+        # Keep consecutive quaternions on the same hemisphere so interpolation is smooth:
+        # sign[i] flips wherever q[i] . q[i - 1] < 0 (the product of those flips so far).
+        q = self.x[:, 6:10]
+        flips = np.where(np.einsum("ij,ij->i", q[1:], q[:-1]) < 0, -1.0, 1.0)
+        sign = np.concatenate([[1.0], np.cumprod(flips)])
         self.x[:, 6:10] *= sign[:, None]
         w = self.x[:, 10:13]
         wdot = np.gradient(w, dt_s, axis=0)

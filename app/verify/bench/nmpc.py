@@ -326,5 +326,32 @@ def run(json_path: str | None, quick: bool = False, ks: tuple[int, ...] = (0, 1,
         "  anchors: paper (Jetson Orin NX, acados) 1.8 / 2.0 / 7.0 ms at K = 1 / 10 / 100; acados v0.6 "
         "on this kind of machine (full condensing + DAQP, as measured for issue #4) 0.15 / 0.20 / 0.68 ms"
     )
+    res["replan"] = replan_ms(quad, 5 if quick else 30)
+    print(
+        "Replan after a brake (min-jerk trajectory + reference table, inside the control step), ms: "
+        + "; ".join(f"{k} median {v['median_ms']:.1f} max {v['max_ms']:.1f}" for k, v in res["replan"].items())
+    )
     write_json(json_path, res)
     return res
+
+
+def replan_ms(quad: QuadParams, repeats: int) -> dict[str, dict[str, float]]:
+    """Wall time of what :meth:`app.flight.reference.Reference.replan` builds, ms: the default
+    mission's path from its start, and a 30 m leg at 1 m/s (the longest table of the tests)."""
+    from app.core.control.trajectory import MinJerkTrajectory, ReferenceTable
+    from app.mission import load_mission
+
+    m = load_mission("default")
+    cases = {
+        "default mission": (m.path_m(), m.cruise_speed_m_s, m.accel_max_m_s2),
+        "30 m at 1 m/s": (np.array([[0.0, 0.0, -1.5], [30.0, 0.0, -1.5]]), 1.0, m.accel_max_m_s2),
+    }
+    out = {}
+    for name, (path, v, acc) in cases.items():
+        ms = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            ReferenceTable(MinJerkTrajectory(path, v, acc, None), quad)
+            ms.append((time.perf_counter() - t0) * 1e3)
+        out[name] = {"median_ms": float(np.median(ms)), "max_ms": float(np.max(ms))}
+    return out
