@@ -25,8 +25,11 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy app/core
 
+# The lock-step tests (deterministic whatever the load) on both cores, then the real-time
+# ones (marker realtime: deadlines, rates, UDP) alone, as they would fly.
 test: $(STAMP) lint
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n 2 -m 'not realtime and not hardware and not px4_sitl'
+	$(BIN)/pytest -q -m 'realtime and not hardware and not px4_sitl'
 
 # rnav against PX4 SITL with the SIH quadrotor, judged from PX4's own log (sitl/README.md):
 #   make test-px4 PX4_BUILD=/path/to/PX4-Autopilot/build/px4_sitl_default

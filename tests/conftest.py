@@ -12,6 +12,17 @@ from app.settings import Settings, load_settings
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+_CONTRACT = os.path.join(os.path.dirname(__file__), "contract")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Everything in tests/contract runs on the wall clock (MAVSDK against ``rnav mock-px4``
+    over UDP, the RealSense software device): marked ``realtime``, so that ``make test`` runs
+    it alone, not beside the lock-step tests it would share the cores with."""
+    for item in items:
+        if str(item.path).startswith(_CONTRACT):
+            item.add_marker(pytest.mark.realtime)
+
 
 @pytest.fixture(scope="session")
 def settings() -> Settings:

@@ -206,6 +206,7 @@ def test_notifier_abstract_socket() -> None:
         s.close()
 
 
+@pytest.mark.realtime
 def test_watchdog_pings_only_while_healthy(tmp_path: Path) -> None:
     fake = FakeNotifySocket(tmp_path / "notify")
     service = Service(Settings(), Store(tmp_path / "data"), Clock(), Notifier({"NOTIFY_SOCKET": str(fake.path)}))
@@ -333,6 +334,7 @@ def _stop(proc: subprocess.Popen[bytes]) -> int:
     return proc.wait(30)
 
 
+@pytest.mark.realtime
 @pytest.mark.slow
 def test_serve_end_to_end_with_the_mock_autopilot_and_camera(tmp_path: Path) -> None:
     """rnav serve: ready, upload over HTTP, start, watch it land, fetch the record; restart keeps the missions."""
