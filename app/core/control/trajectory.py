@@ -385,6 +385,7 @@ class ReferenceTable:
         tau = J * wdot + np.cross(w, J * w)
         wrench = np.concatenate([T[:, None], tau], axis=1)
         self.u = np.clip(np.linalg.solve(allocation_matrix(params), wrench.T).T, 0.0, params.motor_thrust_max_N)
+        self._v_rows: list[list[float]] = self.x[:, 3:6].tolist()  # for speed_at, as Python floats
 
     @property
     def duration_s(self) -> float:
@@ -396,6 +397,15 @@ class ReferenceTable:
         i0 = min(int(f), len(self.t_s) - 2)
         w = f - i0
         return (1 - w) * self.a[i0] + w * self.a[i0 + 1]
+
+    def speed_at(self, t_s: float) -> float:
+        """The norm of :meth:`lookup`'s velocity at ``t_s``, m/s, in Python floats (called node
+        by node in the control step, where a lookup of one time cost 20 us of array work)."""
+        f = min(max(t_s / self.dt_s, 0.0), len(self.t_s) - 1.0)
+        i0 = min(int(f), len(self.t_s) - 2)
+        w = f - i0
+        a, b = self._v_rows[i0], self._v_rows[i0 + 1]
+        return math.sqrt(sum(((1.0 - w) * a[k] + w * b[k]) ** 2 for k in range(3)))
 
     def lookup(self, t_s: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Desired states (n, 13) and motor thrusts (n, 4) at times ``t_s`` (n,), held at the ends."""
@@ -459,7 +469,6 @@ def progress_times(
     for j in range(horizon_steps):
         t += dt_s * (min(1.0, float(want[j]) / s_here) if s_here > 0.3 else 1.0)
         times[j] = t
-        xs, _ = table.lookup(np.array([t]))
-        s_here = s_nodes[j] = float(np.linalg.norm(xs[0, 3:6]))
+        s_here = s_nodes[j] = table.speed_at(t)
     scale = np.where(s_nodes > 0.3, np.minimum(1.0, want / np.maximum(s_nodes, 0.3)), 1.0)
     return tau, times, scale

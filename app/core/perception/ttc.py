@@ -216,9 +216,13 @@ class RiskMemory:
         self.merge_m, self.v_floor_m_s, self.keep_near_m = merge_m, v_floor_m_s, keep_near_m
         # One point per merge_m grid cell, the newest: bounded by space, not by frame count.
         self._cells: dict[tuple[int, int, int], tuple[float, FloatArray]] = {}
+        # The cells as arrays (keys, times (n,), points (n, 3)), rebuilt after a change: the
+        # control step asks at 200 Hz, frames add at the camera's rate.
+        self._arrays: tuple[list[tuple[int, int, int]], FloatArray, FloatArray] | None = None
 
     def clear(self) -> None:
         self._cells.clear()
+        self._arrays = None
 
     def __len__(self) -> int:
         return len(self._cells)
@@ -228,6 +232,8 @@ class RiskMemory:
         for p in points:
             key = tuple(int(k) for k in np.floor(p.p_world_m / self.merge_m))
             self._cells[key] = (t_s, p.p_world_m)  # type: ignore[index]
+        if points:
+            self._arrays = None
 
     def current(self, t_s: float, p_world_m: FloatArray, v_world_m_s: FloatArray) -> tuple[FloatArray, float]:
         """Points (n, 3) to constrain now and their smallest current TTC (inf if none).
@@ -238,9 +244,12 @@ class RiskMemory:
         """
         if not self._cells:
             return np.zeros((0, 3)), math.inf
-        keys = list(self._cells)
-        P = np.array([self._cells[k][1] for k in keys])
-        age = t_s - np.array([self._cells[k][0] for k in keys])
+        if self._arrays is None:
+            keys = list(self._cells)
+            cells = [self._cells[k] for k in keys]
+            self._arrays = (keys, np.array([c[0] for c in cells]), np.array([c[1] for c in cells]))
+        keys, T, P = self._arrays
+        age = t_s - T
         d = P - p_world_m
         dist = np.sqrt((d * d).sum(axis=1))
         keep = (age <= self.memory_s) | (dist <= self.keep_near_m)
@@ -249,6 +258,7 @@ class RiskMemory:
                 if not kept:
                     del self._cells[k]
             P, d, dist = P[keep], d[keep], dist[keep]
+            self._arrays = ([k for k, kept in zip(keys, keep, strict=True) if kept], T[keep], P)
         if not len(P) or self.max_points == 0:
             return np.zeros((0, 3)), math.inf
         closing = (d @ v_world_m_s) / np.maximum(dist, 1e-6)
