@@ -489,10 +489,11 @@ class RuntimeSettings(StrictModel):
         "the thrust sent at least ground_contact_thrust_ratio x hover, not rising): land, s",
     )
     ground_contact_height_m: float = Field(
-        0.35,
+        0.6,
         ge=0,
         description="below this estimated height above the take-off ground the vehicle may be on the ground, m "
-        "(under nmpc.min_altitude_m, over the estimate's drift)",
+        "(just over nmpc.min_altitude_m, where the ground barrier keeps a flying vehicle; PX4's baro-based "
+        "estimate read 0.4-0.6 m while SIH's truth lay on the ground)",
     )
     ground_contact_thrust_ratio: float = Field(
         1.25, gt=1.0, le=5.0, description="a thrust sent this many times the hover thrust asks for a climb"

@@ -142,14 +142,15 @@ class GroundWatch:
     rise however hard it is asked: against PX4 SIH one lay on the ground for 19 s at full
     thrust, its rates swinging between the limits, while the NMPC kept commanding (the
     estimate at the floor). The autopilot's own land detector does not see it (it wants low
-    thrust). Held means: the estimate lower than ``height_m`` above the take-off ground,
+    thrust). Held means: the estimate lower than ``height_m`` above the take-off ground (over
+    the ground barrier's floor: PX4 SIH's estimate read 0.4-0.6 m with the vehicle on the ground),
     rising slower than ``v_up_m_s``, and the last collective thrust sent at least
     ``thrust_ratio`` times the hover thrust (a climb of at least ``(thrust_ratio - 1) g`` asked
     for). :meth:`update` answers how long that has lasted; the supervisor lands once it
     exceeds :attr:`Limits.ground_contact_s`.
     """
 
-    height_m: float = 0.35
+    height_m: float = 0.6
     thrust_ratio: float = 1.25
     v_up_m_s: float = 0.3
     since_s: float | None = None
