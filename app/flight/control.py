@@ -247,9 +247,9 @@ class ControlStep:
         sp = cmd.setpoint
         if sp is not None and not ctx.stopping:  # the autopilot flies the last one sent until the next
             self._thrust_ratio = getattr(sp, "thrust_norm", math.nan) / self.hover_thrust
-        if cmd.setpoint is not None and not ctx.stopping and isinstance(cmd.setpoint, RateThrustSetpoint):
+        if sp is not None and not ctx.stopping and isinstance(sp, RateThrustSetpoint):
             self._cmd_t.append(now)
-            self._cmd_u.append(rates_input(cmd.setpoint, self.quad, self.hover_thrust))
+            self._cmd_u.append(rates_input(sp, self.quad, self.hover_thrust))
             if self.disturbance is not None:
                 self.disturbance.command(now, float(self._cmd_u[-1][0]))
             if (
@@ -257,12 +257,12 @@ class ControlStep:
                 and state is not None
                 and ctx.in_offboard
                 and _steady(state)
-                and -float(state.p_world_m[2]) >= self.ground.height_m
+                and not self.ground.low(-float(state.p_world_m[2]))
             ):
                 # Only near hover: in a hard manoeuvre the thrust's direction changes within the
                 # command's delay, and the measured acceleration is not the model's (a window with
                 # such a step is not fused: see HoverFeed).
-                self.hover_estimator.command(now, cmd.setpoint.thrust_norm * cos_tilt(state.q_wxyz))
+                self.hover_estimator.command(now, sp.thrust_norm * cos_tilt(state.q_wxyz))
         return StepReport(
             result,
             decision.action,
@@ -302,7 +302,7 @@ class ControlStep:
         # On the ground (or near it) the ground carries part of the weight: neither estimate
         # learns there (a vehicle held on the ground at full thrust would teach the hover
         # estimate a hover thrust that hides it from the ground watch).
-        airborne = flying and -float(state.p_world_m[2]) >= self.ground.height_m
+        airborne = flying and not self.ground.low(-float(state.p_world_m[2]))
         est = self.hover_estimator
         if est is not None and airborne:
             hover = est.state(state.t_s, -float(state.v_world_m_s[2]))

@@ -159,13 +159,17 @@ class GroundWatch:
         """``height_m`` above the take-off ground and ``v_up_m_s`` (up positive) from the
         estimate, ``thrust_ratio`` the last thrust sent over the hover thrust (NaN: none sent):
         seconds held so far (0 when not held)."""
-        held = height_m < self.height_m and v_up_m_s < self.v_up_m_s and thrust_ratio >= self.thrust_ratio
+        held = self.low(height_m) and v_up_m_s < self.v_up_m_s and thrust_ratio >= self.thrust_ratio
         if not held:
             self.since_s = None
             return 0.0
         if self.since_s is None:
             self.since_s = now_s
         return now_s - self.since_s
+
+    def low(self, height_m: float) -> bool:
+        """``height_m`` (above the take-off ground) is low enough for the vehicle to be on the ground."""
+        return height_m < self.height_m
 
     def reset(self) -> None:
         self.since_s = None

@@ -63,26 +63,22 @@ def _quintic_spline(knots: FloatArray, times: FloatArray) -> FloatArray:
     T = np.diff(np.asarray(times, dtype=float))  # (M,)
     seg = np.arange(M)
     blocks: list[tuple[np.ndarray, np.ndarray, FloatArray]] = []  # (rows (r,), segments (r,), coefficients (r, 6))
-
-    def rows_at(r0: int, count: int) -> np.ndarray:
-        return np.arange(r0, r0 + count, dtype=float)
-
     # Positions: each segment starts at knot i and ends at knot i + 1 (rows 2i, 2i + 1).
-    blocks.append((2.0 * seg, seg, _deriv_rows(np.zeros(M), 0)))
-    blocks.append((2.0 * seg + 1, seg, _deriv_rows(T, 0)))
+    blocks.append((2 * seg, seg, _deriv_rows(np.zeros(M), 0)))
+    blocks.append((2 * seg + 1, seg, _deriv_rows(T, 0)))
     # Rest at both ends: velocity and acceleration zero (rows 2M .. 2M + 3).
     r = 2 * M
     for order in (1, 2):
-        blocks.append((rows_at(r, 1), np.array([0]), _deriv_rows(np.zeros(1), order)))
-        blocks.append((rows_at(r + 1, 1), np.array([M - 1]), _deriv_rows(T[-1:], order)))
+        blocks.append((np.array([r]), np.array([0]), _deriv_rows(np.zeros(1), order)))
+        blocks.append((np.array([r + 1]), np.array([M - 1]), _deriv_rows(T[-1:], order)))
         r += 2
     # C4 at the interior knots: derivatives 1..4 of segment i at its end = of i + 1 at its start.
     inner = seg[:-1]
     for order in (1, 2, 3, 4):
-        rr = r + 4.0 * inner + (order - 1)
+        rr = r + 4 * inner + (order - 1)
         blocks.append((rr, inner, _deriv_rows(T[:-1], order)))
         blocks.append((rr, inner + 1, -_deriv_rows(np.zeros(M - 1), order)))
-    rows = np.concatenate([np.repeat(b[0], 6) for b in blocks]).astype(int)
+    rows = np.concatenate([np.repeat(b[0], 6) for b in blocks])
     cols = np.concatenate([(6 * b[1][:, None] + np.arange(6)[None, :]).ravel() for b in blocks])
     vals = np.concatenate([b[2].ravel() for b in blocks])
     nz = vals != 0.0
@@ -227,23 +223,13 @@ class MinJerkTrajectory:
         return [d[0] for d in self.derivatives(np.array([t]), max_order)]
 
     def _yaw(self, t: float) -> tuple[float, float]:
-        """Yaw blends between legs over the knot segment that starts each new leg."""
-        t = min(max(t, 0.0), self._times[-1])
-        i = int(np.searchsorted(self._times, t, side="right") - 1)
-        i = min(max(i, 0), len(self._knot_leg) - 1)
-        leg = self._knot_leg[i]
-        yaw = self._leg_yaw[leg]
-        if leg > 0 and (i == 0 or self._knot_leg[i - 1] != leg):
-            T = self._times[i + 1] - self._times[i]
-            s = (t - self._times[i]) / T
-            blend = s * s * (3 - 2 * s)
-            dblend = 6 * s * (1 - s) / T
-            y0 = self._leg_yaw[leg - 1]
-            return y0 + blend * (yaw - y0), dblend * (yaw - y0)
-        return float(yaw), 0.0
+        """(yaw rad, yaw rate rad/s) at ``t``: :meth:`yaw_batch` at one time."""
+        yaw, rate = self.yaw_batch(np.array([t]))
+        return float(yaw[0]), float(rate[0])
 
     def yaw_batch(self, t_s: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """:meth:`_yaw` at times ``t_s`` (n,): (yaw rad (n,), yaw rate rad/s (n,))."""
+        """Yaw at times ``t_s`` (n,): (yaw rad (n,), yaw rate rad/s (n,)). It blends between
+        legs over the knot segment that starts each new leg."""
         t = np.clip(np.asarray(t_s, dtype=float), 0.0, self._times[-1])
         i = np.clip(np.searchsorted(self._times, t, side="right") - 1, 0, len(self._knot_leg) - 1)
         leg = self._knot_leg[i]
@@ -391,19 +377,21 @@ class ReferenceTable:
     def duration_s(self) -> float:
         return self.traj.duration_s
 
+    def _at(self, t_s: float) -> tuple[int, float]:
+        """(row, weight of the next row) of one time ``t_s`` for linear interpolation, held at the ends."""
+        f = min(max(t_s / self.dt_s, 0.0), len(self.t_s) - 1.0)
+        i0 = min(int(f), len(self.t_s) - 2)
+        return i0, f - i0
+
     def accel(self, t_s: float) -> FloatArray:
         """Desired acceleration (3,), NED, at ``t_s`` (linear interpolation, held at the ends)."""
-        f = float(np.clip(t_s / self.dt_s, 0.0, len(self.t_s) - 1.0))
-        i0 = min(int(f), len(self.t_s) - 2)
-        w = f - i0
+        i0, w = self._at(t_s)
         return (1 - w) * self.a[i0] + w * self.a[i0 + 1]
 
     def speed_at(self, t_s: float) -> float:
         """The norm of :meth:`lookup`'s velocity at ``t_s``, m/s, in Python floats (called node
         by node in the control step, where a lookup of one time cost 20 us of array work)."""
-        f = min(max(t_s / self.dt_s, 0.0), len(self.t_s) - 1.0)
-        i0 = min(int(f), len(self.t_s) - 2)
-        w = f - i0
+        i0, w = self._at(t_s)
         a, b = self._v_rows[i0], self._v_rows[i0 + 1]
         return math.sqrt(sum(((1.0 - w) * a[k] + w * b[k]) ** 2 for k in range(3)))
 
