@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import multiprocessing as mp
 import os
 import signal
 import socket
@@ -26,6 +27,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -355,9 +357,17 @@ def _jobs(
     return [(n, s) for n in [*names, *procs] for s in seed_list], seed_list
 
 
-def _fly_all(jobs: list[tuple[str, int]], log_path: Path) -> dict[str, list[dict[str, Any]]]:
+def _lockstep(name: str) -> bool:
+    """Whether the fault's flight is lock-step (deterministic whatever the load: it may share the machine)."""
+    from app.verify.faults import FAULTS
+
+    return name not in PROCESS_FAULTS and not (name in FAULTS and FAULTS[name].realtime)
+
+
+def _fly_all(jobs: list[tuple[str, int]], log_path: Path, workers: int = 1) -> dict[str, list[dict[str, Any]]]:
     """Fly ``jobs``, appending each result to ``log_path``; resumable: flights already in the
-    log (same fault, seed) are not flown again."""
+    log (same fault, seed) are not flown again. The lock-step flights go on ``workers``
+    processes (one core each); the real-time ones and the process faults after them, alone."""
     from tqdm import tqdm
 
     done: dict[tuple[str, int], dict[str, Any]] = {}
@@ -366,16 +376,36 @@ def _fly_all(jobs: list[tuple[str, int]], log_path: Path) -> dict[str, list[dict
             with contextlib.suppress(json.JSONDecodeError, KeyError):
                 r = json.loads(line)
                 done[(r["fault"], int(r["seed"]))] = r
-    rows: dict[str, list[dict[str, Any]]] = {}
+    todo = [j for j in jobs if j not in done]
+    pooled = [j for j in todo if _lockstep(j[0])] if workers > 1 else []
+    alone = [j for j in todo if j not in pooled]
+    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), unit="flight", dynamic_ncols=True)
+
+    def keep(f: Any, job: tuple[str, int], r: dict[str, Any]) -> None:
+        f.write(json.dumps(r, default=str) + "\n")
+        f.flush()
+        done[job] = r
+        bar.update(1)
+
     with log_path.open("a") as f:
-        for name, seed in tqdm(jobs, unit="flight", dynamic_ncols=True):
-            if (name, seed) in done:
-                r = done[(name, seed)]
-            else:
-                r = fly_process_fault(name, seed) if name in PROCESS_FAULTS else fly_with_fault(name, seed)
-                f.write(json.dumps(r, default=str) + "\n")
-                f.flush()
-            rows.setdefault(name, []).append(r)
+        if pooled:
+            from app.verify.bench.flights import _worker_init
+
+            counter = mp.get_context("spawn").Value("i", 0)
+            with ProcessPoolExecutor(
+                workers, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(counter,)
+            ) as ex:
+                futs = {ex.submit(fly_with_fault, n, s): (n, s) for n, s in pooled}
+                for fut in as_completed(futs):
+                    keep(f, futs[fut], fut.result())
+        for name, seed in alone:
+            keep(
+                f, (name, seed), fly_process_fault(name, seed) if name in PROCESS_FAULTS else fly_with_fault(name, seed)
+            )
+    bar.close()
+    rows: dict[str, list[dict[str, Any]]] = {}
+    for job in jobs:
+        rows.setdefault(job[0], []).append(done[job])
     return rows
 
 
@@ -424,13 +454,15 @@ def run(
     out_dir: str | Path = "out/bench/faults",
     processes: bool = True,
     only: list[str] | None = None,
+    workers: int | None = None,
 ) -> dict[str, Any]:
     """Fly every fault (``quick``: :data:`QUICK`) on ``seeds``, and the bad-input campaign; prints
-    the table, writes ``table.txt``, ``faults.jsonl`` (one line per flight) and the JSON."""
+    the table, writes ``table.txt``, ``faults.jsonl`` (one line per flight) and the JSON;
+    ``workers``: processes for the lock-step flights (default: the cores)."""
     jobs, seed_list = _jobs(quick, seeds, only, processes)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rows = _fly_all(jobs, out / "faults.jsonl")
+    rows = _fly_all(jobs, out / "faults.jsonl", workers or len(os.sched_getaffinity(0)))
     reference = {int(r["seed"]): r for r in rows.get("none", [])}
     faults = {name: _summarise(rs, reference) for name, rs in rows.items()}
     bad = bad_inputs(0, 40 if quick else 150, 200 if quick else 600)
