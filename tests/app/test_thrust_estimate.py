@@ -15,11 +15,11 @@ from tests.missions import straight_north
 NOISY = {"pos_noise_m": 0.02, "vel_noise_m_s": 0.03, "att_noise_rad": 0.005, "rate_noise_rad_s": 0.02, "delay_s": 0.02}
 
 
-def _fly(sim: dict, estimate: bool) -> SimResult:
+def _fly(sim: dict, estimate: bool, length_m: float = 10.0) -> SimResult:
     s: Settings = load_settings("sim").with_overrides(
         {"sim": {**sim, "estimate": NOISY}, "vehicle": {"hover_estimate": {"enabled": estimate}}}
     )
-    return fly_simulated(s, straight_north(20.0, 1.0), load_world("empty"), seed=2)
+    return fly_simulated(s, straight_north(length_m, 1.0), load_world("empty"), seed=2)
 
 
 def _height_error(res: SimResult, after_s: float) -> np.ndarray:
@@ -45,7 +45,7 @@ def test_without_the_estimate_the_same_error_stays() -> None:
 
 
 def test_the_height_holds_while_the_battery_sags() -> None:
-    res = _fly({"battery_sag_per_min": 0.2}, estimate=True)  # 20 %/min: 7 % over the flight
+    res = _fly({"battery_sag_per_min": 0.2}, estimate=True, length_m=20.0)  # 20 %/min: 7 % over the flight
     assert res.summary.reached_goal
     assert np.abs(_height_error(res, 1.0)).max() < 0.15
 
