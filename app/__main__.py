@@ -111,7 +111,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from app.simulate import fly_simulated, save
     from sitl.world import load_world
 
-    settings = with_realism(load_settings(args.config), args.ideal)
+    settings = with_rerun(with_realism(load_settings(args.config), args.ideal), args.rerun)
     mission = load_mission(args.mission)
     if args.speed is not None:
         if not 0 < args.speed <= 15:
@@ -164,7 +164,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
     from app.records.report import report_folder
     from app.settings import load_settings
 
-    settings = load_settings(args.config)
+    settings = with_rerun(load_settings(args.config), args.rerun)
     mission = load_mission(args.mission)
     if args.camera == "mock":
         settings = settings.with_overrides({"perception": {"depth_net": {"backend": "simulated"}}})
@@ -266,6 +266,55 @@ def cmd_mission(args: argparse.Namespace) -> int:
     return 3
 
 
+def with_rerun(settings: Settings, target: str | None) -> Settings:
+    """``--rerun TARGET``: the flight's view goes there (``viz.rerun``)."""
+    if target is None:
+        return settings
+    from app.settings import RERUN_TARGET_HELP, check_rerun_target
+
+    try:
+        check_rerun_target(target)
+    except ValueError:
+        raise InputError("--rerun", "argument", [FieldError("rerun", f"expected {RERUN_TARGET_HELP}")]) from None
+    return settings.with_overrides({"viz": {"rerun": target}})
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from app.records.report import load_record
+    from app.records.rerun_view import RerunView
+    from app.settings import Settings, load_settings
+    from app.viewer import replay
+
+    folder = Path(args.record)
+    if not (folder / "flight.csv").exists() or not (folder / "record.json").exists():
+        print(
+            f"rnav view: {folder} has no flight.csv and record.json (expected a flight record folder)", file=sys.stderr
+        )
+        return 2
+    target = args.rerun or str(folder / "view.rrd")
+    settings = with_rerun(load_settings(args.config), target)
+    _cols, record, summary = load_record(folder)
+    flown = Settings.model_validate(record["meta"]["settings"]) if "settings" in record.get("meta", {}) else settings
+    lockstep = bool(summary.lockstep) if summary is not None and summary.lockstep is not None else True
+    view = RerunView(
+        target,
+        settings.viz,
+        flown.camera.camera_intrinsics(),
+        flown.camera.camera_extrinsics(),
+        lockstep=True,  # a replay is never in a hurry: nothing is dropped
+        recording_id=folder.name,
+        timeline="sim_time" if lockstep else "flight_time",
+    )
+    done = replay(folder, view, images=not args.no_images)
+    view.close()
+    print(
+        f"rnav view: {done.steps} control steps, {done.plans} plans, {done.frames} frames "
+        f"{'rendered again from the world' if done.images else '(no world in the record: no images)'}, "
+        f"{done.events} events -> {target}"
+    )
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from app.records.report import load_record, render_report
 
@@ -325,6 +374,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
             only[field] = [float(v) for v in vals.split(",")] if field == "speeds" else vals.split(",")
         run_f(args.json, args.out, args.workers, quick=args.quick, seeds=args.seeds, only=only, base_config=args.config)
         return 0
+    if args.what == "viz":
+        from app.verify.bench.viz import run as run_v
+
+        run_v(args.json, repeats=1 if args.quick else 2)
+        return 0
     if args.what == "golden":
         from app.verify.bench.golden import run as run_g
 
@@ -339,6 +393,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             seeds=args.seeds,
             out_dir=args.out if args.out != "out/bench/flights" else "out/bench/faults",
             only=[x for item in args.only for x in item.split(",")] or None,
+            workers=args.workers,
         )
         return 0
     raise SystemExit(f"rnav bench: unknown benchmark {args.what!r}")
@@ -416,6 +471,7 @@ def _add_sim_parser(sub: Any) -> None:
         help="builtin: in-process mock drone; mavlink: MAVSDK against `rnav mock-px4`",
     )
     s.add_argument("--no-report", action="store_true", help="skip report.png")
+    s.add_argument("--rerun", default=None, metavar="TARGET", help=RERUN_HELP)
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_sim)
 
@@ -435,6 +491,7 @@ def _add_fly_parser(sub: Any) -> None:
     f.add_argument("--out", default="out/flights", help="parent folder of the flight record")
     f.add_argument("--run-name", default=None)
     f.add_argument("--no-report", action="store_true")
+    f.add_argument("--rerun", default=None, metavar="TARGET", help=RERUN_HELP)
     f.add_argument("-q", "--quiet", action="store_true")
     f.set_defaults(func=cmd_fly)
 
@@ -476,14 +533,16 @@ def _add_perception_parser(sub: Any) -> None:
 def _add_bench_parser(sub: Any) -> None:
     b = sub.add_parser("bench", help="benchmarks (print a table, write JSON)")
     b.add_argument(
-        "what", choices=["render", "perception", "nmpc", "flights", "faults", "golden"], help="which benchmark"
+        "what", choices=["render", "perception", "nmpc", "flights", "faults", "golden", "viz"], help="which benchmark"
     )
     b.add_argument("--quick", action="store_true", help="a small subset (CI smoke test)")
     b.add_argument("--check", default=None, help="golden: compare against this golden.json (exit 1 if any differs)")
     b.add_argument("--no-network", action="store_true", help="perception: skip the depth-network timings")
     b.add_argument("--json", default=None, help="write the figures to this JSON file")
     b.add_argument("--frames", type=int, default=300, help="render: frames per world")
-    b.add_argument("--workers", type=int, default=None, help="flights: worker processes (default: the core count)")
+    b.add_argument(
+        "--workers", type=int, default=None, help="flights, faults: worker processes (default: the core count)"
+    )
     b.add_argument("--config", default="sim", help="flights: base settings file or profile (default sim)")
     b.add_argument(
         "--out",
@@ -537,6 +596,21 @@ def _add_export_onnx_parser(sub: Any) -> None:
     ex.set_defaults(func=cmd_export_onnx)
 
 
+RERUN_HELP = (
+    "show the flight in rerun: FILE.rrd (a recording), spawn (a viewer here), serve (a gRPC server a viewer "
+    "connects to), or a viewer's address rerun+http://HOST:9876/proxy (settings: viz)"
+)
+
+
+def _add_view_parser(sub: Any) -> None:
+    v = sub.add_parser("view", help="a flight record in rerun (the live view's entities)")
+    v.add_argument("record", help="a run folder (with flight.csv and record.json)")
+    v.add_argument("--rerun", default=None, metavar="TARGET", help="where to (default: RECORD/view.rrd); " + RERUN_HELP)
+    v.add_argument("--config", default="default", help="settings for the view's rates (viz)")
+    v.add_argument("--no-images", action="store_true", help="do not render the camera images again")
+    v.set_defaults(func=cmd_view)
+
+
 def _add_report_parser(sub: Any) -> None:
     r = sub.add_parser("report", help="render a flight record's plots and summary")
     r.add_argument("record", help="a run folder (with flight.csv and record.json)")
@@ -558,6 +632,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_mock_px4_parser(sub)
     _add_export_onnx_parser(sub)
     _add_report_parser(sub)
+    _add_view_parser(sub)
     return p
 
 

@@ -16,16 +16,21 @@ checked before anything connects); :func:`build` the drivers of a mode:
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
+
 from app import __version__
 from app.core.perception.depth_net import DepthNet, SimulatedNet
 from app.core.types import VehicleState
 from app.mission import Mission
+from app.records.record import FlightRecorder
+from app.records.view import FlightView
 from app.settings import Settings
 from drivers.base import FlightController, RgbdCamera
 from drivers.clock import Clock
@@ -200,15 +205,53 @@ def flight_meta(settings: Settings, plan: Mission, outcome: Any, parts_sim: Any 
         "outcome": {"state": outcome.state.value, "reason": outcome.reason, "faults": outcome.faults},
     }
     if parts_sim is not None:
-        w = parts_sim.world
-        meta["world_geometry"] = {
-            "cylinders": w.cylinders.tolist(),
-            "boxes": w.boxes.tolist(),
-            "spheres": w.spheres.tolist(),
-        }
+        meta["world_geometry"] = world_geometry(parts_sim.world)
         meta["autopilot_events"] = [dataclasses.asdict(e) for e in parts_sim.autopilot.events]
     meta.update(extra)
     return meta
+
+
+def world_geometry(world: Any) -> dict[str, Any]:
+    """A :class:`sitl.world.World`'s obstacles as lists (``record.json``'s ``world_geometry``)."""
+    return {
+        "cylinders": world.cylinders.tolist(),
+        "boxes": world.boxes.tolist(),
+        "spheres": world.spheres.tolist(),
+        "colors": np.asarray(world.colors).tolist(),
+    }
+
+
+def open_flight_view(
+    settings: Settings,
+    lockstep: bool,
+    now_s: float,
+    world: Any,
+    plan: Mission,
+    rec: FlightRecorder,
+    name: str | None = None,
+) -> FlightView | None:
+    """The live view ``viz.rerun`` asks for (None: off), shown ``world`` (a
+    :class:`sitl.world.World`, None on a real drone), the mission's waypoints and every event
+    ``rec`` records; the runtime shows it the frames and the control steps."""
+    if settings.viz.rerun is None:
+        return None
+    from app.records.rerun_view import open_view
+
+    view = open_view(settings, lockstep, now_s, recording_id=name)
+    if view is not None:
+        view.world(world_geometry(world) if world is not None else {}, plan.path_m())
+        rec.taps.append(view.event)
+    return view
+
+
+async def close_flight_view(view: FlightView | None, lockstep: bool) -> None:
+    """Writes what the view still holds: lock-step here, in real time off the event loop."""
+    if view is None:
+        return
+    if lockstep:
+        view.close()
+    else:
+        await asyncio.to_thread(view.close)
 
 
 def flight_summary(

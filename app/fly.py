@@ -33,7 +33,7 @@ from typing import Any
 
 import yaml
 
-from app.compose import build, build_net, flight_meta, flight_summary
+from app.compose import build, build_net, close_flight_view, flight_meta, flight_summary, open_flight_view
 from app.flight.runtime import Outcome, Progress, Runtime
 from app.mission import Mission
 from app.records.record import FlightRecorder, summarize
@@ -80,11 +80,18 @@ def fly(
     rec = FlightRecorder()
     wall0 = time.perf_counter()
     net = build_net(settings, camera=camera)  # a checkpoint is loaded and checked before anything connects
+    folder_name = Path(out_dir).name
 
     async def main(clock: Clock) -> Outcome:
         parts = build(settings, "fly", clock, net=net, world=world, camera=camera, camera_file=camera_file)
         fc, cam = parts.fc, parts.camera
-        rt = Runtime(settings, mission, fc, cam, parts.net, clock, rec, progress=progress)
+        shown = None
+        if world is not None and camera == "mock" and settings.viz.rerun is not None:
+            from sitl.world import load_world
+
+            shown = load_world(world)
+        view = open_flight_view(settings, False, clock.now(), shown, mission, rec, folder_name)
+        rt = Runtime(settings, mission, fc, cam, parts.net, clock, rec, progress=progress, view=view)
         if setup is not None:
             setup(rt, fc, cam, clock)
         _cancel_on_signals(True)
@@ -99,6 +106,7 @@ def fly(
             with contextlib.suppress(Exception):
                 await cam.stop()
             await fc.close()
+            await close_flight_view(view, False)
 
     outcome = run(
         main,

@@ -598,6 +598,39 @@ class ServiceSettings(StrictModel):
     watchdog_period_s: float = Field(1.0, gt=0, description="systemd watchdog ping period when healthy, s")
 
 
+RERUN_TARGET_HELP = "FILE.rrd, spawn, serve, or a viewer's address rerun+http://HOST:9876/proxy"
+
+
+def check_rerun_target(target: str) -> str:
+    """``target`` if it names a place a flight's view can go (:data:`RERUN_TARGET_HELP`), else ValueError."""
+    t = target.strip()
+    if t.endswith(".rrd") or t in ("spawn", "serve") or t.startswith(("rerun+http://", "rerun+https://", "rerun://")):
+        return t
+    raise ValueError(f"{target!r} is not a rerun target: expected {RERUN_TARGET_HELP}")
+
+
+class VizSettings(StrictModel):
+    """A flight's live view in rerun (:mod:`app.records.rerun_view`); off unless ``rerun`` is set
+    (or ``rnav sim/fly --rerun``)."""
+
+    rerun: str | None = Field(
+        None,
+        min_length=1,
+        description="where the view goes: FILE.rrd, spawn (a local viewer), serve (a gRPC server here), "
+        "or a viewer's address (rerun+http://HOST:9876/proxy, the operator's machine)",
+    )
+    frame_hz: float = Field(5.0, gt=0, le=60, description="camera images logged per second of flight")
+    step_hz: float = Field(10.0, gt=0, le=200, description="control steps logged per second (pose, plan, plots)")
+    queue: int = Field(
+        64, ge=4, le=4096, description="log items waiting for the logging thread; in real time a full queue drops"
+    )
+
+    @field_validator("rerun")
+    @classmethod
+    def _target(cls, v: str | None) -> str | None:
+        return None if v is None else check_rerun_target(v)
+
+
 class Settings(StrictModel):
     """All of rnav's settings (see config/*.yaml for the shipped profiles)."""
 
@@ -610,6 +643,7 @@ class Settings(StrictModel):
     autopilot: AutopilotSettings = AutopilotSettings()
     sim: SimSettings = SimSettings()
     service: ServiceSettings = ServiceSettings()
+    viz: VizSettings = VizSettings()
 
     @model_validator(mode="after")
     def _consistent(self) -> Settings:

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from app.compose import Parts, build, flight_meta, flight_summary
+from app.compose import Parts, build, close_flight_view, flight_meta, flight_summary, open_flight_view
 from app.core.control.nmpc import Nmpc
 from app.flight.runtime import Outcome, Progress, Runtime
 from app.mission import Mission, MissionState
@@ -163,6 +163,7 @@ async def _fly_in(
     """The simulated flight on ``clock``: the parts from the composition root, the runtime."""
     parts = build(settings, "sim", clock, world=world, seed=seed)
     built.append(parts)
+    view = open_flight_view(settings, not o.realtime, clock.now(), world, mission, rec, f"{world.name}-s{seed}")
     sim, drone, camera, net = parts.sim, parts.fc, parts.camera, parts.net
     if o.faults is not None:
         o.faults.bind(settings, lockstep=not o.realtime)
@@ -180,6 +181,7 @@ async def _fly_in(
         progress=o.progress,
         nmpc=o.nmpc,
         wrap_controller=None if o.faults is None else o.faults.wrap_controller,
+        view=view,
     )
     if o.faults is not None:
         o.faults.start(sim, drone, camera, rt, clock)
@@ -196,6 +198,7 @@ async def _fly_in(
             watcher.cancel()
         await camera.stop()
         await drone.close()
+        await close_flight_view(view, not o.realtime)
 
 
 def _collision_watch(sim: Simulation, rt: Runtime, clock: Clock) -> asyncio.Task[None]:

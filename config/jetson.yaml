@@ -26,3 +26,9 @@ service:
 autopilot:
   params: set
   offboard_loss_timeout_s: 0.3
+# A live view of each flight on the operator's machine (off: run `rerun` there, then set its
+# address): images at 2 Hz, steps at 10 Hz (README, "See a flight": what the link carries).
+viz:
+  rerun: null  # e.g. "rerun+http://192.168.1.20:9876/proxy"
+  frame_hz: 2.0
+  step_hz: 10.0

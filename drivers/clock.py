@@ -81,7 +81,7 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
 Lane = Literal["control", "background"]
 
 
-def _lower_priority(nice: int) -> None:
+def lower_thread_priority(nice: int) -> None:
     """Thread initializer: raise this thread's nice value (Linux schedules threads one by one)."""
     if nice > 0 and hasattr(os, "setpriority"):
         with contextlib.suppress(OSError):
@@ -131,7 +131,7 @@ class Clock:
                 pool = ThreadPoolExecutor(
                     2,
                     thread_name_prefix="rnav-background",
-                    initializer=_lower_priority,
+                    initializer=lower_thread_priority,
                     initargs=(self.background_nice,),
                 )
             self._pools[lane] = pool

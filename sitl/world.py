@@ -292,6 +292,19 @@ def build_world(wf: WorldFile, seed_override: int | None = None) -> World:
     )
 
 
+def world_from_geometry(name: str, geometry: dict[str, list[list[float]]]) -> World:
+    """The :class:`World` of a flight record's ``world_geometry`` (:func:`app.compose.world_geometry`):
+    its colours where the record has them, else the palette's."""
+    cyl = np.array(geometry.get("cylinders", []), dtype=float).reshape(-1, 5)
+    box = np.array(geometry.get("boxes", []), dtype=float).reshape(-1, 8)
+    sph = np.array(geometry.get("spheres", []), dtype=float).reshape(-1, 4)
+    n = len(cyl) + len(box) + len(sph)
+    colors = np.array(geometry.get("colors", []), dtype=np.uint8).reshape(-1, 3)
+    if len(colors) != n:
+        colors = np.array([_PALETTE[k % len(_PALETTE)] for k in range(n)], dtype=np.uint8).reshape(-1, 3)
+    return World(name=name, cylinders=cyl, boxes=box, spheres=sph, colors=colors)
+
+
 def resolve_world(name_or_path: str | Path) -> Path:
     p = Path(name_or_path)
     if p.suffix in (".yaml", ".yml") or p.exists():

@@ -27,7 +27,8 @@ if [ -n "$TORCH_WHEEL" ]; then
   "$PREFIX/.venv/bin/pip" install -q "$TORCH_WHEEL"
 fi
 # Without the constraints file: torch (if installed above) already satisfies rnav's range.
-"$PREFIX/.venv/bin/pip" install -q -e "$PREFIX"
+# With the viz extra: rnav serve can stream a flight to the operator's rerun viewer (viz.rerun).
+"$PREFIX/.venv/bin/pip" install -q -e "$PREFIX[viz]"
 [ -f /etc/rnav/jetson.yaml ] || cp "$PREFIX/config/jetson.yaml" /etc/rnav/jetson.yaml
 if ! grep -q "token" /etc/rnav/jetson.yaml; then
   echo "note: the service binds to 127.0.0.1 only; to bind elsewhere add service.token (16+ chars) to /etc/rnav/jetson.yaml"

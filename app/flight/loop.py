@@ -27,6 +27,7 @@ from app.flight.stream import SetpointStream
 from app.flight.supervisor import Action, GoalProgress, MissionLimits
 from app.mission import MissionState
 from app.records.record import FlightRecorder, control_row
+from app.records.view import FlightView
 from drivers.base import FlightController
 from drivers.clock import Clock
 
@@ -72,12 +73,14 @@ class ControlLoop:
         truth_clearance: Callable[[], float] | None,
         progress: Callable[[Progress], None] | None,
         on_goal: Callable[[float], None],
+        view: FlightView | None = None,
     ) -> None:
         self.ctl, self.fc, self.clock, self.period_s = ctl, fc, clock, 1.0 / rate_hz
         self.phase, self.req, self.faults, self.stream = phase, req, faults, stream
         self.perception, self.history, self.goal, self.limits = perception, history, goal, limits
         self.rec, self.truth, self.truth_clearance, self.progress = rec, truth, truth_clearance, progress
         self.on_goal = on_goal
+        self.view = view
         self.last_control_t: float | None = None
 
     async def run(self) -> None:
@@ -130,9 +133,17 @@ class ControlLoop:
         if cmd.setpoint is not None and not self.req.stopping:
             self.stream.publish(cmd.setpoint, now)
         truth = self.truth() if self.truth is not None else state
+        plan = rep.result.plan if rep.result is not None else None
+        plan_m = ref_m = None
+        if plan is not None and pending.request is not None:
+            plan_m, ref_m = plan.x_pred[:, 0:3], pending.request.ref.x_ref[:, 0:3]
+            self.rec.plan(now, plan_m, ref_m)
         if truth is not None:
             clearance = self.truth_clearance() if self.truth_clearance is not None else None
-            self.rec.row(**control_row(now, truth, state, rep, self.phase.state.value, ctl.cfg.r_safe_m, clearance))
+            row = control_row(now, truth, state, rep, self.phase.state.value, ctl.cfg.r_safe_m, clearance)
+            self.rec.row(**row)
+            if self.view is not None and self.view.step_due(now):
+                self.view.step(now, row, plan_m, ref_m, ctl.memory.positions())
         if state is not None:
             was = self.goal.reached
             self.goal.update(now, state.p_world_m, rep.points_m, self.phase.following, self.limits)

@@ -18,12 +18,13 @@ from typing import Any
 import numpy as np
 
 from app.core.perception.depth_net import DepthNet
-from app.core.perception.pipeline import Perception
+from app.core.perception.pipeline import Perception, PerceptionDebug
 from app.core.perception.ttc import RiskMemory
 from app.core.state_history import StateHistory
 from app.core.types import PerceptionResult, RgbdFrame
 from app.flight.faultlog import FaultLog
 from app.records.record import FlightRecorder
+from app.records.view import FlightView
 from app.settings import Settings
 from drivers.aio import Timeout, wait_timeout
 from drivers.base import FlightController, RgbdCamera
@@ -38,7 +39,9 @@ class PerceptionLoops:
     """The two perception loops of one flight (see the module docstring).
 
     ``history`` gives the state at each frame's time; ``memory`` receives the points;
-    ``faults`` the blind and failed frames.
+    ``faults`` the blind and failed frames; ``view`` (optional) is shown the frames' images
+    (those of the completed-depth loop, or of the sensed-depth loop without a network) and
+    every frame's points.
     """
 
     def __init__(
@@ -51,8 +54,10 @@ class PerceptionLoops:
         memory: RiskMemory,
         rec: FlightRecorder,
         faults: FaultLog,
+        view: FlightView | None = None,
     ) -> None:
         self.s, self.camera, self.net, self.clock = settings, camera, net, clock
+        self.view = view
         self.history, self.memory, self.rec, self.faults = history, memory, rec, faults
         # The history holds estimates by arrival; the one of a frame's exposure arrives this much later.
         self.estimate_delay_s = settings.vehicle.estimate_delay_s
@@ -77,13 +82,32 @@ class PerceptionLoops:
             if st is not None:
                 self.history.add(st)
 
-    def _take(self, frame: RgbdFrame, res: PerceptionResult, source: str) -> None:
-        """A processed frame: its points into the memory and the record, its timing, its freshness."""
+    def _take(
+        self,
+        frame: RgbdFrame,
+        res: PerceptionResult,
+        source: str,
+        dbg: PerceptionDebug | None = None,
+        rel: np.ndarray | None = None,
+    ) -> None:
+        """A processed frame: its points into the memory and the record (and the view, with
+        the frame's images when ``dbg`` holds them), its timing, its freshness."""
         self.memory.add(frame.t_s, res.points)
         self.rec.perception_ms.append(float(res.diagnostics.get("perception_ms", math.nan)))
         if res.points:
             self.rec.points(frame.t_s, res.points_world(), source)
+        if self.view is not None:
+            ttc = np.array([p.ttc_s for p in res.points], dtype=float)
+            self.view.points(frame.t_s, res.points_world(), ttc, source)
+            if dbg is not None:
+                uv = np.array([p.pixel_uv for p in res.points], dtype=float).reshape(-1, 2)
+                completed = dbg.completed_depth_m.copy()  # the completion may reuse its buffer
+                self.view.frame(frame.t_s, frame.rgb, frame.depth_m, rel, completed, dbg.ttc_s, uv, ttc)
         self._fresh(frame, res, source)
+
+    def _show(self, frame: RgbdFrame, images_here: bool) -> bool:
+        """Whether this frame's images go to the view (this loop shows them, and one is due)."""
+        return images_here and self.view is not None and self.view.frame_due(frame.t_s)
 
     def _fresh(self, frame: RgbdFrame, res: PerceptionResult, source: str) -> None:
         """Count ``res`` as perception unless the frame was blind: mostly corrupt depth, or
@@ -122,8 +146,9 @@ class PerceptionLoops:
             state = self.history.at(frame.t_s + self.estimate_delay_s)
             if state is None:
                 continue
-            res, _ = await self.clock.offload(self.raw.process, frame, state, None)
-            self._take(frame, res, "raw")
+            keep = self._show(frame, self.net is None)
+            res, dbg = await self.clock.offload(self.raw.process, frame, state, None, keep)
+            self._take(frame, res, "raw", dbg)
 
     async def net_loop(self) -> None:
         """Whenever the network is free: the newest frame, completed, for long-range points."""
@@ -165,5 +190,6 @@ class PerceptionLoops:
             state = self.history.at(frame.t_s + self.estimate_delay_s)
             if state is None:
                 continue
-            res, _ = await self.clock.offload(self.completed.process, frame, state, rel)
-            self._take(frame, res, "completed")
+            keep = self._show(frame, True)
+            res, dbg = await self.clock.offload(self.completed.process, frame, state, rel, keep)
+            self._take(frame, res, "completed", dbg, rel)

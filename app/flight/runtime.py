@@ -47,6 +47,7 @@ from app.flight.supervisor import GoalProgress, mission_verdict
 from app.mission import Mission, MissionState
 from app.records.events import EventKind
 from app.records.record import FlightRecorder
+from app.records.view import FlightView
 from app.settings import Settings
 from drivers.base import FlightController, FlightControllerError, RgbdCamera
 from drivers.clock import Clock
@@ -88,6 +89,16 @@ def _num(x: float) -> float | None:
     return round(float(x), 4) if math.isfinite(x) else None
 
 
+async def wait_until(clock: Clock, cond: Callable[[], bool], timeout_s: float, what: str, poll_s: float = 0.02) -> None:
+    """Poll ``cond`` every ``poll_s`` until it holds; after ``timeout_s`` a
+    :class:`FlightControllerError` (``what``: timeout)."""
+    t_end = clock.now() + timeout_s
+    while not cond():
+        if clock.now() > t_end:
+            raise FlightControllerError(what, "timeout", f"not done within {timeout_s:.0f} s")
+        await clock.sleep(poll_s)
+
+
 class Runtime:
     """Flies one mission.
 
@@ -107,6 +118,7 @@ class Runtime:
         commands the autopilot's landing and waits for the disarm) or ``hold`` (offboard
         stopped, the autopilot holds: the caller decides next, as ``rnav serve`` does).
     wrap_controller : wraps the controller built for the flight (fault injection's faulty controller).
+    view : a live view (:mod:`app.records.view`), shown the frames and the control steps.
     """
 
     def __init__(
@@ -125,7 +137,9 @@ class Runtime:
         connect_drivers: bool = True,
         cancel_action: str = "land",
         wrap_controller: Callable[[Controller], Controller] | None = None,
+        view: FlightView | None = None,
     ) -> None:
+        self.view = view
         self.s, self.mission, self.fc, self.camera, self.net, self.clock = settings, mission, fc, camera, net, clock
         self.rec, self.truth, self.truth_clearance, self.progress = recorder, truth, truth_clearance, progress
         self.connect_drivers = connect_drivers
@@ -140,7 +154,7 @@ class Runtime:
         self.outcome = Outcome(MissionState.IDLE)
         self.faults = FaultLog(self.outcome.faults, recorder.event, clock.now)
         self.perception = PerceptionLoops(
-            settings, camera, net, clock, self.history, self.memory, recorder, self.faults
+            settings, camera, net, clock, self.history, self.memory, recorder, self.faults, view
         )
         # The hover thrust is the autopilot's (MPC_THR_HOVER, read before arming) unless pinned;
         # the brake is built again with it then.
@@ -214,6 +228,7 @@ class Runtime:
             self.truth_clearance,
             self.progress,
             on_goal=lambda t: setattr(self.outcome, "t_goal_s", t),
+            view=self.view,
         )
 
     def stop(self, reason: str) -> None:
@@ -237,12 +252,8 @@ class Runtime:
         return None if self.control is None else self.control.last_control_t
 
     # ------------------------------------------------------------------ the mission
-    async def _wait(self, cond: Callable[[], bool], timeout_s: float, what: str, poll_s: float = 0.02) -> None:
-        t_end = self.clock.now() + timeout_s
-        while not cond():
-            if self.clock.now() > t_end:
-                raise FlightControllerError(what, "timeout", f"not done within {timeout_s:.0f} s")
-            await self.clock.sleep(poll_s)
+    async def _wait(self, cond: Callable[[], bool], timeout_s: float, what: str) -> None:
+        await wait_until(self.clock, cond, timeout_s, what)
 
     async def run(self) -> Outcome:
         """Fly the mission. Whatever fails on rnav's side (a take-off timeout, a refused

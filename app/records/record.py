@@ -19,6 +19,7 @@ import io
 import json
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,6 +28,8 @@ import numpy as np
 
 from app.records.events import Event, EventKind
 from app.records.summary import FlightSummary, json_safe, stats
+
+PLAN_PERIOD_S = 0.1  # the record keeps the NMPC's plan this often, s
 
 COLUMNS = [
     "t_s",
@@ -159,6 +162,11 @@ class FlightRecorder:
     perception_ms: list[float] = field(default_factory=list)
     network_ms: list[float] = field(default_factory=list)
     meta: dict[str, Any] = field(default_factory=dict)
+    # The NMPC's predicted and reference positions over the horizon, every PLAN_PERIOD_S:
+    # (t_s, predicted (N+1, 3), reference (N, 3)), rounded to mm (``rnav view`` replays them).
+    plans: list[tuple[float, list[list[float]], list[list[float]]]] = field(default_factory=list)
+    # Called with every event as it is recorded (a live view).
+    taps: list[Callable[[Event], None]] = field(default_factory=list)
 
     def row(self, **values: Any) -> None:
         self.rows.append([values.get(c, math.nan) for c in COLUMNS])
@@ -166,11 +174,21 @@ class FlightRecorder:
     def points(self, t_s: float, pts: np.ndarray, source: str) -> None:
         self.risk_points.append((t_s, np.round(pts, 3).tolist(), source))
 
+    def plan(self, t_s: float, predicted_m: np.ndarray, reference_m: np.ndarray) -> None:
+        """The NMPC's plan at ``t_s``: positions (N+1, 3) predicted and (N, 3) of the reference;
+        kept every :data:`PLAN_PERIOD_S`."""
+        if self.plans and t_s - self.plans[-1][0] < PLAN_PERIOD_S - 1e-9:
+            return
+        self.plans.append((t_s, np.round(predicted_m, 3).tolist(), np.round(reference_m, 3).tolist()))
+
     def event(self, t_s: float, kind: EventKind, detail: str = "", **fields: Any) -> None:
         """Record an event (an :class:`~app.records.events.EventSink`); ``fields``: the kind's own."""
         if "reasons" in fields:
             fields["reasons"] = tuple(fields["reasons"])
-        self.events.append(Event(t_s, EventKind(kind), detail, **fields))
+        ev = Event(t_s, EventKind(kind), detail, **fields)
+        self.events.append(ev)
+        for tap in self.taps:
+            tap(ev)
 
     def column(self, name: str) -> np.ndarray:
         i = COLUMNS.index(name)
@@ -198,6 +216,7 @@ class FlightRecorder:
             "risk_points": [{"t_s": t, "points": p, "source": s} for t, p, s in self.risk_points],
             "perception_ms": self.perception_ms,
             "network_ms": self.network_ms,
+            "plans": [{"t_s": t, "predicted_m": p, "reference_m": r} for t, p, r in self.plans],
         }
         write_atomic(folder / "record.json", json.dumps(json_safe(rec)))
         write_atomic(folder / "summary.json", summary.to_json())

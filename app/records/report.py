@@ -1,5 +1,5 @@
 """Flight report figure: top-down path with obstacles and risk points, minimum CBF value,
-speed, height above the take-off ground and NMPC solve time over time. Also ``rnav report
+speed, height above the take-off ground, NMPC solve time and the risk points constrained over time. Also ``rnav report
 RECORD`` (re-renders a saved record)."""
 
 from __future__ import annotations
@@ -149,6 +149,11 @@ def _timing_panel(ax: Any, tt: np.ndarray, cols: dict[str, np.ndarray]) -> None:
     ms = cols["nmpc_ms"][np.isfinite(cols["nmpc_ms"])]
     if len(ms):
         ax.set_ylim(0, float(np.percentile(ms, 99.5)) * 1.3 + 0.1)
+    if "n_points" in cols and np.isfinite(cols["n_points"]).any():
+        ax2 = ax.twinx()  # the risk points the step constrained (the memory's chosen K)
+        ax2.plot(tt, cols["n_points"], lw=0.8, color="tab:red", alpha=0.7)
+        ax2.set_ylabel("risk points constrained", color="tab:red")
+        ax2.set_ylim(bottom=0)
 
 
 def render_report(

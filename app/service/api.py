@@ -43,7 +43,7 @@ from fastapi.responses import FileResponse, JSONResponse
 from pydantic import BaseModel
 
 from app import __version__
-from app.compose import Parts, build, build_net, flight_meta, flight_summary
+from app.compose import Parts, build, build_net, close_flight_view, flight_meta, flight_summary, open_flight_view
 from app.core.control.nmpc import Nmpc
 from app.core.yamlio import FieldError, InputError, parse_yaml_text, validate_document
 from app.flight.runtime import Runtime
@@ -238,6 +238,12 @@ class Service:
             self.notifier.status(f"flying mission {mission_id}")
             rec = FlightRecorder()
             sim = self.sim
+            view = None
+            try:  # a viewer on the operator's machine (viz.rerun): never a reason not to fly
+                shown = sim.world if sim is not None else None
+                view = open_flight_view(s, False, self.clock.now(), shown, mission, rec, fid)
+            except Exception as e:
+                log.warning("flight %s: no rerun view: %s", fid, e)
             rt = Runtime(
                 s,
                 mission,
@@ -251,6 +257,7 @@ class Service:
                 nmpc=self.nmpc,
                 truth=self.parts.truth,
                 truth_clearance=self.parts.truth_clearance,
+                view=view,
             )
             self.runtime = rt
             wall0 = time.perf_counter()
@@ -284,6 +291,7 @@ class Service:
             self.last_flight = {"id": fid, "state": outcome.state.value, "reason": outcome.reason}
             summary = summarize(rec, extra)
             await asyncio.to_thread(rec.save, folder, summary)
+            await close_flight_view(view, False)
             try:
                 from app.records.report import report_folder
 

@@ -24,6 +24,7 @@ from app.service.sdnotify import Notifier
 from app.service.store import Store
 from app.settings import Settings
 from drivers.clock import Clock
+from tests.rerun_tools import Viewer, entities
 
 REPO = Path(__file__).resolve().parents[2]
 TOKEN = "0123456789abcdef-test-token"
@@ -334,16 +335,25 @@ def _stop(proc: subprocess.Popen[bytes]) -> int:
     return proc.wait(30)
 
 
+@pytest.fixture
+def operator(tmp_path: Path) -> Iterator[Viewer]:
+    """The operator's rerun viewer, listening (stopped after the test in any case)."""
+    with Viewer(tmp_path / "operator.rrd") as v:
+        yield v
+
+
 @pytest.mark.realtime
 @pytest.mark.slow
-def test_serve_end_to_end_with_the_mock_autopilot_and_camera(tmp_path: Path) -> None:
+def test_serve_end_to_end_with_the_mock_autopilot_and_camera(tmp_path: Path, operator: Viewer) -> None:
     """rnav serve: ready, upload over HTTP, start, watch it land, fetch the record; restart keeps the missions."""
     data = tmp_path / "data"
     cfg = tmp_path / "serve.yaml"
+    # The operator's rerun viewer (viz.rerun): the flights stream to it as they fly.
     cfg.write_text(
         "drivers: {flight_controller: mock, camera: mock}\n"
         "perception: {depth_net: {backend: simulated}}\n"
         f"service: {{token: {TOKEN}, data_dir: '{data}', sim_world: poles, geofence: {{max_distance_m: 40}}}}\n"
+        f"viz: {{rerun: '{operator.address}', frame_hz: 2}}\n"
     )
     port = _free_port()
     fake = FakeNotifySocket(tmp_path / "notify", reader=True)
@@ -447,6 +457,11 @@ def test_serve_end_to_end_with_the_mock_autopilot_and_camera(tmp_path: Path) -> 
         if proc.poll() is None:
             proc.kill()
         fake.close()
+    # Both flights streamed to the operator's viewer as they flew (images decimated to 2 Hz).
+    operator.stop()
+    seen = entities(operator.path)
+    for path in ("/world/vehicle", "/world/vehicle/camera/rgb", "/world/risk_memory", "/plots/nu", "/events"):
+        assert path in seen, path
     # `rnav report` renders the stored record like `rnav sim` does.
     folder = data / "flights" / fid
     (folder / "report.png").unlink()

@@ -235,6 +235,17 @@ class RiskMemory:
         if points:
             self._arrays = None
 
+    def _cell_arrays(self) -> tuple[list[tuple[int, int, int]], FloatArray, FloatArray]:
+        if self._arrays is None:
+            keys = list(self._cells)
+            cells = [self._cells[k] for k in keys]
+            self._arrays = (keys, np.array([c[0] for c in cells]), np.array([c[1] for c in cells]).reshape(-1, 3))
+        return self._arrays
+
+    def positions(self) -> FloatArray:
+        """(n, 3) every remembered point, NED, m (not a copy: do not change it)."""
+        return self._cell_arrays()[2]
+
     def current(self, t_s: float, p_world_m: FloatArray, v_world_m_s: FloatArray) -> tuple[FloatArray, float]:
         """Points (n, 3) to constrain now and their smallest current TTC (inf if none).
 
@@ -244,11 +255,7 @@ class RiskMemory:
         """
         if not self._cells:
             return np.zeros((0, 3)), math.inf
-        if self._arrays is None:
-            keys = list(self._cells)
-            cells = [self._cells[k] for k in keys]
-            self._arrays = (keys, np.array([c[0] for c in cells]), np.array([c[1] for c in cells]))
-        keys, T, P = self._arrays
+        keys, T, P = self._cell_arrays()
         age = t_s - T
         d = P - p_world_m
         dist = np.sqrt((d * d).sum(axis=1))

@@ -1,0 +1,407 @@
+"""A flight in rerun (rerun-sdk): what the vehicle saw and decided, frame by frame.
+
+:class:`RerunView` is a :class:`~app.records.view.FlightView`. The runtime's calls only put
+references to arrays it no longer changes on a bounded queue; one low-priority thread turns
+them into rerun archetypes and hands them to the SDK (which encodes and sends on its own
+threads). Lock-step (simulated clock) a full queue waits, so a recording is complete; in
+real time it drops the item and counts it (:attr:`RerunView.dropped`): logging never holds
+up the control loop.
+
+Entities (world = the mission frame, NED, metres; ``RIGHT_HAND_Z_DOWN``):
+
+- ``world/obstacles/{cylinders,boxes,spheres}``, ``world/mission`` (waypoints): static;
+- ``world/vehicle`` (pose: the simulator's truth in simulation), ``world/vehicle/body``,
+  ``world/trail`` (the path flown, every 0.5 s); ``world/vehicle/camera`` (extrinsics + pinhole, optical RDF) with
+  the images ``rgb``, ``depth`` (sensed), ``network_depth`` (relative, normalised per frame),
+  ``completed_depth``, ``ttc`` (red = soon) and ``selected`` (the chosen pixels);
+- ``world/risk_points/{raw,completed}`` (the last frame's selection of each loop) and ``world/risk_memory`` (every point
+  remembered), coloured by TTC (red = soon; the memory's from the vehicle's current motion);
+- ``world/nmpc/predicted`` and ``world/nmpc/reference`` (over the horizon);
+- ``plots/{min_h_m2,nu,speed_m_s,height_m,nmpc_ms,risk_points,clearance_m}`` and ``events``
+  (the record's events as a text log).
+
+Timeline: ``sim_time`` (the simulated clock, s) in lock-step, ``wall_time`` otherwise
+(``flight_time``, the flight clock's seconds, in the replay of a real-time flight).
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.records.events import Event
+from app.settings import Settings, VizSettings, check_rerun_target
+
+log = logging.getLogger(__name__)
+
+TTC_COLOR_MAX_S = 5.0  # TTC at and above this shows blue
+
+
+@functools.cache
+def _turbo() -> np.ndarray:
+    """OpenCV's turbo colour map as a (256, 3) uint8 RGB table."""
+    import cv2
+
+    return np.ascontiguousarray(
+        cv2.applyColorMap(np.arange(256, dtype=np.uint8).reshape(-1, 1), cv2.COLORMAP_TURBO)[:, 0, ::-1]
+    )
+
+
+def ttc_colors(ttc_s: np.ndarray) -> np.ndarray:
+    """(..., 3) uint8 RGB colours for TTCs (...) s on the turbo map: red at 0 s, through yellow
+    and green, to blue at and above :data:`TTC_COLOR_MAX_S` (inf, NaN: blue); for a point
+    list (n,) and a TTC map (H, W) alike."""
+    x = np.nan_to_num(np.asarray(ttc_s, dtype=np.float32), nan=TTC_COLOR_MAX_S, posinf=TTC_COLOR_MAX_S)
+    # Turbo's blue from a tenth up (its lowest tenth is near black), its red at the top.
+    level = (25.5 + (1.0 - np.clip(x / TTC_COLOR_MAX_S, 0.0, 1.0)) * 229.5).astype(np.uint8)
+    return _turbo()[level]
+
+
+def _jpeg(rgb: np.ndarray, quality: int = 80) -> bytes:
+    """An RGB image (H, W, 3) uint8 as JPEG bytes (OpenCV: off the GIL)."""
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def _mm(depth_m: np.ndarray) -> np.ndarray:
+    """Depth in metres (0 or inf: none) as uint16 millimetres (0: none), for ``DepthImage(meter=1000)``."""
+    d = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, 0.0)
+    return np.clip(d * 1000.0, 0, 65535).astype(np.uint16)
+
+
+class RerunView:
+    """A flight's view in rerun (see the module docstring).
+
+    Parameters
+    ----------
+    target : where it goes (:func:`app.settings.check_rerun_target`).
+    viz : rates and queue size.
+    intrinsics, extrinsics : the camera (:class:`~app.core.types.CameraIntrinsics`,
+        :class:`~app.core.types.CameraExtrinsics`), for the pinhole and its pose on the body.
+    lockstep : the flight's clock is simulated (timeline ``sim_time``), or the view is a replay:
+        a full queue waits.
+    clock_now_s : the flight clock's reading now (real time: maps it to wall-clock time).
+    timeline : the timeline's name (default ``sim_time`` lock-step, ``wall_time`` otherwise);
+        any but ``wall_time`` counts the flight clock's seconds.
+    nice : the logging thread's nice value (Linux), so the control loop runs first.
+    recording_id : the recording's name (the flight's run name).
+    """
+
+    def __init__(
+        self,
+        target: str,
+        viz: VizSettings,
+        intrinsics: Any,
+        extrinsics: Any,
+        lockstep: bool,
+        clock_now_s: float = 0.0,
+        nice: int = 10,
+        recording_id: str | None = None,
+        timeline: str | None = None,
+    ) -> None:
+        import rerun as rr
+
+        self.rr = rr
+        self.target = check_rerun_target(target)
+        self.viz, self.intr, self.extr, self.lockstep = viz, intrinsics, extrinsics, lockstep
+        self._wall_offset_s = time.time() - clock_now_s
+        self.timeline = timeline or ("sim_time" if lockstep else "wall_time")
+        self.rec = rr.RecordingStream("rnav", recording_id=recording_id)
+        self.url: str | None = None
+        if self.target.endswith(".rrd"):
+            Path(self.target).parent.mkdir(parents=True, exist_ok=True)
+            self.rec.save(self.target)
+        elif self.target == "spawn":
+            self.rec.spawn()
+        elif self.target == "serve":
+            self.url = self.rec.serve_grpc()
+            log.warning("rerun: a viewer connects with: rerun %s", self.url)
+        else:
+            self.rec.connect_grpc(self.target)
+        self.dropped = 0
+        self.errors = 0
+        self.logged = 0
+        self._next_frame_t = -math.inf
+        self._next_step_t = -math.inf
+        self._next_points_t: dict[str, float] = {}
+        self._trail: list[np.ndarray] = []
+        self._next_trail_t = -math.inf
+        self._q: queue.Queue[tuple[Callable[..., None], tuple[Any, ...]] | None] = queue.Queue(maxsize=viz.queue)
+        self._nice = nice
+        self._thread = threading.Thread(target=self._work, name="rerun-view", daemon=True)
+        self._thread.start()
+        self._put(self._static)
+
+    # -- the runtime's side: cheap, never blocking in real time -------------------------
+
+    def _put(self, fn: Callable[..., None], *args: Any) -> None:
+        item = (fn, args)
+        if self.lockstep:
+            self._q.put(item)
+            return
+        try:
+            self._q.put_nowait(item)
+        except queue.Full:
+            self.dropped += 1
+
+    def world(self, geometry: dict[str, Any], path_m: np.ndarray) -> None:
+        self._put(self._world, geometry, np.asarray(path_m, dtype=float))
+
+    def frame_due(self, t_s: float) -> bool:
+        if t_s < self._next_frame_t - 1e-6:
+            return False
+        self._next_frame_t = t_s + 1.0 / self.viz.frame_hz
+        return True
+
+    def frame(
+        self,
+        t_s: float,
+        rgb: np.ndarray | None,
+        depth_m: np.ndarray,
+        rel_depth: np.ndarray | None,
+        completed_m: np.ndarray | None,
+        ttc_s: np.ndarray | None,
+        pixels_uv: np.ndarray,
+        points_ttc_s: np.ndarray,
+    ) -> None:
+        if not self.lockstep and self._q.qsize() > self._q.maxsize // 2:
+            self.dropped += 1  # the thread lags: images (the heaviest items) go first
+            return
+        self._put(self._frame, t_s, rgb, depth_m, rel_depth, completed_m, ttc_s, pixels_uv, points_ttc_s)
+
+    def points(self, t_s: float, points_m: np.ndarray, ttc_s: np.ndarray, source: str) -> None:
+        # Each loop's points at most at the step rate (the sensed-depth loop runs at the camera's).
+        if t_s < self._next_points_t.get(source, -math.inf) - 1e-6:
+            return
+        self._next_points_t[source] = t_s + 1.0 / self.viz.step_hz
+        self._put(self._points, t_s, points_m, ttc_s, source)
+
+    def step_due(self, t_s: float) -> bool:
+        if t_s < self._next_step_t - 1e-6:
+            return False
+        self._next_step_t = t_s + 1.0 / self.viz.step_hz
+        return True
+
+    def step(
+        self,
+        t_s: float,
+        row: dict[str, Any],
+        plan_m: np.ndarray | None,
+        ref_m: np.ndarray | None,
+        memory_m: np.ndarray,
+    ) -> None:
+        self._put(self._step, t_s, row, plan_m, ref_m, memory_m)
+
+    def event(self, ev: Event) -> None:
+        self._put(self._event, ev)
+
+    def close(self, timeout_s: float = 60.0) -> None:
+        """Waits (at most ``timeout_s``) for the queue to drain, then flushes the recording."""
+        try:
+            self._q.put(None, timeout=timeout_s)
+        except queue.Full:
+            log.warning("rerun: the logging thread is stuck; %d items lost", self._q.qsize())
+        self._thread.join(timeout_s)
+        self.rec.flush(timeout_sec=timeout_s)
+        self.rec.disconnect()  # a file gets its footer; a server (serve) frees its port for the next flight
+        if self.dropped or self.errors:
+            log.warning("rerun: %d items dropped (queue full), %d failed to log", self.dropped, self.errors)
+
+    # -- the logging thread ------------------------------------------------------------
+
+    def _work(self) -> None:
+        from drivers.clock import lower_thread_priority
+
+        lower_thread_priority(self._nice)
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            fn, args = item
+            try:
+                fn(*args)
+                self.logged += 1
+            except Exception:  # a view must never take the flight down
+                self.errors += 1
+                if self.errors == 1:
+                    log.exception("rerun: logging failed (further failures counted, not shown)")
+
+    def _time(self, t_s: float) -> None:
+        if self.timeline == "wall_time":
+            self.rec.set_time("wall_time", timestamp=t_s + self._wall_offset_s)
+        else:
+            self.rec.set_time(self.timeline, duration=t_s)
+
+    def _static(self) -> None:
+        rr, rec, intr, extr = self.rr, self.rec, self.intr, self.extr
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_DOWN, static=True)
+        rec.log("world/vehicle/body", rr.Boxes3D(half_sizes=[[0.15, 0.15, 0.04]], colors=[[40, 40, 40]]), static=True)
+        R = np.asarray(extr.R_body_cam, dtype=float)
+        rec.log(
+            "world/vehicle/camera",
+            rr.Transform3D(translation=np.asarray(extr.t_body_cam_m, dtype=float), mat3x3=R),
+            static=True,
+        )
+        rec.log(
+            "world/vehicle/camera",
+            rr.Pinhole(
+                focal_length=[intr.fx, intr.fy],
+                principal_point=[intr.cx, intr.cy],
+                resolution=[intr.width, intr.height],
+                camera_xyz=rr.ViewCoordinates.RDF,
+                image_plane_distance=1.0,
+            ),
+            static=True,
+        )
+        for name in ("min_h_m2", "nu", "speed_m_s", "height_m", "nmpc_ms", "risk_points", "clearance_m"):
+            rec.log(f"plots/{name}", rr.SeriesLines(names=name), static=True)
+
+    def _world(self, geometry: dict[str, Any], path_m: np.ndarray) -> None:
+        rr, rec = self.rr, self.rec
+        cyl = np.asarray(geometry.get("cylinders", []), dtype=float).reshape(-1, 5)
+        if len(cyl):
+            centers = np.stack([cyl[:, 0], cyl[:, 1], 0.5 * (cyl[:, 3] + cyl[:, 4])], axis=1)
+            rec.log(
+                "world/obstacles/cylinders",
+                rr.Cylinders3D(lengths=cyl[:, 4] - cyl[:, 3], radii=cyl[:, 2], centers=centers, colors=[[139, 90, 43]]),
+                static=True,
+            )
+        box = np.asarray(geometry.get("boxes", []), dtype=float).reshape(-1, 8)
+        if len(box):
+            half = np.arctan2(box[:, 7], box[:, 6]) / 2
+            quats = np.stack([np.zeros(len(box)), np.zeros(len(box)), np.sin(half), np.cos(half)], axis=1)
+            rec.log(
+                "world/obstacles/boxes",
+                rr.Boxes3D(centers=box[:, 0:3], half_sizes=box[:, 3:6], quaternions=quats, colors=[[112, 128, 144]]),
+                static=True,
+            )
+        sph = np.asarray(geometry.get("spheres", []), dtype=float).reshape(-1, 4)
+        if len(sph):
+            rec.log(
+                "world/obstacles/spheres",
+                rr.Ellipsoids3D(
+                    centers=sph[:, 0:3], half_sizes=np.repeat(sph[:, 3:4], 3, axis=1), colors=[[70, 130, 180]]
+                ),
+                static=True,
+            )
+        if len(path_m):
+            rec.log("world/mission", rr.LineStrips3D([path_m], colors=[[0, 160, 0]], radii=0.03), static=True)
+
+    def _frame(
+        self,
+        t_s: float,
+        rgb: np.ndarray | None,
+        depth_m: np.ndarray,
+        rel: np.ndarray | None,
+        completed_m: np.ndarray | None,
+        ttc_s: np.ndarray | None,
+        pixels_uv: np.ndarray,
+        points_ttc_s: np.ndarray,
+    ) -> None:
+        rr, rec = self.rr, self.rec
+        self._time(t_s)
+        cam = "world/vehicle/camera"
+        if rgb is not None:
+            rec.log(f"{cam}/rgb", rr.EncodedImage(contents=_jpeg(rgb), media_type="image/jpeg"))
+        rec.log(f"{cam}/depth", rr.DepthImage(_mm(depth_m), meter=1000.0, colormap="turbo"))
+        if rel is not None:
+            r = np.nan_to_num(np.asarray(rel, dtype=np.float32))
+            lo, hi = float(r.min()), float(r.max())
+            img = ((r - lo) / (hi - lo) * 255).astype(np.uint8) if hi > lo else np.zeros(r.shape, np.uint8)
+            rec.log(f"{cam}/network_depth", rr.Image(img, color_model="L"))
+        if completed_m is not None:
+            rec.log(f"{cam}/completed_depth", rr.DepthImage(_mm(completed_m), meter=1000.0, colormap="turbo"))
+        if ttc_s is not None:
+            rec.log(f"{cam}/ttc", rr.EncodedImage(contents=_jpeg(ttc_colors(ttc_s)), media_type="image/jpeg"))
+        uv = np.asarray(pixels_uv, dtype=float).reshape(-1, 2)
+        rec.log(f"{cam}/selected", rr.Points2D(uv, colors=ttc_colors(points_ttc_s), radii=3.0))
+
+    def _points(self, t_s: float, points_m: np.ndarray, ttc_s: np.ndarray, source: str) -> None:
+        rr = self.rr
+        self._time(t_s)
+        pts = np.asarray(points_m, dtype=float).reshape(-1, 3)
+        self.rec.log(f"world/risk_points/{source}", rr.Points3D(pts, colors=ttc_colors(ttc_s), radii=0.06))
+
+    def _step(
+        self, t_s: float, row: dict[str, Any], plan_m: np.ndarray | None, ref_m: np.ndarray | None, memory_m: np.ndarray
+    ) -> None:
+        rr, rec = self.rr, self.rec
+        self._time(t_s)
+        p = np.array([row["north_m"], row["east_m"], row["down_m"]], dtype=float)
+        v = np.array([row["vn_m_s"], row["ve_m_s"], row["vd_m_s"]], dtype=float)
+        q = np.array([row["qx"], row["qy"], row["qz"], row["qw"]], dtype=float)
+        if np.isfinite(p).all() and np.isfinite(q).all():
+            rec.log("world/vehicle", rr.Transform3D(translation=p, quaternion=rr.Quaternion(xyzw=q)))
+            if t_s >= self._next_trail_t:
+                self._next_trail_t = t_s + 0.5
+                self._trail.append(p)
+                rec.log("world/trail", rr.LineStrips3D([np.array(self._trail)], colors=[[30, 30, 200]]))
+        if plan_m is not None:
+            rec.log("world/nmpc/predicted", rr.LineStrips3D([plan_m], colors=[[230, 120, 0]], radii=0.03))
+        if ref_m is not None:
+            rec.log("world/nmpc/reference", rr.LineStrips3D([ref_m], colors=[[0, 160, 0]], radii=0.02))
+        mem = np.asarray(memory_m, dtype=float).reshape(-1, 3)
+        d = mem - p
+        dist = np.sqrt((d * d).sum(axis=1))
+        closing = (d @ v) / np.maximum(dist, 1e-6)
+        ttc = np.where(closing > 1e-3, dist / np.maximum(closing, 1e-3), np.inf)
+        rec.log("world/risk_memory", rr.Points3D(mem, colors=ttc_colors(ttc), radii=0.03))
+        series = {
+            "min_h_m2": row.get("min_cbf"),
+            "nu": row.get("nu"),
+            "speed_m_s": float(np.linalg.norm(v)),
+            "height_m": -p[2],
+            "nmpc_ms": row.get("nmpc_ms"),
+            "risk_points": row.get("n_points"),
+            "clearance_m": row.get("clearance_m"),
+        }
+        for name, val in series.items():
+            try:
+                x = float(val)  # type: ignore[arg-type]
+            except (TypeError, ValueError):
+                continue
+            if math.isfinite(x):
+                rec.log(f"plots/{name}", rr.Scalars(x))
+
+    def _event(self, ev: Event) -> None:
+        self._time(ev.t_s)
+        level = "WARN" if ev.kind.value in ("fault", "abort", "inject") else "INFO"
+        what = ev.action or ev.state or ev.fault or ev.what or ""
+        text = f"{ev.kind.value}: {what} {ev.detail}".strip()
+        self.rec.log("events", self.rr.TextLog(text, level=level))
+
+
+def open_view(
+    settings: Settings, lockstep: bool, clock_now_s: float = 0.0, recording_id: str | None = None
+) -> RerunView | None:
+    """The view ``settings.viz.rerun`` asks for, or None (off)."""
+    target = settings.viz.rerun
+    if target is None:
+        return None
+    try:
+        import rerun  # noqa: F401
+    except ImportError as e:
+        raise RuntimeError("viz.rerun (--rerun) needs rerun-sdk: pip install -e '.[viz]'") from e
+    return RerunView(
+        target,
+        settings.viz,
+        settings.camera.camera_intrinsics(),
+        settings.camera.camera_extrinsics(),
+        lockstep,
+        clock_now_s,
+        nice=max(10, settings.runtime.background_nice),
+        recording_id=recording_id,
+    )
