@@ -377,7 +377,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "viz":
         from app.verify.bench.viz import run as run_v
 
-        run_v(args.json, repeats=1 if args.quick else 2)
+        run_v(args.json, repeats=1 if args.quick else 3)
         return 0
     if args.what == "golden":
         from app.verify.bench.golden import run as run_g

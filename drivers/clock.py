@@ -88,6 +88,24 @@ def lower_thread_priority(nice: int) -> None:
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
 
 
+def exit_with_parent(poll_s: float = 0.5) -> None:
+    """End this process soon after its parent is gone.
+
+    A worker of the process pool outlives a parent killed by a signal (SIGTERM, SIGKILL: the
+    pool's shutdown never runs) and flies on, unseen, holding a core: measured, two such
+    workers flew for 50 min beside the next benchmark. A daemon thread polls the parent's pid
+    every ``poll_s`` s and exits the process when it has changed (the orphan was re-parented).
+    """
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 class Clock:
     """Time, sleeping and offloaded work for the runtime (wraps the running loop's clock).
 

@@ -1,11 +1,14 @@
 """A flight in rerun (rerun-sdk): what the vehicle saw and decided, frame by frame.
 
-:class:`RerunView` is a :class:`~app.records.view.FlightView`. The runtime's calls only put
-references to arrays it no longer changes on a bounded queue; one low-priority thread turns
-them into rerun archetypes and hands them to the SDK (which encodes and sends on its own
-threads). Lock-step (simulated clock) a full queue waits, so a recording is complete; in
-real time it drops the item and counts it (:attr:`RerunView.dropped`): logging never holds
-up the control loop.
+:class:`RerunView` is a :class:`~app.records.view.FlightView`. The flight's side only puts
+references on a bounded queue (the queue's feeder thread pickles them: arrays are copied,
+nothing is converted); a separate, niced process builds the rerun archetypes (turbo TTC
+colours, JPEG by OpenCV) and hands them to the SDK. A process, not a thread: the logging is
+Python-heavy (~0.1-0.2 s of CPU per second of flight on a slow 2-core machine), and in a
+thread it held the GIL the control loop waits for (measured: the real-time step's p99
+doubled). Lock-step (simulated clock) a full queue waits, so a recording is complete; in real
+time it drops the item and counts it (:attr:`RerunView.dropped`), images first: logging
+never holds up the control loop.
 
 Entities (world = the mission frame, NED, metres; ``RIGHT_HAND_Z_DOWN``):
 
@@ -29,10 +32,9 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import os
 import queue
-import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -83,7 +85,7 @@ def _mm(depth_m: np.ndarray) -> np.ndarray:
 
 
 class RerunView:
-    """A flight's view in rerun (see the module docstring).
+    """A flight's view in rerun (see the module docstring): the flight's side.
 
     Parameters
     ----------
@@ -96,8 +98,12 @@ class RerunView:
     clock_now_s : the flight clock's reading now (real time: maps it to wall-clock time).
     timeline : the timeline's name (default ``sim_time`` lock-step, ``wall_time`` otherwise);
         any but ``wall_time`` counts the flight clock's seconds.
-    nice : the logging thread's nice value (Linux), so the control loop runs first.
+    nice : the logging process's nice value, so the flight's own processes run first.
     recording_id : the recording's name (the flight's run name).
+
+    Attributes (after :meth:`close`): ``dropped`` items (queue full, real time), ``logged``,
+    ``errors`` (items that failed to log: counted, never raised), ``cpu_s`` (the logging
+    process's CPU time, s), ``url`` (``serve``: where a viewer connects).
     """
 
     def __init__(
@@ -111,54 +117,55 @@ class RerunView:
         nice: int = 10,
         recording_id: str | None = None,
         timeline: str | None = None,
+        start_timeout_s: float = 60.0,
     ) -> None:
-        import rerun as rr
+        import multiprocessing as mp
 
-        self.rr = rr
         self.target = check_rerun_target(target)
-        self.viz, self.intr, self.extr, self.lockstep = viz, intrinsics, extrinsics, lockstep
-        self._wall_offset_s = time.time() - clock_now_s
-        self.timeline = timeline or ("sim_time" if lockstep else "wall_time")
-        self.rec = rr.RecordingStream("rnav", recording_id=recording_id)
-        self.url: str | None = None
-        if self.target.endswith(".rrd"):
-            Path(self.target).parent.mkdir(parents=True, exist_ok=True)
-            self.rec.save(self.target)
-        elif self.target == "spawn":
-            self.rec.spawn()
-        elif self.target == "serve":
-            self.url = self.rec.serve_grpc()
+        self.viz, self.lockstep = viz, lockstep
+        line = timeline or ("sim_time" if lockstep else "wall_time")
+        ctx = mp.get_context("spawn")  # never fork a process with the flight's threads running
+        self._q: Any = ctx.Queue(maxsize=viz.queue)
+        self._back: Any = ctx.Queue()
+        args = (self.target, intrinsics, extrinsics, line, time.time() - clock_now_s, nice, recording_id)
+        self._proc = ctx.Process(target=_log_process, args=(args, self._q, self._back), name="rerun-view", daemon=True)
+        self._proc.start()
+        try:
+            ready = self._back.get(timeout=start_timeout_s)
+        except queue.Empty:
+            ready = {"error": f"the logging process did not start within {start_timeout_s:.0f} s"}
+        if "error" in ready:
+            self._proc.kill()
+            raise RuntimeError(f"rerun view ({self.target}): {ready['error']}")
+        self.url: str | None = ready.get("url")
+        if self.url:
             log.warning("rerun: a viewer connects with: rerun %s", self.url)
-        else:
-            self.rec.connect_grpc(self.target)
         self.dropped = 0
         self.errors = 0
         self.logged = 0
+        self.cpu_s = math.nan
+        self._closed = False
         self._next_frame_t = -math.inf
         self._next_step_t = -math.inf
         self._next_points_t: dict[str, float] = {}
-        self._trail: list[np.ndarray] = []
-        self._next_trail_t = -math.inf
-        self._q: queue.Queue[tuple[Callable[..., None], tuple[Any, ...]] | None] = queue.Queue(maxsize=viz.queue)
-        self._nice = nice
-        self._thread = threading.Thread(target=self._work, name="rerun-view", daemon=True)
-        self._thread.start()
-        self._put(self._static)
 
     # -- the runtime's side: cheap, never blocking in real time -------------------------
 
-    def _put(self, fn: Callable[..., None], *args: Any) -> None:
-        item = (fn, args)
+    def _put(self, name: str, *args: Any) -> None:
+        """Queue the logging process's method ``name`` with ``args`` (pickled off this
+        thread, by the queue's feeder)."""
+        if self._closed:
+            return
         if self.lockstep:
-            self._q.put(item)
+            self._q.put((name, args))
             return
         try:
-            self._q.put_nowait(item)
+            self._q.put_nowait((name, args))
         except queue.Full:
             self.dropped += 1
 
     def world(self, geometry: dict[str, Any], path_m: np.ndarray) -> None:
-        self._put(self._world, geometry, np.asarray(path_m, dtype=float))
+        self._put("world", geometry, np.asarray(path_m, dtype=float))
 
     def frame_due(self, t_s: float) -> bool:
         if t_s < self._next_frame_t - 1e-6:
@@ -177,17 +184,17 @@ class RerunView:
         pixels_uv: np.ndarray,
         points_ttc_s: np.ndarray,
     ) -> None:
-        if not self.lockstep and self._q.qsize() > self._q.maxsize // 2:
-            self.dropped += 1  # the thread lags: images (the heaviest items) go first
+        if not self.lockstep and self._q.qsize() > self.viz.queue // 2:
+            self.dropped += 1  # the logger lags: images (the heaviest items) go first
             return
-        self._put(self._frame, t_s, rgb, depth_m, rel_depth, completed_m, ttc_s, pixels_uv, points_ttc_s)
+        self._put("frame", t_s, rgb, depth_m, rel_depth, completed_m, ttc_s, pixels_uv, points_ttc_s)
 
     def points(self, t_s: float, points_m: np.ndarray, ttc_s: np.ndarray, source: str) -> None:
         # Each loop's points at most at the step rate (the sensed-depth loop runs at the camera's).
         if t_s < self._next_points_t.get(source, -math.inf) - 1e-6:
             return
         self._next_points_t[source] = t_s + 1.0 / self.viz.step_hz
-        self._put(self._points, t_s, points_m, ttc_s, source)
+        self._put("points", t_s, points_m, ttc_s, source)
 
     def step_due(self, t_s: float) -> bool:
         if t_s < self._next_step_t - 1e-6:
@@ -203,41 +210,102 @@ class RerunView:
         ref_m: np.ndarray | None,
         memory_m: np.ndarray,
     ) -> None:
-        self._put(self._step, t_s, row, plan_m, ref_m, memory_m)
+        self._put("step", t_s, row, plan_m, ref_m, memory_m)
 
     def event(self, ev: Event) -> None:
-        self._put(self._event, ev)
+        self._put("event", ev)
 
     def close(self, timeout_s: float = 60.0) -> None:
-        """Waits (at most ``timeout_s``) for the queue to drain, then flushes the recording."""
+        """Waits (at most ``timeout_s``) for the logging process to write what is queued and
+        end; then its figures are known."""
+        if self._closed:
+            return
+        self._closed = True
         try:
             self._q.put(None, timeout=timeout_s)
-        except queue.Full:
-            log.warning("rerun: the logging thread is stuck; %d items lost", self._q.qsize())
-        self._thread.join(timeout_s)
-        self.rec.flush(timeout_sec=timeout_s)
-        self.rec.disconnect()  # a file gets its footer; a server (serve) frees its port for the next flight
+            done = self._back.get(timeout=timeout_s)
+            self.logged, self.errors, self.cpu_s = done["logged"], done["errors"], done["cpu_s"]
+        except (queue.Full, queue.Empty):
+            log.warning("rerun: the logging process did not finish within %.0f s; stopped", timeout_s)
+        self._proc.join(timeout_s)
+        if self._proc.is_alive():
+            self._proc.kill()
         if self.dropped or self.errors:
             log.warning("rerun: %d items dropped (queue full), %d failed to log", self.dropped, self.errors)
 
-    # -- the logging thread ------------------------------------------------------------
 
-    def _work(self) -> None:
-        from drivers.clock import lower_thread_priority
+def _log_process(args: tuple[Any, ...], q: Any, back: Any) -> None:
+    """The logging process: builds the recording's sink, then logs what the flight queues
+    until ``None``; reports ``{"url"}`` (or ``{"error"}``) at the start and its figures at the end."""
+    from drivers.clock import exit_with_parent
 
-        lower_thread_priority(self._nice)
-        while True:
-            item = self._q.get()
-            if item is None:
-                return
-            fn, args = item
-            try:
-                fn(*args)
-                self.logged += 1
-            except Exception:  # a view must never take the flight down
-                self.errors += 1
-                if self.errors == 1:
-                    log.exception("rerun: logging failed (further failures counted, not shown)")
+    exit_with_parent()
+    try:
+        logger = _Logger(*args)
+    except Exception as e:  # a target that cannot be reached: the flight's side says so
+        back.put({"error": f"{type(e).__name__}: {e}"})
+        return
+    back.put({"url": logger.url})
+    cpu0 = time.process_time()
+    while True:
+        item = q.get()
+        if item is None:
+            break
+        name, a = item
+        try:
+            getattr(logger, "_" + name)(*a)
+            logger.logged += 1
+        except Exception:  # a view must never take the flight down
+            logger.errors += 1
+            if logger.errors == 1:
+                log.exception("rerun: logging failed (further failures counted, not shown)")
+    logger.rec.flush(timeout_sec=60.0)
+    logger.rec.disconnect()  # a file gets its footer; a server (serve) frees its port for the next flight
+    back.put({"logged": logger.logged, "errors": logger.errors, "cpu_s": time.process_time() - cpu0})
+
+
+class _Logger:
+    """The logging process's side: rerun's recording stream and the archetypes."""
+
+    def __init__(
+        self,
+        target: str,
+        intrinsics: Any,
+        extrinsics: Any,
+        timeline: str,
+        wall_offset_s: float,
+        nice: int,
+        recording_id: str | None,
+    ) -> None:
+        import rerun as rr
+
+        if nice > 0 and hasattr(os, "nice"):
+            os.nice(nice)
+        self.rr, self.intr, self.extr, self.timeline = rr, intrinsics, extrinsics, timeline
+        self._wall_offset_s = wall_offset_s
+        self.logged = self.errors = 0
+        self._trail: list[np.ndarray] = []
+        self._next_trail_t = -math.inf
+        self.rec = rr.RecordingStream("rnav", recording_id=recording_id)
+        self.url: str | None = None
+        if target.endswith(".rrd"):
+            Path(target).parent.mkdir(parents=True, exist_ok=True)
+            self.rec.save(target)
+        elif target == "spawn":
+            self.rec.spawn()
+        elif target == "serve":
+            self.url = self.rec.serve_grpc()
+        else:
+            self.rec.connect_grpc(target)
+        self._static()
+
+    def _stall(self, seconds: float) -> None:
+        """Sleep (tests: a logger that lags)."""
+        time.sleep(seconds)
+
+    def _fail(self) -> None:
+        """Raise (tests: an item that fails to log)."""
+        raise RuntimeError("an item that fails to log")
 
     def _time(self, t_s: float) -> None:
         if self.timeline == "wall_time":

@@ -241,7 +241,8 @@ class Service:
             view = None
             try:  # a viewer on the operator's machine (viz.rerun): never a reason not to fly
                 shown = sim.world if sim is not None else None
-                view = open_flight_view(s, False, self.clock.now(), shown, mission, rec, fid)
+                # Off the event loop: the logging process takes seconds to start.
+                view = await asyncio.to_thread(open_flight_view, s, False, self.clock.now(), shown, mission, rec, fid)
             except Exception as e:
                 log.warning("flight %s: no rerun view: %s", fid, e)
             rt = Runtime(

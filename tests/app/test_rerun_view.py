@@ -7,7 +7,6 @@ Recordings are judged by rerun's own command line (tests/rerun_tools.py).
 from __future__ import annotations
 
 import re
-import threading
 import time
 from pathlib import Path
 
@@ -108,42 +107,46 @@ def test_ttc_colours_red_when_soon_blue_when_far() -> None:
     assert img.shape == (4, 6, 3) and (img == c[0]).all()
 
 
-def _view(tmp_path: Path, lockstep: bool, queue: int = 4) -> RerunView:
+def _camera() -> tuple[object, object]:
     s = Settings()
-    return RerunView(
-        str(tmp_path / "v.rrd"),
-        VizSettings(queue=queue),
-        s.camera.camera_intrinsics(),
-        s.camera.camera_extrinsics(),
-        lockstep=lockstep,
-    )
+    return s.camera.camera_intrinsics(), s.camera.camera_extrinsics()
 
 
-def test_real_time_view_drops_when_its_thread_lags_and_never_blocks(tmp_path: Path) -> None:
+def _view(tmp_path: Path, lockstep: bool, queue: int = 4) -> RerunView:
+    return RerunView(str(tmp_path / "v.rrd"), VizSettings(queue=queue), *_camera(), lockstep=lockstep)
+
+
+def test_real_time_view_drops_when_its_logger_lags_and_never_blocks(tmp_path: Path) -> None:
     view = _view(tmp_path, lockstep=False)
-    release = threading.Event()
-    view._put(lambda: release.wait(10))  # the logging thread is stuck on this item
+    view._put("stall", 5.0)  # the logging process is stuck on this item
+    time.sleep(0.5)  # (it has taken it off the queue)
     t0 = time.perf_counter()
     for i in range(50):
         view.points(float(i), np.zeros((1, 3)), np.ones(1), "raw")  # 1 Hz: none decimated
     returned_s = time.perf_counter() - t0
-    assert view.dropped >= 50 - 4
-    release.set()
+    assert view.dropped >= 50 - 4 - 1  # the queue holds 4 (and the feeder's one in hand)
     view.close()
-    assert view.errors == 0
+    assert view.errors == 0 and view.logged >= 1
     verify(tmp_path / "v.rrd")
-    assert returned_s < 5.0  # 50 calls behind a thread stuck for 10 s: none of them waited for it
+    assert returned_s < 2.5  # 50 calls behind a logger stuck for 5 s: none of them waited for it
 
 
 def test_lockstep_view_keeps_everything_and_survives_a_failing_item(tmp_path: Path) -> None:
     view = _view(tmp_path, lockstep=True)
-    view._put(lambda: 1 / 0)  # a bug in logging: counted, the flight goes on
+    view._put("fail")  # a bug in logging: counted, the flight goes on
     for i in range(40):  # 5 Hz, under the step rate: every one is kept
         view.points(i * 0.2, np.random.default_rng(i).normal(size=(3, 3)), np.ones(3), "completed")
     view.close()
-    assert view.dropped == 0 and view.errors == 1
+    assert view.dropped == 0 and view.errors == 1 and view.cpu_s > 0
     got = entities(tmp_path / "v.rrd")
     assert got["/world/risk_points/completed"][0] == 40
+
+
+def test_a_target_that_cannot_be_reached_fails_before_the_flight(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("")  # a file where the recording's folder would be
+    with pytest.raises(RuntimeError, match="rerun view"):
+        RerunView(str(blocker / "v.rrd"), VizSettings(), *_camera(), lockstep=True)
 
 
 def test_decimation_follows_the_flight_clock(tmp_path: Path) -> None:

@@ -31,6 +31,7 @@ import numpy as np
 from app import __version__
 from app.records.summary import FlightSummary
 from app.verify.bench.common import machine, table, write_json
+from drivers.clock import exit_with_parent
 
 WORLD_TYPES = ("forest_sparse", "forest_medium", "forest_dense", "poles", "soccer_goal", "indoor")
 FOREST_DENSITY = {"forest_sparse": 0.05, "forest_medium": 0.1, "forest_dense": 0.2}
@@ -324,26 +325,6 @@ def _num(x: Any) -> float | None:
         return None
     x = float(x)
     return x if math.isfinite(x) else None
-
-
-def exit_with_parent(poll_s: float = 0.5) -> None:
-    """End this process soon after its parent is gone.
-
-    A worker of the process pool outlives a parent killed by a signal (SIGTERM, SIGKILL: the
-    pool's shutdown never runs) and flies on, unseen, holding a core: measured, two such
-    workers flew for 50 min beside the next benchmark. A daemon thread polls the parent's pid
-    every ``poll_s`` s and exits the process when it has changed (the orphan was re-parented).
-    """
-    import threading
-
-    parent = os.getppid()
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(poll_s)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def _worker_init(counter: Any) -> None:

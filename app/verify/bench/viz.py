@@ -9,7 +9,10 @@ default mission in the default world (realistic simulator, seed 0):
   the bytes a viewer's link carries per second of flight;
 - real time against the mock autopilot (``rnav sim --realtime``): the control step's wall
   time, p99 over the flight (``nmpc_ms``, the step the control loop waits for), the setpoint
-  gaps (p99, p99.9), the fraction of steps over budget, and what the view dropped.
+  gaps (p99, p99.9), the fraction of steps over budget, and what the view dropped;
+- with the view on, its logging thread's CPU time per second of flight (the share of a core
+  it takes from the rest, through the GIL: steadier than the real-time figures on a loaded
+  machine).
 
 Reported: the medians over the repeats, and on / off ratios.
 """
@@ -29,7 +32,16 @@ from app.simulate import fly_simulated
 from app.verify.bench.common import machine, table, write_json
 from sitl.world import load_world
 
-FIGURES = ("wall_over_sim", "step_ms_p99", "gap_ms_p99", "gap_ms_p99_9", "over_budget", "dropped", "mb_per_flight_s")
+FIGURES = (
+    "wall_over_sim",
+    "step_ms_p99",
+    "gap_ms_p99",
+    "gap_ms_p99_9",
+    "over_budget",
+    "dropped",
+    "view_cpu_ms_per_flight_s",
+    "mb_per_flight_s",
+)
 LINK_RATES = {"frame_hz": 2.0, "step_hz": 10.0}  # config/jetson.yaml's, for a radio link
 
 
@@ -57,6 +69,7 @@ def _fly(settings: Settings, realtime: bool, rrd: Path | None, rates: dict[str, 
         "gap_ms_p99_9": rt.setpoint_gap_ms["p99.9"],
         "over_budget": rt.nmpc_over_budget,
         "dropped": None if view is None else view.dropped,
+        "view_cpu_ms_per_flight_s": None if view is None or sim_s <= 0 else view.cpu_s / sim_s * 1e3,
         "logged": None if view is None else view.logged,
         "rrd_mb": None if rrd is None or not rrd.exists() else rrd.stat().st_size / 1e6,
         "mb_per_flight_s": None if rrd is None or not rrd.exists() or sim_s <= 0 else rrd.stat().st_size / 1e6 / sim_s,
@@ -68,7 +81,7 @@ def _median(runs: list[dict[str, Any]], key: str) -> float | None:
     return statistics.median(vals) if vals else None
 
 
-def run(json_path: str | None, repeats: int = 2, config: str = "sim") -> dict[str, Any]:
+def run(json_path: str | None, repeats: int = 3, config: str = "sim") -> dict[str, Any]:
     settings = load_settings(config).with_overrides({"sim": {"realism": "realistic"}})
     out: dict[str, Any] = {"machine": machine(), "repeats": repeats, "mission": "default", "world": "forest"}
     with tempfile.TemporaryDirectory() as tmp:
@@ -90,26 +103,23 @@ def run(json_path: str | None, repeats: int = 2, config: str = "sim") -> dict[st
                 k: (on[k] / off[k]) if on[k] and off[k] else None
                 for k in ("wall_over_sim", "step_ms_p99", "gap_ms_p99", "gap_ms_p99_9")
             }
+    print(render_table(out))
+    write_json(json_path, out)
+    return out
+
+
+def render_table(out: dict[str, Any]) -> str:
+    """The medians of a run's JSON (:func:`run`) as a table: off, on, ratio, on at link rates."""
     rows = []
     for mode in ("lockstep", "realtime"):
         m = out[mode]
         link = m.get("on_link_rates", {})
-        for k in (
-            "wall_over_sim",
-            "step_ms_p99",
-            "gap_ms_p99",
-            "gap_ms_p99_9",
-            "over_budget",
-            "dropped",
-            "mb_per_flight_s",
-        ):
+        for k in FIGURES:
             off, on, ratio = m["off"].get(k), m["on"].get(k), m["ratio_on_off"].get(k)
             if off is None and on is None:
                 continue
             rows.append([mode, k, _fmt(off), _fmt(on), _fmt(ratio), _fmt(link.get(k))])
-    print(table(rows, ["flight", "figure (median)", "view off", "view on", "on / off", "on, images 2 Hz"]))
-    write_json(json_path, out)
-    return out
+    return table(rows, ["flight", "figure (median)", "view off", "view on", "on / off", "on, images 2 Hz"])
 
 
 def _fmt(x: Any) -> str:
