@@ -377,7 +377,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "viz":
         from app.verify.bench.viz import run as run_v
 
-        run_v(args.json, repeats=1 if args.quick else 3)
+        modes = tuple(x for item in args.only for x in item.split(",")) or ("lockstep", "realtime")
+        run_v(args.json, repeats=args.repeats or (1 if args.quick else 3), modes=modes)
         return 0
     if args.what == "golden":
         from app.verify.bench.golden import run as run_g
@@ -536,6 +537,7 @@ def _add_bench_parser(sub: Any) -> None:
         "what", choices=["render", "perception", "nmpc", "flights", "faults", "golden", "viz"], help="which benchmark"
     )
     b.add_argument("--quick", action="store_true", help="a small subset (CI smoke test)")
+    b.add_argument("--repeats", type=int, default=None, help="viz: flights per case (default 3)")
     b.add_argument("--check", default=None, help="golden: compare against this golden.json (exit 1 if any differs)")
     b.add_argument("--no-network", action="store_true", help="perception: skip the depth-network timings")
     b.add_argument("--json", default=None, help="write the figures to this JSON file")
@@ -563,7 +565,7 @@ def _add_bench_parser(sub: Any) -> None:
         default=[],
         metavar="FIELD=A,B",
         help="flights: restrict the grid, e.g. --only speeds=5,7 --only controllers=rnav (world_types, "
-        "speeds, controllers, conditions); faults: --only camera_stop,sigkill",
+        "speeds, controllers, conditions); faults: --only camera_stop,sigkill; viz: lockstep or realtime",
     )
     b.set_defaults(func=cmd_bench)
 

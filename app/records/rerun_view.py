@@ -98,7 +98,8 @@ class RerunView:
     clock_now_s : the flight clock's reading now (real time: maps it to wall-clock time).
     timeline : the timeline's name (default ``sim_time`` lock-step, ``wall_time`` otherwise);
         any but ``wall_time`` counts the flight clock's seconds.
-    nice : the logging process's nice value, so the flight's own processes run first.
+    nice : the logging process's nice value (19, the lowest priority: on a busy machine it
+        runs on what the flight leaves idle; in real time it then drops, lock-step the flight waits).
     recording_id : the recording's name (the flight's run name).
 
     Attributes (after :meth:`close`): ``dropped`` items (queue full, real time), ``logged``,
@@ -114,7 +115,7 @@ class RerunView:
         extrinsics: Any,
         lockstep: bool,
         clock_now_s: float = 0.0,
-        nice: int = 10,
+        nice: int = 19,
         recording_id: str | None = None,
         timeline: str | None = None,
         start_timeout_s: float = 60.0,
@@ -470,6 +471,5 @@ def open_view(
         settings.camera.camera_extrinsics(),
         lockstep,
         clock_now_s,
-        nice=max(10, settings.runtime.background_nice),
         recording_id=recording_id,
     )

@@ -81,11 +81,15 @@ def _median(runs: list[dict[str, Any]], key: str) -> float | None:
     return statistics.median(vals) if vals else None
 
 
-def run(json_path: str | None, repeats: int = 3, config: str = "sim") -> dict[str, Any]:
+def run(
+    json_path: str | None, repeats: int = 3, config: str = "sim", modes: tuple[str, ...] = ("lockstep", "realtime")
+) -> dict[str, Any]:
+    if not modes or set(modes) - {"lockstep", "realtime"}:
+        raise SystemExit(f"rnav bench viz: --only {','.join(modes)}: expected lockstep and/or realtime")
     settings = load_settings(config).with_overrides({"sim": {"realism": "realistic"}})
     out: dict[str, Any] = {"machine": machine(), "repeats": repeats, "mission": "default", "world": "forest"}
     with tempfile.TemporaryDirectory() as tmp:
-        for mode, realtime in (("lockstep", False), ("realtime", True)):
+        for mode, realtime in [(m, m == "realtime") for m in modes]:
             runs: dict[str, list[dict[str, Any]]] = {"off": [], "on": []}
             if not realtime:
                 runs["on_link_rates"] = []
@@ -111,7 +115,7 @@ def run(json_path: str | None, repeats: int = 3, config: str = "sim") -> dict[st
 def render_table(out: dict[str, Any]) -> str:
     """The medians of a run's JSON (:func:`run`) as a table: off, on, ratio, on at link rates."""
     rows = []
-    for mode in ("lockstep", "realtime"):
+    for mode in [m for m in ("lockstep", "realtime") if m in out]:
         m = out[mode]
         link = m.get("on_link_rates", {})
         for k in FIGURES:
