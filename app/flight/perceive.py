@@ -70,6 +70,11 @@ class PerceptionLoops:
         self._blind_empty = False
         self._episode = faults.episode
 
+    @property
+    def seen(self) -> bool:
+        """Whether a frame has counted as perception yet (processed, not blind)."""
+        return self.perception_t is not None
+
     async def state_feed(self, fc: FlightController, rate_hz: float = 200.0) -> None:
         """Keeps the state history current between control steps (each frame is processed
         with the state at its own time stamp)."""

@@ -252,9 +252,6 @@ class Runtime:
         return None if self.control is None else self.control.last_control_t
 
     # ------------------------------------------------------------------ the mission
-    async def _wait(self, cond: Callable[[], bool], timeout_s: float, what: str) -> None:
-        await wait_until(self.clock, cond, timeout_s, what)
-
     async def run(self) -> Outcome:
         """Fly the mission. Whatever fails on rnav's side (a take-off timeout, a refused
         command, a stale input, an exception, a cancellation) ends in :meth:`_safe_exit`:
@@ -339,7 +336,7 @@ class Runtime:
         self._spawn(self.perception.raw_loop(), "perception-raw")
         if self.net is not None:
             self._spawn(self.perception.net_loop(), "perception-net")
-        await self._wait(lambda: self.camera.latest() is not None, rt.connect_timeout_s, "camera")
+        await wait_until(self.clock, lambda: self.camera.latest() is not None, rt.connect_timeout_s, "camera")
 
     async def _preflight(self) -> None:
         """The autopilot's failsafe settings checked (and set), its hover thrust read."""
@@ -350,8 +347,10 @@ class Runtime:
         self._use_hover_thrust(hover.hover_thrust)
 
     async def _take_off(self) -> None:
-        """Arm, the autopilot's take-off, until it holds at the mission's altitude."""
+        """Arm, the autopilot's take-off, until it holds at the mission's altitude; not before
+        perception has seen (a processed, not blind frame): rnav never takes off blind."""
         rt, alt_m = self.s.runtime, self.mission.takeoff_altitude_m
+        await wait_until(self.clock, lambda: self.perception.seen, rt.connect_timeout_s, "perception")
         self._set_state(MissionState.ARMING)
         await self.fc.arm()
         self._set_state(MissionState.TAKING_OFF)
@@ -371,7 +370,7 @@ class Runtime:
             alt = -st.p_world_m[2]
             return abs(alt - alt_m) < rt.takeoff_tolerance_m or (seen_takeoff and alt > 0.5 * alt_m)
 
-        await self._wait(at_altitude, rt.takeoff_timeout_s, "takeoff")
+        await wait_until(self.clock, at_altitude, rt.takeoff_timeout_s, "takeoff")
 
     async def _start_offboard(self) -> None:
         """The control loop and the setpoint stream from where the vehicle holds, then OFFBOARD."""
@@ -382,7 +381,7 @@ class Runtime:
         assert self.control is not None
         self._spawn(self.control.run(), "control")
         self._spawn(self.stream.loop(), "setpoints")
-        await self._wait(lambda: self.stream.setpoint is not None, 1.0, "first setpoint")
+        await wait_until(self.clock, lambda: self.stream.setpoint is not None, 1.0, "first setpoint")
         await self.clock.sleep(0.3)  # PX4 wants a setpoint stream before the switch
         await self.fc.start_offboard()
         self.phase.in_offboard = True
@@ -498,4 +497,4 @@ class Runtime:
         self.phase.in_offboard = False
         await self.fc.land()  # the autopilot leaves offboard and lands
         with contextlib.suppress(FlightControllerError):
-            await self._wait(lambda: not self.fc.status().armed, self.s.runtime.landed_timeout_s, "land")
+            await wait_until(self.clock, lambda: not self.fc.status().armed, self.s.runtime.landed_timeout_s, "land")

@@ -31,6 +31,20 @@ def test_takeoff_timeout_lands(sim_settings: Settings) -> None:
     _landed(res)
 
 
+def test_no_take_off_before_perception_has_seen(sim_settings: Settings) -> None:
+    """A camera that never gives a frame perception can use (here: every frame dropped after
+    processing): rnav does not arm; the mission fails with nothing moved."""
+    s = sim_settings.with_overrides({"runtime": {"connect_timeout_s": 2.0}})
+
+    def setup(sim: Any, fc: Any, cam: Any, rt: Any, clock: Any) -> None:
+        rt.perception._fresh = lambda *_a: None  # no frame ever counts as seen
+
+    res = fly_simulated(s, MISSION, load_world("empty"), seed=0, setup=setup)
+    assert res.summary.mission_state == "failed" and "perception" in res.summary.mission_reason
+    assert not any(e.kind == "armed" for e in res.sim.autopilot.events), res.sim.autopilot.events
+    assert res.sim.plant.x[2] > -0.05  # still on the ground
+
+
 def test_an_exception_after_takeoff_lands(sim_settings: Settings) -> None:
     """A bug in the mission sequence while the vehicle hovers after take-off."""
 
