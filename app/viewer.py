@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from app.core.perception.ttc import RiskMemory
-from app.core.types import RgbdFrame, RiskPoint, VehicleState
+from app.core.perception.ttc import RiskMemory, closing_ttc
+from app.core.types import RiskPoint, VehicleState
 from app.mission import Mission
 from app.records.events import Event, EventKind
 from app.records.report import load_record
@@ -60,41 +60,31 @@ def _state(row: dict[str, Any]) -> VehicleState:
 
 def _ttc(points: np.ndarray, st: VehicleState) -> np.ndarray:
     d = points - st.p_world_m
-    dist = np.sqrt((d * d).sum(axis=1))
-    closing = (d @ st.v_world_m_s) / np.maximum(dist, 1e-6)
-    return np.where(closing > 1e-3, dist / np.maximum(closing, 1e-3), np.inf)
+    return closing_ttc(d, np.sqrt((d * d).sum(axis=1)), st.v_world_m_s)[1]
 
 
 class _Camera:
-    """The flight's camera again: the renderer, the D435i model and the simulated network
-    (:class:`drivers.mock.camera.PoseCamera`'s parts) and the perception pipeline."""
+    """The flight's camera again: :class:`drivers.mock.camera.PoseCamera`'s capture (renderer,
+    D435i model, simulated network, same seeds) and the perception pipeline."""
 
     def __init__(self, settings: Settings, geometry: dict[str, Any]) -> None:
         from app.flight.perceive import build_perception
-        from sitl.render import Renderer
-        from sitl.sensor import D435iModel, SimulatedDepthNet
+        from drivers.mock.camera import PoseCamera
         from sitl.world import world_from_geometry
 
-        self.intr = settings.camera.camera_intrinsics()
-        self.extr = settings.camera.camera_extrinsics()
-        self.renderer = Renderer(world_from_geometry("replay", geometry), self.intr)
-        self.sensor = D435iModel(settings.sim.artifacts, np.random.default_rng(2))
-        self.net = SimulatedDepthNet(settings.sim.depth_net, np.random.default_rng(3))
-        self.perception = build_perception(settings, self.intr, self.extr)
+        # Never started: only its capture is used, so it needs no clock and no pose source.
+        self.cam = PoseCamera(world_from_geometry("replay", geometry), settings, None, lambda: None)  # type: ignore[arg-type]
+        self.perception = build_perception(settings, self.cam.intrinsics, settings.camera.camera_extrinsics())
 
     def show(self, view: FlightView, st: VehicleState) -> None:
-        from app.core.geometry import quat_to_rot
-
-        R_wb = quat_to_rot(st.q_wxyz)
-        img = self.renderer.render(st.p_world_m + R_wb @ self.extr.t_body_cam_m, R_wb @ self.extr.R_body_cam)
-        depth = self.sensor.sense(img.depth_m)
-        rel = self.net.relative_depth(img.depth_m, st.t_s)
-        frame = RgbdFrame(st.t_s, 0, img.rgb, depth, self.intr, truth_depth_m=img.depth_m)
+        frame = self.cam._capture(st, 0)
+        assert frame.truth_depth_m is not None
+        rel = self.cam.depth_net.relative_depth(frame.truth_depth_m, st.t_s)
         res, dbg = self.perception.process(frame, st, rel, keep_maps=True)
         assert dbg is not None
         uv = np.array([p.pixel_uv for p in res.points], dtype=float).reshape(-1, 2)
         ttc = np.array([p.ttc_s for p in res.points], dtype=float)
-        view.frame(st.t_s, img.rgb, depth, rel, dbg.completed_depth_m, dbg.ttc_s, uv, ttc)
+        view.frame(st.t_s, frame.rgb, frame.depth_m, rel, dbg.completed_depth_m, dbg.ttc_s, uv, ttc)
 
 
 def replay(folder: Path, view: FlightView, images: bool = True) -> Replayed:

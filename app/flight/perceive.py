@@ -99,11 +99,12 @@ class PerceptionLoops:
         the frame's images when ``dbg`` holds them), its timing, its freshness."""
         self.memory.add(frame.t_s, res.points)
         self.rec.perception_ms.append(float(res.diagnostics.get("perception_ms", math.nan)))
+        pts = res.points_world()
         if res.points:
-            self.rec.points(frame.t_s, res.points_world(), source)
+            self.rec.points(frame.t_s, pts, source)
         if self.view is not None:
             ttc = np.array([p.ttc_s for p in res.points], dtype=float)
-            self.view.points(frame.t_s, res.points_world(), ttc, source)
+            self.view.points(frame.t_s, pts, ttc, source)
             if dbg is not None:
                 uv = np.array([p.pixel_uv for p in res.points], dtype=float).reshape(-1, 2)
                 completed = dbg.completed_depth_m.copy()  # the completion may reuse its buffer

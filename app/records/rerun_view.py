@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from app.core.perception.ttc import closing_ttc
 from app.records.events import Event
 from app.settings import Settings, VizSettings, check_rerun_target
 
@@ -425,8 +426,7 @@ class _Logger:
         mem = np.asarray(memory_m, dtype=float).reshape(-1, 3)
         d = mem - p
         dist = np.sqrt((d * d).sum(axis=1))
-        closing = (d @ v) / np.maximum(dist, 1e-6)
-        ttc = np.where(closing > 1e-3, dist / np.maximum(closing, 1e-3), np.inf)
+        _closing, ttc = closing_ttc(d, dist, v)
         rec.log("world/risk_memory", rr.Points3D(mem, colors=ttc_colors(ttc), radii=0.03))
         series = {
             "min_h_m2": row.get("min_cbf"),

@@ -187,6 +187,13 @@ class RiskSelector:
         return pts, ttc
 
 
+def closing_ttc(d: FloatArray, dist: FloatArray, v_world_m_s: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Closing speed (n,) m/s and time to collision (n,) s (inf when not closing) of points at
+    offsets ``d`` (n, 3) m and distances ``dist`` (n,) m from a vehicle moving at ``v_world_m_s`` (3,)."""
+    closing = (d @ v_world_m_s) / np.maximum(dist, 1e-6)
+    return closing, np.where(closing > 1e-3, dist / np.maximum(closing, 1e-3), np.inf)
+
+
 class RiskMemory:
     """Keeps recent frames' risk points for ``memory_s`` and chooses the K to constrain now.
 
@@ -268,8 +275,7 @@ class RiskMemory:
             self._arrays = ([k for k, kept in zip(keys, keep, strict=True) if kept], T[keep], P)
         if not len(P) or self.max_points == 0:
             return np.zeros((0, 3)), math.inf
-        closing = (d @ v_world_m_s) / np.maximum(dist, 1e-6)
-        ttc = np.where(closing > 1e-3, dist / np.maximum(closing, 1e-3), np.inf)
+        closing, ttc = closing_ttc(d, dist, v_world_m_s)
         score = (dist - self.r_safe_m) / np.maximum(closing, self.v_floor_m_s)
         chosen = np.argsort(score, kind="stable")[: self.max_points]
         return P[chosen], float(ttc[chosen].min())
