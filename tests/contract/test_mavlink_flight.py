@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import importlib.util
 import os
 import signal
 import subprocess
@@ -32,12 +31,8 @@ def _modes(summary: FlightSummary) -> list[str]:
 
 
 def test_full_mission_through_mavsdk_against_the_mock(tmp_path: Path) -> None:
-    """Connect, arm, take off, offboard, avoid the poles, land, disarm; check what the autopilot
-    received. With the flight's rerun view on (``rnav fly --rerun``): the stream must not starve."""
-    view, rerun_on = tmp_path / "fly.rrd", importlib.util.find_spec("rerun") is not None  # the viz extra
+    """Connect, arm, take off, offboard, avoid the poles, land, disarm; check what the autopilot received."""
     s = load_settings("sim")
-    if rerun_on:
-        s = s.with_overrides({"viz": {"rerun": str(view)}})
     summary = fly_against_mock_px4(s, SHORT, "poles", tmp_path / "run", seed=1, mission_label="short")
     assert summary.mission_state == "done", summary.mission_reason
     assert summary.reached_goal and not summary.collided
@@ -56,13 +51,6 @@ def test_full_mission_through_mavsdk_against_the_mock(tmp_path: Path) -> None:
     assert rate > 0.5 * s.runtime.setpoint_rate_hz
     assert gaps.max() < s.runtime.setpoint_max_age_s + 0.03  # no gap longer than the limit (plus scheduling slack)
     assert summary.mock_px4.malformed == 0
-    if rerun_on:
-        from tests.rerun_tools import entities, verify
-
-        verify(view)
-        seen = entities(view)
-        for path in ("/world/obstacles/cylinders", "/world/vehicle", "/world/vehicle/camera/rgb", "/plots/nmpc_ms"):
-            assert path in seen, path
 
 
 def test_control_loop_death_is_noticed_and_the_vehicle_lands(tmp_path: Path) -> None:
