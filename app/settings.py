@@ -450,6 +450,12 @@ class RuntimeSettings(StrictModel):
     goal_blocked_s: float = Field(
         0.5, gt=0, description="a risk point within r_safe of the goal for this long: the goal is unreachable, s"
     )
+    goal_blocked_frames: int = Field(
+        3,
+        ge=1,
+        description="and at least this many camera frames of the last perception.point_memory_s saw a point "
+        "there (one frame's phantom, remembered for seconds, does not block the goal)",
+    )
     unsafe_mission_action: Literal["land", "hold"] = Field(
         "land",
         description="after a goal found blocked or no progress: brake and hold runtime.abort_hold_s, then land, "

@@ -47,6 +47,7 @@ def mission_limits(settings: Settings, mission: Mission) -> MissionLimits:
     rt = settings.runtime
     return MissionLimits(
         goal_blocked_s=rt.goal_blocked_s,
+        goal_blocked_frames=rt.goal_blocked_frames,
         no_progress_s=rt.no_progress_s,
         time_limit_s=mission.time_limit_s or rt.mission_time_limit_s,
         r_safe_m=settings.vehicle.r_safe_m,

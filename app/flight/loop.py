@@ -146,7 +146,9 @@ class ControlLoop:
                 self.view.step(now, row, plan_m, ref_m, ctl.memory.positions())
         if state is not None:
             was = self.goal.reached
-            self.goal.update(now, state.p_world_m, rep.points_m, self.phase.following, self.limits)
+            self.goal.update(
+                now, state.p_world_m, rep.points_m, self.phase.following, self.limits, ctl.memory.frames_seeing
+            )
             if self.goal.reached and not was:
                 self.on_goal(now)
 

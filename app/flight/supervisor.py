@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -199,6 +200,7 @@ class MissionLimits:
     r_safe_m: float
     goal_radius_m: float
     progress_m: float = 0.5
+    goal_blocked_frames: int = 3
 
 
 @dataclass(frozen=True)
@@ -221,7 +223,20 @@ class GoalProgress:
     reached: bool = False
     t_reached_s: float = math.nan
 
-    def update(self, now_s: float, p_m: np.ndarray, points_m: np.ndarray, flying: bool, lim: MissionLimits) -> None:
+    def update(
+        self,
+        now_s: float,
+        p_m: np.ndarray,
+        points_m: np.ndarray,
+        flying: bool,
+        lim: MissionLimits,
+        frames_seeing: Callable[[np.ndarray, float, float], int] | None = None,
+    ) -> None:
+        """One control step: ``p_m`` (3,) the vehicle, ``points_m`` (K, 3) the constrained risk
+        points (NED, m). The goal counts as blocked while a point lies within r_safe of it and
+        (given ``frames_seeing(q, r, t)``, :meth:`RiskMemory.frames_seeing`) at least
+        ``lim.goal_blocked_frames`` frames saw one there: a single frame's phantom, kept by
+        the memory for seconds, must not end a mission."""
         d = float(np.linalg.norm(p_m - self.goal_m))
         if d < self.best_dist_m - lim.progress_m:
             self.best_dist_m, self.best_t_s = d, now_s
@@ -229,7 +244,10 @@ class GoalProgress:
             if not self.reached:
                 self.t_reached_s = now_s
             self.reached = True
-        if goal_blocked(self.goal_m, points_m, lim.r_safe_m):
+        blocked = goal_blocked(self.goal_m, points_m, lim.r_safe_m) and (
+            frames_seeing is None or frames_seeing(self.goal_m, lim.r_safe_m, now_s) >= lim.goal_blocked_frames
+        )
+        if blocked:
             if self.blocked_since_s is None:
                 self.blocked_since_s = now_s
         else:

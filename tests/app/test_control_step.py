@@ -17,7 +17,7 @@ import pytest
 
 from app.core.control.fallback import BrakeController
 from app.core.perception.ttc import RiskMemory
-from app.core.types import FcStatus, FlightMode, NmpcResult, NmpcStatus, RateThrustSetpoint, VehicleState
+from app.core.types import FcStatus, FlightMode, NmpcResult, NmpcStatus, RateThrustSetpoint, RiskPoint, VehicleState
 from app.flight.build import build_control_step
 from app.flight.control import CommandKind, ControlStep, StepContext
 from app.flight.controllers import ControlRequest, ControlResult, OutputMap
@@ -277,6 +277,28 @@ def test_mission_verdicts() -> None:
     assert v is not None and v.kind == "time_limit" and not v.unsafe
     g.update(62.0, goal, np.zeros((0, 3)), True, lim)
     assert g.reached and g.t_reached_s == 62.0
+
+
+def test_one_frames_phantom_at_the_goal_does_not_block_it() -> None:
+    """A point within r_safe of the goal that one frame saw (the memory keeps it for seconds)
+    does not end the mission; three frames' do (a real flight against the MAVLink mock ended
+    'goal blocked' on one completed-depth point 1.35 m in front of a pole)."""
+    lim = MissionLimits(goal_blocked_s=0.5, no_progress_s=15.0, time_limit_s=60.0, r_safe_m=0.5, goal_radius_m=1.0)
+    goal = np.array([14.0, 0.0, -1.5])
+    mem = RiskMemory(memory_s=3.0, max_points=20, r_safe_m=0.5)
+    phantom = RiskPoint(np.array([14.35, 0.18, -1.24]), 1.2, (160, 120), 3.5)
+    mem.add(0.0, [phantom])
+    g = GoalProgress(goal, best_t_s=0.0)
+    here = np.array([12.0, 0.0, -1.5])
+    for t in np.arange(0.0, 2.0, 0.005):
+        g.update(float(t), here, mem.positions(), True, lim, mem.frames_seeing)
+        assert mission_verdict(float(t), 0.0, g, lim) is None
+    for k in (1, 2):  # seen again: a surface
+        mem.add(2.0 + 0.033 * k, [phantom])
+    for t in np.arange(2.1, 2.7, 0.005):
+        g.update(float(t), here, mem.positions(), True, lim, mem.frames_seeing)
+    v = mission_verdict(2.7, 0.0, g, lim)
+    assert v is not None and v.kind == "goal_blocked"
 
 
 def test_the_step_that_starts_a_brake_already_solves_towards_the_stop_point(step: Any) -> None:

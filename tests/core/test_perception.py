@@ -293,6 +293,26 @@ def test_risk_memory_keeps_what_is_near_the_vehicle_past_its_age() -> None:
     assert len(mem) == 0
 
 
+def test_risk_memory_counts_the_frames_that_saw_a_place() -> None:
+    """frames_seeing: frames of the last memory_s with a point within the radius, whichever
+    loop added them and in whatever order (the completed loop's frames arrive older)."""
+    mem = RiskMemory(memory_s=1.0, max_points=5, r_safe_m=0.5)
+    q = np.array([10.0, 0.0, -1.5])
+    near = RiskPoint(q + np.array([0.2, 0.0, 0.0]), 1.0, (160, 120), 3.0)
+    away = RiskPoint(q + np.array([0.0, 2.0, 0.0]), 1.0, (300, 120), 3.0)
+    mem.add(0.0, [near])
+    mem.add(0.1, [away])
+    mem.add(0.05, [near, away])  # a completed frame, older than the last raw one
+    mem.add(0.2, [])
+    assert mem.frames_seeing(q, 0.5, 0.2) == 2
+    assert mem.frames_seeing(q, 0.1, 0.2) == 0
+    assert mem.frames_seeing(q, 0.5, 1.02) == 1  # the frame of t = 0 is older than memory_s
+    mem.add(1.2, [away])  # pruned as time goes on
+    assert mem.frames_seeing(q, 0.5, 1.2) == 0
+    mem.clear()
+    assert mem.frames_seeing(q + np.array([0.0, 2.0, 0.0]), 0.5, 1.2) == 0
+
+
 def test_kernels_match_the_array_formulation(rng: np.random.Generator) -> None:
     from app.core.perception.kernels import ttc_pool
 

@@ -23,6 +23,7 @@ vehicle off the ground.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
@@ -226,9 +227,13 @@ class RiskMemory:
         # The cells as arrays (keys, times (n,), points (n, 3)), rebuilt after a change: the
         # control step asks at 200 Hz, frames add at the camera's rate.
         self._arrays: tuple[list[tuple[int, int, int]], FloatArray, FloatArray] | None = None
+        # The last memory_s of frames' points as they were seen, one (t_s, (n, 3)) a frame:
+        # the evidence behind a cell (how many frames saw something there).
+        self._frames: deque[tuple[float, FloatArray]] = deque()
 
     def clear(self) -> None:
         self._cells.clear()
+        self._frames.clear()
         self._arrays = None
 
     def __len__(self) -> int:
@@ -241,6 +246,22 @@ class RiskMemory:
             self._cells[key] = (t_s, p.p_world_m)  # type: ignore[index]
         if points:
             self._arrays = None
+            self._frames.append((t_s, np.array([p.p_world_m for p in points], dtype=float)))
+        # Both perception loops add, the completed one's frames older: prune by time, not order.
+        newest = max((f[0] for f in self._frames), default=t_s)
+        if self._frames and min(f[0] for f in self._frames) < newest - self.memory_s:
+            self._frames = deque(f for f in self._frames if f[0] >= newest - self.memory_s)
+
+    def frames_seeing(self, q_m: FloatArray, radius_m: float, t_s: float) -> int:
+        """How many frames of the last ``memory_s`` before ``t_s`` (s) put a point within
+        ``radius_m`` (m) of ``q_m`` (3,) NED m: one frame's point there may be a phantom (the
+        completed far field is off by metres at times), several frames' are a surface."""
+        r2 = radius_m * radius_m
+        return sum(
+            1
+            for t, pts in self._frames
+            if t_s - self.memory_s <= t <= t_s and float(np.min(np.sum((pts - q_m) ** 2, axis=1))) < r2
+        )
 
     def _cell_arrays(self) -> tuple[list[tuple[int, int, int]], FloatArray, FloatArray]:
         if self._arrays is None:
