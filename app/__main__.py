@@ -372,7 +372,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
                     "world_types, speeds, controllers, conditions"
                 )
             only[field] = [float(v) for v in vals.split(",")] if field == "speeds" else vals.split(",")
-        run_f(args.json, args.out, args.workers, quick=args.quick, seeds=args.seeds, only=only, base_config=args.config)
+        run_f(
+            args.json,
+            args.out,
+            args.workers,
+            quick=args.quick,
+            seeds=args.seeds,
+            only=only,
+            base_config=args.config,
+            engine=args.engine,
+            address=args.address,
+        )
         return 0
     if args.what == "viz":
         from app.verify.bench.viz import run as run_v
@@ -395,6 +405,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
             out_dir=args.out if args.out != "out/bench/flights" else "out/bench/faults",
             only=[x for item in args.only for x in item.split(",")] or None,
             workers=args.workers,
+            engine=args.engine,
+            address=args.address,
         )
         return 0
     raise SystemExit(f"rnav bench: unknown benchmark {args.what!r}")
@@ -544,6 +556,19 @@ def _add_bench_parser(sub: Any) -> None:
     b.add_argument("--frames", type=int, default=300, help="render: frames per world")
     b.add_argument(
         "--workers", type=int, default=None, help="flights, faults: worker processes (default: the core count)"
+    )
+    b.add_argument(
+        "--engine",
+        choices=["local", "ray"],
+        default="local",
+        help="flights, faults: where the lock-step flights run: local processes (default) or Ray "
+        "(pip install -e '.[ray]')",
+    )
+    b.add_argument(
+        "--address",
+        default=None,
+        help="flights, faults with --engine ray: join this Ray cluster (HEAD:6379 of `ray start --head`; "
+        "default: a local one of --workers CPUs)",
     )
     b.add_argument("--config", default="sim", help="flights: base settings file or profile (default sim)")
     b.add_argument(

@@ -69,19 +69,30 @@ SPECS = [
 
 
 @pytest.mark.slow
-def test_flights_are_deterministic_across_worker_counts_and_resume(tmp_path: Path, monkeypatch) -> None:
+def test_flights_are_deterministic_across_worker_counts_engines_and_resume(tmp_path: Path, monkeypatch) -> None:
+    """One worker, two local processes, and a local Ray cluster started here (--engine ray):
+    the same flights, the same cells; resumed, nothing is flown again (either engine)."""
     one = B.fly_all(SPECS, tmp_path / "w1", workers=1, progress=False)
     two = B.fly_all(SPECS, tmp_path / "w2", workers=2, progress=False)
-    for a, b in zip(one, two, strict=True):
+    on_ray = B.fly_all(SPECS, tmp_path / "ray", workers=2, progress=False, engine="ray")
+    for a, b, c in zip(one, two, on_ray, strict=True):
         assert "crash" not in a, a
+        assert "crash" not in c, c
         for k in ("success", "collided", "timeout", "min_clearance_m", "time_to_goal_s", "sim_time_s"):
-            assert a[k] == b[k], (a["key"], k)
+            assert a[k] == b[k] == c[k], (a["key"], k)
+
+    def flown(cs: list[dict]) -> list[dict]:  # the solve times are wall clock: per machine and load
+        return [{k: v for k, v in c.items() if not k.startswith("solve_ms")} for c in cs]
+
+    assert flown(B.cells(on_ray)) == flown(B.cells(one))
     by = {r["controller"]: r for r in one}
     assert by["rnav"]["success"] and by["rnav"]["min_clearance_m"] > 0
     assert by["tracking"]["collided"]  # no avoidance: the floor of the benchmark
     # Resume: nothing is flown again.
     monkeypatch.setattr(B, "_run_one", lambda *a: pytest.fail("flew a finished flight again"))
     again = B.fly_all(SPECS, tmp_path / "w1", workers=1, progress=False)
+    assert [r["key"] for r in again] == [s.key for s in SPECS]
+    again = B.fly_all(SPECS, tmp_path / "ray", workers=2, progress=False, engine="ray")
     assert [r["key"] for r in again] == [s.key for s in SPECS]
     assert len((tmp_path / "w1" / "flights.jsonl").read_text().splitlines()) == 2
     cs = B.cells(one)
@@ -157,3 +168,24 @@ def test_a_worker_ends_with_its_killed_parent(tmp_path: Path) -> None:
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+def test_a_wrong_engine_or_cluster_is_refused_before_anything_flies(tmp_path: Path) -> None:
+    """ray.init would wait minutes on an address nobody answers at: refused in seconds, and
+    nothing written."""
+    import socket
+
+    from app.verify.bench.engine import check_engine
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # closed again: nobody listens there
+    with pytest.raises(SystemExit, match="no Ray cluster answers"):
+        B.run(None, tmp_path / "out", quick=True, engine="ray", address=f"127.0.0.1:{port}", progress=False)
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(SystemExit, match="expected HOST:PORT"):
+        check_engine("ray", "nohost")
+    with pytest.raises(SystemExit, match="for --engine ray"):
+        check_engine("local", "127.0.0.1:6379")
+    with pytest.raises(SystemExit, match="expected one of"):
+        check_engine("dask", None)

@@ -18,7 +18,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import multiprocessing as mp
 import os
 import signal
 import socket
@@ -27,7 +26,6 @@ import sys
 import tempfile
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -330,15 +328,13 @@ def _summarise(rows: list[dict[str, Any]], reference: dict[int, dict[str, Any]])
     }
 
 
-#: The faults of ``--quick``: one of each kind of part.
+#: The faults of ``--quick`` (CI's smoke test of the command; ``make test`` flies every fault):
+#: the reference, and one of the camera, the controller, the autopilot link and the mission.
 QUICK = (
     "none",
     "camera_stall",
-    "depth_nan",
-    "net_raises",
     "nmpc_fail_long",
     "state_stale",
-    "rc_takeover",
     "goal_in_obstacle",
 )
 
@@ -364,11 +360,20 @@ def _lockstep(name: str) -> bool:
     return name not in PROCESS_FAULTS and not (name in FAULTS and FAULTS[name].realtime)
 
 
-def _fly_all(jobs: list[tuple[str, int]], log_path: Path, workers: int = 1) -> dict[str, list[dict[str, Any]]]:
+def _fly_all(
+    jobs: list[tuple[str, int]],
+    log_path: Path,
+    workers: int = 1,
+    engine: str = "local",
+    address: str | None = None,
+) -> dict[str, list[dict[str, Any]]]:
     """Fly ``jobs``, appending each result to ``log_path``; resumable: flights already in the
-    log (same fault, seed) are not flown again. The lock-step flights go on ``workers``
-    processes (one core each); the real-time ones and the process faults after them, alone."""
+    log (same fault, seed) are not flown again. The lock-step flights go on ``engine``'s
+    workers (:mod:`app.verify.bench.engine`: ``workers`` local processes, one core each, or
+    Ray); the real-time ones and the process faults after them, alone, here."""
     from tqdm import tqdm
+
+    from app.verify.bench.engine import map_unordered
 
     done: dict[tuple[str, int], dict[str, Any]] = {}
     if log_path.exists():
@@ -377,7 +382,7 @@ def _fly_all(jobs: list[tuple[str, int]], log_path: Path, workers: int = 1) -> d
                 r = json.loads(line)
                 done[(r["fault"], int(r["seed"]))] = r
     todo = [j for j in jobs if j not in done]
-    pooled = [j for j in todo if _lockstep(j[0])] if workers > 1 else []
+    pooled = [j for j in todo if _lockstep(j[0])] if workers > 1 or engine != "local" else []
     alone = [j for j in todo if j not in pooled]
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), unit="flight", dynamic_ncols=True)
 
@@ -388,16 +393,8 @@ def _fly_all(jobs: list[tuple[str, int]], log_path: Path, workers: int = 1) -> d
         bar.update(1)
 
     with log_path.open("a") as f:
-        if pooled:
-            from app.verify.bench.flights import _worker_init
-
-            counter = mp.get_context("spawn").Value("i", 0)
-            with ProcessPoolExecutor(
-                workers, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(counter,)
-            ) as ex:
-                futs = {ex.submit(fly_with_fault, n, s): (n, s) for n, s in pooled}
-                for fut in as_completed(futs):
-                    keep(f, futs[fut], fut.result())
+        for i, r in map_unordered(fly_with_fault, pooled, workers, engine, address):
+            keep(f, pooled[i], r)
         for name, seed in alone:
             keep(
                 f, (name, seed), fly_process_fault(name, seed) if name in PROCESS_FAULTS else fly_with_fault(name, seed)
@@ -455,14 +452,20 @@ def run(
     processes: bool = True,
     only: list[str] | None = None,
     workers: int | None = None,
+    engine: str = "local",
+    address: str | None = None,
 ) -> dict[str, Any]:
     """Fly every fault (``quick``: :data:`QUICK`) on ``seeds``, and the bad-input campaign; prints
     the table, writes ``table.txt``, ``faults.jsonl`` (one line per flight) and the JSON;
-    ``workers``: processes for the lock-step flights (default: the cores)."""
+    ``workers``: processes for the lock-step flights (default: the cores), on ``engine``
+    (``local`` or ``ray``, joining ``address`` if given)."""
+    from app.verify.bench.engine import check_engine
+
+    check_engine(engine, address)
     jobs, seed_list = _jobs(quick, seeds, only, processes)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rows = _fly_all(jobs, out / "faults.jsonl", workers or len(os.sched_getaffinity(0)))
+    rows = _fly_all(jobs, out / "faults.jsonl", workers or len(os.sched_getaffinity(0)), engine, address)
     reference = {int(r["seed"]): r for r in rows.get("none", [])}
     faults = {name: _summarise(rs, reference) for name, rs in rows.items()}
     bad = bad_inputs(0, 40 if quick else 150, 200 if quick else 600)

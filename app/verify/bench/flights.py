@@ -16,12 +16,10 @@ from __future__ import annotations
 
 import json
 import math
-import multiprocessing as mp
 import os
 import time
 import zlib
-from collections.abc import Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -31,6 +29,7 @@ import numpy as np
 from app import __version__
 from app.records.summary import FlightSummary
 from app.verify.bench.common import machine, table, write_json
+from app.verify.bench.engine import check_engine, map_unordered
 from drivers.clock import exit_with_parent
 
 WORLD_TYPES = ("forest_sparse", "forest_medium", "forest_dense", "poles", "soccer_goal", "indoor")
@@ -368,9 +367,17 @@ def load_done(path: Path) -> dict[str, dict[str, Any]]:
 
 
 def fly_all(
-    specs: Sequence[FlightSpec], out_dir: Path, workers: int, base_config: str = "sim", progress: bool = True
+    specs: Sequence[FlightSpec],
+    out_dir: Path,
+    workers: int,
+    base_config: str = "sim",
+    progress: bool = True,
+    engine: str = "local",
+    address: str | None = None,
 ) -> list[dict[str, Any]]:
-    """Fly every spec not already in ``out_dir/flights.jsonl``; returns the results of all specs."""
+    """Fly every spec not already in ``out_dir/flights.jsonl`` on ``engine`` (``local`` or
+    ``ray``, :mod:`app.verify.bench.engine`), appending each result as it ends; returns the
+    results of all specs, in their order."""
     out_dir.mkdir(parents=True, exist_ok=True)
     jsonl = out_dir / "flights.jsonl"
     done = load_done(jsonl)
@@ -384,18 +391,10 @@ def fly_all(
         bar = tqdm(total=len(todo), unit="flight", disable=not progress, dynamic_ncols=True)
         ok = 0
         with jsonl.open("a") as f:
-            if workers <= 1:
-                it: Iterable[dict[str, Any]] = (_run_one(asdict(s), base_config) for s in todo)
-                for r in it:
-                    ok += _record(f, r, results, bar, ok)
-            else:
-                counter = mp.get_context("spawn").Value("i", 0)
-                with ProcessPoolExecutor(
-                    workers, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(counter,)
-                ) as ex:
-                    futs = [ex.submit(_run_one, asdict(s), base_config) for s in todo]
-                    for fut in as_completed(futs):
-                        ok += _record(f, fut.result(), results, bar, ok)
+            jobs = [(asdict(s), base_config) for s in todo]
+
+            for _i, r in map_unordered(_run_one, jobs, workers, engine, address):
+                ok += _record(f, r, results, bar, ok)
         bar.close()
     return [results[s.key] for s in specs if s.key in results]
 
@@ -635,8 +634,11 @@ def run(
     only: dict[str, Sequence[Any]] | None = None,
     base_config: str = "sim",
     progress: bool = True,
+    engine: str = "local",
+    address: str | None = None,
 ) -> dict[str, Any]:
-    """Fly the grid (or the quick subset), print the table, write JSON, table and plots."""
+    """Fly the grid (or the quick subset) on ``engine`` (``local`` or ``ray``, joining the Ray
+    cluster at ``address`` if given), print the table, write JSON, table and plots."""
     grid = QUICK if quick else Grid()
     if seeds is not None:
         seed_t = tuple(range(seeds)) if isinstance(seeds, int) else tuple(int(x) for x in seeds)
@@ -651,12 +653,14 @@ def run(
         bad = [x for x in getattr(grid, name) if x not in allowed]
         if bad:
             raise ValueError(f"unknown {name}: {', '.join(map(str, bad))}; one of {', '.join(allowed)}")
+    check_engine(engine, address)
     specs = grid.specs()
     out = Path(out_dir)
     workers = workers or os.cpu_count() or 1
     t0 = time.perf_counter()
-    print(f"rnav bench flights: {len(specs)} flights, {workers} workers, results in {out}/")
-    results = fly_all(specs, out, workers, base_config, progress)
+    where = f"Ray at {address}" if address else ("a local Ray" if engine == "ray" else "local processes")
+    print(f"rnav bench flights: {len(specs)} flights, {workers} workers ({where}), results in {out}/")
+    results = fly_all(specs, out, workers, base_config, progress, engine, address)
     cs = cells(results)
     text = print_table(cs)
     (out / "table.txt").write_text(text + "\n")
