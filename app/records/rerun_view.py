@@ -29,6 +29,7 @@ Timeline: ``sim_time`` (the simulated clock, s) in lock-step, ``wall_time`` othe
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import math
@@ -283,6 +284,12 @@ class _Logger:
 
         if nice > 0 and hasattr(os, "nice"):
             os.nice(nice)
+            if hasattr(os, "SCHED_IDLE"):
+                # Linux's idle class, for this thread and the ones rerun starts from it: a core
+                # only when nothing else wants one, and a flight thread that wakes preempts it
+                # at once (nice 19 alone still delays a waking thread by a time slice).
+                with contextlib.suppress(OSError):
+                    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
         self.rr, self.intr, self.extr, self.timeline = rr, intrinsics, extrinsics, timeline
         self._wall_offset_s = wall_offset_s
         self.logged = self.errors = 0

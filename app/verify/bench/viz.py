@@ -5,8 +5,8 @@ default mission in the default world (realistic simulator, seed 0):
 
 - lock-step: wall time over simulated time (the view's thread works beside the flight;
   lock-step it never drops, so its whole cost shows);
-- lock-step also with the link rates of config/jetson.yaml (images 2 Hz, steps 10 Hz; the default: 5 Hz, 10 Hz), for
-  the bytes a viewer's link carries per second of flight;
+- both also with the link rates of config/jetson.yaml (images 2 Hz, steps 10 Hz; the default: 5 Hz, 10 Hz), for
+  the bytes a viewer's link carries per second of flight and what the view costs there;
 - real time against the mock autopilot (``rnav sim --realtime``): the control step's wall
   time, p99 over the flight (``nmpc_ms``, the step the control loop waits for), the setpoint
   gaps (p99, p99.9), the fraction of steps over budget, and what the view dropped;
@@ -90,9 +90,7 @@ def run(
     out: dict[str, Any] = {"machine": machine(), "repeats": repeats, "mission": "default", "world": "forest"}
     with tempfile.TemporaryDirectory() as tmp:
         for mode, realtime in [(m, m == "realtime") for m in modes]:
-            runs: dict[str, list[dict[str, Any]]] = {"off": [], "on": []}
-            if not realtime:
-                runs["on_link_rates"] = []
+            runs: dict[str, list[dict[str, Any]]] = {"off": [], "on": [], "on_link_rates": []}
             for i in range(repeats):
                 for which in runs:
                     rrd = Path(tmp) / f"{mode}-{which}-{i}.rrd" if which != "off" else None
