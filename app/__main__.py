@@ -425,10 +425,10 @@ def cmd_export_onnx(args: argparse.Namespace) -> int:
 def cmd_mock_px4(args: argparse.Namespace) -> int:
     from app.settings import load_settings
     from sitl.mock_px4 import serve
-    from sitl.world import load_world
+    from sitl.world import load_world, require_static
 
     settings = load_settings(args.config)
-    world = load_world(args.world, seed_override=args.world_seed)
+    world = require_static(load_world(args.world, seed_override=args.world_seed), args.world, "in rnav mock-px4")
     serve(
         settings.sim_spec(),
         world,

@@ -89,7 +89,6 @@ def _simulated(settings: Settings, clock: Clock, world: Any, seed: int, net: Dep
     from sitl.sim import Simulation
 
     sim = Simulation(settings.sim_spec(), world, seed)
-    body_r = sim.collisions.body_radius_m
     return Parts(
         MockDrone(sim, clock, settings.sim.telemetry_rate_hz),
         MockCamera(
@@ -103,7 +102,7 @@ def _simulated(settings: Settings, clock: Clock, world: Any, seed: int, net: Dep
         net if net is not None else build_net(settings, sim.depth_net),
         sim,
         truth=sim.truth,
-        truth_clearance=lambda: sim.collisions.world.distance(sim.plant.x[0:3]) - body_r,
+        truth_clearance=sim.clearance,
         world_label=world.name,
     )
 
@@ -133,7 +132,7 @@ def build_camera(
     simulator's true pose where the autopilot streams it (``drivers.mavsdk.ground_truth``)."""
     if camera == "mock":
         from drivers.mock.camera import PoseCamera
-        from sitl.world import load_world
+        from sitl.world import load_world, require_static
 
         if world is None:
             raise ValueError("--camera mock needs --world (the world the autopilot simulates)")
@@ -144,7 +143,9 @@ def build_camera(
             t = truth() if truth is not None else None
             return t if t is not None else fc.state()
 
-        return PoseCamera(load_world(world), settings, clock, pose)
+        return PoseCamera(
+            require_static(load_world(world), world, "with an autopilot over MAVLink"), settings, clock, pose
+        )
     from drivers.realsense import RealSenseCamera
 
     rs_cfg = settings.drivers.realsense

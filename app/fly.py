@@ -265,6 +265,9 @@ def fly_against_mock_px4(
 ) -> FlightSummary:
     """``rnav sim --autopilot mavlink``: rnav through MAVSDK against ``rnav mock-px4`` in another
     process, which simulates what ``settings`` say (written to ``out_dir/mock_px4_settings.yaml``)."""
+    from sitl.world import load_world, require_static
+
+    require_static(load_world(world), world, "against rnav mock-px4")  # before anything starts
     port = port or free_udp_port()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

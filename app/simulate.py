@@ -231,7 +231,7 @@ def _truth_figures(
     p = np.stack([rec.column("north_m"), rec.column("east_m"), rec.column("down_m")], axis=1) if rec.rows else None
     t = rec.column("t_s")
     start = p[fly][0] if p is not None and fly.any() else np.zeros(3)
-    precision, n_pts = ft.risk_point_precision(world, rec.risk_points)
+    precision, n_pts = ft.risk_point_precision(world, rec.risk_points, world_t0_s=sim.t_s - sim.world_t_s)
     stop = sim.plant.x[0:3].copy()
     c = sim.collisions
     return {

@@ -272,9 +272,11 @@ class Renderer:
         self._dz = np.empty((H, W))
         self._colors = world.colors if len(world.colors) else np.zeros((1, 3), dtype=np.uint8)
 
-    def render(self, p_world_cam_m: FloatArray, R_world_cam: FloatArray) -> Render:
-        """Render from camera centre ``p_world_cam_m`` (3,) with orientation ``R_world_cam`` (3, 3)."""
+    def render(self, p_world_cam_m: FloatArray, R_world_cam: FloatArray, world_t_s: float = 0.0) -> Render:
+        """Render from camera centre ``p_world_cam_m`` (3,) with orientation ``R_world_cam`` (3, 3),
+        the obstacles where they are at ``world_t_s`` (s from the simulation's start)."""
         i = self.intr
+        world = self.world.at(world_t_s)
         o = np.ascontiguousarray(p_world_cam_m, dtype=np.float64)
         R = np.ascontiguousarray(R_world_cam, dtype=np.float64)
         oid = np.empty((i.height, i.width), dtype=np.int32)
@@ -285,9 +287,9 @@ class Renderer:
             i.fy,
             i.cx,
             i.cy,
-            self.world.cylinders,
-            self.world.boxes,
-            self.world.spheres,
+            world.cylinders,
+            world.boxes,
+            world.spheres,
             self.max_range_m,
             self._t,
             self._n,

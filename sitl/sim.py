@@ -41,10 +41,11 @@ class CollisionMonitor:
     ground_impact_m_s: float = 0.0
     samples: list[tuple[float, float]] = field(default_factory=list)
 
-    def check(self, t_s: float, p: FloatArray, impact_m_s: float = 0.0) -> float:
-        """Clearance (m) of position ``p`` (NED, m); ``impact_m_s``: the plant's largest
-        downward speed at ground contact so far."""
-        c = self.world.distance(p) - self.body_radius_m
+    def check(self, t_s: float, p: FloatArray, impact_m_s: float = 0.0, world_t_s: float = 0.0) -> float:
+        """Clearance (m) of position ``p`` (NED, m) at ``t_s``, the obstacles where they are at
+        ``world_t_s`` (s from the simulation's start: :meth:`World.at`); ``impact_m_s``: the
+        plant's largest downward speed at ground contact so far."""
+        c = self.world.at(world_t_s).distance(p) - self.body_radius_m
         if c < self.min_clearance_m:
             self.min_clearance_m = c
         hit = c < 0
@@ -109,10 +110,24 @@ class Simulation:
         self.camera_rng = np.random.default_rng(seed + 5)
         self.frames_rendered = 0
         self.render_ms: list[float] = []
+        self._t0_s = self.autopilot.t_s
 
     @property
     def t_s(self) -> float:
         return self.autopilot.t_s
+
+    @property
+    def world_t_s(self) -> float:
+        """The simulation's time from its start (s): the moving obstacles' clock."""
+        return self.autopilot.t_s - self._t0_s
+
+    def world_now(self) -> World:
+        """The obstacles where they are now (:meth:`World.at`)."""
+        return self.world.at(self.world_t_s)
+
+    def clearance(self) -> float:
+        """True centre-to-surface distance (m) of the body sphere to the obstacles now."""
+        return self.world_now().distance(self.plant.x[0:3]) - self.spec.body_radius_m
 
     def start_clock(self, t_s: float) -> None:
         """Put the simulation's time origin at ``t_s`` (e.g. a wall clock's now), before anything ran.
@@ -121,11 +136,12 @@ class Simulation:
         ``rnav serve`` with the mock drivers) would first integrate the machine's uptime.
         """
         self.autopilot.start_clock(t_s)
+        self._t0_s = self.autopilot.t_s
 
     def advance_to(self, t_s: float) -> None:
         if t_s > self.autopilot.t_s:
             self.autopilot.advance_to(t_s)
-            self.collisions.check(self.autopilot.t_s, self.plant.x[0:3], self.plant.max_impact_m_s)
+            self.collisions.check(self.autopilot.t_s, self.plant.x[0:3], self.plant.max_impact_m_s, self.world_t_s)
 
     def truth(self) -> VehicleState:
         return self.autopilot.state()
@@ -150,7 +166,7 @@ class Simulation:
         self.advance_to(t_s)
         t0 = time.perf_counter()
         p, R = self.camera_pose()
-        view = self.renderer.render(p, R)
+        view = self.renderer.render(p, R, self.world_t_s)
         self.render_ms.append((time.perf_counter() - t0) * 1e3)
         depth = self.sensor.sense(view.depth_m)
         self.frames_rendered += 1

@@ -8,12 +8,15 @@ origin, the ground is the plane down = 0):
 - ``{type: sphere, north_m, east_m, down_m, radius_m}``;
 - ``{type: forest, seed, density_per_m2, radius_m: [min, max], region: {north_m: [a, b], east_m: [a, b]},
   height_m, min_gap_m}``: random poles, at least ``min_gap_m`` apart (surface to surface).
+
+A cylinder, box or sphere may move: ``motion: {type: linear | waypoints | pendulum, ...}``
+(:mod:`sitl.motion`); :meth:`World.at` gives the geometry at a simulation time.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -21,7 +24,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from app.core.types import FloatArray
-from app.core.yamlio import read_yaml_file, validate_document
+from app.core.yamlio import FieldError, InputError, read_yaml_file, validate_document
+from sitl.motion import Motion, check_start
 
 WORLDS_DIR = Path(__file__).resolve().parent / "worlds"
 MAX_OBSTACLES = 5000
@@ -38,6 +42,13 @@ class Cylinder(_Strict):
     radius_m: float = Field(gt=0, le=50)
     height_m: float = Field(gt=0, le=500)
     color: tuple[int, int, int] | None = None
+    motion: Motion | None = None
+
+    @model_validator(mode="after")
+    def _motion(self) -> Cylinder:
+        if self.motion is not None:
+            check_start(self.motion, np.array([self.north_m, self.east_m, 0.0]), "cylinder")
+        return self
 
 
 class Box(_Strict):
@@ -48,11 +59,14 @@ class Box(_Strict):
     size_m: tuple[float, float, float]
     yaw_deg: float = Field(0.0, ge=-360, le=360)
     color: tuple[int, int, int] | None = None
+    motion: Motion | None = None
 
     @model_validator(mode="after")
     def _size(self) -> Box:
         if min(self.size_m) <= 0 or max(self.size_m) > 1000:
             raise ValueError("size_m entries must be in (0, 1000] m")
+        if self.motion is not None:
+            check_start(self.motion, np.array([self.north_m, self.east_m, self.down_m]), "box")
         return self
 
 
@@ -63,6 +77,13 @@ class Sphere(_Strict):
     down_m: float = Field(ge=-500, le=10)
     radius_m: float = Field(gt=0, le=100)
     color: tuple[int, int, int] | None = None
+    motion: Motion | None = None
+
+    @model_validator(mode="after")
+    def _motion(self) -> Sphere:
+        if self.motion is not None:
+            check_start(self.motion, np.array([self.north_m, self.east_m, self.down_m]), "sphere")
+        return self
 
 
 class Region(_Strict):
@@ -116,6 +137,8 @@ class World:
     boxes : (n, 8) centre north/east/down, half sizes n/e/d, cos(yaw), sin(yaw).
     spheres : (n, 4) centre north/east/down, radius.
     colors : (n_cyl + n_box + n_sph, 3) uint8 base colours, cylinders first.
+    motions : the moving obstacles, ``(kind, index, motion)`` with kind ``"cylinder"``, ``"box"``
+        or ``"sphere"`` and the index into its array; the arrays hold the declared positions.
     """
 
     name: str
@@ -123,10 +146,36 @@ class World:
     boxes: FloatArray
     spheres: FloatArray
     colors: np.ndarray
+    motions: tuple[tuple[str, int, Motion], ...] = field(default=())
 
     @property
     def n_obstacles(self) -> int:
         return len(self.cylinders) + len(self.boxes) + len(self.spheres)
+
+    @property
+    def moving(self) -> bool:
+        return bool(self.motions)
+
+    def at(self, t_s: float) -> World:
+        """The geometry at simulation time ``t_s`` (s from the simulation's start): a static
+        snapshot (itself when nothing moves)."""
+        if not self.motions:
+            return self
+        c, b, sp = self.cylinders.copy(), self.boxes.copy(), self.spheres.copy()
+        for kind, i, m in self.motions:
+            o = m.offset(t_s)
+            if kind == "cylinder":
+                c[i, 0:2] += o[0:2]
+                c[i, 3:5] += o[2]
+            elif kind == "box":
+                b[i, 0:3] += o
+            else:
+                sp[i, 0:3] += o
+        return World(self.name, c, b, sp, self.colors)
+
+    def velocities(self, t_s: float) -> list[tuple[str, int, FloatArray]]:
+        """``(kind, index, velocity (3,) NED m/s)`` of each moving obstacle at ``t_s``."""
+        return [(kind, i, m.velocity(t_s)) for kind, i, m in self.motions]
 
     def distance(self, p: FloatArray) -> float:
         """Signed distance (m) from point ``p`` (3,) NED to the nearest obstacle surface (not the ground)."""
@@ -260,6 +309,7 @@ def build_world(wf: WorldFile, seed_override: int | None = None) -> World:
     cyl_col: list[tuple[int, int, int]] = []
     box_col: list[tuple[int, int, int]] = []
     sph_col: list[tuple[int, int, int]] = []
+    motions: list[tuple[str, int, Motion]] = []
     k = 0
     for ob in wf.obstacles:
         if isinstance(ob, Forest):
@@ -269,16 +319,22 @@ def build_world(wf: WorldFile, seed_override: int | None = None) -> World:
                 cyl_col.append(tuple(int(x) for x in _PALETTE[k % 3]))  # type: ignore[arg-type]
                 k += 1
         elif isinstance(ob, Cylinder):
+            if ob.motion is not None:
+                motions.append(("cylinder", len(cyl), ob.motion))
             cyl.append([ob.north_m, ob.east_m, ob.radius_m, -ob.height_m, 0.0])
             cyl_col.append(ob.color or tuple(int(x) for x in _PALETTE[k % len(_PALETTE)]))  # type: ignore[arg-type]
             k += 1
         elif isinstance(ob, Box):
             yaw = math.radians(ob.yaw_deg)
             half = [s / 2 for s in ob.size_m]
+            if ob.motion is not None:
+                motions.append(("box", len(box), ob.motion))
             box.append([ob.north_m, ob.east_m, ob.down_m, *half, math.cos(yaw), math.sin(yaw)])
             box_col.append(ob.color or tuple(int(x) for x in _PALETTE[3 + k % 4]))  # type: ignore[arg-type]
             k += 1
         elif isinstance(ob, Sphere):
+            if ob.motion is not None:
+                motions.append(("sphere", len(sph), ob.motion))
             sph.append([ob.north_m, ob.east_m, ob.down_m, ob.radius_m])
             sph_col.append(ob.color or tuple(int(x) for x in _PALETTE[3 + k % 4]))  # type: ignore[arg-type]
             k += 1
@@ -289,6 +345,7 @@ def build_world(wf: WorldFile, seed_override: int | None = None) -> World:
         boxes=np.array(box, dtype=float).reshape(-1, 8),
         spheres=np.array(sph, dtype=float).reshape(-1, 4),
         colors=colors,
+        motions=tuple(motions),
     )
 
 
@@ -321,6 +378,20 @@ def load_world_file(name_or_path: str | Path) -> WorldFile:
 
 def load_world(name_or_path: str | Path, seed_override: int | None = None) -> World:
     return build_world(load_world_file(name_or_path), seed_override)
+
+
+def require_static(world: World, source: str, where: str) -> World:
+    """``world`` unless it has moving obstacles, which only the built-in simulator (``rnav
+    sim``, the benchmarks) moves; against the MAVLink mock autopilot or PX4 the camera and the
+    autopilot's truth would disagree on where they are. ``source``: the world's name or file."""
+    if world.moving:
+        kinds = ", ".join(f"{k} {i}" for k, i, _ in world.motions)
+        raise InputError(
+            source,
+            "world",
+            [FieldError("obstacles.motion", f"moving obstacles ({kinds}) fly in rnav sim only, not {where}")],
+        )
+    return world
 
 
 def shipped_worlds() -> list[str]:

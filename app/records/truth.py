@@ -57,18 +57,26 @@ def cruise_speed(
 
 
 def risk_point_precision(
-    world: World, risk_points: Sequence[tuple[float, Any, str]], tolerance_m: float = PRECISION_TOLERANCE_M
+    world: World,
+    risk_points: Sequence[tuple[float, Any, str]],
+    tolerance_m: float = PRECISION_TOLERANCE_M,
+    world_t0_s: float = 0.0,
 ) -> tuple[float, int]:
     """(fraction of risk points within ``tolerance_m`` of an obstacle surface, number of points).
 
     ``risk_points``: the recorder's ``(t_s, [[n, e, d], ...], source)`` per frame. NaN without
     points. The ground is not a surface here: rnav keeps points near the ground out of its
     risk points (``perception.ground_ignore_m``), so a point that remains is not meant to be it.
+    Moving obstacles are where they were at each frame's time (``t_s - world_t0_s`` on the
+    world's clock, :meth:`World.at`).
     """
-    pts = [np.asarray(p, float).reshape(-1, 3) for _, p, _ in risk_points if len(p)]
-    if not pts:
+    frames = [(t, np.asarray(p, float).reshape(-1, 3)) for t, p, _ in risk_points if len(p)]
+    if not frames:
         return math.nan, 0
-    P = np.concatenate(pts)
+    if world.moving:
+        near = np.concatenate([world.at(t - world_t0_s).distances(P) <= tolerance_m for t, P in frames])
+        return float(near.mean()), len(near)
+    P = np.concatenate([P for _, P in frames])
     return float((world.distances(P) <= tolerance_m).mean()), len(P)
 
 

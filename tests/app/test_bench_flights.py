@@ -32,6 +32,34 @@ def test_scenarios_are_fixed_by_the_seed() -> None:
     assert n[0] < n[1] < n[2]
 
 
+def test_moving_obstacles_are_timed_to_meet_the_vehicle() -> None:
+    """dynamic_crossing: each person reaches the line within 1 s of when a vehicle at cruise
+    passes there; dynamic_oncoming: the sphere, flying at it along the line, is where the
+    vehicle would be, mid-course. Seeded: where, when, how fast."""
+    for seed in range(5):
+        for v in (3.0, 5.0):
+            w, goal = B.scenario("dynamic_crossing", seed, v)
+            assert len(w.motions) >= 2 and len(w.cylinders) == len(w.motions)
+            for _kind, i, m in w.motions:
+                n, e0 = w.cylinders[i, 0], w.cylinders[i, 1]
+                ve = m.velocity_m_s[1]
+                assert 1.0 <= abs(ve) <= 1.5 and e0 * ve < 0  # walking towards the line
+                t_line = m.start_s + abs(e0 / ve)
+                assert abs(t_line - (B.FLYING_AT_S + n / v)) <= 1.0 + 1e-9
+            w, goal = B.scenario("dynamic_oncoming", seed, v)
+            ((_kind, i, m),) = w.motions
+            assert 2.0 <= -m.velocity_m_s[0] <= 3.0
+            hit = [
+                t
+                for t in np.arange(0.0, 2 * goal[0] / v, 0.05)
+                if np.linalg.norm(w.at(t).spheres[i, :2] - [min(max(0.0, (t - B.FLYING_AT_S) * v), goal[0]), 0.0]) < 1.0
+            ]
+            assert hit, (seed, v)  # it is at the vehicle's place at some moment of the course
+    a, _ = B.scenario("dynamic_crossing", 1)
+    b, _ = B.scenario("dynamic_crossing", 1)
+    assert np.array_equal(a.cylinders, b.cylinders) and a.motions == b.motions
+
+
 def test_settings_per_controller_and_condition() -> None:
     base = load_settings("sim")
     s = B.settings_for(B.FlightSpec("poles", 3.0, "rnav_fixed_weights", "no_net", 0), base)

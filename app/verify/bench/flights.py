@@ -32,7 +32,12 @@ from app.verify.bench.common import machine, table, write_json
 from app.verify.bench.engine import check_engine, map_unordered
 from drivers.clock import exit_with_parent
 
-WORLD_TYPES = ("forest_sparse", "forest_medium", "forest_dense", "poles", "soccer_goal", "indoor")
+STATIC_WORLD_TYPES = ("forest_sparse", "forest_medium", "forest_dense", "poles", "soccer_goal", "indoor")
+#: Moving obstacles (#19): people of 0.25-0.3 m radius crossing the line at 1-1.5 m/s, timed
+#: to meet the vehicle; a sphere flying at it along the line at 2-3 m/s. Not in the default
+#: grid (``--only world_types=dynamic_crossing,dynamic_oncoming``).
+DYNAMIC_WORLD_TYPES = ("dynamic_crossing", "dynamic_oncoming")
+WORLD_TYPES = (*STATIC_WORLD_TYPES, *DYNAMIC_WORLD_TYPES)
 FOREST_DENSITY = {"forest_sparse": 0.05, "forest_medium": 0.1, "forest_dense": 0.2}
 SPEEDS = (1.0, 3.0, 5.0, 7.0, 10.0)
 CONTROLLERS = ("rnav", "rnav_fixed_weights", "cbf_qp", "tracking")
@@ -91,7 +96,7 @@ class Grid:
     """Which flights to fly. Conditions other than :data:`FULL_CONDITIONS` are flown on
     ``condition_worlds`` by ``condition_controllers`` only (the full product would multiply the run)."""
 
-    world_types: tuple[str, ...] = WORLD_TYPES
+    world_types: tuple[str, ...] = STATIC_WORLD_TYPES
     speeds: tuple[float, ...] = SPEEDS
     controllers: tuple[str, ...] = CONTROLLERS
     conditions: tuple[str, ...] = CONDITIONS
@@ -179,9 +184,53 @@ def scenario_file(world_type: str, seed: int, speed_m_s: float = COURSE_SPEED_M_
         wf = WorldFile(name=f"poles-{seed}", obstacles=poles)  # type: ignore[arg-type]
     elif world_type in ("soccer_goal", "indoor"):
         wf = load_world_file(world_type)
+    elif world_type in DYNAMIC_WORLD_TYPES:
+        wf = _dynamic_world(world_type, seed, L, speed_m_s)
     else:
         raise ValueError(f"unknown world type {world_type!r}; one of {', '.join(WORLD_TYPES)}")
     return wf, goal
+
+
+#: When a benchmark flight is under way at cruise, roughly (s of simulation time): take-off
+#: and the start of offboard take ~1.5 s lock-step, the reference's acceleration ~1 s more.
+FLYING_AT_S = 2.5
+
+
+def _dynamic_world(world_type: str, seed: int, L: float, speed_m_s: float) -> Any:
+    """The seeded moving-obstacle worlds (where, when, how fast), timed to meet a vehicle
+    that flies the line at ``speed_m_s``: each obstacle reaches the line within +-1 s of when
+    the vehicle would pass there at cruise (so the meeting is up to the avoidance)."""
+    from sitl.motion import LinearMotion
+    from sitl.world import Cylinder, Sphere, WorldFile
+
+    rng = np.random.default_rng([seed, zlib.crc32(world_type.encode())])
+    obstacles: list[Any] = []
+    if world_type == "dynamic_crossing":
+        n = float(rng.uniform(8.0, 12.0))
+        while n < L - 6.0:
+            speed = float(rng.uniform(1.0, 1.5))
+            side = 1.0 if rng.random() < 0.5 else -1.0
+            t_cross = FLYING_AT_S + n / speed_m_s + float(rng.uniform(-1.0, 1.0))
+            lead = float(rng.uniform(3.0, 5.0))  # walking this long before it reaches the line
+            start = max(t_cross - lead, 0.0)
+            e0 = side * speed * (t_cross - start)
+            motion = LinearMotion(type="linear", velocity_m_s=(0.0, -side * speed, 0.0), start_s=start)
+            r = float(rng.uniform(0.25, 0.3))
+            obstacles.append(Cylinder(type="cylinder", north_m=n, east_m=e0, radius_m=r, height_m=1.8, motion=motion))
+            n += float(rng.uniform(7.0, 11.0))
+    else:  # dynamic_oncoming: a sphere flying at the vehicle along the line
+        speed = float(rng.uniform(2.0, 3.0))
+        n0 = L - 4.0
+        t_meet = FLYING_AT_S + float(rng.uniform(0.3, 0.6)) * L / speed_m_s  # somewhere mid-course
+        # it starts so that it is where the vehicle will be at t_meet
+        n_meet = max(5.0, (t_meet - FLYING_AT_S) * speed_m_s)
+        start = max(t_meet - (n0 - n_meet) / speed, 0.0)
+        e = float(rng.uniform(-0.3, 0.3))
+        d = -ALTITUDE_M + float(rng.uniform(-0.3, 0.3))
+        motion = LinearMotion(type="linear", velocity_m_s=(-speed, 0.0, 0.0), start_s=start)
+        r = float(rng.uniform(0.3, 0.4))
+        obstacles.append(Sphere(type="sphere", north_m=n0, east_m=e, down_m=d, radius_m=r, motion=motion))
+    return WorldFile(name=f"{world_type}-{seed}", obstacles=obstacles)
 
 
 def settings_for(spec: FlightSpec, base: Any) -> Any:

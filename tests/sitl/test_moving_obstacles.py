@@ -1,0 +1,214 @@
+"""Moving obstacles in the simulator (#19): the motion models against their closed forms, the
+renderer and the ground-truth clearance following them, a world file's bad motion rejected."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from app.core.geometry import R_BODY_CAM_FORWARD
+from app.core.types import CameraIntrinsics
+from app.core.yamlio import InputError
+from sitl.motion import LinearMotion, PendulumMotion, WaypointsMotion
+from sitl.render import Renderer
+from sitl.world import WorldFile, build_world, load_world, require_static
+
+INTR = CameraIntrinsics(320, 240, 307.0, 307.0, 159.5, 119.5)
+
+
+def _world(*obstacles: dict):
+    return build_world(WorldFile.model_validate({"obstacles": list(obstacles)}))
+
+
+def _fd(m, t: float, h: float = 1e-5) -> np.ndarray:
+    return (m.offset(t + h) - m.offset(t - h)) / (2 * h)
+
+
+def test_linear_motion_waits_moves_and_stops() -> None:
+    m = LinearMotion(type="linear", velocity_m_s=(0.0, -1.2, 0.0), start_s=2.0, stop_s=5.0)
+    np.testing.assert_allclose(m.offset(1.0), 0.0)
+    np.testing.assert_allclose(m.offset(3.5), [0.0, -1.8, 0.0])
+    np.testing.assert_allclose(m.offset(9.0), [0.0, -3.6, 0.0])
+    np.testing.assert_allclose(m.velocity(3.0), [0.0, -1.2, 0.0])
+    np.testing.assert_allclose(m.velocity(6.0), 0.0)
+    np.testing.assert_allclose(_fd(m, 3.0), m.velocity(3.0), atol=1e-6)
+
+
+def test_waypoints_motion_follows_its_path_at_its_speed() -> None:
+    m = WaypointsMotion(type="waypoints", points_m=[(0, 0, -1), (4, 0, -1), (4, 3, -1)], speed_m_s=2.0)
+    np.testing.assert_allclose(m.offset(1.0), [2.0, 0.0, 0.0])
+    np.testing.assert_allclose(m.offset(2.5), [4.0, 1.0, 0.0])
+    np.testing.assert_allclose(m.offset(100.0), [4.0, 3.0, 0.0])  # stays at the last point
+    np.testing.assert_allclose(m.velocity(2.5), [0.0, 2.0, 0.0])
+    np.testing.assert_allclose(m.velocity(100.0), 0.0)
+    loop = WaypointsMotion(type="waypoints", points_m=[(0, 0, 0), (2, 0, 0)], speed_m_s=1.0, loop=True)
+    np.testing.assert_allclose(loop.offset(3.0), [1.0, 0.0, 0.0])  # 2 m out, 1 m back
+    np.testing.assert_allclose(loop.offset(4.5), [0.5, 0.0, 0.0])  # round again
+    np.testing.assert_allclose(loop.velocity(3.0), [-1.0, 0.0, 0.0])
+
+
+def test_pendulum_swings_at_its_length_from_the_pivot() -> None:
+    m = PendulumMotion(type="pendulum", pivot_m=(10, 0, -4), length_m=2.5, amplitude_deg=40, period_s=4.0, axis_deg=90)
+    np.testing.assert_allclose(m.offset(0.0), 0.0, atol=1e-12)  # at rest at t = 0 (phase 0)
+    for t in np.linspace(0.0, 4.0, 17):
+        p = m.position(float(t))
+        assert np.linalg.norm(p - np.array([10, 0, -4])) == pytest.approx(2.5)
+        assert p[0] == pytest.approx(10.0)  # in the east-west plane
+        np.testing.assert_allclose(_fd(m, float(t)), m.velocity(float(t)), atol=1e-5)
+    top = m.position(1.0)  # a quarter period: the full amplitude east
+    assert top[1] == pytest.approx(2.5 * math.sin(math.radians(40)))
+
+
+def test_the_renderer_and_the_clearance_follow_a_moving_obstacle() -> None:
+    """A sphere 8 m ahead flying at the camera at 2 m/s: 1 s later the centre pixel's depth
+    is 2 m less, and the world's distance from the camera too."""
+    w = _world(
+        {
+            "type": "sphere",
+            "north_m": 8.0,
+            "east_m": 0.0,
+            "down_m": -1.5,
+            "radius_m": 0.5,
+            "motion": {"type": "linear", "velocity_m_s": [-2.0, 0.0, 0.0]},
+        }
+    )
+    cam = np.array([0.0, 0.0, -1.5])
+    r = Renderer(w, INTR)
+    d0 = float(r.render(cam, R_BODY_CAM_FORWARD, 0.0).depth_m[120, 160])
+    d1 = float(r.render(cam, R_BODY_CAM_FORWARD, 1.0).depth_m[120, 160])
+    assert d0 == pytest.approx(7.5, abs=0.01) and d1 == pytest.approx(5.5, abs=0.01)
+    assert w.at(1.0).distance(cam) == pytest.approx(5.5)
+    assert w.distance(cam) == pytest.approx(7.5)  # the declared world is not moved
+    ((_kind, _i, v),) = w.velocities(0.5)
+    np.testing.assert_allclose(v, [-2.0, 0.0, 0.0])
+
+
+def test_the_simulation_counts_a_collision_with_a_moving_obstacle() -> None:
+    """Hovering still, hit by a sphere: the ground truth is the obstacle where it is now."""
+    from app.settings import load_settings
+    from sitl.sim import Simulation
+
+    w = _world(
+        {
+            "type": "sphere",
+            "north_m": 6.0,
+            "east_m": 0.0,
+            "down_m": 0.0,
+            "radius_m": 0.4,
+            "motion": {"type": "linear", "velocity_m_s": [-3.0, 0.0, 0.0], "start_s": 1.0},
+        }
+    )
+    spec = load_settings("sim").sim_spec()
+    sim = Simulation(spec, w, 0)
+    sim.advance_to(0.5)
+    assert not sim.collisions.collided and sim.clearance() > 5.0
+    for t in np.arange(0.51, 3.5, 0.01):  # the flight asks at the control rate, or faster
+        sim.advance_to(float(t))
+    assert sim.collisions.collided  # the sphere went through the origin at t = 3 s
+    reach = 1.0 + (6.0 - 0.4 - spec.body_radius_m) / 3.0  # its surface at the body sphere
+    assert sim.collisions.first_collision_t_s == pytest.approx(reach, abs=0.02)
+
+
+PENDULUM = {"type": "pendulum", "pivot_m": [5, 0, -3], "length_m": 3, "amplitude_deg": 30, "period_s": 3}
+
+
+@pytest.mark.parametrize(
+    ("obstacle", "match"),
+    [
+        (
+            {
+                "type": "cylinder",
+                "north_m": 5,
+                "east_m": 0,
+                "radius_m": 0.3,
+                "height_m": 2,
+                "motion": PENDULUM,
+            },
+            "not a cylinder",
+        ),
+        (
+            {
+                "type": "sphere",
+                "north_m": 5,
+                "east_m": 0,
+                "down_m": -1,
+                "radius_m": 0.3,
+                "motion": PENDULUM,
+            },
+            "hangs at rest",
+        ),
+        (
+            {
+                "type": "box",
+                "north_m": 5,
+                "east_m": 0,
+                "down_m": -1,
+                "size_m": [1, 1, 1],
+                "motion": {"type": "waypoints", "points_m": [[0, 0, -1], [5, 0, -1]], "speed_m_s": 1},
+            },
+            "where it starts",
+        ),
+        (
+            {
+                "type": "sphere",
+                "north_m": 5,
+                "east_m": 0,
+                "down_m": -1,
+                "radius_m": 0.3,
+                "motion": {"type": "linear", "velocity_m_s": [1, 0, 0], "start_s": 3, "stop_s": 1},
+            },
+            "stop_s",
+        ),
+        (
+            {"type": "sphere", "north_m": 5, "east_m": 0, "down_m": -1, "radius_m": 0.3, "motion": {"type": "spiral"}},
+            "motion",
+        ),
+    ],
+)
+def test_a_bad_motion_is_rejected_with_its_field(tmp_path, obstacle: dict, match: str) -> None:
+    import yaml
+
+    f = tmp_path / "w.yaml"
+    f.write_text(yaml.safe_dump({"name": "bad", "obstacles": [obstacle]}))
+    with pytest.raises(InputError, match=match) as e:
+        load_world(str(f))
+    assert str(f) in str(e.value) and "obstacles" in str(e.value)
+
+
+def test_the_shipped_moving_worlds_move_and_mavlink_flights_refuse_them() -> None:
+    for name in ("crossing", "oncoming", "swinging"):
+        w = load_world(name)
+        assert w.moving
+        assert not np.array_equal(
+            np.vstack(
+                [
+                    w.at(0.0).cylinders[:, :2].reshape(-1, 2),
+                    w.at(0.0).spheres[:, :2].reshape(-1, 2),
+                    w.at(0.0).boxes[:, :2].reshape(-1, 2),
+                ]
+            ),
+            np.vstack(
+                [
+                    w.at(8.0).cylinders[:, :2].reshape(-1, 2),
+                    w.at(8.0).spheres[:, :2].reshape(-1, 2),
+                    w.at(8.0).boxes[:, :2].reshape(-1, 2),
+                ]
+            ),
+        )
+        with pytest.raises(InputError, match="rnav sim only"):
+            require_static(w, name, "in rnav mock-px4")
+    assert require_static(load_world("poles"), "poles", "x").name == "poles"
+
+
+def test_a_moving_world_is_refused_before_a_mavlink_flight_starts(tmp_path) -> None:
+    """rnav sim --autopilot mavlink: the mock autopilot's process would not move them; refused
+    with the world and the reason before any process starts."""
+    from app.fly import fly_against_mock_px4
+    from app.mission import load_mission
+    from app.settings import load_settings
+
+    with pytest.raises(InputError, match="rnav sim only"):
+        fly_against_mock_px4(load_settings("sim"), load_mission("default"), "oncoming", tmp_path / "run")
+    assert not (tmp_path / "run").exists()
