@@ -344,6 +344,31 @@ def cmd_perception(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_flights(args: argparse.Namespace) -> None:
+    from app.verify.bench.flights import run as run_f
+
+    only: dict[str, list[Any]] = {}
+    for item in args.only:
+        field, _, vals = item.partition("=")
+        if field not in ("world_types", "speeds", "controllers", "conditions") or not vals:
+            raise SystemExit(
+                f"rnav bench flights: --only {item!r}: expected FIELD=A,B with FIELD one of "
+                "world_types, speeds, controllers, conditions"
+            )
+        only[field] = [float(v) for v in vals.split(",")] if field == "speeds" else vals.split(",")
+    run_f(
+        args.json,
+        args.out,
+        args.workers,
+        quick=args.quick,
+        seeds=args.seeds,
+        only=only,
+        base_config=args.config,
+        engine=args.engine,
+        address=args.address,
+    )
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "render":
         from app.verify.bench.render import run
@@ -361,28 +386,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         run_p(args.json, quick=args.quick, network=not args.no_network)
         return 0
     if args.what == "flights":
-        from app.verify.bench.flights import run as run_f
-
-        only: dict[str, list[Any]] = {}
-        for item in args.only:
-            field, _, vals = item.partition("=")
-            if field not in ("world_types", "speeds", "controllers", "conditions") or not vals:
-                raise SystemExit(
-                    f"rnav bench flights: --only {item!r}: expected FIELD=A,B with FIELD one of "
-                    "world_types, speeds, controllers, conditions"
-                )
-            only[field] = [float(v) for v in vals.split(",")] if field == "speeds" else vals.split(",")
-        run_f(
-            args.json,
-            args.out,
-            args.workers,
-            quick=args.quick,
-            seeds=args.seeds,
-            only=only,
-            base_config=args.config,
-            engine=args.engine,
-            address=args.address,
-        )
+        _bench_flights(args)
         return 0
     if args.what == "viz":
         from app.verify.bench.viz import run as run_v

@@ -286,24 +286,8 @@ def fly_against_mock_px4(
             }
         }
     )
-    cmd = [
-        sys.executable,
-        "-m",
-        "app",
-        "mock-px4",
-        "--world",
-        world,
-        "--config",
-        str(config),
-        "--seed",
-        str(seed),
-        "--target",
-        f"127.0.0.1:{port}",
-        "--listen-port",
-        "0",
-        "--truth-log",
-        str(truth_path),
-    ]
+    cmd = [sys.executable, "-m", "app", "mock-px4", "--world", world, "--config", str(config), "--seed", str(seed)]
+    cmd += ["--target", f"127.0.0.1:{port}", "--listen-port", "0", "--truth-log", str(truth_path)]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
