@@ -2,7 +2,8 @@
 
 :class:`RerunView` is a :class:`~app.records.view.FlightView`. The flight's side only puts
 references on a bounded queue (the queue's feeder thread pickles them: arrays are copied,
-nothing is converted); a separate, niced process builds the rerun archetypes (turbo TTC
+nothing is converted), a frame's images copied into a slot of shared memory
+(:class:`ImageSlots`) instead; a separate process at the lowest priority builds the rerun archetypes (turbo TTC
 colours, JPEG by OpenCV) and hands them to the SDK. A process, not a thread: the logging is
 Python-heavy (~0.1-0.2 s of CPU per second of flight on a slow 2-core machine), and in a
 thread it held the GIL the control loop waits for (measured: the real-time step's p99
@@ -86,6 +87,75 @@ def _mm(depth_m: np.ndarray) -> np.ndarray:
     return np.clip(d * 1000.0, 0, 65535).astype(np.uint16)
 
 
+def _pad(nbytes: int) -> int:
+    return (nbytes + 63) // 64 * 64
+
+
+class ImageSlots:
+    """A frame's images through shared memory: ``n`` fixed slots of ``slot_bytes`` in one
+    block. The flight's side copies the arrays into a free slot (one memcpy each) and queues
+    only their layout; the logging process reads them there and hands the slot back. This
+    spares the flight's process pickling ~1.4 MB a frame and writing it through a pipe (a GIL
+    hand-over at each write): with a logger that discarded everything, that transport alone
+    raised the real-time control step's p99 by a third (#20)."""
+
+    def __init__(self, shm: Any, slot_bytes: int, n: int) -> None:
+        self.shm, self.slot_bytes, self.n = shm, slot_bytes, n
+
+    @classmethod
+    def create(cls, slot_bytes: int, n: int) -> ImageSlots:
+        from multiprocessing import shared_memory
+
+        return cls(shared_memory.SharedMemory(create=True, size=slot_bytes * n), slot_bytes, n)
+
+    @classmethod
+    def attach(cls, name: str, slot_bytes: int, n: int) -> ImageSlots:
+        """The logging process's side: the block the flight created (and will unlink)."""
+        from multiprocessing import shared_memory
+
+        # (Python < 3.13 registers an attached block with the resource tracker as if this
+        # process owned it; a spawned child shares its parent's tracker, so the name is
+        # registered once and the flight's unlink unregisters it: nothing to undo here.)
+        return cls(shared_memory.SharedMemory(name=name), slot_bytes, n)
+
+    @property
+    def name(self) -> str:
+        return str(self.shm.name)
+
+    def write(self, slot: int, arrays: tuple[np.ndarray | None, ...]) -> list[tuple[int, tuple, str] | None] | None:
+        """Copy ``arrays`` into ``slot``; their layout ``(offset, shape, dtype)`` (None for a
+        None), or None when they do not fit (then nothing was written)."""
+        if sum(_pad(a.nbytes) for a in arrays if a is not None) > self.slot_bytes:
+            return None
+        base, pos, layout = slot * self.slot_bytes, 0, []
+        for a in arrays:
+            if a is None:
+                layout.append(None)
+                continue
+            np.ndarray(a.shape, a.dtype, buffer=self.shm.buf, offset=base + pos)[...] = a
+            layout.append((pos, tuple(a.shape), a.dtype.str))
+            pos += _pad(a.nbytes)
+        return layout
+
+    def read(self, slot: int, layout: list[tuple[int, tuple, str] | None]) -> list[np.ndarray | None]:
+        """Views (not copies) of a slot's arrays: valid until the slot is handed back."""
+        base = slot * self.slot_bytes
+        return [
+            None if x is None else np.ndarray(x[1], np.dtype(x[2]), buffer=self.shm.buf, offset=base + x[0])
+            for x in layout
+        ]
+
+    def close(self, unlink: bool = False) -> None:
+        self.shm.close()
+        if unlink:
+            with contextlib.suppress(FileNotFoundError):
+                self.shm.unlink()
+
+
+#: Image slots in flight between the two processes (a frame a slot).
+IMAGE_SLOTS = 4
+
+
 class RerunView:
     """A flight's view in rerun (see the module docstring): the flight's side.
 
@@ -130,8 +200,17 @@ class RerunView:
         ctx = mp.get_context("spawn")  # never fork a process with the flight's threads running
         self._q: Any = ctx.Queue(maxsize=viz.queue)
         self._back: Any = ctx.Queue()
+        self._free: Any = ctx.Queue()  # the image slots the logging process has handed back
+        hw = int(intrinsics.width) * int(intrinsics.height)
+        # rgb (uint8 x 3) and four maps of up to 8 bytes a pixel; frames that do not fit are pickled
+        self._slots = ImageSlots.create(_pad(3 * hw) + 4 * _pad(8 * hw), IMAGE_SLOTS)
+        for i in range(IMAGE_SLOTS):
+            self._free.put(i)
+        slots = (self._slots.name, self._slots.slot_bytes, IMAGE_SLOTS)
         args = (self.target, intrinsics, extrinsics, line, time.time() - clock_now_s, nice, recording_id)
-        self._proc = ctx.Process(target=_log_process, args=(args, self._q, self._back), name="rerun-view", daemon=True)
+        self._proc = ctx.Process(
+            target=_log_process, args=(args, self._q, self._back, self._free, slots), name="rerun-view", daemon=True
+        )
         self._proc.start()
         try:
             ready = self._back.get(timeout=start_timeout_s)
@@ -139,6 +218,7 @@ class RerunView:
             ready = {"error": f"the logging process did not start within {start_timeout_s:.0f} s"}
         if "error" in ready:
             self._proc.kill()
+            self._slots.close(unlink=True)
             raise RuntimeError(f"rerun view ({self.target}): {ready['error']}")
         self.url: str | None = ready.get("url")
         if self.url:
@@ -154,18 +234,20 @@ class RerunView:
 
     # -- the runtime's side: cheap, never blocking in real time -------------------------
 
-    def _put(self, name: str, *args: Any) -> None:
+    def _put(self, name: str, *args: Any) -> bool:
         """Queue the logging process's method ``name`` with ``args`` (pickled off this
-        thread, by the queue's feeder)."""
+        thread, by the queue's feeder); False if it was dropped (real time, queue full)."""
         if self._closed:
-            return
+            return False
         if self.lockstep:
             self._q.put((name, args))
-            return
+            return True
         try:
             self._q.put_nowait((name, args))
         except queue.Full:
             self.dropped += 1
+            return False
+        return True
 
     def world(self, geometry: dict[str, Any], path_m: np.ndarray) -> None:
         self._put("world", geometry, np.asarray(path_m, dtype=float))
@@ -187,10 +269,22 @@ class RerunView:
         pixels_uv: np.ndarray,
         points_ttc_s: np.ndarray,
     ) -> None:
+        if self._closed:
+            return
         if not self.lockstep and self._q.qsize() > self.viz.queue // 2:
             self.dropped += 1  # the logger lags: images (the heaviest items) go first
             return
-        self._put("frame", t_s, rgb, depth_m, rel_depth, completed_m, ttc_s, pixels_uv, points_ttc_s)
+        try:
+            slot = self._free.get(timeout=60.0) if self.lockstep else self._free.get_nowait()
+        except queue.Empty:
+            self.dropped += 1  # every slot still with the logger
+            return
+        layout = self._slots.write(slot, (rgb, depth_m, rel_depth, completed_m, ttc_s))
+        if layout is None:  # larger than the camera's: through the pipe
+            self._free.put(slot)
+            self._put("frame", t_s, rgb, depth_m, rel_depth, completed_m, ttc_s, pixels_uv, points_ttc_s)
+        elif not self._put("frame_slot", t_s, slot, layout, pixels_uv, points_ttc_s):
+            self._free.put(slot)
 
     def points(self, t_s: float, points_m: np.ndarray, ttc_s: np.ndarray, source: str) -> None:
         # Each loop's points at most at the step rate (the sensed-depth loop runs at the camera's).
@@ -233,18 +327,22 @@ class RerunView:
         self._proc.join(timeout_s)
         if self._proc.is_alive():
             self._proc.kill()
+        self._slots.close(unlink=True)
         if self.dropped or self.errors:
             log.warning("rerun: %d items dropped (queue full), %d failed to log", self.dropped, self.errors)
 
 
-def _log_process(args: tuple[Any, ...], q: Any, back: Any) -> None:
+def _log_process(args: tuple[Any, ...], q: Any, back: Any, free: Any, slots: tuple[str, int, int]) -> None:
     """The logging process: builds the recording's sink, then logs what the flight queues
-    until ``None``; reports ``{"url"}`` (or ``{"error"}``) at the start and its figures at the end."""
+    until ``None``; reports ``{"url"}`` (or ``{"error"}``) at the start and its figures at the end.
+    A frame's images come in a slot of the shared block ``slots`` (name, slot bytes, count),
+    handed back on ``free`` once logged."""
     from drivers.clock import exit_with_parent
 
     exit_with_parent()
     try:
         logger = _Logger(*args)
+        logger.slots, logger.free = ImageSlots.attach(*slots), free
     except Exception as e:  # a target that cannot be reached: the flight's side says so
         back.put({"error": f"{type(e).__name__}: {e}"})
         return
@@ -264,6 +362,7 @@ def _log_process(args: tuple[Any, ...], q: Any, back: Any) -> None:
                 log.exception("rerun: logging failed (further failures counted, not shown)")
     logger.rec.flush(timeout_sec=60.0)
     logger.rec.disconnect()  # a file gets its footer; a server (serve) frees its port for the next flight
+    logger.slots.close()
     back.put({"logged": logger.logged, "errors": logger.errors, "cpu_s": time.process_time() - cpu0})
 
 
@@ -291,6 +390,8 @@ class _Logger:
                 with contextlib.suppress(OSError):
                     os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
         self.rr, self.intr, self.extr, self.timeline = rr, intrinsics, extrinsics, timeline
+        self.slots: ImageSlots = None  # type: ignore[assignment]  # set by _log_process
+        self.free: Any = None
         self._wall_offset_s = wall_offset_s
         self.logged = self.errors = 0
         self._trail: list[np.ndarray] = []
@@ -307,6 +408,17 @@ class _Logger:
         else:
             self.rec.connect_grpc(target)
         self._static()
+
+    def _frame_slot(
+        self, t_s: float, slot: int, layout: list[Any], pixels_uv: np.ndarray, points_ttc_s: np.ndarray
+    ) -> None:
+        """:meth:`_frame` of the images in ``slot`` (every archetype converts them: nothing
+        keeps the slot's memory), then the slot goes back to the flight."""
+        try:
+            rgb, depth, rel, completed, ttc = self.slots.read(slot, layout)
+            self._frame(t_s, rgb, depth, rel, completed, ttc, pixels_uv, points_ttc_s)  # type: ignore[arg-type]
+        finally:
+            self.free.put(slot)
 
     def _stall(self, seconds: float) -> None:
         """Sleep (tests: a logger that lags)."""

@@ -17,7 +17,7 @@ from pydantic import ValidationError
 pytest.importorskip("rerun")
 
 from app.__main__ import main
-from app.records.rerun_view import RerunView, ttc_colors
+from app.records.rerun_view import IMAGE_SLOTS, ImageSlots, RerunView, ttc_colors
 from app.settings import Settings, VizSettings, check_rerun_target, load_settings
 from tests.rerun_tools import Viewer, entities, verify
 
@@ -173,3 +173,43 @@ def test_a_flight_streams_to_a_viewer_at_an_address(tmp_path: Path) -> None:
     seen = entities(got)  # a viewer's saved stream has no footer for `rrd verify`: what arrived is the test
     for path in ("/world/vehicle", "/world/vehicle/camera/rgb", "/world/nmpc/predicted", "/plots/nu", "/events"):
         assert path in seen, path
+
+
+def test_image_slots_carry_a_frame_and_refuse_one_too_large() -> None:
+    slots = ImageSlots.create(4096, 2)
+    try:
+        other = ImageSlots.attach(slots.name, 4096, 2)  # as the logging process does
+        rgb = np.arange(10 * 12 * 3, dtype=np.uint8).reshape(10, 12, 3)
+        depth = np.linspace(0.3, 9.0, 120, dtype=np.float32).reshape(10, 12)
+        layout = slots.write(1, (rgb, depth, None))
+        assert layout is not None and layout[2] is None
+        got = other.read(1, layout)
+        np.testing.assert_array_equal(got[0], rgb)
+        np.testing.assert_array_equal(got[1], depth)
+        assert got[2] is None
+        assert slots.write(0, (np.zeros(5000, np.uint8),)) is None  # does not fit: nothing written
+        other.close()
+    finally:
+        slots.close(unlink=True)
+
+
+def test_real_time_frames_go_through_shared_memory_and_drop_when_every_slot_is_out(tmp_path: Path) -> None:
+    """Behind a stuck logger the slots run out: further frames are dropped at once; the ones
+    in the slots are logged once it goes on."""
+    intr, _ = _camera()
+    view = _view(tmp_path, lockstep=False, queue=64)
+    view._put("stall", 3.0)
+    time.sleep(0.5)
+    h, w = intr.height, intr.width
+    rgb = np.full((h, w, 3), 120, np.uint8)
+    depth = np.full((h, w), 4.0, np.float32)
+    t0 = time.perf_counter()
+    for i in range(10):
+        view.frame(float(i), rgb, depth, depth, depth, depth, np.zeros((1, 2)), np.ones(1))
+    returned_s = time.perf_counter() - t0
+    assert view.dropped == 10 - IMAGE_SLOTS
+    view.close()
+    assert view.errors == 0
+    got = entities(tmp_path / "v.rrd")
+    assert got["/world/vehicle/camera/depth"][0] == IMAGE_SLOTS
+    assert returned_s < 2.0  # none waited for the stuck logger
