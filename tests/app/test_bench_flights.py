@@ -162,7 +162,7 @@ def test_a_worker_ends_with_its_killed_parent(tmp_path: Path) -> None:
 
     pid_file = tmp_path / "child.pid"
     child = (
-        "import os, time, pathlib; from app.verify.bench.flights import exit_with_parent; "
+        "import os, time, pathlib; from drivers.clock import exit_with_parent; "
         f"exit_with_parent(0.05); pathlib.Path({str(pid_file)!r}).write_text(str(os.getpid())); time.sleep(120)"
     )
     parent = subprocess.Popen(

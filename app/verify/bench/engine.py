@@ -1,7 +1,7 @@
 """Where the benchmarks' independent flights run: a local process pool, or Ray.
 
 ``engine="local"`` (the default): spawned worker processes on this machine, one core each
-(:func:`~app.verify.bench.flights._worker_init`), or the calling process for one worker.
+(:func:`_worker_init`), or the calling process for one worker.
 ``engine="ray"``: one Ray actor per CPU of the cluster (``address``: join a running one,
 ``ray start --head`` on one machine and ``ray start --address HEAD:6379`` on the others;
 without it a local one of ``workers`` CPUs, shut down afterwards). An actor is a long-lived
@@ -25,6 +25,24 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any
 
 ENGINES = ("local", "ray")
+
+
+def _worker_init(counter: Any) -> None:
+    """A local worker: one core (the solve times are per core), one thread per library; it
+    ends with its parent (:func:`drivers.clock.exit_with_parent`)."""
+    from drivers.clock import exit_with_parent
+
+    exit_with_parent()
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    with counter.get_lock():
+        i = counter.value
+        counter.value += 1
+    try:
+        cores = sorted(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cores[i % len(cores)]})
+    except (AttributeError, OSError):
+        pass
+    logging.disable(logging.WARNING)
 
 
 def check_engine(engine: str, address: str | None, timeout_s: float = 5.0) -> None:
@@ -62,19 +80,14 @@ def map_unordered(
 ) -> Iterator[tuple[int, Any]]:
     """Yields ``(i, fn(*jobs[i]))`` for every job as it finishes. ``fn`` must be a module-level
     function of rnav's (it is sent by reference) and its results picklable."""
-    if engine not in ENGINES:
-        raise ValueError(f"engine {engine!r}: expected one of {', '.join(ENGINES)}")
+    check_engine(engine, address)
     if engine == "ray":
         yield from _ray_map(fn, jobs, workers, address)
         return
-    if address is not None:
-        raise ValueError("--address is for --engine ray")
     if workers <= 1:
         for i, job in enumerate(jobs):
             yield i, fn(*job)
         return
-    from app.verify.bench.flights import _worker_init
-
     counter = mp.get_context("spawn").Value("i", 0)
     with ProcessPoolExecutor(
         workers, mp_context=mp.get_context("spawn"), initializer=_worker_init, initargs=(counter,)
@@ -98,7 +111,6 @@ class _RayWorker:
 def _ray_map(
     fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], workers: int, address: str | None
 ) -> Iterator[tuple[int, Any]]:
-    check_engine("ray", address)
     import ray
     from ray.util import ActorPool
 

@@ -30,7 +30,6 @@ from app import __version__
 from app.records.summary import FlightSummary
 from app.verify.bench.common import machine, table, write_json
 from app.verify.bench.engine import check_engine, map_unordered
-from drivers.clock import exit_with_parent
 
 STATIC_WORLD_TYPES = ("forest_sparse", "forest_medium", "forest_dense", "poles", "soccer_goal", "indoor")
 #: Moving obstacles (#19): people of 0.25-0.3 m radius crossing the line at 1-1.5 m/s, timed
@@ -373,24 +372,6 @@ def _num(x: Any) -> float | None:
         return None
     x = float(x)
     return x if math.isfinite(x) else None
-
-
-def _worker_init(counter: Any) -> None:
-    """One core per worker (the solve times are per core), one thread per library; the worker
-    ends with its parent (:func:`exit_with_parent`)."""
-    exit_with_parent()
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    with counter.get_lock():
-        i = counter.value
-        counter.value += 1
-    try:
-        cores = sorted(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {cores[i % len(cores)]})
-    except (AttributeError, OSError):
-        pass
-    import logging
-
-    logging.disable(logging.WARNING)
 
 
 def _run_one(spec_d: dict[str, Any], base_config: str) -> dict[str, Any]:
