@@ -97,26 +97,26 @@ class ImageSlots:
     only their layout; the logging process reads them there and hands the slot back. This
     spares the flight's process pickling ~1.4 MB a frame and writing it through a pipe (a GIL
     hand-over at each write): with a logger that discarded everything, that transport alone
-    raised the real-time control step's p99 by a third (#20)."""
+    raised the real-time control step's p99 by 43 % (#20)."""
 
-    def __init__(self, shm: Any, slot_bytes: int, n: int) -> None:
-        self.shm, self.slot_bytes, self.n = shm, slot_bytes, n
+    def __init__(self, shm: Any, slot_bytes: int) -> None:
+        self.shm, self.slot_bytes = shm, slot_bytes
 
     @classmethod
     def create(cls, slot_bytes: int, n: int) -> ImageSlots:
         from multiprocessing import shared_memory
 
-        return cls(shared_memory.SharedMemory(create=True, size=slot_bytes * n), slot_bytes, n)
+        return cls(shared_memory.SharedMemory(create=True, size=slot_bytes * n), slot_bytes)
 
     @classmethod
-    def attach(cls, name: str, slot_bytes: int, n: int) -> ImageSlots:
+    def attach(cls, name: str, slot_bytes: int) -> ImageSlots:
         """The logging process's side: the block the flight created (and will unlink)."""
         from multiprocessing import shared_memory
 
         # (Python < 3.13 registers an attached block with the resource tracker as if this
         # process owned it; a spawned child shares its parent's tracker, so the name is
         # registered once and the flight's unlink unregisters it: nothing to undo here.)
-        return cls(shared_memory.SharedMemory(name=name), slot_bytes, n)
+        return cls(shared_memory.SharedMemory(name=name), slot_bytes)
 
     @property
     def name(self) -> str:
@@ -206,8 +206,8 @@ class RerunView:
         self._slots = ImageSlots.create(_pad(3 * hw) + 4 * _pad(8 * hw), IMAGE_SLOTS)
         for i in range(IMAGE_SLOTS):
             self._free.put(i)
-        slots = (self._slots.name, self._slots.slot_bytes, IMAGE_SLOTS)
         args = (self.target, intrinsics, extrinsics, line, time.time() - clock_now_s, nice, recording_id)
+        slots = (self._slots.name, self._slots.slot_bytes)
         self._proc = ctx.Process(
             target=_log_process, args=(args, self._q, self._back, self._free, slots), name="rerun-view", daemon=True
         )
@@ -332,17 +332,16 @@ class RerunView:
             log.warning("rerun: %d items dropped (queue full), %d failed to log", self.dropped, self.errors)
 
 
-def _log_process(args: tuple[Any, ...], q: Any, back: Any, free: Any, slots: tuple[str, int, int]) -> None:
+def _log_process(args: tuple[Any, ...], q: Any, back: Any, free: Any, slots: tuple[str, int]) -> None:
     """The logging process: builds the recording's sink, then logs what the flight queues
     until ``None``; reports ``{"url"}`` (or ``{"error"}``) at the start and its figures at the end.
-    A frame's images come in a slot of the shared block ``slots`` (name, slot bytes, count),
-    handed back on ``free`` once logged."""
+    A frame's images come in a slot of the shared block ``slots`` (name, slot bytes), handed
+    back on ``free`` once logged."""
     from drivers.clock import exit_with_parent
 
     exit_with_parent()
     try:
-        logger = _Logger(*args)
-        logger.slots, logger.free = ImageSlots.attach(*slots), free
+        logger = _Logger(*args, slots=ImageSlots.attach(*slots), free=free)
     except Exception as e:  # a target that cannot be reached: the flight's side says so
         back.put({"error": f"{type(e).__name__}: {e}"})
         return
@@ -378,6 +377,8 @@ class _Logger:
         wall_offset_s: float,
         nice: int,
         recording_id: str | None,
+        slots: ImageSlots,
+        free: Any,
     ) -> None:
         import rerun as rr
 
@@ -390,8 +391,7 @@ class _Logger:
                 with contextlib.suppress(OSError):
                     os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
         self.rr, self.intr, self.extr, self.timeline = rr, intrinsics, extrinsics, timeline
-        self.slots: ImageSlots = None  # type: ignore[assignment]  # set by _log_process
-        self.free: Any = None
+        self.slots, self.free = slots, free  # a frame's images, and where their slot goes back
         self._wall_offset_s = wall_offset_s
         self.logged = self.errors = 0
         self._trail: list[np.ndarray] = []

@@ -178,7 +178,7 @@ def test_a_flight_streams_to_a_viewer_at_an_address(tmp_path: Path) -> None:
 def test_image_slots_carry_a_frame_and_refuse_one_too_large() -> None:
     slots = ImageSlots.create(4096, 2)
     try:
-        other = ImageSlots.attach(slots.name, 4096, 2)  # as the logging process does
+        other = ImageSlots.attach(slots.name, 4096)  # as the logging process does
         rgb = np.arange(10 * 12 * 3, dtype=np.uint8).reshape(10, 12, 3)
         depth = np.linspace(0.3, 9.0, 120, dtype=np.float32).reshape(10, 12)
         layout = slots.write(1, (rgb, depth, None))
