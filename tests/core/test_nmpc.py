@@ -67,8 +67,13 @@ def test_cbf_derivatives_match_finite_differences(rng: np.random.Generator) -> N
 
 
 @BOTH
-def test_condensed_cbf_rows_match_finite_differences(nmpc: Nmpc, settings: Settings, rng: np.random.Generator) -> None:
-    """The QP's CBF rows and bounds are the linearisation of c(x_j(u), u) at every node."""
+@pytest.mark.parametrize("moving", [False, True], ids=["static", "moving"])
+def test_condensed_cbf_rows_match_finite_differences(
+    nmpc: Nmpc, settings: Settings, rng: np.random.Generator, moving: bool
+) -> None:
+    """The QP's CBF rows and bounds are the linearisation of c(x_j(u), u) at every node; for
+    moving points (the time-varying barrier) with each point where it is at the node's time
+    and the derivatives of h along the relative velocity."""
     cfg, quad = nmpc.cfg, nmpc.quad
     N, K, nz = nmpc.N, nmpc.K, nmpc.nz
     x0 = np.zeros(13)
@@ -79,17 +84,26 @@ def test_condensed_cbf_rows_match_finite_differences(nmpc: Nmpc, settings: Setti
     x0[10:13] = [0.3, -0.2, 0.1]
     u = _random_inputs(nmpc, rng)
     pts = rng.normal([4, 0.5, -1.5], 0.5, size=(K, 3))
+    vel = rng.normal(0.0, 1.5, size=(K, 3)) if moving else np.zeros((K, 3))
     model = export_casadi_model(quad, cfg.dt_s, cfg.rk4_substeps, inputs=nmpc.inputs)
 
     def cvals(uu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """c and psi1 at nodes 1..N from the nonlinear rollout: in the frame that moves with
+        each point the point is static and the vehicle's velocity is the relative one."""
         x, c, psi = x0.copy(), [], []
         for j in range(N):
             x = np.array(model.f_disc(x, uu[4 * j : 4 * j + 4])).ravel()
             ju = min(j + 1, N - 1)
             a = np.array(model.accel(x, uu[4 * ju : 4 * ju + 4])).ravel()
-            c.append(cbf_value(pts, x[0:3], x[3:6], a, cfg.r_safe_m, cfg.cbf_lambda))
-            h, hd, _ = barrier_terms(pts, x[0:3], x[3:6], a, cfg.r_safe_m)
-            psi.append(hd + cfg.cbf_lambda * h)
+            q = pts + vel * (j + 1) * cfg.dt_s
+            ck, pk = [], []
+            for k in range(K):
+                w = x[3:6] - vel[k]
+                ck.append(cbf_value(q[k : k + 1], x[0:3], w, a, cfg.r_safe_m, cfg.cbf_lambda)[0])
+                h, hd, _ = barrier_terms(q[k : k + 1], x[0:3], w, a, cfg.r_safe_m)
+                pk.append(hd[0] + cfg.cbf_lambda * h[0])
+            c.append(ck)
+            psi.append(pk)
         return np.array(c), np.array(psi)
 
     nmpc._x0_in[:] = x0
@@ -97,9 +111,11 @@ def test_condensed_cbf_rows_match_finite_differences(nmpc: Nmpc, settings: Setti
     assert nmpc._fn() == 0
     X, A, B, acc, dax, dau = nmpc._lin_out
     nmpc._pts[:] = pts
+    nmpc._vel[:] = vel
     condense(
         X, A, B, acc, dax, dau, np.tile(np.r_[np.zeros(6), 1.0, np.zeros(6)], (N, 1)), np.zeros(nz), u, nmpc._W,
-        np.ones(13), nmpc._r_diag, nmpc._pts, K, cfg.cbf_lambda, cfg.r_safe_m**2, nmpc._cos_tilt, nmpc._rmax,
+        np.ones(13), nmpc._r_diag, nmpc._pts, nmpc._vel, cfg.dt_s, K, cfg.cbf_lambda, cfg.r_safe_m**2,
+        nmpc._cos_tilt, nmpc._rmax,
         cfg.speed_max_m_s**2, -cfg.min_altitude_m, -1e30, cfg.ground_lambda, nmpc._u_lo, nmpc._u_hi,
         nmpc._G, nmpc._H, nmpc._gvec, nmpc._Abuf, nmpc._bl, nmpc._bu,
     )  # fmt: skip
@@ -148,7 +164,8 @@ def test_condensed_ground_rows_match_finite_differences(nmpc: Nmpc, rng: np.rand
     X, A, B, acc, dax, dau = nmpc._lin_out
     condense(
         X, A, B, acc, dax, dau, np.tile(np.r_[np.zeros(6), 1.0, np.zeros(6)], (N, 1)), np.zeros(nz), u, nmpc._W,
-        np.ones(13), nmpc._r_diag, nmpc._pts, 0, cfg.cbf_lambda, cfg.r_safe_m**2, nmpc._cos_tilt, nmpc._rmax,
+        np.ones(13), nmpc._r_diag, nmpc._pts, nmpc._vel, cfg.dt_s, 0, cfg.cbf_lambda, cfg.r_safe_m**2,
+        nmpc._cos_tilt, nmpc._rmax,
         cfg.speed_max_m_s**2, floor_d, ceil_d, lg, nmpc._u_lo, nmpc._u_hi,
         nmpc._G, nmpc._H, nmpc._gvec, nmpc._Abuf, nmpc._bl, nmpc._bu,
     )  # fmt: skip

@@ -9,6 +9,8 @@
   -2 d^T a >= -2 v^T v + 4 lambda d^T v - lambda^2 h (d = q - p), and the same psi1-style
   guard the NMPC has is impossible without a model of the future. The acceleration is
   boxed; if the points conflict, an L1 slack (one for all points) keeps the QP feasible.
+  A moving point (velocity v_k) enters through the relative velocity w = v - v_k in place of
+  v: h's derivatives along the point's own motion (the time-varying barrier).
 """
 
 from __future__ import annotations
@@ -34,18 +36,24 @@ class CbfQpFilter:
         self.last_slack = 0.0
         self.last_active = 0
 
-    def filter(self, p: FloatArray, v: FloatArray, a_nom: FloatArray, pts: FloatArray) -> FloatArray:
-        """The safe acceleration (3,) for position ``p``, velocity ``v`` and points ``pts`` (n, 3)."""
+    def filter(
+        self, p: FloatArray, v: FloatArray, a_nom: FloatArray, pts: FloatArray, pts_v: FloatArray | None = None
+    ) -> FloatArray:
+        """The safe acceleration (3,) NED m/s^2 for position ``p`` (3,) m, velocity ``v`` (3,) m/s and
+        points ``pts`` (n, 3) m moving at ``pts_v`` (n, 3) m/s (None: static)."""
         if len(pts) == 0:
             self.last_slack, self.last_active = 0.0, 0
             return np.asarray(a_nom, dtype=float)
         lam = self.lam
         d = pts - p
         h = (d * d).sum(1) - self.r2
-        dv = d @ v
-        # -2 d^T a + s >= -2 v.v + 4 lam d.v - lam^2 h
+        # -2 d^T a + s >= -2 w.w + 4 lam d.w - lam^2 h, w = v - v_k the relative velocity
         A = np.hstack([-2.0 * d, np.ones((len(d), 1))])
-        lb = -2.0 * float(v @ v) + 4.0 * lam * dv - lam**2 * h
+        if pts_v is None or not pts_v.any():
+            lb = -2.0 * float(v @ v) + 4.0 * lam * (d @ v) - lam**2 * h
+        else:
+            w = v - pts_v
+            lb = -2.0 * (w * w).sum(1) + 4.0 * lam * (d * w).sum(1) - lam**2 * h
         n = len(d)
         H = np.diag([2.0, 2.0, 2.0, 1e-4])
         f = np.concatenate([-2.0 * np.asarray(a_nom, dtype=float), [self.w]])

@@ -50,6 +50,8 @@ def condense(
     nu_scale,
     r_diag,
     pts,
+    vel,
+    dt,
     n_pts,
     lam,
     r2,
@@ -73,8 +75,9 @@ def condense(
     ``xref`` (N, 13), ``uref`` (N*4,), ``W`` (N, 13) diagonal weights, ``nu_scale`` (13,) the
     adaptive factor applied to each state's weight, ``r_diag`` (2, 4) the input weights per
     input component (row 0 on the Hessian's diagonal, with the regularisation; row 1 on the
-    gradient), ``u_lo``/``u_hi`` (4,) the input bounds, ``pts`` (K, 3) with
-    the first ``n_pts`` rows in use, ``rmax`` (3,); ``down_max`` the floor and ``down_min`` the
+    gradient), ``u_lo``/``u_hi`` (4,) the input bounds, ``pts`` (K, 3) NED m with
+    the first ``n_pts`` rows in use (where they are at node 0), ``vel`` (K, 3) their velocities,
+    NED m/s (zero: static), ``dt`` the node spacing, s, ``rmax`` (3,); ``down_max`` the floor and ``down_min`` the
     ceiling (NED down, m; -BIG: none), ``lam_g`` the ground barrier's lambda (1/s). Returns
     nothing; outputs in place.
     """
@@ -229,14 +232,41 @@ def condense(
                     bl[nz + row1] = -BIG
                     bu[nz + row1] = BIG
                 continue
+            vk0, vk1, vk2 = vel[k, 0], vel[k, 1], vel[k, 2]
+            moving = vk0 != 0.0 or vk1 != 0.0 or vk2 != 0.0
+            # The relative velocity w = v - v_k (v for a static point, bit for bit).
+            w0, w1, w2 = X[3, j + 1], X[4, j + 1], X[5, j + 1]
             d0 = pts[k, 0] - X[0, j + 1]
             d1 = pts[k, 1] - X[1, j + 1]
             d2 = pts[k, 2] - X[2, j + 1]
-            for c in range(nz):
-                Amat[row, c] = common[c] + d0 * T[0, c] + d1 * T[1, c] + d2 * T[2, c]
+            ww = v2
+            if moving:
+                # The time-varying barrier: the point where it is at node j + 1, p_k + v_k tau;
+                # dc/du gains -(4 lam v_k)^T Gp - 4 v_k^T Gv (w in place of v in the common part).
+                tau = (j + 1) * dt
+                d0 += vk0 * tau
+                d1 += vk1 * tau
+                d2 += vk2 * tau
+                w0 -= vk0
+                w1 -= vk1
+                w2 -= vk2
+                ww = w0 * w0 + w1 * w1 + w2 * w2
+                for c in range(nz):
+                    Amat[row, c] = (
+                        common[c]
+                        + d0 * T[0, c]
+                        + d1 * T[1, c]
+                        + d2 * T[2, c]
+                        - 4.0 * (vk0 * (lam * G[j, 0, c] + G[j, 3, c]))
+                        - 4.0 * (vk1 * (lam * G[j, 1, c] + G[j, 4, c]))
+                        - 4.0 * (vk2 * (lam * G[j, 2, c] + G[j, 5, c]))
+                    )
+            else:
+                for c in range(nz):
+                    Amat[row, c] = common[c] + d0 * T[0, c] + d1 * T[1, c] + d2 * T[2, c]
             h = d0 * d0 + d1 * d1 + d2 * d2 - r2
-            hd = -2.0 * (d0 * X[3, j + 1] + d1 * X[4, j + 1] + d2 * X[5, j + 1])
-            hdd = 2.0 * v2 - 2.0 * (d0 * acc[0, j] + d1 * acc[1, j] + d2 * acc[2, j])
+            hd = -2.0 * (d0 * w0 + d1 * w1 + d2 * w2)
+            hdd = 2.0 * ww - 2.0 * (d0 * acc[0, j] + d1 * acc[1, j] + d2 * acc[2, j])
             bl[nz + row] = -(hdd + 2.0 * lam * hd + lam * lam * h)
             bu[nz + row] = BIG
             if first_order:
@@ -244,20 +274,21 @@ def condense(
                 row1 = base + K * N + j * K + k
                 for c in range(nz):
                     acc_c = 0.0
-                    acc_c += (2.0 * X[3, j + 1] - 2.0 * lam * d0) * G[j, 0, c] - 2.0 * d0 * G[j, 3, c]
-                    acc_c += (2.0 * X[4, j + 1] - 2.0 * lam * d1) * G[j, 1, c] - 2.0 * d1 * G[j, 4, c]
-                    acc_c += (2.0 * X[5, j + 1] - 2.0 * lam * d2) * G[j, 2, c] - 2.0 * d2 * G[j, 5, c]
+                    acc_c += (2.0 * w0 - 2.0 * lam * d0) * G[j, 0, c] - 2.0 * d0 * G[j, 3, c]
+                    acc_c += (2.0 * w1 - 2.0 * lam * d1) * G[j, 1, c] - 2.0 * d1 * G[j, 4, c]
+                    acc_c += (2.0 * w2 - 2.0 * lam * d2) * G[j, 2, c] - 2.0 * d2 * G[j, 5, c]
                     Amat[row1, c] = acc_c
                 bl[nz + row1] = -(hd + lam * h)
                 bu[nz + row1] = BIG
 
 
 @nb.njit(cache=True, nogil=False)
-def expand(X, G, dz, u_guess, u_lo, u_hi, pts, n_pts, r2, Amat, bl, bu, x_pred, u_new):  # pragma: no cover
+def expand(X, G, dz, u_guess, u_lo, u_hi, pts, vel, dt, n_pts, r2, Amat, bl, bu, x_pred, u_new):  # pragma: no cover
     """After the QP: ``u_new = clip(u + dz, u_lo, u_hi)``, ``x_pred`` (N+1, 13) = rollout + G dz.
 
     Returns (largest constraint violation over the soft rows, smallest h over the
-    prediction and the points; inf without points).
+    prediction and the points, each where it is at the node (``pts`` + ``vel`` j ``dt``);
+    inf without points).
     """
     N = X.shape[1] - 1
     nz = dz.shape[0]
@@ -283,6 +314,6 @@ def expand(X, G, dz, u_guess, u_lo, u_hi, pts, n_pts, r2, Amat, bl, bu, x_pred, 
         for k in range(n_pts):
             d2 = 0.0
             for ax in range(3):
-                d2 += (x_pred[j, ax] - pts[k, ax]) ** 2
+                d2 += (x_pred[j, ax] - (pts[k, ax] + vel[k, ax] * (j * dt))) ** 2
             min_h = min(min_h, d2 - r2)
     return viol, min_h

@@ -267,6 +267,7 @@ class Nmpc:
         self._bu = np.zeros(nz + self.m)
         self._bl = np.zeros(nz + self.m)
         self._pts = np.zeros((K, 3))
+        self._vel = np.zeros((K, 3))
         self.inputs = cfg.inputs
         r = self.inputs.weights(cfg.r_thrust, cfg.r_rate)
         self._r_diag = np.vstack([r + cfg.lm_regularisation, r])
@@ -350,6 +351,7 @@ class Nmpc:
         ref: NmpcReference,
         nu: float,
         points_world_m: FloatArray | None = None,
+        points_v_m_s: FloatArray | None = None,
     ) -> NmpcResult:
         """One real-time iteration.
 
@@ -359,7 +361,10 @@ class Nmpc:
         x0 : (13,) measured state.
         ref : reference over the horizon.
         nu : tracking-weight scale in (0, 1].
-        points_world_m : (n, 3) risk points, NED, n <= K; extra points are dropped.
+        points_world_m : (n, 3) risk points, NED m, where they are at ``t_s``; n <= K, extra
+            points are dropped.
+        points_v_m_s : (n, 3) their velocities, NED m/s (None: static): each constrains the
+            horizon where it will be at each node (the time-varying barrier).
         """
         t0 = time.perf_counter()
         cfg = self.cfg
@@ -379,6 +384,9 @@ class Nmpc:
         if points_world_m is not None and K:
             n_pts = min(len(points_world_m), K)
             self._pts[:n_pts] = points_world_m[:n_pts]
+        self._vel[:] = 0.0
+        if points_v_m_s is not None and n_pts:
+            self._vel[:n_pts] = points_v_m_s[:n_pts]
         condense(
             X,
             A,
@@ -393,6 +401,8 @@ class Nmpc:
             self._nu_mask * nu + (1.0 - self._nu_mask),
             self._r_diag,
             self._pts,
+            self._vel,
+            cfg.dt_s,
             n_pts,
             cfg.cbf_lambda,
             cfg.r_safe_m**2,
@@ -424,6 +434,8 @@ class Nmpc:
             self._u_lo,
             self._u_hi,
             self._pts,
+            self._vel,
+            cfg.dt_s,
             n_pts,
             cfg.r_safe_m**2,
             self._Abuf,
