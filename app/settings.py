@@ -22,6 +22,7 @@ from app.core.control.quad_model import GRAVITY_M_S2, QuadParams
 from app.core.geometry import camera_extrinsics
 from app.core.perception.completion import CompletionConfig
 from app.core.perception.pipeline import PerceptionConfig
+from app.core.perception.tracks import EvidenceConfig
 from app.core.perception.ttc import SelectorConfig
 from app.core.types import CameraExtrinsics, CameraIntrinsics
 from app.core.yamlio import StrictModel, read_yaml_file, validate_document
@@ -215,6 +216,15 @@ class PerceptionSettings(StrictModel):
         description="remembered points within this distance of the vehicle are not forgotten (beside the "
         "vehicle they are out of view and cannot be seen again), m; 0 = forget by age only",
     )
+    track_motion: bool = Field(
+        True,
+        description="estimate each risk point's velocity (objects tracked frame to frame) and constrain "
+        "moving points where they will be; false: every point static (the rnav_static ablation)",
+    )
+    moving_point_memory_s: float = Field(
+        1.0, gt=0, description="a moving risk point is forgotten after this, s (a static one after point_memory_s)"
+    )
+    moving_min_speed_m_s: float = Field(0.5, ge=0, description="an object tracked slower than this is static, m/s")
     ground_ignore_m: float | None = Field(
         0.3,
         ge=0,
@@ -674,13 +684,22 @@ class Settings(StrictModel):
             rate_tau_s=self.vehicle.rate_time_constant_s if n.input_model == "rates" else None,
         )
 
-    def perception_config(self) -> PerceptionConfig:
-        """The perception pipeline's configuration: every field from these settings."""
+    def perception_config(self, loop: Literal["raw", "completed"] = "raw") -> PerceptionConfig:
+        """The perception pipeline's configuration for one loop: every field from these settings.
+        The free-space test of the completed loop looks further back (its frames come at the
+        network's rate) and allows the completion's error (~10 % of the depth, measured as
+        6 % false "moved" points in a static forest at 3 %)."""
         p = self.perception
+        evidence = None
+        if p.track_motion:
+            evidence = (
+                EvidenceConfig() if loop == "raw" else EvidenceConfig(lag_s=0.4, tol_m=0.2, tol_rel=0.1, keep_s=0.8)
+            )
         return PerceptionConfig(
             selector=derive(SelectorConfig, p, self.vehicle),
             completion=derive(CompletionConfig, p.completion),
             raw_depth_max_m=p.raw_depth_max_m,
+            motion_evidence=evidence,
         )
 
     def controller_quad(self) -> QuadParams:

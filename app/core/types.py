@@ -118,12 +118,18 @@ class RiskPoint:
     ttc_s : time to collision at selection, s.
     pixel_uv : (u, v) pixel column and row of the pooled minimum.
     depth_m : completed depth at that pixel (optical z), m.
+    moved : 1 it came into space an earlier frame saw free (a moving object), 0 it lies on
+        what was seen there, -1 unknown (:class:`app.core.perception.tracks.FreeSpaceEvidence`).
+    at_edge : within a pooling cell of the size filter's or the image's left or right border
+        (its object may be partly cut off there).
     """
 
     p_world_m: FloatArray
     ttc_s: float
     pixel_uv: tuple[int, int]
     depth_m: float
+    moved: int = -1
+    at_edge: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -140,6 +146,7 @@ class PerceptionResult:
     valid_fraction : fraction of the frame's pixels with valid sensed depth, 0..1.
     corrupt_fraction : fraction with corrupt sensed depth (NaN, inf, negative, saturated),
         0..1 (a frame that is mostly corrupt is blind, not perception: see the runtime).
+    viewpoint_m : (3,) the vehicle's position at the frame, NED m (None: not known).
     """
 
     t_s: float
@@ -149,6 +156,7 @@ class PerceptionResult:
     diagnostics: dict[str, float | str] = field(default_factory=dict)
     valid_fraction: float = 1.0
     corrupt_fraction: float = 0.0
+    viewpoint_m: FloatArray | None = None
 
     def points_world(self) -> FloatArray:
         """(n, 3) array of the points' world positions."""

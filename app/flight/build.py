@@ -12,6 +12,7 @@ from app.core.control.hover import HoverEstimatorConfig, HoverFeed, HoverThrustE
 from app.core.control.latency import predict_state
 from app.core.control.nmpc import Nmpc, NmpcConfig
 from app.core.control.quad_model import QuadParams
+from app.core.perception.tracks import PointTracker, TrackerConfig
 from app.core.perception.ttc import RiskMemory
 from app.core.types import VehicleState
 from app.flight.control import ControlStep, Episodes
@@ -38,8 +39,19 @@ def build_controller(
 def build_memory(settings: Settings) -> RiskMemory:
     """The short-term memory both perception loops feed and the control step reads."""
     p, cfg = settings.perception, settings.nmpc_config()
+    trackers = None
+    if p.track_motion:
+        tc = TrackerConfig(min_speed_m_s=p.moving_min_speed_m_s)
+        lateral = TrackerConfig(min_speed_m_s=p.moving_min_speed_m_s, radial=False)
+        trackers = {"raw": PointTracker(tc), "completed": PointTracker(lateral)}
     return RiskMemory(
-        p.point_memory_s, cfg.max_points, cfg.r_safe_m, merge_m=p.point_merge_m, keep_near_m=p.point_keep_near_m
+        p.point_memory_s,
+        cfg.max_points,
+        cfg.r_safe_m,
+        merge_m=p.point_merge_m,
+        keep_near_m=p.point_keep_near_m,
+        trackers=trackers,
+        moving_memory_s=p.moving_point_memory_s,
     )
 
 

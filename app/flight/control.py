@@ -97,6 +97,7 @@ class Pending:
     request: ControlRequest | None  # None: nothing to solve (not commanding, no finite state)
     began_brake: bool = False  # this step starts a brake: the hold point is the stop point ahead
     ended_brake: bool = False  # this step ends a brake: the reference was planned again
+    points_v_m_s: np.ndarray | None = None  # (K, 3) the points' velocities, NED m/s (None: all static)
 
 
 @dataclass(frozen=True)
@@ -111,6 +112,7 @@ class StepReport:
     min_ttc_s: float
     hover_thrust: float  # the normalised hover thrust the thrust mapping used (the online estimate)
     disturbance: Disturbance  # what the controller planned with beyond its model (the online estimate)
+    points_v_m_s: np.ndarray | None = None  # (K, 3) the points' velocities, NED m/s (None: all static)
 
 
 class ControlStep:
@@ -214,7 +216,8 @@ class ControlStep:
         braking = (self.action in BRAKING or began) and not ended
         # While braking on stale perception the last obstacles stay constrained.
         t_pts = now if not braking else min(now, (ctx.perception_t_s or now) + self.point_memory_s)
-        pts, min_ttc = self.memory.current(t_pts, state.p_world_m, state.v_world_m_s)
+        pts, vel, min_ttc = self.memory.current(t_pts, state.p_world_m, state.v_world_m_s)
+        moving = vel if vel.any() else None
         self.min_ttc_s, self.n_points = min_ttc, len(pts)
         nu = sigmoid_nu(min_ttc, *self.sigmoid) if self.adaptive_weights else 1.0
         follow = ctx.following and not braking
@@ -222,8 +225,9 @@ class ControlStep:
         req = None
         if ctx.commanding:  # else the autopilot flies (take-off, its landing): nothing to solve
             t_plan, x_plan = self._planning_state(now, state, ctx.in_offboard)
-            req = ControlRequest(now, state, t_plan, x_plan, ref, self.reference.tracking(p_ref, follow), pts, nu)
-        return Pending(now, state, status, ctx, jump, pts, p_ref, req, began, ended)
+            tracking = self.reference.tracking(p_ref, follow)
+            req = ControlRequest(now, state, t_plan, x_plan, ref, tracking, pts, nu, moving, t_pts)
+        return Pending(now, state, status, ctx, jump, pts, p_ref, req, began, ended, moving)
 
     def solve(self, pending: Pending) -> ControlResult | None:
         """The controller (thread-safe with respect to the event loop: touches only the controller)."""
@@ -272,6 +276,7 @@ class ControlStep:
             self.min_ttc_s,
             self.hover_thrust,
             self.disturbance_in_use,
+            p.points_v_m_s,
         )
 
     def run(self, now: float, state: VehicleState | None, status: FcStatus, ctx: StepContext) -> StepReport:

@@ -40,8 +40,10 @@ class ControlRequest:
         predicted to when this step's setpoint takes effect).
     ref : the reference over the horizon.
     tracking : its current node, for the one-node controllers.
-    points_m : (K, 3) risk points, mission frame, m.
+    points_m : (K, 3) risk points, mission frame, m, where they are at ``points_t_s``.
     nu : the tracking-weight scale (sigmoid of the minimum TTC; 1 = nominal).
+    points_v_m_s : (K, 3) their velocities, NED m/s (None: all static).
+    points_t_s : the time of ``points_m``, s (None: ``now_s``).
     """
 
     now_s: float
@@ -52,6 +54,15 @@ class ControlRequest:
     tracking: Tracking
     points_m: np.ndarray
     nu: float
+    points_v_m_s: np.ndarray | None = None
+    points_t_s: float | None = None
+
+    def points_at(self, t_s: float) -> np.ndarray:
+        """(K, 3) the points where they are at ``t_s`` (s): moved along their velocities."""
+        if self.points_v_m_s is None:
+            return self.points_m
+        t0 = self.now_s if self.points_t_s is None else self.points_t_s
+        return self.points_m + self.points_v_m_s * (t_s - t0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -165,7 +176,7 @@ class NmpcController:
         self.nmpc.set_disturbance(d)
 
     def solve(self, req: ControlRequest) -> ControlResult:
-        res = self.nmpc.step(req.t_plan_s, req.x_plan, req.ref, req.nu, req.points_m)
+        res = self.nmpc.step(req.t_plan_s, req.x_plan, req.ref, req.nu, req.points_at(req.t_plan_s), req.points_v_m_s)
         sp = self.output(req.now_s, res) if res.ok else None
         return ControlResult(res.status, sp, res, res.solve_ms, res.qp_iter, res.slack, res.nu)
 
@@ -198,7 +209,7 @@ class TrackingController:
         ok = True
         slack = 0.0 if self.cbf is None else self.cbf.last_slack
         if self.cbf is not None and len(req.points_m):
-            acc = self.cbf.filter(st.p_world_m, st.v_world_m_s, acc, req.points_m)
+            acc = self.cbf.filter(st.p_world_m, st.v_world_m_s, acc, req.points_at(st.t_s), req.points_v_m_s)
             slack = self.cbf.last_slack
             ok = math.isfinite(slack)
         # The filter bounds the acceleration the vehicle gets; the thrust makes it less the

@@ -133,6 +133,8 @@ class ControlLoop:
         if cmd.setpoint is not None and not self.req.stopping:
             self.stream.publish(cmd.setpoint, now)
         truth = self.truth() if self.truth is not None else state
+        if rep.points_v_m_s is not None:
+            self.rec.moving_steps += 1
         plan = rep.result.plan if rep.result is not None else None
         plan_m = ref_m = None
         if plan is not None and pending.request is not None:
@@ -146,9 +148,9 @@ class ControlLoop:
                 self.view.step(now, row, plan_m, ref_m, ctl.memory.positions())
         if state is not None:
             was = self.goal.reached
-            self.goal.update(
-                now, state.p_world_m, rep.points_m, self.phase.following, self.limits, ctl.memory.frames_seeing
-            )
+            # A moving object passing the goal does not block it: only static points count.
+            static = rep.points_m if rep.points_v_m_s is None else rep.points_m[~rep.points_v_m_s.any(axis=1)]
+            self.goal.update(now, state.p_world_m, static, self.phase.following, self.limits, ctl.memory.frames_seeing)
             if self.goal.reached and not was:
                 self.on_goal(now)
 

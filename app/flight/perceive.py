@@ -13,7 +13,7 @@ supervisor judges.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -31,8 +31,10 @@ from drivers.base import FlightController, RgbdCamera
 from drivers.clock import Clock
 
 
-def build_perception(settings: Settings, intr: Any, extr: Any, seed: int = 0) -> Perception:
-    return Perception(intr, extr, settings.perception_config(), seed)
+def build_perception(
+    settings: Settings, intr: Any, extr: Any, seed: int = 0, loop: Literal["raw", "completed"] = "raw"
+) -> Perception:
+    return Perception(intr, extr, settings.perception_config(loop), seed)
 
 
 class PerceptionLoops:
@@ -63,7 +65,7 @@ class PerceptionLoops:
         self.estimate_delay_s = settings.vehicle.estimate_delay_s
         extr = settings.camera.camera_extrinsics()
         self.raw = build_perception(settings, camera.intrinsics, extr)
-        self.completed = build_perception(settings, camera.intrinsics, extr)
+        self.completed = build_perception(settings, camera.intrinsics, extr, loop="completed")
         self.raw.warmup()  # compile (or load) the kernels now, not in the first control steps
         self.perception_t: float | None = None
         self._empty_since: float | None = None
@@ -97,7 +99,7 @@ class PerceptionLoops:
     ) -> None:
         """A processed frame: its points into the memory and the record (and the view, with
         the frame's images when ``dbg`` holds them), its timing, its freshness."""
-        self.memory.add(frame.t_s, res.points)
+        self.memory.add(frame.t_s, res.points, source, res.viewpoint_m)
         self.rec.perception_ms.append(float(res.diagnostics.get("perception_ms", math.nan)))
         pts = res.points_world()
         if res.points:

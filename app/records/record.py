@@ -167,6 +167,8 @@ class FlightRecorder:
     plans: list[tuple[float, list[list[float]], list[list[float]]]] = field(default_factory=list)
     # Called with every event as it is recorded (a live view).
     taps: list[Callable[[Event], None]] = field(default_factory=list)
+    # Control steps with at least one moving risk point constrained (its velocity estimated).
+    moving_steps: int = 0
 
     def row(self, **values: Any) -> None:
         self.rows.append([values.get(c, math.nan) for c in COLUMNS])
@@ -282,6 +284,7 @@ def summarize(rec: FlightRecorder, extra: dict[str, Any]) -> FlightSummary:
         "nmpc_failed_steps": int(sum(1 for s in status if s not in ("OK", "SOFTENED", "", "none"))),
         "nmpc_softened_steps": int(sum(1 for s in status if s == "SOFTENED")),
         "control_steps": len(rec.rows),
+        "moving_point_steps": rec.moving_steps,
         "events": len(rec.events),
     }
     return FlightSummary(**{**figures, **extra})

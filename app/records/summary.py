@@ -88,6 +88,7 @@ class FlightSummary(_Schema):
     nmpc_softened_steps: int
     control_steps: int
     events: int
+    moving_point_steps: int = 0  # control steps with a moving risk point constrained
     # The truth: a simulator's (or the mock autopilot's); None on a real flight.
     collided: bool | None = None
     min_clearance_m: float | None = None

@@ -254,6 +254,7 @@ def test_selected_points_lie_on_the_pole(sim_settings) -> None:
             selector_cfg(max_points=10, footprint_margin_m=0.3, ground_ignore_m=None),
             completion_cfg(order=2, ema_alpha=None),
             raw_depth_max_m=20.0,
+            motion_evidence=None,
         ),
     )
     res, _ = perc.process(frame, state, None)
@@ -272,7 +273,8 @@ def test_risk_memory_keeps_the_pole_beside_the_vehicle() -> None:
     beside = RiskPoint(np.array([0.0, 0.7, -1.5]), math.inf, (300, 120), 0.1)
     far = RiskPoint(np.array([9.0, 3.0, -1.5]), 3.0, (200, 120), 9.0)
     mem.add(0.0, [ahead, beside, far])
-    pts, ttc = mem.current(0.1, np.array([0.0, 0.0, -1.5]), np.array([3.0, 0.0, 0.0]))
+    pts, vel, ttc = mem.current(0.1, np.array([0.0, 0.0, -1.5]), np.array([3.0, 0.0, 0.0]))
+    assert not vel.any()  # no trackers: every point static
     assert len(pts) == 2
     assert any(np.allclose(p, beside.p_world_m) for p in pts)  # 0.2 m from the margin, not approaching
     assert ttc == pytest.approx(5.0 / 3.0)
@@ -287,7 +289,7 @@ def test_risk_memory_keeps_what_is_near_the_vehicle_past_its_age() -> None:
     far = RiskPoint(np.array([6.0, 0.0, -1.5]), 2.0, (160, 120), 6.0)
     mem.add(0.0, [pole, far])
     here = np.array([0.0, 0.0, -1.5])
-    pts, _ = mem.current(30.0, here, np.zeros(3))
+    pts, _, _ = mem.current(30.0, here, np.zeros(3))
     assert len(pts) == 1 and np.allclose(pts[0], pole.p_world_m)  # the far one aged out
     assert len(mem.current(31.0, here + np.array([3.0, 0, 0]), np.zeros(3))[0]) == 0  # moved on: gone
     assert len(mem) == 0

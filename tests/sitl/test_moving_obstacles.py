@@ -212,3 +212,71 @@ def test_a_moving_world_is_refused_before_a_mavlink_flight_starts(tmp_path) -> N
     with pytest.raises(InputError, match="rnav sim only"):
         fly_against_mock_px4(load_settings("sim"), load_mission("default"), "oncoming", tmp_path / "run")
     assert not (tmp_path / "run").exists()
+
+
+def _track_through_the_pipeline(world, cam_v: np.ndarray, t_end: float, cam0: np.ndarray):
+    """Render the world at 60 Hz from a camera at ``cam0`` moving at ``cam_v`` (level, facing
+    north), run the sensed-depth loop's perception and the memory's trackers on every frame;
+    returns [(t, velocities of the constrained points (n, 3), their positions (n, 3), whether
+    each of the frame's points was at the view's border (m,))]."""
+    from app.core.types import RgbdFrame, VehicleState
+    from app.flight.build import build_memory
+    from app.flight.perceive import build_perception
+    from app.settings import load_settings
+
+    s = load_settings("sim")
+    intr = s.camera.camera_intrinsics()
+    extr = s.camera.camera_extrinsics()
+    perception = build_perception(s, intr, extr)
+    memory = build_memory(s)
+    r = Renderer(world, intr)
+    out = []
+    for k in range(round(t_end * 60) + 1):
+        t = k / 60
+        p = cam0 + cam_v * t
+        st = VehicleState(t, p, cam_v.astype(float), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3))
+        cam_p = p + extr.t_body_cam_m
+        depth = r.render(cam_p, extr.R_body_cam, t).depth_m
+        res, _ = perception.process(RgbdFrame(t, k, None, depth, intr), st, None)
+        memory.add(t, res.points, "raw")
+        pts, vel, _ttc = memory.current(t, p, cam_v)
+        out.append((t, vel, pts, np.array([q.at_edge for q in res.points], dtype=bool)))
+    return out
+
+
+@pytest.mark.parametrize("cam_speed", [0.0, 1.5], ids=["hovering", "flying"])
+def test_a_crossing_cylinders_velocity_is_estimated_within_0_2_m_s_after_0_3_s(cam_speed: float) -> None:
+    """A person-sized cylinder walks at 1.2 m/s into the view and across, 1.9 m ahead or more, seen by
+    the sensed-depth loop (the D435i's range) from a hovering or a flying camera: from 0.3 s
+    after it is wholly in view (its first point off the border) on, the points constrained
+    carry its velocity within 0.2 m/s (the nearest points slide round it: their speed is the
+    cylinder's x (1 - r / distance), 0.18 m/s less here, 0.1 m/s at 3 m)."""
+    w = _world(
+        {
+            "type": "cylinder",
+            "north_m": 1.9 + cam_speed * 1.4,  # 1.9 m ahead when the flight ends
+            "east_m": 1.6 + cam_speed * 0.2,
+            "radius_m": 0.28,
+            "height_m": 1.8,
+            "motion": {"type": "linear", "velocity_m_s": [0.0, -1.2, 0.0]},
+        }
+    )
+    frames = _track_through_the_pipeline(w, np.array([cam_speed, 0.0, 0.0]), 1.4, np.array([0.0, 0.0, -1.0]))
+    first = next(t for t, _v, _p, edge in frames if len(edge) and not edge.any())
+    assert first > 0.5  # it walked into the view
+    checked = 0
+    for t, vel, pts, _edge in frames:
+        if t >= first + 0.3 and len(pts):
+            np.testing.assert_allclose(vel, np.tile([0.0, -1.2, 0.0], (len(vel), 1)), atol=0.2, err_msg=f"t={t:.3f}")
+            checked += 1
+    assert checked >= 20
+
+
+def test_a_static_trunk_passed_close_by_is_never_moving() -> None:
+    """Flying at 3 m/s past a trunk 0.8 m beside the path (its nearest points slide round it
+    and up and down with the view): every constrained point stays static."""
+    w = _world({"type": "cylinder", "north_m": 4.0, "east_m": 0.8, "radius_m": 0.3, "height_m": 6.0})
+    frames = _track_through_the_pipeline(w, np.array([3.0, 0.0, -0.3]), 1.3, np.array([0.0, 0.0, -1.0]))
+    assert sum(len(pts) for _t, _v, pts, _e in frames) > 100
+    for t, vel, _pts, _e in frames:
+        assert not vel.any(), f"t={t:.3f}"

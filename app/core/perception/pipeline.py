@@ -8,6 +8,7 @@ sensor's range.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -17,6 +18,7 @@ import numpy as np
 from app.core.geometry import quat_to_rot
 from app.core.perception.completion import CompletionConfig, DepthCompletion
 from app.core.perception.kernels import sanitize_depth
+from app.core.perception.tracks import EvidenceConfig, FreeSpaceEvidence
 from app.core.perception.ttc import RiskSelector, SelectorConfig
 from app.core.types import CameraExtrinsics, CameraIntrinsics, PerceptionResult, RgbdFrame, VehicleState
 
@@ -24,11 +26,13 @@ from app.core.types import CameraExtrinsics, CameraIntrinsics, PerceptionResult,
 @dataclass(frozen=True)
 class PerceptionConfig:
     """The pipeline's configuration (no defaults: :meth:`app.settings.Settings.perception_config`);
-    ``raw_depth_max_m``: sensed depth beyond this is ignored, m."""
+    ``raw_depth_max_m``: sensed depth beyond this is ignored, m; ``motion_evidence``: the
+    free-space test of each point against an earlier frame (moving obstacles)."""
 
     selector: SelectorConfig
     completion: CompletionConfig
     raw_depth_max_m: float
+    motion_evidence: EvidenceConfig | None  # None: no point is tested (every one static)
 
 
 @dataclass
@@ -47,6 +51,7 @@ class Perception:
         self.intr, self.extr, self.cfg = intr, extr, cfg
         self.completion = DepthCompletion(cfg.completion, seed)
         self.selector = RiskSelector(intr, extr, cfg.selector)
+        self.evidence = None if cfg.motion_evidence is None else FreeSpaceEvidence(intr, extr, cfg.motion_evidence)
 
     def warmup(self) -> None:
         """Run every compiled kernel once on a synthetic frame (a wall 2 m ahead, moving towards it).
@@ -61,6 +66,8 @@ class Perception:
         state = VehicleState(0.0, np.zeros(3), np.array([1.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3))
         self.process(RgbdFrame(0.0, 0, None, depth, self.intr), state, rel)
         self.completion.reset()
+        if self.evidence is not None:
+            self.evidence.clear()
 
     def sanitize(self, depth_m: np.ndarray) -> tuple[np.ndarray, int, int]:
         """Sensed depth with NaN, inf, negative and saturated (> 65 m) values invalid (0).
@@ -103,8 +110,14 @@ class Perception:
         R_wb = quat_to_rot(state.q_wxyz)
         v_cam = self.extr.R_body_cam.T @ (R_wb.T @ state.v_world_m_s)
         points, ttc = self.selector.select(completed, v_cam, R_wb, state.p_world_m)
+        if self.evidence is not None:
+            pw = np.array([p.p_world_m for p in points], dtype=float).reshape(-1, 3)
+            moved = self.evidence.test(frame.t_s, pw, completed, R_wb, state.p_world_m)
+            points = [dataclasses.replace(p, moved=int(m)) for p, m in zip(points, moved, strict=True)]
         min_ttc = min((p.ttc_s for p in points), default=math.inf)
         diag["perception_ms"] = (time.perf_counter() - t0) * 1e3
-        res = PerceptionResult(frame.t_s, tuple(points), min_ttc, source, diag, valid_fraction, corrupt_fraction)
+        res = PerceptionResult(
+            frame.t_s, tuple(points), min_ttc, source, diag, valid_fraction, corrupt_fraction, state.p_world_m.copy()
+        )
         dbg = PerceptionDebug(completed, ttc.copy(), rel) if keep_maps else None
         return res, dbg

@@ -31,6 +31,7 @@ import numpy as np
 
 from app.core.geometry import cam_to_world, pixel_rays
 from app.core.perception.kernels import ttc_pool
+from app.core.perception.tracks import PointTracker
 from app.core.types import CameraExtrinsics, CameraIntrinsics, FloatArray, RiskPoint
 
 
@@ -129,6 +130,22 @@ class RiskSelector:
                 return i.fx * v_cam[0] / v_cam[2] + i.cx, i.fy * v_cam[1] / v_cam[2] + i.cy
         return i.cx, i.cy
 
+    def _footprint(
+        self, uk: np.ndarray, vk: np.ndarray, dk: np.ndarray, v_cam: FloatArray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The size filter on pooled pixels (columns ``uk``, rows ``vk``, depths ``dk`` m, each (n,)):
+        (inside (n,) bool, at the edge (n,) bool: within a pooling cell of the footprint's or the
+        image's left or right border, where an object is partly cut off and its points' centre
+        slides as more of it comes in)."""
+        cfg, i = self.cfg, self.intr
+        uc, vc = self.footprint_center(v_cam)
+        half_x = (cfg.size_m[0] / 2 + cfg.footprint_margin_m) * i.fx / dk
+        half_y = (cfg.size_m[1] / 2 + cfg.footprint_margin_m) * i.fy / dk
+        inside = (np.abs(uk - uc) <= half_x) & (np.abs(vk - vc) <= half_y)
+        P = cfg.pool_size_px
+        edge = (np.abs(uk - uc) > half_x - P) | (uk < P) | (uk >= i.width - P)
+        return inside, edge
+
     def select(
         self, depth_m: np.ndarray, v_cam_m_s: FloatArray, R_world_body: FloatArray, p_world_m: FloatArray
     ) -> tuple[list[RiskPoint], np.ndarray]:
@@ -169,29 +186,31 @@ class RiskSelector:
             return [], ttc
         tk, uk, vk = tmin[keep], us[keep], vs[keep]
         dk = depth_m[vk, uk].astype(np.float64)
-        uc, vc = self.footprint_center(v)
-        half_x = (cfg.size_m[0] / 2 + cfg.footprint_margin_m) * i.fx / dk
-        half_y = (cfg.size_m[1] / 2 + cfg.footprint_margin_m) * i.fy / dk
-        inside = (np.abs(uk - uc) <= half_x) & (np.abs(vk - vc) <= half_y)
+        inside, edge = self._footprint(uk, vk, dk, v)
         if not inside.any():
             return [], ttc
-        tk, uk, vk, dk = tk[inside], uk[inside], vk[inside], dk[inside]
+        tk, uk, vk, dk, edge = tk[inside], uk[inside], vk[inside], dk[inside], edge[inside]
         s_cam = np.stack([(uk - i.cx) * dk / i.fx, (vk - i.cy) * dk / i.fy, dk], axis=1)
         s_world = cam_to_world(s_cam, self.extr, R_world_body, p_world_m)
         if cfg.ground_ignore_m is not None:
             # The ground near the take-off altitude is the altitude floor's job; its cells
             # would otherwise take the K slots whenever the camera pitches down.
             above = s_world[:, 2] < -cfg.ground_ignore_m
-            tk, uk, vk, dk, s_world = tk[above], uk[above], vk[above], dk[above], s_world[above]
+            tk, uk, vk, dk, s_world, edge = tk[above], uk[above], vk[above], dk[above], s_world[above], edge[above]
         order = np.argsort(tk, kind="stable")[: cfg.max_points]
-        pts = [RiskPoint(s_world[n], float(tk[n]), (int(uk[n]), int(vk[n])), float(dk[n])) for n in order]
+        pts = [
+            RiskPoint(s_world[n], float(tk[n]), (int(uk[n]), int(vk[n])), float(dk[n]), at_edge=bool(edge[n]))
+            for n in order
+        ]
         return pts, ttc
 
 
 def closing_ttc(d: FloatArray, dist: FloatArray, v_world_m_s: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Closing speed (n,) m/s and time to collision (n,) s (inf when not closing) of points at
-    offsets ``d`` (n, 3) m and distances ``dist`` (n,) m from a vehicle moving at ``v_world_m_s`` (3,)."""
-    closing = (d @ v_world_m_s) / np.maximum(dist, 1e-6)
+    offsets ``d`` (n, 3) m and distances ``dist`` (n,) m from a vehicle moving at ``v_world_m_s`` (3,),
+    or at ``v_world_m_s`` (n, 3) relative to each point."""
+    dv = d @ v_world_m_s if v_world_m_s.ndim == 1 else (d * v_world_m_s).sum(axis=1)
+    closing = dv / np.maximum(dist, 1e-6)
     return closing, np.where(closing > 1e-3, dist / np.maximum(closing, 1e-3), np.inf)
 
 
@@ -203,12 +222,20 @@ class RiskMemory:
     velocity, so without memory a pole drops out of the constraints exactly when the
     vehicle is beside it and the reference pulls it back.
 
+    Moving points (with ``trackers``, one :class:`~app.core.perception.tracks.PointTracker`
+    per perception source): every point carries its object's velocity (zero for a static
+    one), every point of an object the one its track has now, so the trail an object left
+    before its motion was known moves with it. A moving point is constrained where it is at
+    the time asked, ``p + v (t - t_seen)``, and forgotten after ``moving_memory_s``. Without
+    trackers (the ``rnav_static`` ablation) every point is static.
+
     Ranking: by the time until the safety margin would be reached at the current closing
-    speed, but at least ``v_floor_m_s``: ``(dist - r_safe) / max(closing, v_floor)``. A point
-    straight ahead at 5 m and 3 m/s scores 1.5 s; a pole 0.6 m beside the vehicle 0.2 s; a
-    receding point 2 m behind 3 s. Near-duplicates (same ``merge_m`` grid cell) are merged,
-    the best-ranked staying. The TTC reported (for the adaptive weights) is the true one,
-    distance over closing speed, of the chosen points.
+    speed (relative to the point's own velocity), but at least ``v_floor_m_s``:
+    ``(dist - r_safe) / max(closing, v_floor)``. A point straight ahead at 5 m and 3 m/s
+    scores 1.5 s; a pole 0.6 m beside the vehicle 0.2 s; a receding point 2 m behind 3 s.
+    Near-duplicates (same ``merge_m`` grid cell where seen) are merged, the newest staying.
+    The TTC reported (for the adaptive weights) is the true one, distance over closing
+    speed, of the chosen points.
     """
 
     def __init__(
@@ -219,43 +246,84 @@ class RiskMemory:
         merge_m: float = 0.15,
         v_floor_m_s: float = 0.5,
         keep_near_m: float = 0.0,
+        trackers: dict[str, PointTracker] | None = None,
+        moving_memory_s: float = 1.0,
     ) -> None:
         self.memory_s, self.max_points, self.r_safe_m = memory_s, max_points, r_safe_m
         self.merge_m, self.v_floor_m_s, self.keep_near_m = merge_m, v_floor_m_s, keep_near_m
+        self.trackers = trackers
+        self.moving_memory_s = min(moving_memory_s, memory_s)
         # One point per merge_m grid cell, the newest: bounded by space, not by frame count.
-        self._cells: dict[tuple[int, int, int], tuple[float, FloatArray]] = {}
-        # The cells as arrays (keys, times (n,), points (n, 3)), rebuilt after a change: the
-        # control step asks at 200 Hz, frames add at the camera's rate.
-        self._arrays: tuple[list[tuple[int, int, int]], FloatArray, FloatArray] | None = None
-        # The last memory_s of frames' points as they were seen, one (t_s, (n, 3)) a frame:
-        # the evidence behind a cell (how many frames saw something there).
+        # A cell: (t seen s, point (3,) NED m, its track (source, id) or None).
+        self._cells: dict[tuple[int, int, int], tuple[float, FloatArray, tuple[str, int] | None]] = {}
+        # The cells of each track, and each track's velocity (3,) m/s (kept after the tracker
+        # drops the track: its points go on moving until forgotten).
+        self._track_cells: dict[tuple[str, int], set[tuple[int, int, int]]] = {}
+        self._track_v: dict[tuple[str, int], FloatArray] = {}
+        # The cells as arrays (keys, times (n,), points (n, 3), velocities (n, 3)), rebuilt after
+        # a change: the control step asks at 200 Hz, frames add at the camera's rate.
+        self._arrays: tuple[list[tuple[int, int, int]], FloatArray, FloatArray, FloatArray] | None = None
+        # The last memory_s of frames' static points as they were seen, one (t_s, (n, 3)) a
+        # frame: the evidence behind a cell (how many frames saw something there).
         self._frames: deque[tuple[float, FloatArray]] = deque()
 
     def clear(self) -> None:
         self._cells.clear()
         self._frames.clear()
+        self._track_cells.clear()
+        self._track_v.clear()
         self._arrays = None
+        for tr in (self.trackers or {}).values():
+            tr.clear()
 
     def __len__(self) -> int:
         return len(self._cells)
 
-    def add(self, t_s: float, points: list[RiskPoint] | tuple[RiskPoint, ...]) -> None:
-        """Add a frame's points; a point replaces the older one of its grid cell."""
-        for p in points:
-            key = tuple(int(k) for k in np.floor(p.p_world_m / self.merge_m))
-            self._cells[key] = (t_s, p.p_world_m)  # type: ignore[index]
+    def add(
+        self,
+        t_s: float,
+        points: list[RiskPoint] | tuple[RiskPoint, ...],
+        source: str = "raw",
+        viewpoint_m: FloatArray | None = None,
+    ) -> None:
+        """Add a frame's points (seen at ``t_s``, s, by perception ``source`` from the vehicle at
+        ``viewpoint_m`` (3,) NED m); a point replaces the older one of its grid cell."""
         if points:
+            P = np.array([p.p_world_m for p in points], dtype=float).reshape(-1, 3)
+            tracker = None if self.trackers is None else self.trackers.get(source)
+            tracks: list[tuple[str, int] | None] = [None] * len(P)
+            moving = np.zeros(len(P), dtype=bool)
+            if tracker is not None:
+                moved_ev = np.array([p.moved for p in points], dtype=int)
+                edge = np.array([p.at_edge for p in points], dtype=bool)
+                ids = tracker.update(t_s, P, moved_ev, edge, viewpoint_m)
+                tracks = [(source, int(i)) for i in ids]
+                for tid in set(tracks):
+                    assert tid is not None
+                    self._track_v[tid] = tracker.velocity(tid[1])
+                moving = np.array([bool(self._track_v[k].any()) for k in tracks])  # type: ignore[index]
+            m = self.merge_m
+            for p, tk in zip(P, tracks, strict=True):
+                key = (math.floor(p[0] / m), math.floor(p[1] / m), math.floor(p[2] / m))
+                old = self._cells.get(key)
+                if old is not None and old[2] is not None and old[2] != tk:
+                    self._track_cells[old[2]].discard(key)
+                self._cells[key] = (t_s, p, tk)
+                if tk is not None:
+                    self._track_cells.setdefault(tk, set()).add(key)
             self._arrays = None
-            self._frames.append((t_s, np.array([p.p_world_m for p in points], dtype=float)))
+            if not moving.all():
+                self._frames.append((t_s, P[~moving]))
         # Both perception loops add, the completed one's frames older: prune by time, not order.
         newest = max((f[0] for f in self._frames), default=t_s)
         if self._frames and min(f[0] for f in self._frames) < newest - self.memory_s:
             self._frames = deque(f for f in self._frames if f[0] >= newest - self.memory_s)
 
     def frames_seeing(self, q_m: FloatArray, radius_m: float, t_s: float) -> int:
-        """How many frames of the last ``memory_s`` before ``t_s`` (s) put a point within
+        """How many frames of the last ``memory_s`` before ``t_s`` (s) put a static point within
         ``radius_m`` (m) of ``q_m`` (3,) NED m: one frame's point there may be a phantom (the
-        completed far field is off by metres at times), several frames' are a surface."""
+        completed far field is off by metres at times), several frames' are a surface; a
+        moving object passing by is not one."""
         r2 = radius_m * radius_m
         return sum(
             1
@@ -263,40 +331,64 @@ class RiskMemory:
             if t_s - self.memory_s <= t <= t_s and float(np.min(np.sum((pts - q_m) ** 2, axis=1))) < r2
         )
 
-    def _cell_arrays(self) -> tuple[list[tuple[int, int, int]], FloatArray, FloatArray]:
+    def _cell_arrays(self) -> tuple[list[tuple[int, int, int]], FloatArray, FloatArray, FloatArray]:
         if self._arrays is None:
             keys = list(self._cells)
             cells = [self._cells[k] for k in keys]
-            self._arrays = (keys, np.array([c[0] for c in cells]), np.array([c[1] for c in cells]).reshape(-1, 3))
+            zero = np.zeros(3)
+            self._arrays = (
+                keys,
+                np.array([c[0] for c in cells]),
+                np.array([c[1] for c in cells]).reshape(-1, 3),
+                np.array([zero if c[2] is None else self._track_v[c[2]] for c in cells]).reshape(-1, 3),
+            )
         return self._arrays
 
+    def _forget(self, keep: np.ndarray) -> None:
+        keys, T, P, V = self._cell_arrays()
+        for k, kept in zip(keys, keep, strict=True):
+            if not kept:
+                tk = self._cells.pop(k)[2]
+                if tk is not None:
+                    cells = self._track_cells[tk]
+                    cells.discard(k)
+                    if not cells:
+                        del self._track_cells[tk]
+                        del self._track_v[tk]
+        self._arrays = ([k for k, kept in zip(keys, keep, strict=True) if kept], T[keep], P[keep], V[keep])
+
     def positions(self) -> FloatArray:
-        """(n, 3) every remembered point, NED, m (not a copy: do not change it)."""
+        """(n, 3) every remembered point where it was seen, NED, m (not a copy: do not change it)."""
         return self._cell_arrays()[2]
 
-    def current(self, t_s: float, p_world_m: FloatArray, v_world_m_s: FloatArray) -> tuple[FloatArray, float]:
-        """Points (n, 3) to constrain now and their smallest current TTC (inf if none).
+    def current(
+        self, t_s: float, p_world_m: FloatArray, v_world_m_s: FloatArray
+    ) -> tuple[FloatArray, FloatArray, float]:
+        """Points (n, 3) NED m to constrain now (where they are at ``t_s``), their velocities
+        (n, 3) m/s (zero for static ones) and their smallest current TTC (inf if none).
 
-        A point older than ``memory_s`` is forgotten unless it is within ``keep_near_m`` of
-        the vehicle: beside the vehicle it is out of the camera's view and cannot be seen
+        A static point older than ``memory_s`` is forgotten unless it is within ``keep_near_m``
+        of the vehicle: beside the vehicle it is out of the camera's view and cannot be seen
         again, and forgetting it is what lets a vehicle hovering next to a pole drift into it.
+        A moving point is forgotten after ``moving_memory_s``.
         """
+        none = np.zeros((0, 3))
         if not self._cells:
-            return np.zeros((0, 3)), math.inf
-        keys, T, P = self._cell_arrays()
+            return none, none, math.inf
+        _keys, T, P, V = self._cell_arrays()
         age = t_s - T
+        moving = V.any(axis=1)
+        if moving.any():
+            P = P + V * age[:, None]
         d = P - p_world_m
         dist = np.sqrt((d * d).sum(axis=1))
-        keep = (age <= self.memory_s) | (dist <= self.keep_near_m)
+        keep = np.where(moving, age <= self.moving_memory_s, (age <= self.memory_s) | (dist <= self.keep_near_m))
         if not keep.all():
-            for k, kept in zip(keys, keep, strict=True):
-                if not kept:
-                    del self._cells[k]
-            P, d, dist = P[keep], d[keep], dist[keep]
-            self._arrays = ([k for k, kept in zip(keys, keep, strict=True) if kept], T[keep], P)
+            self._forget(keep)
+            P, V, d, dist = P[keep], V[keep], d[keep], dist[keep]
         if not len(P) or self.max_points == 0:
-            return np.zeros((0, 3)), math.inf
-        closing, ttc = closing_ttc(d, dist, v_world_m_s)
+            return none, none, math.inf
+        closing, ttc = closing_ttc(d, dist, v_world_m_s - V if V.any() else v_world_m_s)
         score = (dist - self.r_safe_m) / np.maximum(closing, self.v_floor_m_s)
         chosen = np.argsort(score, kind="stable")[: self.max_points]
-        return P[chosen], float(ttc[chosen].min())
+        return P[chosen], V[chosen], float(ttc[chosen].min())

@@ -39,7 +39,10 @@ DYNAMIC_WORLD_TYPES = ("dynamic_crossing", "dynamic_oncoming")
 WORLD_TYPES = (*STATIC_WORLD_TYPES, *DYNAMIC_WORLD_TYPES)
 FOREST_DENSITY = {"forest_sparse": 0.05, "forest_medium": 0.1, "forest_dense": 0.2}
 SPEEDS = (1.0, 3.0, 5.0, 7.0, 10.0)
-CONTROLLERS = ("rnav", "rnav_fixed_weights", "cbf_qp", "tracking")
+CONTROLLERS = ("rnav", "rnav_fixed_weights", "rnav_static", "cbf_qp", "tracking")
+#: The default grid's: ``rnav_static`` (velocities ignored) matters in the dynamic worlds only
+#: (``--only world_types=dynamic_crossing,dynamic_oncoming controllers=rnav,rnav_static,cbf_qp``).
+GRID_CONTROLLERS = ("rnav", "rnav_fixed_weights", "cbf_qp", "tracking")
 #: nominal: the ideal simulator; realistic: ``sim.realism: realistic`` (the estimate, the camera
 #: link, the plant's errors, wind: sitl.settings.REALISTIC, drawn per seed); the ablations, each
 #: realistic without one of rnav's compensations (:data:`ABLATIONS`); wind_mass, no_net as named.
@@ -97,7 +100,7 @@ class Grid:
 
     world_types: tuple[str, ...] = STATIC_WORLD_TYPES
     speeds: tuple[float, ...] = SPEEDS
-    controllers: tuple[str, ...] = CONTROLLERS
+    controllers: tuple[str, ...] = GRID_CONTROLLERS
     conditions: tuple[str, ...] = CONDITIONS
     seeds: tuple[int, ...] = (0, 1, 2)
     condition_worlds: tuple[str, ...] = ("forest_medium",)
@@ -241,6 +244,8 @@ def settings_for(spec: FlightSpec, base: Any) -> Any:
 
     if spec.controller == "rnav_fixed_weights":
         put("nmpc", "adaptive_weights", False)
+    elif spec.controller == "rnav_static":  # every risk point static: the method before #19
+        put("perception", "track_motion", False)
     elif spec.controller in ("cbf_qp", "tracking"):
         put("runtime", "controller", spec.controller)
     elif spec.controller != "rnav":
@@ -324,6 +329,7 @@ def fly_one(spec: FlightSpec, base_config: str = "sim") -> dict[str, Any]:
         "min_height_m": _num(s.min_height_m),
         "achieved_speed_m_s": _num(s.achieved_speed_m_s),
         "risk_point_precision": _num(s.risk_point_precision),
+        "moving_point_steps": s.moving_point_steps,
         "false_abort": bool(s.false_abort),
         "min_clearance_m": _num(s.min_clearance_m),
         "ground_impact_m_s": _num(s.ground_impact_m_s),
@@ -474,6 +480,8 @@ def cells(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 "timeout_rate": rate("timeout"),
                 "achieved_speed_median_m_s": median("achieved_speed_m_s"),
                 "risk_point_precision_median": median("risk_point_precision"),
+                # Flights that constrained a moving point at some step (in a static world: a false motion).
+                "moving_point_flights": sum(1 for r in rs if r.get("moving_point_steps", 0) > 0),
                 "crashes": sum(1 for r in rs if "crash" in r),
                 "clearance_median_m": float(np.median(clear)) if clear else None,
                 "clearance_min_m": float(np.min(clear)) if clear else None,
@@ -561,7 +569,7 @@ def _save(fig: Any, path: Path) -> Path:
 #: Each controller's marker and its small offset in speed, so that equal rates (common: 3 seeds
 #: give 0, 1/3, 2/3, 1) do not hide each other.
 _STYLE = {
-    c: (m, (i - (len(CONTROLLERS) - 1) / 2) * 0.15) for i, (c, m) in enumerate(zip(CONTROLLERS, "osD^", strict=False))
+    c: (m, (i - (len(CONTROLLERS) - 1) / 2) * 0.15) for i, (c, m) in enumerate(zip(CONTROLLERS, "osvD^", strict=True))
 }
 
 
