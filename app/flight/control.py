@@ -166,7 +166,9 @@ class ControlStep:
         self.hover_estimator = hover_estimator
         #: the external-acceleration estimate (None: the NMPC plans without one)
         self.disturbance = disturbance
-        self.disturbance_in_use = NO_DISTURBANCE
+        # A new flight plans without a disturbance: the controller (a benchmark worker reuses
+        # one NMPC build for its flights) must not keep the previous flight's estimate.
+        self.use_disturbance(NO_DISTURBANCE)
         #: how old a state estimate is on arrival, s (the NMPC predicts from its own time)
         self.estimate_delay_s = estimate_delay_s
         self.events, self.episodes = events, episodes

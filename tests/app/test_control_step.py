@@ -372,3 +372,28 @@ def test_the_disturbance_estimate_reaches_the_controller(step: Any) -> None:
         rep = ctl.run(t, s, _status(t), _ctx(perception_t_s=t))
     assert rep is not None and rep.disturbance.force_m_s2[0] > 0.1
     assert scripted.disturbance is rep.disturbance
+
+
+def test_a_new_flight_does_not_inherit_the_previous_flights_disturbance(
+    sim_settings: Settings, nmpc_rates: Any
+) -> None:
+    """One NMPC build serves many flights (a benchmark worker's): a new flight's control step
+    plans without the disturbance the previous flight estimated (it did: the same flight
+    flown twice in one process came out different, 0.67 then 0.71 m clearance)."""
+    from app.core.control.disturbance import Disturbance
+
+    s = sim_settings
+    quad, cfg = s.controller_quad(), s.nmpc_config()
+    nmpc_rates.set_disturbance(Disturbance(np.array([0.3, -0.2, 0.5]), 0.1))
+    ctl = build_control_step(
+        s,
+        straight_north(20.0),
+        quad,
+        nmpc_rates,
+        RiskMemory(s.perception.point_memory_s, cfg.max_points, cfg.r_safe_m),
+        BrakeController(quad, 0.5, min_altitude_m=s.nmpc.min_altitude_m),
+        lambda t, kind, detail, **kw: None,
+        lambda kind, active, detail: None,
+    )
+    assert not nmpc_rates.disturbance.as_vector().any()
+    assert not ctl.disturbance_in_use.as_vector().any()
