@@ -298,19 +298,19 @@ class RiskMemory:
                 edge = np.array([p.at_edge for p in points], dtype=bool)
                 ids = tracker.update(t_s, P, moved_ev, edge, viewpoint_m)
                 tracks = [(source, int(i)) for i in ids]
-                for tid in set(tracks):
-                    assert tid is not None
-                    self._track_v[tid] = tracker.velocity(tid[1])
-                moving = np.array([bool(self._track_v[k].any()) for k in tracks])  # type: ignore[index]
+                seen = {tid: tracker.velocity(tid[1]) for tid in set(tracks) if tid is not None}
+                moving = np.array([bool(seen[k].any()) for k in tracks if k is not None])
             m = self.merge_m
             for p, tk in zip(P, tracks, strict=True):
                 key = (math.floor(p[0] / m), math.floor(p[1] / m), math.floor(p[2] / m))
                 old = self._cells.get(key)
                 if old is not None and old[2] is not None and old[2] != tk:
-                    self._track_cells[old[2]].discard(key)
+                    self._drop_cell(old[2], key)
                 self._cells[key] = (t_s, p, tk)
                 if tk is not None:
                     self._track_cells.setdefault(tk, set()).add(key)
+            if tracker is not None:  # after the cells: a track emptied above may be this frame's
+                self._track_v.update(seen)
             self._arrays = None
             if not moving.all():
                 self._frames.append((t_s, P[~moving]))
@@ -344,17 +344,21 @@ class RiskMemory:
             )
         return self._arrays
 
+    def _drop_cell(self, track: tuple[str, int], key: tuple[int, int, int]) -> None:
+        """``key`` no longer holds a point of ``track``; a track without cells is forgotten."""
+        cells = self._track_cells[track]
+        cells.discard(key)
+        if not cells:
+            del self._track_cells[track]
+            del self._track_v[track]
+
     def _forget(self, keep: np.ndarray) -> None:
         keys, T, P, V = self._cell_arrays()
         for k, kept in zip(keys, keep, strict=True):
             if not kept:
                 tk = self._cells.pop(k)[2]
                 if tk is not None:
-                    cells = self._track_cells[tk]
-                    cells.discard(k)
-                    if not cells:
-                        del self._track_cells[tk]
-                        del self._track_v[tk]
+                    self._drop_cell(tk, k)
         self._arrays = ([k for k, kept in zip(keys, keep, strict=True) if kept], T[keep], P[keep], V[keep])
 
     def positions(self) -> FloatArray:
