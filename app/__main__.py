@@ -400,17 +400,25 @@ def cmd_bench(args: argparse.Namespace) -> int:
         out = args.out if args.out != "out/bench/flights" else "out/bench/golden"
         return run_g(Path(out), Path(args.check) if args.check else None, only=1 if args.quick else None)
     if args.what == "faults":
+        from app.verify.bench.faults import WORLDS
         from app.verify.bench.faults import run as run_faults
 
+        # --only NAME,NAME picks faults, --only worlds=A,B the worlds.
+        picks = [item for item in args.only if not item.startswith("worlds=")]
+        worlds = [w for item in args.only if item.startswith("worlds=") for w in item[len("worlds=") :].split(",")]
+        for w in worlds:
+            if w not in WORLDS:
+                raise SystemExit(f"rnav bench faults: --only worlds={w}: unknown world; one of {', '.join(WORLDS)}")
         run_faults(
             args.json,
             quick=args.quick,
             seeds=args.seeds,
             out_dir=args.out if args.out != "out/bench/flights" else "out/bench/faults",
-            only=[x for item in args.only for x in item.split(",")] or None,
+            only=[x for item in picks for x in item.split(",")] or None,
             workers=args.workers,
             engine=args.engine,
             address=args.address,
+            worlds=worlds or None,
         )
         return 0
     raise SystemExit(f"rnav bench: unknown benchmark {args.what!r}")
@@ -594,7 +602,8 @@ def _add_bench_parser(sub: Any) -> None:
         default=[],
         metavar="FIELD=A,B",
         help="flights: restrict the grid, e.g. --only speeds=5,7 --only controllers=rnav (world_types, "
-        "speeds, controllers, conditions); faults: --only camera_stop,sigkill; viz: lockstep or realtime",
+        "speeds, controllers, conditions); faults: --only camera_stop,sigkill --only worlds=dynamic_crossing; "
+        "viz: lockstep or realtime",
     )
     b.set_defaults(func=cmd_bench)
 

@@ -9,6 +9,7 @@ never fighting the pilot, landed and disarmed after a land).
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -242,3 +243,33 @@ def test_the_baselines_obey_the_supervisor(controller: str) -> None:
     assert brakes[0].t_s - t_inj <= fault.max_reaction_s
     assert _speed_at(res, brakes[0].t_s + 1.5) < 0.5
     assert any(e.kind == EventKind.FAULT and e.fault == "land" for e in ev)
+
+
+def test_the_fault_bench_flies_the_control_path_faults_in_the_moving_worlds(tmp_path) -> None:
+    """The reference set holds the moving-obstacle worlds: every control-path fault and the
+    reference flown there too (the mission and process faults in the forest only), each row
+    naming its world, resumed per (fault, seed, world); a camera stall while people cross the
+    path is braked through without a collision."""
+    from app.verify.bench.faults import WORLD, WORLDS, _fly_all, _jobs
+
+    jobs, _ = _jobs(False, 1, None, True)
+    assert {w for _n, _s, w in jobs} == set(WORLDS) and "dynamic_crossing" in WORLDS
+    for w in WORLDS:
+        assert {n for n, _s, ww in jobs if ww == w} >= {"none", *LOCKSTEP}
+    assert {w for n, _s, w in jobs if n in ("goal_in_obstacle", "sigkill", "sigterm")} == {WORLD}
+    with pytest.raises(ValueError, match="unknown world 'forest'"):
+        _jobs(False, 1, None, True, ["forest"])
+
+    log = tmp_path / "faults.jsonl"
+    log.write_text(json.dumps({"fault": "none", "seed": 0, "world": "dynamic_crossing", "collided": False}) + "\n")
+    rows = _fly_all([("none", 0, "dynamic_crossing"), ("camera_stall", 0, "dynamic_crossing")], log)
+    assert rows[("none", "dynamic_crossing")][0] == {
+        "fault": "none",
+        "seed": 0,
+        "world": "dynamic_crossing",
+        "collided": False,
+    }
+    (r,) = rows[("camera_stall", "dynamic_crossing")]
+    assert r["world"] == "dynamic_crossing" and not r["crashed"]
+    assert not r["collided"] and r["safe_response"] and r["outcome_as_defined"], r
+    assert len(log.read_text().splitlines()) == 2

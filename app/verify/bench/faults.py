@@ -1,7 +1,9 @@
 """``rnav bench faults``: every fault of :mod:`app.verify.faults` over several seeds, and bad inputs.
 
 Each fault is injected 2 s into a flight through a medium-density forest at 3 m/s (the
-benchmark's ``forest_medium`` worlds), flown in lock-step (in real time for a fault marked
+benchmark's ``forest_medium`` worlds) and, for the faults of the control path and the
+reference, through the benchmark's moving-obstacle worlds (:data:`WORLDS`: people crossing,
+a sphere flying at the vehicle; ``--only worlds=...`` picks some), flown in lock-step (in real time for a fault marked
 ``realtime``; none is now). Per fault: flights, collisions, crashes (rnav raised), whether
 the defined safe response happened and how fast (injection to the first marker of it), and
 whether the mission ended as defined (recovered, or stopped safely). ``none`` is the same
@@ -35,6 +37,11 @@ from app.verify.bench.common import machine, table, write_json
 
 SPEED_M_S = 3.0
 WORLD = "forest_medium"
+#: The worlds of the control-path faults and of the reference (``none``): the forest, and the
+#: moving obstacles (a fault while something walks into the path). The mission and process
+#: faults fly the forest only (a goal in a trunk needs a trunk; ``rnav mock-px4`` does not
+#: move obstacles).
+WORLDS = (WORLD, "dynamic_crossing", "dynamic_oncoming")
 
 
 #: Missions that become unsafe, flown in the same worlds, with their defined response.
@@ -61,13 +68,15 @@ class Scenario(NamedTuple):
     fault: Any
 
 
-def fault_scenario(name: str, seed: int) -> Scenario:
+def fault_scenario(name: str, seed: int, world: str = WORLD) -> Scenario:
     """The :class:`Scenario` of one flight with fault ``name`` (a control-path fault, a mission
-    fault, or ``none``) in the bench's world and seed."""
+    fault, or ``none``) in the bench's world type ``world`` (one of :data:`WORLDS`) and seed."""
     from app.verify.bench.flights import FlightSpec, flight_inputs, mission_for
     from app.verify.faults import FAULTS
 
-    spec = FlightSpec(WORLD, SPEED_M_S, "rnav", "nominal", seed)
+    if world not in WORLDS or (world != WORLD and name in MISSION_FAULTS):
+        raise ValueError(f"fault {name!r} is not flown in world {world!r} (the worlds: {', '.join(WORLDS)})")
+    spec = FlightSpec(world, SPEED_M_S, "rnav", "nominal", seed)
     settings, mission, world, goal = flight_inputs(spec)
     if name in MISSION_FAULTS:  # unreachable without contact: within 0.3 m of a trunk's axis
         mission = mission_for(spec, goal_in_a_trunk(world, goal)).model_copy(update={"goal_radius_m": 0.3})
@@ -92,17 +101,25 @@ def fly_scenario(scenario: Scenario, seed: int) -> Any:
     )
 
 
-def fly_with_fault(name: str, seed: int) -> dict[str, Any]:
-    """One flight with fault ``name`` (a control-path fault, a mission fault, or ``none``)."""
+def fly_with_fault(name: str, seed: int, world: str = WORLD) -> dict[str, Any]:
+    """One flight with fault ``name`` (a control-path fault, a mission fault, or ``none``) in
+    world type ``world``."""
     from app.verify.faults import reaction_s
 
-    scenario = fault_scenario(name, seed)
+    scenario = fault_scenario(name, seed, world)
     fault = scenario.fault
     t0 = time.perf_counter()
     try:
         res = fly_scenario(scenario, seed)
     except Exception as e:  # rnav itself failed: the worst outcome, counted
-        return {"fault": name, "seed": seed, "crashed": True, "error": f"{type(e).__name__}: {e}", "collided": False}
+        return {
+            "fault": name,
+            "world": world,
+            "seed": seed,
+            "crashed": True,
+            "error": f"{type(e).__name__}: {e}",
+            "collided": False,
+        }
     s = res.summary
     react = reaction_s(fault, res.recorder.events, res.sim.autopilot.events) if fault is not None else math.nan
     state = s.mission_state
@@ -113,6 +130,7 @@ def fly_with_fault(name: str, seed: int) -> dict[str, Any]:
         as_defined = state == "aborted" and responded and not res.sim.autopilot.armed
     return {
         "fault": name,
+        "world": world,
         "seed": seed,
         "crashed": False,
         "collided": bool(s.collided),
@@ -213,7 +231,13 @@ def fly_process_fault(name: str, seed: int) -> dict[str, Any]:
             ended = _signal_in_offboard(proc, truth_path, sig)
             if ended is None:
                 err = (tmp / "fly.err").read_text()[-300:]
-                return {"fault": name, "seed": seed, "crashed": True, "error": f"rnav fly ended before offboard: {err}"}
+                return {
+                    "fault": name,
+                    "world": WORLD,
+                    "seed": seed,
+                    "crashed": True,
+                    "error": f"rnav fly ended before offboard: {err}",
+                }
             rc, t_sig_unix = ended
             time.sleep(7.0)  # the autopilot's failsafe (COM_OF_LOSS_T), its hold and landing
             truth = read_truth(truth_path)
@@ -232,6 +256,7 @@ def fly_process_fault(name: str, seed: int) -> dict[str, Any]:
     expected = ["return", "land"] if sig == "sigkill" else ["land"]
     return {
         "fault": name,
+        "world": WORLD,
         "seed": seed,
         "crashed": sig == "sigterm" and rc != 0 and rc != 3,
         "collided": bool(truth.get("collided")),
@@ -339,18 +364,34 @@ QUICK = (
 )
 
 
+Job = tuple[str, int, str]  # (fault, seed, world type)
+
+
 def _jobs(
-    quick: bool, seeds: int | Sequence[int] | None, only: list[str] | None, processes: bool
-) -> tuple[list[tuple[str, int]], list[int]]:
-    """The (fault, seed) flights to fly, the in-process ones first; and the seeds."""
+    quick: bool,
+    seeds: int | Sequence[int] | None,
+    only: list[str] | None,
+    processes: bool,
+    worlds: Sequence[str] | None = None,
+) -> tuple[list[Job], list[int]]:
+    """The (fault, seed, world) flights to fly, the in-process ones first; and the seeds.
+    ``worlds``: the world types (default :data:`WORLDS`; ``quick``: the forest only); the
+    mission and process faults fly in the forest only, when it is among them."""
     from app.verify.faults import FAULTS
 
     names = list(QUICK) if quick else ["none", *FAULTS, *MISSION_FAULTS]
     if only:
         names = [n for n in names if n in only]
     seed_list = list(range(seeds or (1 if quick else 3))) if seeds is None or isinstance(seeds, int) else list(seeds)
+    world_list = list(worlds) if worlds else ([WORLD] if quick else list(WORLDS))
+    bad = [w for w in world_list if w not in WORLDS]
+    if bad:
+        raise ValueError(f"rnav bench faults: unknown world {bad[0]!r}; the worlds: {', '.join(WORLDS)}")
     procs = [n for n in PROCESS_FAULTS if (n in only if only else not quick and processes)]
-    return [(n, s) for n in [*names, *procs] for s in seed_list], seed_list
+    jobs = [(n, s, w) for w in world_list for n in names for s in seed_list if w == WORLD or n not in MISSION_FAULTS]
+    if WORLD in world_list:
+        jobs += [(n, s, WORLD) for n in procs for s in seed_list]
+    return jobs, seed_list
 
 
 def _lockstep(name: str) -> bool:
@@ -361,32 +402,33 @@ def _lockstep(name: str) -> bool:
 
 
 def _fly_all(
-    jobs: list[tuple[str, int]],
+    jobs: list[Job],
     log_path: Path,
     workers: int = 1,
     engine: str = "local",
     address: str | None = None,
-) -> dict[str, list[dict[str, Any]]]:
-    """Fly ``jobs``, appending each result to ``log_path``; resumable: flights already in the
-    log (same fault, seed) are not flown again. The lock-step flights go on ``engine``'s
-    workers (:mod:`app.verify.bench.engine`: ``workers`` local processes, one core each, or
-    Ray); the real-time ones and the process faults after them, alone, here."""
+) -> dict[tuple[str, str], list[dict[str, Any]]]:
+    """Fly ``jobs``, appending each result to ``log_path``; the rows per (fault, world).
+    Resumable: flights already in the log (same fault, seed, world) are not flown again. The
+    lock-step flights go on ``engine``'s workers (:mod:`app.verify.bench.engine`: ``workers``
+    local processes, one core each, or Ray); the real-time ones and the process faults after
+    them, alone, here."""
     from tqdm import tqdm
 
     from app.verify.bench.engine import map_unordered
 
-    done: dict[tuple[str, int], dict[str, Any]] = {}
+    done: dict[Job, dict[str, Any]] = {}
     if log_path.exists():
         for line in log_path.read_text().splitlines():
             with contextlib.suppress(json.JSONDecodeError, KeyError):
                 r = json.loads(line)
-                done[(r["fault"], int(r["seed"]))] = r
+                done[(r["fault"], int(r["seed"]), r.get("world", WORLD))] = r
     todo = [j for j in jobs if j not in done]
     pooled = [j for j in todo if _lockstep(j[0])] if workers > 1 or engine != "local" else []
     alone = [j for j in todo if j not in pooled]
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), unit="flight", dynamic_ncols=True)
 
-    def keep(f: Any, job: tuple[str, int], r: dict[str, Any]) -> None:
+    def keep(f: Any, job: Job, r: dict[str, Any]) -> None:
         f.write(json.dumps(r, default=str) + "\n")
         f.flush()
         done[job] = r
@@ -395,19 +437,19 @@ def _fly_all(
     with log_path.open("a") as f:
         for i, r in map_unordered(fly_with_fault, pooled, workers, engine, address):
             keep(f, pooled[i], r)
-        for name, seed in alone:
-            keep(
-                f, (name, seed), fly_process_fault(name, seed) if name in PROCESS_FAULTS else fly_with_fault(name, seed)
-            )
+        for name, seed, world in alone:
+            r = fly_process_fault(name, seed) if name in PROCESS_FAULTS else fly_with_fault(name, seed, world)
+            keep(f, (name, seed, world), r)
     bar.close()
-    rows: dict[str, list[dict[str, Any]]] = {}
+    rows: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for job in jobs:
-        rows.setdefault(job[0], []).append(done[job])
+        rows.setdefault((job[0], job[2]), []).append(done[job])
     return rows
 
 
-def _table(faults: dict[str, dict[str, Any]]) -> str:
-    """One line per fault: its defined response, collisions, crashes, responses, reaction times."""
+def _table(faults: dict[str, dict[str, Any]], world: str = WORLD) -> str:
+    """One line per fault (of world type ``world``): its defined response, collisions, crashes,
+    responses, reaction times."""
     from app.verify.faults import FAULTS
 
     def response(name: str) -> str:
@@ -441,7 +483,7 @@ def _table(faults: dict[str, dict[str, Any]]) -> str:
         for name, d in faults.items()
     ]
     head = ["fault", "defined response", "flights", "collisions", "caused", "crashes", "responded", "as defined"]
-    return table(rows, [*head, "react med ms", "react max ms"])
+    return f"{world}:\n" + table(rows, [*head, "react med ms", "react max ms"])
 
 
 def run(
@@ -454,22 +496,28 @@ def run(
     workers: int | None = None,
     engine: str = "local",
     address: str | None = None,
+    worlds: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """Fly every fault (``quick``: :data:`QUICK`) on ``seeds``, and the bad-input campaign; prints
-    the table, writes ``table.txt``, ``faults.jsonl`` (one line per flight) and the JSON;
-    ``workers``: processes for the lock-step flights (default: the cores), on ``engine``
-    (``local`` or ``ray``, joining ``address`` if given)."""
+    """Fly every fault (``quick``: :data:`QUICK`) on ``seeds`` in ``worlds`` (default
+    :data:`WORLDS`; quick: the forest), and the bad-input campaign; prints the tables (one per
+    world), writes ``table.txt``, ``faults.jsonl`` (one line per flight) and the JSON (the
+    forest's faults under ``faults``, every world's under ``worlds``); ``workers``: processes
+    for the lock-step flights (default: the cores), on ``engine`` (``local`` or ``ray``,
+    joining ``address`` if given)."""
     from app.verify.bench.engine import check_engine
 
     check_engine(engine, address)
-    jobs, seed_list = _jobs(quick, seeds, only, processes)
+    jobs, seed_list = _jobs(quick, seeds, only, processes, worlds)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = _fly_all(jobs, out / "faults.jsonl", workers or len(os.sched_getaffinity(0)), engine, address)
-    reference = {int(r["seed"]): r for r in rows.get("none", [])}
-    faults = {name: _summarise(rs, reference) for name, rs in rows.items()}
+    per_world: dict[str, dict[str, Any]] = {}
+    for (name, world), rs in rows.items():
+        reference = {int(r["seed"]): r for r in rows.get(("none", world), [])}
+        per_world.setdefault(world, {})[name] = _summarise(rs, reference)
+    faults = per_world.get(WORLD, {})
     bad = bad_inputs(0, 40 if quick else 150, 200 if quick else 600)
-    text = _table(faults)
+    text = "\n\n".join(_table(fs, world) for world, fs in per_world.items())
     print(text)
     print(
         f"bad inputs: {bad['tried']} tried, {bad['rejected']} rejected or ignored, {bad['crashed']} crashed, "
@@ -482,9 +530,10 @@ def run(
         "speed_m_s": SPEED_M_S,
         "seeds": len(seed_list),
         "faults": faults,
+        "worlds": per_world,
         "bad_inputs": {k: bad[k] for k in ("tried", "rejected", "crashed")}
         | {k: bad[k] for k in ("accepted_invalid", "documents", "mavlink", "categories", "findings")},
-        "flights": rows,
+        "flights": [r for rs in rows.values() for r in rs],
         "pid": os.getpid(),
     }
     write_json(json_path if json_path is not None else out / "faults.json", data)
