@@ -225,6 +225,15 @@ class PerceptionSettings(StrictModel):
         1.0, gt=0, description="a moving risk point is forgotten after this, s (a static one after point_memory_s)"
     )
     moving_min_speed_m_s: float = Field(0.5, ge=0, description="an object tracked slower than this is static, m/s")
+    watch_points: int = Field(
+        30,
+        ge=0,
+        le=200,
+        description="with track_motion: up to this many points a frame beside the size filter (its height "
+        "band, within watch_range_m) are tracked too, and constrained while their object moves (a person "
+        "walking towards the path is seen before it enters it); 0 = only the size filter's points",
+    )
+    watch_range_m: float = Field(8.0, gt=0, description="points beside the size filter are watched up to this depth, m")
     ground_ignore_m: float | None = Field(
         0.3,
         ge=0,
@@ -696,7 +705,7 @@ class Settings(StrictModel):
                 EvidenceConfig() if loop == "raw" else EvidenceConfig(lag_s=0.4, tol_m=0.2, tol_rel=0.1, keep_s=0.8)
             )
         return PerceptionConfig(
-            selector=derive(SelectorConfig, p, self.vehicle),
+            selector=derive(SelectorConfig, p, self.vehicle, watch_points=p.watch_points if p.track_motion else 0),
             completion=derive(CompletionConfig, p.completion),
             raw_depth_max_m=p.raw_depth_max_m,
             motion_evidence=evidence,

@@ -122,6 +122,10 @@ class RiskPoint:
         what was seen there, -1 unknown (:class:`app.core.perception.tracks.FreeSpaceEvidence`).
     at_edge : within a pooling cell of the size filter's or the image's left or right border
         (its object may be partly cut off there).
+    sensed : its depth was measured by the sensor within its trusted range (False: the
+        completion's extrapolation of the network's relative depth).
+    watch : outside the size filter, selected only to be tracked (a moving object walking
+        towards the path is seen before it enters it); never constrained unless it moves.
     """
 
     p_world_m: FloatArray
@@ -130,6 +134,8 @@ class RiskPoint:
     depth_m: float
     moved: int = -1
     at_edge: bool = False
+    sensed: bool = True
+    watch: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -147,6 +153,7 @@ class PerceptionResult:
     corrupt_fraction : fraction with corrupt sensed depth (NaN, inf, negative, saturated),
         0..1 (a frame that is mostly corrupt is blind, not perception: see the runtime).
     viewpoint_m : (3,) the vehicle's position at the frame, NED m (None: not known).
+    watch : points outside the size filter, for the object tracker only (:attr:`RiskPoint.watch`).
     """
 
     t_s: float
@@ -157,6 +164,7 @@ class PerceptionResult:
     valid_fraction: float = 1.0
     corrupt_fraction: float = 0.0
     viewpoint_m: FloatArray | None = None
+    watch: tuple[RiskPoint, ...] = ()
 
     def points_world(self) -> FloatArray:
         """(n, 3) array of the points' world positions."""

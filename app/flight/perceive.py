@@ -99,7 +99,7 @@ class PerceptionLoops:
     ) -> None:
         """A processed frame: its points into the memory and the record (and the view, with
         the frame's images when ``dbg`` holds them), its timing, its freshness."""
-        self.memory.add(frame.t_s, res.points, source, res.viewpoint_m)
+        self.memory.add(frame.t_s, res.points, source, res.viewpoint_m, res.watch)
         self.rec.perception_ms.append(float(res.diagnostics.get("perception_ms", math.nan)))
         pts = res.points_world()
         if res.points:

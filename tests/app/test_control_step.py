@@ -301,6 +301,26 @@ def test_one_frames_phantom_at_the_goal_does_not_block_it() -> None:
     assert v is not None and v.kind == "goal_blocked"
 
 
+def test_the_completions_far_field_at_the_goal_does_not_block_it() -> None:
+    """Points that only the completion put there (no sensed depth at their pixels) are no
+    evidence of a surface, however many frames repeat them: in a world empty but for one
+    moving sphere, the far field put surfaces 5 m ahead frame after frame and three dev flights
+    ended "goal blocked" 2-4 m short of a free goal. The sensor's own points are."""
+    lim = MissionLimits(goal_blocked_s=0.5, no_progress_s=15.0, time_limit_s=60.0, r_safe_m=0.5, goal_radius_m=1.0)
+    goal = np.array([14.0, 0.0, -1.5])
+    here = np.array([9.0, 0.0, -1.5])
+    for sensed, blocked in ((False, False), (True, True)):
+        mem = RiskMemory(memory_s=3.0, max_points=20, r_safe_m=0.5)
+        g = GoalProgress(goal, best_t_s=0.0)
+        point = RiskPoint(np.array([14.2, 0.1, -1.4]), 1.2, (160, 120), 5.0, sensed=sensed)
+        for t in np.arange(0.0, 2.0, 0.005):
+            if round(t / 0.005) % 7 == 0:  # a frame every 35 ms
+                mem.add(float(t), [point])
+            g.update(float(t), here, mem.positions(), True, lim, mem.frames_seeing)
+        v = mission_verdict(2.0, 0.0, g, lim)
+        assert (v is not None and v.kind == "goal_blocked") == blocked
+
+
 def test_the_step_that_starts_a_brake_already_solves_towards_the_stop_point(step: Any) -> None:
     """The braking-step order: the supervisor's brake decision comes before the reference, so
     the first braking step's reference is the stop point at rest, not the trajectory's node."""

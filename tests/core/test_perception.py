@@ -202,9 +202,24 @@ def test_size_filter_keeps_only_the_footprint() -> None:
     depth = np.full((240, 320), 4.0, dtype=np.float32)
     pts, _ = sel.select(depth, np.array([0.0, 0.0, 2.0]), np.eye(3), np.zeros(3))
     half = 0.2 * 307.0 / 4.0  # Qx fx / (2 D) = 15.35 px
-    assert pts
-    for p in pts:
+    risk = [p for p in pts if not p.watch]
+    assert risk
+    for p in risk:
         assert abs(p.pixel_uv[0] - 159.5) <= half and abs(p.pixel_uv[1] - 119.5) <= half
+    # Around it, watched for the tracker: one point per pooling column (19 of 17 px) outside
+    # the footprint, in the slab the vehicle flies through (its height and 0.5 m more each way).
+    watch = [p for p in pts if p.watch]
+    cols = [p.pixel_uv[0] // 17 for p in watch]
+    assert len(cols) == len(set(cols)) == 19
+    slab = (0.2 + 0.5) * 307.0 / 4.0
+    for p in watch:
+        du, dv = abs(p.pixel_uv[0] - 159.5), abs(p.pixel_uv[1] - 119.5)
+        assert (du > half or dv > half) and dv <= slab
+    # Without watching (track_motion off), only the footprint.
+    sel0 = RiskSelector(INTR, extr, dataclasses.replace(sel.cfg, watch_points=0))
+    assert [p.pixel_uv for p in sel0.select(depth, np.array([0.0, 0.0, 2.0]), np.eye(3), np.zeros(3))[0]] == [
+        p.pixel_uv for p in risk
+    ]
 
 
 def test_velocity_centred_footprint_follows_the_velocity() -> None:
@@ -265,6 +280,13 @@ def test_selected_points_lie_on_the_pole(sim_settings) -> None:
         r = math.hypot(p.p_world_m[0] - 5.0, p.p_world_m[1] - 0.1)
         assert r == pytest.approx(0.25, abs=0.02)
     assert res.min_ttc_s == pytest.approx((5.0 - 0.25) / 3.0, rel=0.05)
+    assert all(p.sensed for p in res.points)  # measured within raw_depth_max_m
+    # The sensor trusted to 3 m only: the pole at 4.75 m comes from the completion (a perfect
+    # network here), so its points are not sensed ones.
+    perc3 = Perception(INTR, extr, dataclasses.replace(perc.cfg, raw_depth_max_m=3.0))
+    rel = np.where(np.isfinite(view.depth_m), 1.0 / view.depth_m, 0.0).astype(np.float32)
+    res3, _ = perc3.process(frame, state, rel)
+    assert res3.source == "completed" and res3.points and not any(p.sensed for p in res3.points)
 
 
 def test_risk_memory_keeps_the_pole_beside_the_vehicle() -> None:

@@ -83,6 +83,27 @@ def test_tracks_stay_apart_and_edge_frames_are_not_fitted() -> None:
     assert not tr.velocity(ib).any()
 
 
+def test_a_moving_object_at_the_border_keeps_its_velocity_for_hold_s() -> None:
+    """Walking out of the view (or the vehicle turning away from it), a moving object's frames
+    at the border are not fitted, and its velocity is held for ``hold_s``: dropped to zero there,
+    a person walking into the vehicle's side was constrained where it was last fitted (dev seed
+    14, crossing at 5 m/s)."""
+    tr = PointTracker()
+    v = np.array([0.0, -1.2, 0.0])
+    for k in range(75):
+        t = k / 60
+        pts = _frame_points(np.array([4.0, 1.0, -1.5]) + v * t)
+        ids = tr.update(t, pts, np.ones(len(pts), dtype=int), np.full(len(pts), k >= 30))
+        if k == 29:
+            np.testing.assert_allclose(tr.velocity(int(ids[0])), v, atol=0.05)
+        if k >= 30:  # at the border from 0.5 s: held for hold_s, then refitted (no frames: static)
+            held = tr.velocity(int(ids[0]))
+            assert bool(held.any()) == (t - 29 / 60 <= tr.cfg.hold_s + 1e-9), (k, held)
+            if held.any():
+                np.testing.assert_allclose(held, v, atol=0.05)
+    assert not tr.velocity(int(ids[0])).any()
+
+
 def test_a_wide_or_implausibly_fast_object_is_static() -> None:
     """A 3 m wide object (a wall the size filter's window slides along) or one at 20 m/s (an
     association error) is static, with free-space evidence or not."""
@@ -156,6 +177,46 @@ def test_a_static_object_keeps_its_points_and_the_memory_without_trackers_is_sta
     static = RiskMemory(memory_s=3.0, max_points=20, r_safe_m=0.5)
     _feed(static, 0.5, np.array([0.0, -1.2, 0.0]), np.array([5.0, 1.0, -1.5]))
     assert not static.current(0.5, np.zeros(3), np.zeros(3))[1].any()
+
+
+def test_watched_points_are_kept_only_while_their_object_moves() -> None:
+    """Points beside the size filter (``watch``) go to the tracker with the frame's others; a
+    person walking towards the path from the side is constrained (with its velocity) before it
+    enters the filter, a trunk standing beside the path is not constrained at all."""
+    for v, moved, kept in ((np.array([0.0, -1.2, 0.0]), 1, True), (np.zeros(3), 0, False)):
+        mem = _moving_memory()
+        c0 = np.array([5.0, 2.5, -1.5])
+        for k in range(31):
+            t = k / 60
+            side = [RiskPoint(p, 2.0, (300, 120), 5.0, moved=moved, watch=True) for p in _frame_points(c0 + v * t)]
+            mem.add(t, [], "raw", None, side)
+        pts, vel, _ = mem.current(0.5, np.zeros(3), np.zeros(3))
+        assert bool(len(pts)) == kept
+        if kept:
+            np.testing.assert_allclose(vel, np.tile(v, (len(vel), 1)), atol=0.1)
+            assert mem.frames_seeing(c0 + v * 0.5, 0.6, 0.5) == 0  # a moving object is no surface
+    # Without trackers (rnav_static) nothing beside the filter is kept.
+    static = RiskMemory(memory_s=3.0, max_points=20, r_safe_m=0.5)
+    static.add(0.0, [], "raw", None, [RiskPoint(np.array([5.0, 2.5, -1.5]), 2.0, (300, 120), 5.0, watch=True)])
+    assert len(static) == 0
+
+
+def test_an_object_that_moved_and_stopped_beside_the_vehicle_is_not_kept_for_ever() -> None:
+    """Points near the vehicle are kept past their age (a pole beside it is out of view), but not
+    those of an object that has moved: a person who walked up and stopped 0.6 m away is
+    forgotten moving_memory_s after it was last seen; a pole there is kept."""
+    here = np.array([5.0, 0.4, -1.5])
+    walker = _moving_memory(moving_memory_s=1.0, keep_near_m=1.5)
+    v = np.array([0.0, -1.2, 0.0])
+    _feed(walker, 0.5, v, np.array([5.0, 1.6, -1.5]))
+    c = np.array([5.0, 1.0, -1.5])
+    for k in range(1, 31):  # then it stands there, seen for 0.5 s more
+        walker.add(0.5 + k / 60, [RiskPoint(p, 1.0, (160, 120), 3.0, moved=0) for p in _frame_points(c)], "raw")
+    assert len(walker.current(1.0, here, np.zeros(3))[0])
+    assert len(walker.current(2.1, here, np.zeros(3))[0]) == 0
+    pole = _moving_memory(moving_memory_s=1.0, keep_near_m=1.5)
+    _feed(pole, 0.5, np.zeros(3), c, moved=0)
+    assert len(pole.current(10.0, here, np.zeros(3))[0])
 
 
 def test_ttc_ranks_by_the_relative_velocity() -> None:

@@ -69,6 +69,7 @@ class TrackerConfig:
     max_speed_m_s: float = 8.0
     max_extent_m: float = 1.2
     timeout_s: float = 0.4
+    hold_s: float = 0.5
     min_moved: int = 3
     moved_fraction: float = 0.25
     radial: bool = True
@@ -87,6 +88,7 @@ class Track:
     moving: bool = False
     seen_t: float = -math.inf  # the last frame associated, s
     last_c: FloatArray | None = None  # the last centroid associated (fitted or not), NED m
+    fitted_t: float = -math.inf  # the last frame whose centroid was fitted, s
     viewpoint_m: FloatArray | None = None  # where the vehicle saw it from last, NED m
 
     @property
@@ -191,13 +193,19 @@ class PointTracker:
             tr.last_c = cents[c]
             if viewpoint_m is not None:
                 tr.viewpoint_m = np.asarray(viewpoint_m, dtype=float)
-            if at_edge is None or not at_edge[mine].any():
+            fitted = at_edge is None or not at_edge[mine].any()
+            if fitted:
                 tr.history.append((t_s, cents[c], *extents[c]))
+                tr.fitted_t = t_s
             while tr.history and tr.history[0][0] < t_s - cfg.window_s:
                 tr.history.popleft()
             while tr.evidence and tr.evidence[0][0] < t_s - cfg.window_s:
                 tr.evidence.popleft()
-            self._fit(tr)
+            # At the border a moving object keeps its velocity for hold_s (it walks out of the
+            # view or the vehicle turns away from it: dropped to zero there, a person walking
+            # into the vehicle's side was constrained where it was last fitted, measured).
+            if fitted or not (tr.moving and t_s - tr.fitted_t <= cfg.hold_s):
+                self._fit(tr)
             ids[labels == c] = tr.id
         return ids
 

@@ -45,7 +45,9 @@ class SelectorConfig:
     size in the size filter, m.  footprint_center : the filter's centre (principal point or the
     velocity's image).  min_speed_m_s : the slowest closing speed assumed, m/s.  max_ttc_s : larger
     TTCs are no threat, s.  ground_ignore_m : points less than this above the take-off ground are
-    dropped, m (None: none are).
+    dropped, m (None: none are).  watch_points : at most this many pooled points outside the
+    size filter's sides (within its height band and ``watch_range_m``, m) are returned too,
+    flagged ``watch``, for the object tracker (0: none).
     """
 
     pool_size_px: int
@@ -56,6 +58,8 @@ class SelectorConfig:
     min_speed_m_s: float
     max_ttc_s: float
     ground_ignore_m: float | None
+    watch_points: int
+    watch_range_m: float
 
 
 def ttc_map(depth_m: np.ndarray, rays: np.ndarray, v_cam_m_s: FloatArray, min_speed_m_s: float) -> np.ndarray:
@@ -101,6 +105,11 @@ def min_pool(ttc: np.ndarray, P: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return tmin, cols, rows
 
 
+#: The height of the slab watched beside the size filter: the vehicle's own, this much more
+#: above and below, m.
+WATCH_SLAB_M = 0.5
+
+
 class RiskSelector:
     """Selects the K highest-risk points of a frame (rays precomputed once per intrinsics).
 
@@ -132,19 +141,32 @@ class RiskSelector:
 
     def _footprint(
         self, uk: np.ndarray, vk: np.ndarray, dk: np.ndarray, v_cam: FloatArray
-    ) -> tuple[np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The size filter on pooled pixels (columns ``uk``, rows ``vk``, depths ``dk`` m, each (n,)):
-        (inside (n,) bool, at the edge (n,) bool: within a pooling cell of the footprint's or the
-        image's left or right border, where an object is partly cut off and its points' centre
-        slides as more of it comes in)."""
+        (inside (n,) bool; watched (n,) bool: beside it, in its height band, within
+        ``watch_range_m``, when ``watch_points``; at the edge (n,) bool: within a pooling cell of
+        the image's left or right border or, unless watched points continue the object there,
+        the footprint's, where an object is partly cut off and its points' centre slides as more
+        of it comes in)."""
         cfg, i = self.cfg, self.intr
         uc, vc = self.footprint_center(v_cam)
         half_x = (cfg.size_m[0] / 2 + cfg.footprint_margin_m) * i.fx / dk
         half_y = (cfg.size_m[1] / 2 + cfg.footprint_margin_m) * i.fy / dk
         inside = (np.abs(uk - uc) <= half_x) & (np.abs(vk - vc) <= half_y)
         P = cfg.pool_size_px
-        edge = (np.abs(uk - uc) > half_x - P) | (uk < P) | (uk >= i.width - P)
-        return inside, edge
+        watched = np.zeros_like(inside)
+        edge = (uk < P) | (uk >= i.width - P)
+        if cfg.watch_points > 0:
+            near = dk <= cfg.watch_range_m
+            # Beside the path, in the slab the vehicle flies through (its own height, half a
+            # metre more): the completion's far field puts phantoms just above the ground and
+            # in the sky, not at the vehicle's height in front of a nearer object.
+            slab = np.abs(vk - vc) <= (cfg.size_m[1] / 2 + WATCH_SLAB_M) * i.fy / dk
+            watched = slab & ~inside & near
+            edge |= (np.abs(uk - uc) > half_x - P) & ~near
+        else:
+            edge |= np.abs(uk - uc) > half_x - P
+        return inside, watched, edge
 
     def select(
         self, depth_m: np.ndarray, v_cam_m_s: FloatArray, R_world_body: FloatArray, p_world_m: FloatArray
@@ -157,7 +179,7 @@ class RiskSelector:
         v_cam_m_s : (3,) vehicle velocity in the camera frame.
         R_world_body, p_world_m : the vehicle's attitude (3, 3) and position (3,) at the frame's time.
         """
-        cfg, i = self.cfg, self.intr
+        cfg = self.cfg
         ttc = self._ttc
         v = np.asarray(v_cam_m_s, dtype=float)
         if float(np.linalg.norm(v)) < cfg.min_speed_m_s:
@@ -186,10 +208,40 @@ class RiskSelector:
             return [], ttc
         tk, uk, vk = tmin[keep], us[keep], vs[keep]
         dk = depth_m[vk, uk].astype(np.float64)
-        inside, edge = self._footprint(uk, vk, dk, v)
-        if not inside.any():
-            return [], ttc
-        tk, uk, vk, dk, edge = tk[inside], uk[inside], vk[inside], dk[inside], edge[inside]
+        inside, watched, edge = self._footprint(uk, vk, dk, v)
+        pts = self._points(inside, tk, uk, vk, dk, edge, R_world_body, p_world_m, cfg.max_points, False)
+        if watched.any():
+            # One point per pooling column, its lowest TTC: every bearing beside the path is
+            # watched (the K lowest TTCs would all be on the nearest thing).
+            col = uk // cfg.pool_size_px
+            idx = np.flatnonzero(watched)
+            idx = idx[np.lexsort((tk[idx], col[idx]))]
+            first = np.ones(len(idx), dtype=bool)
+            first[1:] = col[idx][1:] != col[idx][:-1]
+            one = np.zeros_like(watched)
+            one[idx[first]] = True
+            pts += self._points(one, tk, uk, vk, dk, edge, R_world_body, p_world_m, cfg.watch_points, True)
+        return pts, ttc
+
+    def _points(
+        self,
+        sel: np.ndarray,
+        tk: np.ndarray,
+        uk: np.ndarray,
+        vk: np.ndarray,
+        dk: np.ndarray,
+        edge: np.ndarray,
+        R_world_body: FloatArray,
+        p_world_m: FloatArray,
+        k: int,
+        watch: bool,
+    ) -> list[RiskPoint]:
+        """The ``k`` lowest-TTC pooled pixels of ``sel`` (n,) bool (their TTC s, column, row, depth m,
+        edge flag, each (n,)), back-projected with the vehicle's pose, the ground's dropped."""
+        cfg, i = self.cfg, self.intr
+        if not sel.any():
+            return []
+        tk, uk, vk, dk, edge = tk[sel], uk[sel], vk[sel], dk[sel], edge[sel]
         s_cam = np.stack([(uk - i.cx) * dk / i.fx, (vk - i.cy) * dk / i.fy, dk], axis=1)
         s_world = cam_to_world(s_cam, self.extr, R_world_body, p_world_m)
         if cfg.ground_ignore_m is not None:
@@ -197,12 +249,13 @@ class RiskSelector:
             # would otherwise take the K slots whenever the camera pitches down.
             above = s_world[:, 2] < -cfg.ground_ignore_m
             tk, uk, vk, dk, s_world, edge = tk[above], uk[above], vk[above], dk[above], s_world[above], edge[above]
-        order = np.argsort(tk, kind="stable")[: cfg.max_points]
-        pts = [
-            RiskPoint(s_world[n], float(tk[n]), (int(uk[n]), int(vk[n])), float(dk[n]), at_edge=bool(edge[n]))
+        order = np.argsort(tk, kind="stable")[:k]
+        return [
+            RiskPoint(
+                s_world[n], float(tk[n]), (int(uk[n]), int(vk[n])), float(dk[n]), at_edge=bool(edge[n]), watch=watch
+            )
             for n in order
         ]
-        return pts, ttc
 
 
 def closing_ttc(d: FloatArray, dist: FloatArray, v_world_m_s: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -260,9 +313,14 @@ class RiskMemory:
         # drops the track: its points go on moving until forgotten).
         self._track_cells: dict[tuple[str, int], set[tuple[int, int, int]]] = {}
         self._track_v: dict[tuple[str, int], FloatArray] = {}
+        # The tracks that have moved: their points stay transient (forgotten after
+        # moving_memory_s, never kept for being near) even when the object stops: where a
+        # person stood is no wall to keep beside the vehicle (a hover next to such points
+        # ended a dev flight "no progress").
+        self._track_moved: set[tuple[str, int]] = set()
         # The cells as arrays (keys, times (n,), points (n, 3), velocities (n, 3)), rebuilt after
         # a change: the control step asks at 200 Hz, frames add at the camera's rate.
-        self._arrays: tuple[list[tuple[int, int, int]], FloatArray, FloatArray, FloatArray] | None = None
+        self._arrays: tuple[list[tuple[int, int, int]], FloatArray, FloatArray, FloatArray, np.ndarray] | None = None
         # The last memory_s of frames' static points as they were seen, one (t_s, (n, 3)) a
         # frame: the evidence behind a cell (how many frames saw something there).
         self._frames: deque[tuple[float, FloatArray]] = deque()
@@ -272,6 +330,7 @@ class RiskMemory:
         self._frames.clear()
         self._track_cells.clear()
         self._track_v.clear()
+        self._track_moved.clear()
         self._arrays = None
         for tr in (self.trackers or {}).values():
             tr.clear()
@@ -285,23 +344,34 @@ class RiskMemory:
         points: list[RiskPoint] | tuple[RiskPoint, ...],
         source: str = "raw",
         viewpoint_m: FloatArray | None = None,
+        watch: list[RiskPoint] | tuple[RiskPoint, ...] = (),
     ) -> None:
         """Add a frame's points (seen at ``t_s``, s, by perception ``source`` from the vehicle at
-        ``viewpoint_m`` (3,) NED m); a point replaces the older one of its grid cell."""
-        if points:
-            P = np.array([p.p_world_m for p in points], dtype=float).reshape(-1, 3)
-            tracker = None if self.trackers is None else self.trackers.get(source)
+        ``viewpoint_m`` (3,) NED m); a point replaces the older one of its grid cell. ``watch``:
+        the frame's points beside the size filter (:attr:`RiskPoint.watch`): tracked with the
+        others, kept only while their object moves (a static one beside the path is no threat;
+        a person walking towards it is)."""
+        tracker = None if self.trackers is None else self.trackers.get(source)
+        if tracker is None:
+            watch = ()
+        allp = [*points, *watch]
+        if allp:
+            P = np.array([p.p_world_m for p in allp], dtype=float).reshape(-1, 3)
             tracks: list[tuple[str, int] | None] = [None] * len(P)
             moving = np.zeros(len(P), dtype=bool)
+            seen: dict[tuple[str, int], FloatArray] = {}
             if tracker is not None:
-                moved_ev = np.array([p.moved for p in points], dtype=int)
-                edge = np.array([p.at_edge for p in points], dtype=bool)
+                moved_ev = np.array([p.moved for p in allp], dtype=int)
+                edge = np.array([p.at_edge for p in allp], dtype=bool)
                 ids = tracker.update(t_s, P, moved_ev, edge, viewpoint_m)
                 tracks = [(source, int(i)) for i in ids]
                 seen = {tid: tracker.velocity(tid[1]) for tid in set(tracks) if tid is not None}
                 moving = np.array([bool(seen[k].any()) for k in tracks if k is not None])
+            keep = np.array([not p.watch for p in allp], dtype=bool) | moving
             m = self.merge_m
-            for p, tk in zip(P, tracks, strict=True):
+            for p, tk, kept in zip(P, tracks, keep, strict=True):
+                if not kept:
+                    continue
                 key = (math.floor(p[0] / m), math.floor(p[1] / m), math.floor(p[2] / m))
                 old = self._cells.get(key)
                 if old is not None and old[2] is not None and old[2] != tk:
@@ -310,20 +380,24 @@ class RiskMemory:
                 if tk is not None:
                     self._track_cells.setdefault(tk, set()).add(key)
             if tracker is not None:  # after the cells: a track emptied above may be this frame's
-                self._track_v.update(seen)
+                self._track_v.update({k: v for k, v in seen.items() if k in self._track_cells})
+                self._track_moved.update(k for k, v in seen.items() if k in self._track_cells and v.any())
             self._arrays = None
-            if not moving.all():
-                self._frames.append((t_s, P[~moving]))
+            # The evidence of a surface (frames_seeing): static points the sensor measured.
+            sensed = np.array([p.sensed for p in allp], dtype=bool) & ~moving & keep
+            if sensed.any():
+                self._frames.append((t_s, P[sensed]))
         # Both perception loops add, the completed one's frames older: prune by time, not order.
         newest = max((f[0] for f in self._frames), default=t_s)
         if self._frames and min(f[0] for f in self._frames) < newest - self.memory_s:
             self._frames = deque(f for f in self._frames if f[0] >= newest - self.memory_s)
 
     def frames_seeing(self, q_m: FloatArray, radius_m: float, t_s: float) -> int:
-        """How many frames of the last ``memory_s`` before ``t_s`` (s) put a static point within
-        ``radius_m`` (m) of ``q_m`` (3,) NED m: one frame's point there may be a phantom (the
-        completed far field is off by metres at times), several frames' are a surface; a
-        moving object passing by is not one."""
+        """How many frames of the last ``memory_s`` before ``t_s`` (s) put a static, sensed point
+        (:attr:`RiskPoint.sensed`) within ``radius_m`` (m) of ``q_m`` (3,) NED m: the completed
+        far field is off by metres, the same way frame after frame (in an empty world it puts
+        surfaces in the sky and just above the ground, measured), so only what the sensor
+        measured is evidence; a moving object passing by is not either."""
         r2 = radius_m * radius_m
         return sum(
             1
@@ -331,7 +405,9 @@ class RiskMemory:
             if t_s - self.memory_s <= t <= t_s and float(np.min(np.sum((pts - q_m) ** 2, axis=1))) < r2
         )
 
-    def _cell_arrays(self) -> tuple[list[tuple[int, int, int]], FloatArray, FloatArray, FloatArray]:
+    def _cell_arrays(self) -> tuple[list[tuple[int, int, int]], FloatArray, FloatArray, FloatArray, np.ndarray]:
+        """(keys, times (n,) s, points (n, 3) NED m, velocities (n, 3) m/s, transient (n,) bool:
+        of a track that has moved)."""
         if self._arrays is None:
             keys = list(self._cells)
             cells = [self._cells[k] for k in keys]
@@ -341,6 +417,7 @@ class RiskMemory:
                 np.array([c[0] for c in cells]),
                 np.array([c[1] for c in cells]).reshape(-1, 3),
                 np.array([zero if c[2] is None else self._track_v[c[2]] for c in cells]).reshape(-1, 3),
+                np.array([c[2] is not None and c[2] in self._track_moved for c in cells], dtype=bool),
             )
         return self._arrays
 
@@ -351,15 +428,16 @@ class RiskMemory:
         if not cells:
             del self._track_cells[track]
             del self._track_v[track]
+            self._track_moved.discard(track)
 
     def _forget(self, keep: np.ndarray) -> None:
-        keys, T, P, V = self._cell_arrays()
+        keys, T, P, V, M = self._cell_arrays()
         for k, kept in zip(keys, keep, strict=True):
             if not kept:
                 tk = self._cells.pop(k)[2]
                 if tk is not None:
                     self._drop_cell(tk, k)
-        self._arrays = ([k for k, kept in zip(keys, keep, strict=True) if kept], T[keep], P[keep], V[keep])
+        self._arrays = ([k for k, kept in zip(keys, keep, strict=True) if kept], T[keep], P[keep], V[keep], M[keep])
 
     def positions(self) -> FloatArray:
         """(n, 3) every remembered point where it was seen, NED, m (not a copy: do not change it)."""
@@ -374,15 +452,15 @@ class RiskMemory:
         A static point older than ``memory_s`` is forgotten unless it is within ``keep_near_m``
         of the vehicle: beside the vehicle it is out of the camera's view and cannot be seen
         again, and forgetting it is what lets a vehicle hovering next to a pole drift into it.
-        A moving point is forgotten after ``moving_memory_s``.
+        A point of an object that has moved is forgotten after ``moving_memory_s``, near or not,
+        even if the object has stopped since (seen again, it is added again).
         """
         none = np.zeros((0, 3))
         if not self._cells:
             return none, none, math.inf
-        _keys, T, P, V = self._cell_arrays()
+        _keys, T, P, V, moving = self._cell_arrays()
         age = t_s - T
-        moving = V.any(axis=1)
-        if moving.any():
+        if V.any():
             P = P + V * age[:, None]
         d = P - p_world_m
         dist = np.sqrt((d * d).sum(axis=1))
