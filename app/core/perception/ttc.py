@@ -45,9 +45,10 @@ class SelectorConfig:
     size in the size filter, m.  footprint_center : the filter's centre (principal point or the
     velocity's image).  min_speed_m_s : the slowest closing speed assumed, m/s.  max_ttc_s : larger
     TTCs are no threat, s.  ground_ignore_m : points less than this above the take-off ground are
-    dropped, m (None: none are).  watch_points : at most this many pooled points outside the
-    size filter's sides (within its height band and ``watch_range_m``, m) are returned too,
-    flagged ``watch``, for the object tracker (0: none).
+    dropped, m (None: none are).  watch_points : at most this many pooled points around the
+    size filter (one per pooling column, in the slab of the vehicle's height +- WATCH_SLAB_M,
+    within ``watch_range_m``, m) are returned too, flagged ``watch``, for the object tracker
+    (0: none).
     """
 
     pool_size_px: int
@@ -143,11 +144,11 @@ class RiskSelector:
         self, uk: np.ndarray, vk: np.ndarray, dk: np.ndarray, v_cam: FloatArray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The size filter on pooled pixels (columns ``uk``, rows ``vk``, depths ``dk`` m, each (n,)):
-        (inside (n,) bool; watched (n,) bool: beside it, in its height band, within
-        ``watch_range_m``, when ``watch_points``; at the edge (n,) bool: within a pooling cell of
-        the image's left or right border or, unless watched points continue the object there,
-        the footprint's, where an object is partly cut off and its points' centre slides as more
-        of it comes in)."""
+        (inside (n,) bool; watched (n,) bool: outside it, in the slab of the vehicle's height
+        +- WATCH_SLAB_M, within ``watch_range_m``, when ``watch_points``; at the edge (n,) bool:
+        within a pooling cell of the image's left or right border or, unless watched points
+        continue the object there, the footprint's, where an object is partly cut off and its
+        points' centre slides as more of it comes in)."""
         cfg, i = self.cfg, self.intr
         uc, vc = self.footprint_center(v_cam)
         half_x = (cfg.size_m[0] / 2 + cfg.footprint_margin_m) * i.fx / dk
