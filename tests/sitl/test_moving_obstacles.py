@@ -238,9 +238,9 @@ def _track_through_the_pipeline(world, cam_v: np.ndarray, t_end: float, cam0: np
         cam_p = p + extr.t_body_cam_m
         depth = r.render(cam_p, extr.R_body_cam, t).depth_m
         res, _ = perception.process(RgbdFrame(t, k, None, depth, intr), st, None)
-        memory.add(t, res.points, "raw")
+        memory.add(t, res.points, "raw", res.viewpoint_m, res.watch)  # as the runtime's loop does
         pts, vel, _ttc = memory.current(t, p, cam_v)
-        out.append((t, vel, pts, np.array([q.at_edge for q in res.points], dtype=bool)))
+        out.append((t, vel, pts, np.array([q.at_edge for q in (*res.points, *res.watch)], dtype=bool)))
     return out
 
 
