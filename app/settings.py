@@ -229,11 +229,17 @@ class PerceptionSettings(StrictModel):
         30,
         ge=0,
         le=200,
-        description="with track_motion: up to this many points a frame beside the size filter (its height "
-        "band, within watch_range_m) are tracked too, and constrained while their object moves (a person "
-        "walking towards the path is seen before it enters it); 0 = only the size filter's points",
+        description="with track_motion: up to this many points a frame beside the size filter (the vehicle's "
+        "height +- 0.5 m, within watch_range_m, where the sensor measured the depth: raw_depth_max_m) are "
+        "tracked too, and constrained while their object moves (a person walking towards the path is seen "
+        "before it enters it); 0 = only the size filter's points",
     )
-    watch_range_m: float = Field(8.0, gt=0, description="points beside the size filter are watched up to this depth, m")
+    watch_range_m: float = Field(
+        8.0,
+        gt=0,
+        description="points beside the size filter are watched up to this depth, m (and only where the sensor "
+        "measured it: the completion's range error makes static trunks seem to move)",
+    )
     ground_ignore_m: float | None = Field(
         0.3,
         ge=0,

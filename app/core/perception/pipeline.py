@@ -109,18 +109,13 @@ class Perception:
             source = "none"
         R_wb = quat_to_rot(state.q_wxyz)
         v_cam = self.extr.R_body_cam.T @ (R_wb.T @ state.v_world_m_s)
-        selected, ttc = self.selector.select(completed, v_cam, R_wb, state.p_world_m)
         # Measured, not extrapolated: the sensor had a depth within its trusted range there.
-        max_m = self.cfg.raw_depth_max_m
-        sensed = [0.0 < float(depth[p.pixel_uv[1], p.pixel_uv[0]]) <= max_m for p in selected]
+        measured = (depth > 0.0) & (depth <= self.cfg.raw_depth_max_m)
+        selected, ttc = self.selector.select(completed, v_cam, R_wb, state.p_world_m, measured)
         if self.evidence is not None:
             pw = np.array([p.p_world_m for p in selected], dtype=float).reshape(-1, 3)
             moved = self.evidence.test(frame.t_s, pw, completed, R_wb, state.p_world_m)
-            selected = [
-                dataclasses.replace(p, moved=int(m), sensed=s) for p, m, s in zip(selected, moved, sensed, strict=True)
-            ]
-        else:
-            selected = [dataclasses.replace(p, sensed=s) for p, s in zip(selected, sensed, strict=True)]
+            selected = [dataclasses.replace(p, moved=int(m)) for p, m in zip(selected, moved, strict=True)]
         points = tuple(p for p in selected if not p.watch)
         min_ttc = min((p.ttc_s for p in points), default=math.inf)
         diag["perception_ms"] = (time.perf_counter() - t0) * 1e3

@@ -47,8 +47,8 @@ class SelectorConfig:
     TTCs are no threat, s.  ground_ignore_m : points less than this above the take-off ground are
     dropped, m (None: none are).  watch_points : at most this many pooled points around the
     size filter (one per pooling column, in the slab of the vehicle's height +- WATCH_SLAB_M,
-    within ``watch_range_m``, m) are returned too, flagged ``watch``, for the object tracker
-    (0: none).
+    within ``watch_range_m``, m, where the sensor measured the depth) are returned too, flagged
+    ``watch``, for the object tracker (0: none).
     """
 
     pool_size_px: int
@@ -141,11 +141,12 @@ class RiskSelector:
         return i.cx, i.cy
 
     def _footprint(
-        self, uk: np.ndarray, vk: np.ndarray, dk: np.ndarray, v_cam: FloatArray
+        self, uk: np.ndarray, vk: np.ndarray, dk: np.ndarray, v_cam: FloatArray, measured: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The size filter on pooled pixels (columns ``uk``, rows ``vk``, depths ``dk`` m, each (n,)):
-        (inside (n,) bool; watched (n,) bool: outside it, in the slab of the vehicle's height
-        +- WATCH_SLAB_M, within ``watch_range_m``, when ``watch_points``; at the edge (n,) bool:
+        """The size filter on pooled pixels (columns ``uk``, rows ``vk``, depths ``dk`` m, the
+        sensor ``measured`` them, each (n,)): (inside (n,) bool; watched (n,) bool: outside it, in
+        the slab of the vehicle's height +- WATCH_SLAB_M, within ``watch_range_m``, measured, when
+        ``watch_points``; at the edge (n,) bool:
         within a pooling cell of the image's left or right border or, unless watched points
         continue the object there, the footprint's, where an object is partly cut off and its
         points' centre slides as more of it comes in)."""
@@ -158,7 +159,11 @@ class RiskSelector:
         watched = np.zeros_like(inside)
         edge = (uk < P) | (uk >= i.width - P)
         if cfg.watch_points > 0:
-            near = dk <= cfg.watch_range_m
+            # Motion beside the path is judged on measured depth only: the completion's range
+            # error changes frame to frame by tenths of a metre at 5-8 m, and trunks watched
+            # there were tracked as moving (up to 5 m/s, then forgotten as moving points are:
+            # development seeds of the static forests).
+            near = (dk <= cfg.watch_range_m) & measured
             # Beside the path, in the slab the vehicle flies through (its own height, half a
             # metre more): the completion's far field puts phantoms just above the ground and
             # in the sky, not at the vehicle's height in front of a nearer object.
@@ -170,15 +175,23 @@ class RiskSelector:
         return inside, watched, edge
 
     def select(
-        self, depth_m: np.ndarray, v_cam_m_s: FloatArray, R_world_body: FloatArray, p_world_m: FloatArray
+        self,
+        depth_m: np.ndarray,
+        v_cam_m_s: FloatArray,
+        R_world_body: FloatArray,
+        p_world_m: FloatArray,
+        measured: np.ndarray | None = None,
     ) -> tuple[list[RiskPoint], np.ndarray]:
-        """Risk points (lowest TTC first, at most K) and the TTC map (a buffer reused by the next call).
+        """Risk points (lowest TTC first, at most K; then the watched ones) and the TTC map (a
+        buffer reused by the next call).
 
         Parameters
         ----------
         depth_m : (H, W) completed depth, m.
         v_cam_m_s : (3,) vehicle velocity in the camera frame.
         R_world_body, p_world_m : the vehicle's attitude (3, 3) and position (3,) at the frame's time.
+        measured : (H, W) bool, where the sensor measured the depth (within its trusted range),
+            not the completion (:attr:`RiskPoint.sensed`; only such points are watched); None: all.
         """
         cfg = self.cfg
         ttc = self._ttc
@@ -209,8 +222,9 @@ class RiskSelector:
             return [], ttc
         tk, uk, vk = tmin[keep], us[keep], vs[keep]
         dk = depth_m[vk, uk].astype(np.float64)
-        inside, watched, edge = self._footprint(uk, vk, dk, v)
-        pts = self._points(inside, tk, uk, vk, dk, edge, R_world_body, p_world_m, cfg.max_points, False)
+        mk = np.ones(len(dk), dtype=bool) if measured is None else measured[vk, uk]
+        inside, watched, edge = self._footprint(uk, vk, dk, v, mk)
+        pts = self._points(inside, tk, uk, vk, dk, edge, mk, R_world_body, p_world_m, cfg.max_points, False)
         if watched.any():
             # One point per pooling column, its lowest TTC: every bearing beside the path is
             # watched (the K lowest TTCs would all be on the nearest thing).
@@ -221,7 +235,7 @@ class RiskSelector:
             first[1:] = col[idx][1:] != col[idx][:-1]
             one = np.zeros_like(watched)
             one[idx[first]] = True
-            pts += self._points(one, tk, uk, vk, dk, edge, R_world_body, p_world_m, cfg.watch_points, True)
+            pts += self._points(one, tk, uk, vk, dk, edge, mk, R_world_body, p_world_m, cfg.watch_points, True)
         return pts, ttc
 
     def _points(
@@ -232,28 +246,37 @@ class RiskSelector:
         vk: np.ndarray,
         dk: np.ndarray,
         edge: np.ndarray,
+        mk: np.ndarray,
         R_world_body: FloatArray,
         p_world_m: FloatArray,
         k: int,
         watch: bool,
     ) -> list[RiskPoint]:
         """The ``k`` lowest-TTC pooled pixels of ``sel`` (n,) bool (their TTC s, column, row, depth m,
-        edge flag, each (n,)), back-projected with the vehicle's pose, the ground's dropped."""
+        edge flag, measured flag, each (n,)), back-projected with the vehicle's pose, the ground's
+        dropped."""
         cfg, i = self.cfg, self.intr
         if not sel.any():
             return []
-        tk, uk, vk, dk, edge = tk[sel], uk[sel], vk[sel], dk[sel], edge[sel]
+        tk, uk, vk, dk, edge, mk = tk[sel], uk[sel], vk[sel], dk[sel], edge[sel], mk[sel]
         s_cam = np.stack([(uk - i.cx) * dk / i.fx, (vk - i.cy) * dk / i.fy, dk], axis=1)
         s_world = cam_to_world(s_cam, self.extr, R_world_body, p_world_m)
         if cfg.ground_ignore_m is not None:
             # The ground near the take-off altitude is the altitude floor's job; its cells
             # would otherwise take the K slots whenever the camera pitches down.
             above = s_world[:, 2] < -cfg.ground_ignore_m
-            tk, uk, vk, dk, s_world, edge = tk[above], uk[above], vk[above], dk[above], s_world[above], edge[above]
+            tk, uk, vk, dk, s_world = tk[above], uk[above], vk[above], dk[above], s_world[above]
+            edge, mk = edge[above], mk[above]
         order = np.argsort(tk, kind="stable")[:k]
         return [
             RiskPoint(
-                s_world[n], float(tk[n]), (int(uk[n]), int(vk[n])), float(dk[n]), at_edge=bool(edge[n]), watch=watch
+                s_world[n],
+                float(tk[n]),
+                (int(uk[n]), int(vk[n])),
+                float(dk[n]),
+                at_edge=bool(edge[n]),
+                sensed=bool(mk[n]),
+                watch=watch,
             )
             for n in order
         ]
