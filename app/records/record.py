@@ -201,11 +201,17 @@ class FlightRecorder:
             return np.asarray(vals, dtype=object)
 
     def csv_text(self) -> str:
+        """``flight.csv``: six significant digits a value, ten for the time (s): a real-time
+        flight's clock reads ~1e5 s, where six digits left 0.1 s and ten control steps a stamp;
+        a lock-step flight's times (< 1000 s, 5 ms steps) read as they did."""
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
         w.writerow(COLUMNS)
+        it = COLUMNS.index("t_s")
         for r in self.rows:
-            w.writerow([f"{v:.6g}" if isinstance(v, float) else v for v in r])
+            w.writerow(
+                [(f"{v:.10g}" if i == it else f"{v:.6g}") if isinstance(v, float) else v for i, v in enumerate(r)]
+            )
         return buf.getvalue()
 
     def save(self, folder: Path, summary: FlightSummary) -> None:

@@ -94,3 +94,14 @@ def test_the_verdict_names_the_worst_that_happened() -> None:
     assert v(reached_goal=False, collided=False) == "did NOT reach the goal"
     assert v(collided=True, min_clearance_m=-0.1) == "COLLIDED"
     assert v(collided=True, min_clearance_m=0.4, ground_impact_m_s=3.0) == "CRASHED into the ground at 3.0 m/s"
+
+
+def test_flight_csv_keeps_a_real_time_clock_to_the_control_step() -> None:
+    """A real-time flight's clock reads ~1e5 s (monotonic): its rows stay 5 ms apart in
+    flight.csv (six digits gave ten rows one 0.1 s stamp); lock-step times read as before."""
+    rec = FlightRecorder()
+    for t in (90684.600, 90684.605, 90684.610, 12.345, 0.005):
+        rec.row(t_s=t, north_m=1.0 / 3.0)
+    lines = rec.csv_text().splitlines()[1:]
+    assert [ln.split(",")[0] for ln in lines] == ["90684.6", "90684.605", "90684.61", "12.345", "0.005"]
+    assert lines[0].split(",")[1] == "0.333333"  # other values keep six digits
