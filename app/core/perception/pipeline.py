@@ -90,27 +90,25 @@ class Perception:
         diag: dict[str, float | str] = {}
         if n_bad:
             diag["bad_depth_px"] = float(n_bad)
+        # Measured, not extrapolated: the sensor had a depth within its trusted range there.
+        measured = (depth > 0.0) & (depth <= self.cfg.raw_depth_max_m)
         if rel is not None and rel.shape == depth.shape:
             comp = self.completion.complete(depth, rel)
             completed = comp.depth_m
             source = "completed" if comp.status != "none" else "raw"
             if comp.status == "none":
                 # Sensed depth only, within the sensor's trusted range.
-                completed = np.where((depth > 0) & (depth <= self.cfg.raw_depth_max_m), depth, np.float32(np.inf))
+                completed = np.where(measured, depth, np.float32(np.inf))
             diag.update(comp.diagnostics)
             diag["completion"] = comp.status
         else:
-            completed = np.where((depth > 0) & (depth <= self.cfg.raw_depth_max_m), depth, np.float32(np.inf)).astype(
-                np.float32
-            )
+            completed = np.where(measured, depth, np.float32(np.inf)).astype(np.float32)
             source = "raw"
             diag["completion"] = "off" if rel is None else "network output of another shape"
         if source == "raw" and not np.isfinite(completed).any():
             source = "none"
         R_wb = quat_to_rot(state.q_wxyz)
         v_cam = self.extr.R_body_cam.T @ (R_wb.T @ state.v_world_m_s)
-        # Measured, not extrapolated: the sensor had a depth within its trusted range there.
-        measured = (depth > 0.0) & (depth <= self.cfg.raw_depth_max_m)
         selected, ttc = self.selector.select(completed, v_cam, R_wb, state.p_world_m, measured)
         if self.evidence is not None:
             pw = np.array([p.p_world_m for p in selected], dtype=float).reshape(-1, 3)

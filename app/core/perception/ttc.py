@@ -146,10 +146,9 @@ class RiskSelector:
         """The size filter on pooled pixels (columns ``uk``, rows ``vk``, depths ``dk`` m, the
         sensor ``measured`` them, each (n,)): (inside (n,) bool; watched (n,) bool: outside it, in
         the slab of the vehicle's height +- WATCH_SLAB_M, within ``watch_range_m``, measured, when
-        ``watch_points``; at the edge (n,) bool:
-        within a pooling cell of the image's left or right border or, unless watched points
-        continue the object there, the footprint's, where an object is partly cut off and its
-        points' centre slides as more of it comes in)."""
+        ``watch_points``; at the edge (n,) bool: within a pooling cell of the image's left or right
+        border or, unless watched points continue the object there, the footprint's, where an
+        object is partly cut off and its points' centre slides as more of it comes in)."""
         cfg, i = self.cfg, self.intr
         uc, vc = self.footprint_center(v_cam)
         half_x = (cfg.size_m[0] / 2 + cfg.footprint_margin_m) * i.fx / dk
@@ -342,8 +341,8 @@ class RiskMemory:
         # person stood is no wall to keep beside the vehicle (a hover next to such points
         # ended a dev flight "no progress").
         self._track_moved: set[tuple[str, int]] = set()
-        # The cells as arrays (keys, times (n,), points (n, 3), velocities (n, 3)), rebuilt after
-        # a change: the control step asks at 200 Hz, frames add at the camera's rate.
+        # The cells as arrays (:meth:`_cell_arrays`), rebuilt after a change: the control step
+        # asks at 200 Hz, frames add at the camera's rate.
         self._arrays: tuple[list[tuple[int, int, int]], FloatArray, FloatArray, FloatArray, np.ndarray] | None = None
         # The last memory_s of frames' static points as they were seen, one (t_s, (n, 3)) a
         # frame: the evidence behind a cell (how many frames saw something there).
