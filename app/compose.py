@@ -161,6 +161,35 @@ def build_camera(
     )
 
 
+def perception_process(
+    settings: Settings, fc: FlightController, camera: str, world: str | None, camera_file: Path | None
+) -> RgbdCamera:
+    """The camera, the depth network and perception in a process of their own
+    (:mod:`app.flight.perception_process`); the pose camera there renders from the
+    simulator's true pose where the autopilot streams it (``drivers.mavsdk.ground_truth``)."""
+    from app.flight.perception_process import PerceptionProcess
+
+    if camera == "mock" and world is None:
+        raise ValueError("--camera mock needs --world (the world the autopilot simulates)")
+    if camera == "mock":
+        from sitl.world import load_world, require_static
+
+        require_static(load_world(world), world, "with an autopilot over MAVLink")  # fails here, not in the child
+    truth = getattr(fc, "truth_state", None) if settings.drivers.mavsdk.ground_truth else None
+    viz = settings.viz
+    return PerceptionProcess(  # type: ignore[return-value]
+        settings,
+        camera,
+        world,
+        camera_file,
+        state_source=fc.state,
+        truth_source=truth,
+        view_frame_hz=viz.frame_hz if viz.rerun is not None else None,
+        # Before arming: a cold start compiles the kernels (measured up to ~40 s on a loaded 2-core machine).
+        start_timeout_s=max(settings.runtime.connect_timeout_s, 120.0),
+    )
+
+
 def build(
     settings: Settings,
     mode: Mode,
@@ -187,6 +216,9 @@ def build(
     if mode == "sim":
         return _simulated(settings, clock, world, seed, net)
     fc = build_flight_controller(settings, clock)
+    if settings.runtime.perception_process:
+        proc = perception_process(settings, fc, camera, world, camera_file)
+        return Parts(fc, proc, None, world_label=world or "real")
     cam = build_camera(settings, clock, fc, camera, world, camera_file)
     if net is None and settings.perception.depth_net.backend == "simulated":
         net = build_net(settings, cam.depth_net)  # type: ignore[attr-defined]  # the pose camera's model

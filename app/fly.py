@@ -80,6 +80,8 @@ def fly(
     rec = FlightRecorder()
     wall0 = time.perf_counter()
     net = build_net(settings, camera=camera)  # a checkpoint is loaded and checked before anything connects
+    if settings.runtime.perception_process:
+        net = None  # checked; the perception process loads its own
     folder_name = Path(out_dir).name
 
     async def main(clock: Clock) -> Outcome:

@@ -540,6 +540,12 @@ class RuntimeSettings(StrictModel):
         "default 5 ms is longer than the NMPC's 4 ms budget: a control step waiting for the GIL held by "
         "perception or the pose camera waited that long), s",
     )
+    perception_process: bool = Field(
+        True,
+        description="real-time flights through MAVSDK (rnav fly, rnav serve on an autopilot): the camera, the "
+        "depth network and perception in a process of their own (their Python no longer holds the GIL the "
+        "control step waits for); false: threads of rnav's process",
+    )
     background_nice: int = Field(
         10,
         ge=0,

@@ -189,13 +189,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--worlds", nargs="+", default=list(WORLDS))
     ap.add_argument("--out", type=Path, default=Path("out/px4"))
     ap.add_argument("--json", type=Path, default=None, help="default: OUT/px4_runs.json")
+    ap.add_argument(
+        "--extra-config", default=None, help="YAML merged over the settings, e.g. 'runtime: {background_nice: 0}'"
+    )
     a = ap.parse_args(argv)
     if not a.build:
         ap.error("--build (or PX4_BUILD) names PX4's build/px4_sitl_default")
     flights = []
     for i in range(a.runs):
         world = a.worlds[i % len(a.worlds)]
-        f = fly_px4(a.build, world, a.out / f"{i:02d}_{world}")
+        f = fly_px4(a.build, world, a.out / f"{i:02d}_{world}", extra_config=a.extra_config)
         flights.append(f)
         print(f"{i:2d} {f.line()}", flush=True)
     agg = aggregate(flights)

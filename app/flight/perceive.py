@@ -13,6 +13,7 @@ supervisor judges.
 from __future__ import annotations
 
 import math
+from collections.abc import Coroutine
 from typing import Any, Literal
 
 import numpy as np
@@ -63,10 +64,14 @@ class PerceptionLoops:
         self.history, self.memory, self.rec, self.faults = history, memory, rec, faults
         # The history holds estimates by arrival; the one of a frame's exposure arrives this much later.
         self.estimate_delay_s = settings.vehicle.estimate_delay_s
-        extr = settings.camera.camera_extrinsics()
-        self.raw = build_perception(settings, camera.intrinsics, extr)
-        self.completed = build_perception(settings, camera.intrinsics, extr, loop="completed")
-        self.raw.warmup()  # compile (or load) the kernels now, not in the first control steps
+        #: The camera is a perception process (:mod:`app.flight.perception_process`): its
+        #: frames are processed there, :meth:`remote_loop` takes the results.
+        self.remote = bool(getattr(camera, "remote", False))
+        if not self.remote:
+            extr = settings.camera.camera_extrinsics()
+            self.raw = build_perception(settings, camera.intrinsics, extr)
+            self.completed = build_perception(settings, camera.intrinsics, extr, loop="completed")
+            self.raw.warmup()  # compile (or load) the kernels now, not in the first control steps
         self.perception_t: float | None = None
         self._empty_since: float | None = None
         self._blind_empty = False
@@ -89,9 +94,40 @@ class PerceptionLoops:
             if st is not None:
                 self.history.add(st)
 
+    def loops(self, fc: FlightController) -> list[tuple[str, Coroutine[Any, Any, None]]]:
+        """The loops of a flight, named: the state feed; both perception loops, or (the camera
+        is a perception process, whose loops run there) the one that takes its results."""
+        if self.remote:
+            return [("state-feed", self.state_feed(fc)), ("perception-process", self.remote_loop())]
+        out = [("state-feed", self.state_feed(fc)), ("perception-raw", self.raw_loop())]
+        if self.net is not None:
+            out.append(("perception-net", self.net_loop()))
+        return out
+
+    async def remote_loop(self) -> None:
+        """The results of a perception process, taken as this process takes its own; its
+        faults into the flight's; a process that ends is a fault, and perception then goes
+        stale (the supervisor's age rules: brake to hover, then land)."""
+        proc: Any = self.camera
+        proc.drain()  # what it processed before this flight began is not this flight's
+        while True:
+            msg = await proc.next_message()
+            kind = msg[0]
+            if kind == "result":
+                _, source, stamp, res, frame, dbg, rel = msg
+                self._take(frame if frame is not None else stamp, res, source, dbg, rel)
+            elif kind == "episode":
+                self._episode(msg[1], msg[2], msg[3])
+            elif kind == "network_ms":
+                self.rec.network_ms.append(msg[1])
+            elif kind in ("error", "exit"):
+                self.faults.fault("perception_process", f"perception process {kind}: {msg[1]}")
+                if kind == "exit":
+                    return
+
     def _take(
         self,
-        frame: RgbdFrame,
+        frame: Any,
         res: PerceptionResult,
         source: str,
         dbg: PerceptionDebug | None = None,

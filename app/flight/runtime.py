@@ -332,10 +332,8 @@ class Runtime:
         if self.connect_drivers:
             await self.fc.connect(rt.connect_timeout_s)
             await self.camera.start()
-        self._spawn(self.perception.state_feed(self.fc), "state-feed")
-        self._spawn(self.perception.raw_loop(), "perception-raw")
-        if self.net is not None:
-            self._spawn(self.perception.net_loop(), "perception-net")
+        for name, coro in self.perception.loops(self.fc):
+            self._spawn(coro, name)
         await wait_until(self.clock, lambda: self.camera.latest() is not None, rt.connect_timeout_s, "camera")
 
     async def _preflight(self) -> None:

@@ -149,6 +149,13 @@ class PoseCamera(_SlotCamera):
     def intrinsics(self) -> CameraIntrinsics:
         return self._intr
 
+    def warmup(self) -> None:
+        """Render and sense one frame (compiles, or loads, the renderer's kernels now, not in
+        the first frames of a flight)."""
+        from app.core.types import VehicleState
+
+        self._capture(VehicleState.hover(0.0), 0)
+
     def _capture(self, state, seq: int) -> RgbdFrame:
         from app.core.geometry import quat_to_rot
 

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +29,21 @@ def _modes(summary: FlightSummary) -> list[str]:
         if not out or out[-1] != m:
             out.append(m)
     return out
+
+
+def _in_flight(act: Callable[..., None], after_s: float = 1.0) -> Callable[..., None]:
+    """A ``fly`` setup hook: ``act(rt, fc, cam, clock)`` once the mission has flown ``after_s`` s."""
+
+    def setup(rt, fc, cam, clock) -> None:
+        async def later() -> None:
+            while rt.state.value != "flying":  # noqa: ASYNC110 - polling the runtime's public state
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(after_s)
+            act(rt, fc, cam, clock)
+
+        asyncio.get_running_loop().create_task(later())
+
+    return setup
 
 
 def test_full_mission_through_mavsdk_against_the_mock(tmp_path: Path) -> None:
@@ -59,25 +75,41 @@ def test_control_loop_death_is_noticed_and_the_vehicle_lands(tmp_path: Path) -> 
     s = load_settings("sim")
     killed: dict[str, float] = {}
 
-    def setup(rt, fc, cam, clock):
-        async def assassin() -> None:
-            while rt.state.value != "flying":  # noqa: ASYNC110 - polling the runtime's public state
-                await asyncio.sleep(0.05)
-            await asyncio.sleep(1.0)
-            for t in rt._tasks:
-                if t.get_name() == "control":
-                    t.cancel()
-                    killed["t"] = clock.now()
+    def kill_control(rt, fc, cam, clock) -> None:
+        for t in rt._tasks:
+            if t.get_name() == "control":
+                t.cancel()
+                killed["t"] = clock.now()
 
-        asyncio.get_running_loop().create_task(assassin())
-
-    summary = fly_against_mock_px4(s, SHORT, "empty", tmp_path / "run", setup=setup)
+    summary = fly_against_mock_px4(s, SHORT, "empty", tmp_path / "run", setup=_in_flight(kill_control))
     assert killed
     assert summary.mission_state == "aborted"
     assert "setpoint_stale" in summary.faults
     modes = _modes(summary)
     i = modes.index("offboard")
     assert "land" in modes[i + 1 : i + 3], modes  # rnav commanded the landing (perhaps via the driver's hold)
+    assert any(e["kind"] == "disarmed" for e in summary.mock_px4.events)
+    assert not summary.collided
+
+
+def test_a_perception_process_that_dies_in_flight_brakes_then_lands(tmp_path: Path) -> None:
+    """The perception process (camera, network, perception) is killed in flight: the parent
+    reports it, its risk points go stale, the supervisor brakes to hover, then lands; the
+    vehicle ends landed and disarmed, hitting nothing."""
+    s = load_settings("sim")
+    assert s.runtime.perception_process
+    killed: dict[str, float] = {}
+
+    def kill_perception(rt, fc, cam, clock) -> None:
+        cam._proc.kill()
+        killed["t"] = clock.now()
+
+    summary = fly_against_mock_px4(s, SHORT, "poles", tmp_path / "run", setup=_in_flight(kill_perception))
+    assert killed
+    assert not summary.reached_goal
+    assert "perception_process" in summary.faults
+    modes = _modes(summary)
+    assert "land" in modes[modes.index("offboard") + 1 :], modes
     assert any(e["kind"] == "disarmed" for e in summary.mock_px4.events)
     assert not summary.collided
 
