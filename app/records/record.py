@@ -271,7 +271,10 @@ def summarize(rec: FlightRecorder, extra: dict[str, Any]) -> FlightSummary:
     min_cbf = rec.column("min_cbf")[flying] if rec.rows else np.zeros(0)
     finite_cbf = min_cbf[np.isfinite(min_cbf)] if len(min_cbf) else min_cbf
     status = [r[COLUMNS.index("nmpc_status")] for r in rec.rows]
-    path = float(np.linalg.norm(np.diff(p[flying], axis=0), axis=1).sum()) if flying.sum() > 1 else 0.0
+    # The path as the integral of the speed: summing position differences at the control rate
+    # counts an estimate's noise as distance (rnav fly on a noisy estimate read 76 m for 30 m).
+    dt = np.diff(t, append=t[-1]) if len(t) else t
+    path = float((speed[flying] * dt[flying]).sum()) if flying.sum() > 1 else 0.0
     flight_time = float(fly_t[-1] - fly_t[0]) if len(fly_t) > 1 else 0.0
     figures: dict[str, Any] = {
         "min_cbf": float(finite_cbf.min()) if len(finite_cbf) else math.inf,

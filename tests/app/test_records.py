@@ -105,3 +105,28 @@ def test_flight_csv_keeps_a_real_time_clock_to_the_control_step() -> None:
     lines = rec.csv_text().splitlines()[1:]
     assert [ln.split(",")[0] for ln in lines] == ["90684.6", "90684.605", "90684.61", "12.345", "0.005"]
     assert lines[0].split(",")[1] == "0.333333"  # other values keep six digits
+
+
+def test_the_path_and_mean_speed_do_not_count_an_estimates_noise() -> None:
+    """10 s north at 2 m/s, rows at 200 Hz whose positions scatter by 5 cm (a real-time flight
+    records the autopilot's estimate): 20 m and 2 m/s, not the noise's ~60 m (differences summed)."""
+    rng = np.random.default_rng(0)
+    rec = FlightRecorder()
+    for k in range(2001):
+        t = 0.005 * k
+        p = np.array([2.0 * t, 0.0, -1.5]) + rng.normal(0.0, 0.05, 3)
+        v = np.array([2.0, 0.0, 0.0]) + rng.normal(0.0, 0.02, 3)
+        rec.row(
+            t_s=t,
+            north_m=p[0],
+            east_m=p[1],
+            down_m=p[2],
+            vn_m_s=v[0],
+            ve_m_s=v[1],
+            vd_m_s=v[2],
+            mission_state="flying",
+            action="normal",
+        )
+    s = summarize(rec, OUTCOME)
+    assert s.path_length_m == pytest.approx(20.0, rel=0.01)
+    assert s.mean_speed_m_s == pytest.approx(2.0, rel=0.01)

@@ -174,3 +174,45 @@ def test_held_on_the_ground_by_lost_thrust_rnav_lands(px4_build: Path, tmp_path:
     assert ulg is not None
     v = judge_ulog(ulg, load_world("empty")).as_dict()
     assert "land" in v["modes"] and v["ended_disarmed"], v
+
+
+def test_a_perception_process_that_dies_mid_flight_brakes_then_lands(px4_build: Path, tmp_path: Path) -> None:
+    """The perception process (camera, network, perception) killed 2 s into offboard in the
+    poles: its points go stale, rnav brakes to hover, then lands; PX4 disarms; nothing hit."""
+    from app.fly import fly
+    from app.mission import load_mission
+    from app.settings import load_settings
+    from sitl.px4_sih import wait_px4
+    from sitl.px4log import judge_ulog, newest_ulog
+    from sitl.world import load_world
+
+    killed: list[float] = []
+
+    def setup(rt: Any, fc: Any, cam: Any, clock: Any) -> None:
+        async def kill() -> None:
+            while rt.state.value != "flying":  # noqa: ASYNC110 - polling the runtime's public state
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(2.0)
+            cam._proc.kill()
+            killed.append(time.monotonic())
+
+        asyncio.get_running_loop().create_task(kill())
+
+    t0 = time.time()
+    with px4_sih(px4_build, tmp_path / "px4.log"):
+        _summary, outcome = fly(
+            load_settings("sim_mavlink"),
+            load_mission("default"),
+            tmp_path / "flight",
+            camera="mock",
+            world="poles",
+            setup=setup,
+        )
+        wait_px4("disarmed", 60.0)
+    assert killed
+    assert "perception_process" in outcome.faults and not outcome.reached_goal, outcome.faults
+    ulg = newest_ulog(px4_build, t0)
+    assert ulg is not None
+    v = judge_ulog(ulg, load_world("poles")).as_dict()
+    assert "land" in v["modes"][v["modes"].index("offboard") :] and v["ended_disarmed"], v
+    assert v["min_clearance_m"] > 0.3, v
