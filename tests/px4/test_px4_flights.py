@@ -11,6 +11,7 @@ import asyncio
 import math
 import signal
 import time
+from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
 
@@ -134,10 +135,11 @@ def test_a_60_ms_stall_mid_flight_is_bridged(px4_build: Path, tmp_path: Path, wh
     assert not math.isnan(outcome.t_goal_s)
 
 
-def test_held_on_the_ground_by_lost_thrust_rnav_lands(px4_build: Path, tmp_path: Path) -> None:
-    """SIH's motors lose 58 % of their thrust 3 s into offboard (``SIH_T_MAX`` 5 -> 2.1 N, set
-    over rnav's own link: full thrust lifts 0.86 of the weight): the vehicle settles to the
-    ground; rnav notices it is held there while commanding a climb and lands; PX4 disarms."""
+def _fly_and_act(
+    px4_build: Path, tmp_path: Path, world: str, after_s: float, act: Callable[[Any, Any, Any], Awaitable[None]]
+) -> tuple[Any, dict[str, Any], list[float]]:
+    """Fly the default mission against a fresh PX4 SIH; ``after_s`` into offboard, ``await
+    act(rt, fc, cam)``; wait for PX4's disarm. Returns (rnav's outcome, PX4's verdict, [when acted])."""
     from app.fly import fly
     from app.mission import load_mission
     from app.settings import load_settings
@@ -145,17 +147,17 @@ def test_held_on_the_ground_by_lost_thrust_rnav_lands(px4_build: Path, tmp_path:
     from sitl.px4log import judge_ulog, newest_ulog
     from sitl.world import load_world
 
-    weakened: list[float] = []
+    acted: list[float] = []
 
     def setup(rt: Any, fc: Any, cam: Any, clock: Any) -> None:
-        async def weaken() -> None:
+        async def later() -> None:
             while rt.state.value != "flying":  # noqa: ASYNC110 - polling the runtime's public state
                 await asyncio.sleep(0.05)
-            await asyncio.sleep(3.0)
-            await fc.set_param("SIH_T_MAX", 2.1)
-            weakened.append(time.monotonic())
+            await asyncio.sleep(after_s)
+            await act(rt, fc, cam)
+            acted.append(time.monotonic())
 
-        asyncio.get_running_loop().create_task(weaken())
+        asyncio.get_running_loop().create_task(later())
 
     t0 = time.time()
     with px4_sih(px4_build, tmp_path / "px4.log"):
@@ -164,55 +166,38 @@ def test_held_on_the_ground_by_lost_thrust_rnav_lands(px4_build: Path, tmp_path:
             load_mission("default"),
             tmp_path / "flight",
             camera="mock",
-            world="empty",
+            world=world,
             setup=setup,
         )
         wait_px4("disarmed", 60.0)
-    assert weakened
-    assert outcome.state.value == "aborted" and "on the ground" in outcome.reason, (outcome.state, outcome.reason)
     ulg = newest_ulog(px4_build, t0)
     assert ulg is not None
-    v = judge_ulog(ulg, load_world("empty")).as_dict()
+    return outcome, judge_ulog(ulg, load_world(world)).as_dict(), acted
+
+
+def test_held_on_the_ground_by_lost_thrust_rnav_lands(px4_build: Path, tmp_path: Path) -> None:
+    """SIH's motors lose 58 % of their thrust 3 s into offboard (``SIH_T_MAX`` 5 -> 2.1 N, set
+    over rnav's own link: full thrust lifts 0.86 of the weight): the vehicle settles to the
+    ground; rnav notices it is held there while commanding a climb and lands; PX4 disarms."""
+
+    async def weaken(rt: Any, fc: Any, cam: Any) -> None:
+        await fc.set_param("SIH_T_MAX", 2.1)
+
+    outcome, v, acted = _fly_and_act(px4_build, tmp_path, "empty", 3.0, weaken)
+    assert acted
+    assert outcome.state.value == "aborted" and "on the ground" in outcome.reason, (outcome.state, outcome.reason)
     assert "land" in v["modes"] and v["ended_disarmed"], v
 
 
 def test_a_perception_process_that_dies_mid_flight_brakes_then_lands(px4_build: Path, tmp_path: Path) -> None:
     """The perception process (camera, network, perception) killed 2 s into offboard in the
     poles: its points go stale, rnav brakes to hover, then lands; PX4 disarms; nothing hit."""
-    from app.fly import fly
-    from app.mission import load_mission
-    from app.settings import load_settings
-    from sitl.px4_sih import wait_px4
-    from sitl.px4log import judge_ulog, newest_ulog
-    from sitl.world import load_world
 
-    killed: list[float] = []
+    async def kill(rt: Any, fc: Any, cam: Any) -> None:
+        cam._proc.kill()
 
-    def setup(rt: Any, fc: Any, cam: Any, clock: Any) -> None:
-        async def kill() -> None:
-            while rt.state.value != "flying":  # noqa: ASYNC110 - polling the runtime's public state
-                await asyncio.sleep(0.05)
-            await asyncio.sleep(2.0)
-            cam._proc.kill()
-            killed.append(time.monotonic())
-
-        asyncio.get_running_loop().create_task(kill())
-
-    t0 = time.time()
-    with px4_sih(px4_build, tmp_path / "px4.log"):
-        _summary, outcome = fly(
-            load_settings("sim_mavlink"),
-            load_mission("default"),
-            tmp_path / "flight",
-            camera="mock",
-            world="poles",
-            setup=setup,
-        )
-        wait_px4("disarmed", 60.0)
-    assert killed
+    outcome, v, acted = _fly_and_act(px4_build, tmp_path, "poles", 2.0, kill)
+    assert acted
     assert "perception_process" in outcome.faults and not outcome.reached_goal, outcome.faults
-    ulg = newest_ulog(px4_build, t0)
-    assert ulg is not None
-    v = judge_ulog(ulg, load_world("poles")).as_dict()
     assert "land" in v["modes"][v["modes"].index("offboard") :] and v["ended_disarmed"], v
     assert v["min_clearance_m"] > 0.3, v
