@@ -124,6 +124,16 @@ def build_flight_controller(settings: Settings, clock: Clock) -> FlightControlle
     )
 
 
+def pose_camera_world(world: str | None) -> Any:
+    """The :class:`sitl.world.World` the pose camera renders: ``world`` (the one the autopilot
+    simulates) loaded, static; a ValueError names what is wrong."""
+    from sitl.world import load_world, require_static
+
+    if world is None:
+        raise ValueError("--camera mock needs --world (the world the autopilot simulates)")
+    return require_static(load_world(world), world, "with an autopilot over MAVLink")
+
+
 def build_camera(
     settings: Settings, clock: Clock, fc: FlightController, camera: str, world: str | None, camera_file: Path | None
 ) -> RgbdCamera:
@@ -132,10 +142,7 @@ def build_camera(
     simulator's true pose where the autopilot streams it (``drivers.mavsdk.ground_truth``)."""
     if camera == "mock":
         from drivers.mock.camera import PoseCamera
-        from sitl.world import load_world, require_static
 
-        if world is None:
-            raise ValueError("--camera mock needs --world (the world the autopilot simulates)")
         truth = getattr(fc, "truth_state", None) if settings.drivers.mavsdk.ground_truth else None
 
         def pose() -> VehicleState | None:
@@ -143,9 +150,7 @@ def build_camera(
             t = truth() if truth is not None else None
             return t if t is not None else fc.state()
 
-        return PoseCamera(
-            require_static(load_world(world), world, "with an autopilot over MAVLink"), settings, clock, pose
-        )
+        return PoseCamera(pose_camera_world(world), settings, clock, pose)
     from drivers.realsense import RealSenseCamera
 
     rs_cfg = settings.drivers.realsense
@@ -169,12 +174,8 @@ def perception_process(
     simulator's true pose where the autopilot streams it (``drivers.mavsdk.ground_truth``)."""
     from app.flight.perception_process import PerceptionProcess
 
-    if camera == "mock" and world is None:
-        raise ValueError("--camera mock needs --world (the world the autopilot simulates)")
     if camera == "mock":
-        from sitl.world import load_world, require_static
-
-        require_static(load_world(world), world, "with an autopilot over MAVLink")  # fails here, not in the child
+        pose_camera_world(world)  # a wrong world fails here, not in the child
     truth = getattr(fc, "truth_state", None) if settings.drivers.mavsdk.ground_truth else None
     viz = settings.viz
     return PerceptionProcess(  # type: ignore[return-value]

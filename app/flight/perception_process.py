@@ -206,7 +206,6 @@ class PerceptionProcess:
         if self._proc is not None:
             return
         self._est, self._truth = StateRing.create(), StateRing.create()
-        viz_hz = self.view_frame_hz
         spec = ChildSpec(
             self.settings.model_dump_json(),
             self.camera_kind,
@@ -215,7 +214,7 @@ class PerceptionProcess:
             self._est.name,
             self._truth.name,
             self._est.rows,
-            viz_hz,
+            self.view_frame_hz,
             self.settings.runtime.background_nice,
             self.seed,
         )
@@ -270,10 +269,11 @@ class PerceptionProcess:
         try:
             while conn.poll():
                 msg = conn.recv()
-                if msg[0] == "frame" or msg[0] == "result":
-                    self._latest = msg[1] if msg[0] == "frame" else msg[2]
-                    if msg[0] == "frame":
-                        continue
+                if msg[0] == "frame":  # the first frame: only its stamp, for latest()
+                    self._latest = msg[1]
+                    continue
+                if msg[0] == "result":
+                    self._latest = msg[2]
                 self._messages.append(msg)
         except (EOFError, OSError) as e:
             self._detach(f"exited ({type(e).__name__}; exit code {self._proc.exitcode if self._proc else None})")

@@ -234,11 +234,16 @@ class FlightRecorder:
 GROUND_CONTACT_M = 0.01
 
 
+def _row_durations(t: np.ndarray) -> np.ndarray:
+    """Each row's time until the next, s (0 for the last)."""
+    return np.diff(t, append=t[-1]) if len(t) else t
+
+
 def _ground_time(t: np.ndarray, down_m: np.ndarray, mask: np.ndarray) -> float:
     """Seconds of the rows in ``mask`` spent on the ground (each row until the next)."""
     if len(t) < 2:
         return 0.0
-    dt = np.diff(t, append=t[-1])
+    dt = _row_durations(t)
     on = mask & (down_m >= -GROUND_CONTACT_M)
     return float(dt[on].sum())
 
@@ -273,8 +278,7 @@ def summarize(rec: FlightRecorder, extra: dict[str, Any]) -> FlightSummary:
     status = [r[COLUMNS.index("nmpc_status")] for r in rec.rows]
     # The path as the integral of the speed: summing position differences at the control rate
     # counts an estimate's noise as distance (rnav fly on a noisy estimate read 76 m for 30 m).
-    dt = np.diff(t, append=t[-1]) if len(t) else t
-    path = float((speed[flying] * dt[flying]).sum()) if flying.sum() > 1 else 0.0
+    path = float((speed[flying] * _row_durations(t)[flying]).sum()) if flying.sum() > 1 else 0.0
     flight_time = float(fly_t[-1] - fly_t[0]) if len(fly_t) > 1 else 0.0
     figures: dict[str, Any] = {
         "min_cbf": float(finite_cbf.min()) if len(finite_cbf) else math.inf,

@@ -182,14 +182,17 @@ class Service:
         log.info("rnav service ready")
 
     def _warm_up(self) -> None:
-        """Build the NMPC (compiled code from the cache) and compile the perception kernels."""
+        """Build the NMPC (compiled code from the cache) and compile the perception kernels
+        (here unless perception runs in a process of its own, which compiled them before it
+        reported ready)."""
         from app.flight.perceive import build_perception
         from app.flight.runtime import build_nmpc
 
         assert self.camera is not None
         s = self.settings
         self.nmpc = build_nmpc(s)
-        build_perception(s, self.camera.intrinsics, s.camera.camera_extrinsics()).warmup()
+        if not getattr(self.camera, "remote", False):
+            build_perception(s, self.camera.intrinsics, s.camera.camera_extrinsics()).warmup()
 
     async def close(self) -> None:
         """Stop: a mission in flight is aborted (hold, then ``service.abort_action``)."""

@@ -108,3 +108,19 @@ def test_a_child_that_dies_is_reported_to_the_parent() -> None:
 
     msg, why = asyncio.run(main())
     assert "exited" in msg[1] and why == msg[1]
+
+
+@pytest.mark.parametrize(
+    ("world", "why"), [(None, "needs --world"), ("crossing", "MAVLink"), ("no_such_world", "no_such_world")]
+)
+def test_a_wrong_pose_camera_world_fails_before_the_child_starts(world: str | None, why: str) -> None:
+    """rnav fly --camera mock: no world, a moving one, or an unknown one is refused at build
+    time, in this process, naming what is wrong (not as a child that never reports ready)."""
+    from app.compose import build
+    from drivers.clock import Clock
+
+    s = load_settings("sim_mavlink")
+    assert s.runtime.perception_process
+    with pytest.raises((ValueError, FileNotFoundError)) as e:
+        build(s, "fly", Clock(), camera="mock", world=world)
+    assert why in str(e.value)
