@@ -64,6 +64,10 @@ class AutopilotConfig:
     battery_sag_per_min: float = 0.0
     mode_after_disarm: str = "hold"  # hold | previous
     takeoff_speed_m_s: float = 1.5
+    #: PX4's NAV_MC_ALT_RAD: a take-off is complete this far below its altitude; PX4 then
+    #: holds at the altitude it has (HOLD from the current position), it climbs no further
+    takeoff_alt_acceptance_m: float = 0.8
+    takeoff_slow_1_s: float = 0.6  # climb speed per metre still to climb (capped at takeoff_speed_m_s)
     land_speed_m_s: float = 0.7
     tilt_max_deg: float = 35.0
     pos_gain_1_s: float = 1.2
@@ -140,15 +144,23 @@ class SimAutopilot:
             return self.cfg.offboard_loss_timeout_s
         if name == "MPC_THR_HOVER":
             return self.hover_thrust_norm
+        if name == "NAV_MC_ALT_RAD":
+            return self.cfg.takeoff_alt_acceptance_m
         return None
 
     def set_param(self, name: str, value: float) -> bool:
-        """Set a writable parameter within PX4's range (COM_OF_LOSS_T: 0-60 s); False if refused."""
-        if name == "COM_OF_LOSS_T" and math.isfinite(value) and 0.0 <= value <= 60.0:
+        """Set a writable parameter within PX4's range (COM_OF_LOSS_T: 0-60 s, NAV_MC_ALT_RAD:
+        0.05-200 m); False if refused."""
+        if not math.isfinite(value):
+            return False
+        if name == "COM_OF_LOSS_T" and 0.0 <= value <= 60.0:
             self.cfg.offboard_loss_timeout_s = float(value)
-            self.events.append(Event(self.t_s, "param", f"COM_OF_LOSS_T={value:g}"))
-            return True
-        return False
+        elif name == "NAV_MC_ALT_RAD" and 0.05 <= value <= 200.0:
+            self.cfg.takeoff_alt_acceptance_m = float(value)
+        else:
+            return False
+        self.events.append(Event(self.t_s, "param", f"{name}={value:g}"))
+        return True
 
     # ------------------------------------------------------------------ state
     @property
@@ -413,13 +425,18 @@ class SimAutopilot:
         vel_ff = np.zeros(3)
         if self.mode == FlightMode.TAKEOFF:
             goal = -self._takeoff_alt
-            self._target[2] = max(self._target[2] - cfg.takeoff_speed_m_s * dt, goal)
+            # The climb slows towards the altitude, as PX4's take-off trajectory does (SIH:
+            # about 0.4 m/s when it is called complete, 0.8 m short), so HOLD barely overshoots.
+            v_up = float(np.clip(cfg.takeoff_slow_1_s * (self._target[2] - goal), 0.3, cfg.takeoff_speed_m_s))
+            self._target[2] = max(self._target[2] - v_up * dt, goal)
             if self._target[2] > goal:
-                vel_ff[2] = -cfg.takeoff_speed_m_s
+                vel_ff[2] = -v_up
             target = self._target
-            if abs(x[2] - goal) < 0.1:
+            if x[2] - goal < cfg.takeoff_alt_acceptance_m:
+                # PX4: complete within NAV_MC_ALT_RAD below the altitude; HOLD then loiters at
+                # the current position (braked horizontally only), not at the asked altitude
                 self._set_mode(FlightMode.HOLD, "takeoff complete")
-                self._hold_pos = np.array([target[0], target[1], goal])
+                self._hold_pos = np.array([target[0], target[1], x[2]])
         elif self.mode == FlightMode.LAND:
             self._target[2] = min(self._target[2] + cfg.land_speed_m_s * dt, 0.5)
             vel_ff[2] = cfg.land_speed_m_s

@@ -126,7 +126,7 @@ def mode_from_custom(main: int, sub: int) -> FlightMode | None:
 
 
 #: Parameters the autopilot model itself runs on (read from and written to it, not stored here).
-AUTOPILOT_PARAMS = ("COM_OF_LOSS_T", "MPC_THR_HOVER")
+AUTOPILOT_PARAMS = ("COM_OF_LOSS_T", "MPC_THR_HOVER", "NAV_MC_ALT_RAD")
 
 
 @dataclass
@@ -199,6 +199,7 @@ class MockPx4:
         self._rng = np.random.default_rng(seed + 1_000_003)
         self._height_offset_m = height_offset_m
         self._height_walk = (height_walk_m_sqrt_s, 0.0, 0.0)  # (sigma, value m, last t s)
+        self._home_down_m = 0.0  # the estimate's down where it last armed: PX4's home (relative_alt)
         self._height_noise_m = height_noise_m
         host, port = target.rsplit(":", 1)
         self.conn = mavutil.mavlink_connection(
@@ -218,6 +219,7 @@ class MockPx4:
             "MIS_TAKEOFF_ALT": 2.5,
             "COM_OF_LOSS_T": math.nan,  # AUTOPILOT_PARAMS: the value lives in the autopilot model
             "MPC_THR_HOVER": math.nan,  # AUTOPILOT_PARAMS
+            "NAV_MC_ALT_RAD": math.nan,  # AUTOPILOT_PARAMS
             "NAV_RCL_ACT": 2.0,
             "COM_RCL_EXCEPT": 4.0,
             "COM_OBL_RC_ACT": 0.0,
@@ -303,9 +305,9 @@ class MockPx4:
         elif msg_id == 33:
             lat, lon, alt = _lla(x)
             hdg = int((math.degrees(quat_to_euler(x[6:10])[2]) % 360) * 100)
-            m.global_position_int_send(
-                t_ms, lat, lon, alt, int(-x[2] * 1e3), int(x[3] * 100), int(x[4] * 100), int(x[5] * 100), hdg
-            )
+            rel_mm = int(-(x[2] - self._home_down_m) * 1e3)  # relative_alt: above home (set at arming), as PX4
+            vn, ve, vd = (int(v * 100) for v in x[3:6])
+            m.global_position_int_send(t_ms, lat, lon, alt, rel_mm, vn, ve, vd, hdg)
         elif msg_id == 242:
             m.home_position_send(
                 int(HOME_LAT * 1e7),
@@ -441,7 +443,10 @@ class MockPx4:
         ap = self.ap
         result = CommandResult.UNSUPPORTED
         if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
+            was_armed = ap.armed
             result = ap.arm(now) if msg.param1 >= 0.5 else ap.disarm(now, force=int(msg.param2) == 21196)
+            if ap.armed and not was_armed:
+                self._home_down_m = float(self.estimate()[2])
         elif cmd == mav.MAV_CMD_NAV_TAKEOFF:
             alt = self.params["MIS_TAKEOFF_ALT"]
             if math.isfinite(msg.param7) and msg.param7 > HOME_ALT_M:  # AMSL, as PX4 reads it

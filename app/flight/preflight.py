@@ -6,6 +6,12 @@ that maps with another value flies low or high by the difference (0.25 against S
 dropped 0.55 m at the switch to offboard). :func:`hover_thrust_check` (pure) picks the
 value: the autopilot's unless ``vehicle.hover_thrust`` pins one (a mismatch is reported).
 
+Read: how far below its take-off altitude the autopilot calls a take-off complete (PX4's
+``NAV_MC_ALT_RAD``, 0.8 m by default): PX4 then holds where it is, so a take-off asked for
+1.5 m ends at 0.7 m and rnav took over there (0.24 m above SIH's true ground in a campaign
+flight whose height estimate had drifted up 0.45 m on the ground). :func:`takeoff_request_m`
+(pure) asks for the mission's altitude plus that margin, so "complete" is at the mission's.
+
 Required: the autopilot's offboard-loss timeout (PX4's ``COM_OF_LOSS_T``).
 When rnav itself dies (SIGKILL, a crash of the interpreter, the companion computer losing
 power), no code of rnav's can act: the autopilot keeps flying the last setpoint until that
@@ -28,6 +34,7 @@ from drivers.base import FlightController, FlightControllerError
 
 OFFBOARD_LOSS_PARAM = "COM_OF_LOSS_T"
 HOVER_THRUST_PARAM = "MPC_THR_HOVER"
+TAKEOFF_ACCEPT_PARAM = "NAV_MC_ALT_RAD"
 #: A pinned hover thrust this far from the autopilot's is reported (normalised thrust).
 HOVER_MISMATCH = 0.02
 #: Below this a single late packet could trip the failsafe: MAVSDK resends at about 20 Hz.
@@ -172,3 +179,32 @@ async def read_hover_thrust(
     if note is not None:
         note(v.reason)
     return v
+
+
+def takeoff_request_m(altitude_m: float, acceptance_m: float, ceiling_m: float | None = None) -> float:
+    """The take-off altitude to ask the autopilot for (m above where it takes off), so that it
+    calls the take-off complete at ``altitude_m`` (the mission's), not ``acceptance_m`` short.
+
+    ``acceptance_m``: the autopilot's altitude acceptance (``NAV_MC_ALT_RAD``; 0 when unknown:
+    ask for the altitude itself). ``ceiling_m``: never ask above it (the mission's geofence
+    ceiling), nor below ``altitude_m``. PX4 stops the climb and holds once within the
+    acceptance, so the vehicle ends near ``altitude_m``, not at the request.
+    """
+    want = altitude_m + max(0.0, acceptance_m)
+    if ceiling_m is not None:
+        want = min(want, max(altitude_m, ceiling_m))
+    return want
+
+
+async def read_takeoff_acceptance(fc: FlightController, note: Callable[[str], None] | None = None) -> float:
+    """The autopilot's take-off altitude acceptance (``NAV_MC_ALT_RAD``, m); 0 when it cannot
+    be read or is not a usable value (the take-off is then asked for as it is)."""
+    name = TAKEOFF_ACCEPT_PARAM
+    value = await _read_param(fc, name, note)
+    if value is None or not math.isfinite(value) or not 0.0 <= value <= 10.0:
+        if note is not None and value is not None:
+            note(f"{name} = {value:g} m is not usable: the take-off is asked for at the mission's altitude")
+        return 0.0
+    if note is not None:
+        note(f"{name} = {value:g} m: the autopilot calls a take-off complete that far below its altitude")
+    return float(value)

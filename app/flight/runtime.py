@@ -40,7 +40,7 @@ from app.flight.faultlog import FaultLog
 from app.flight.loop import IDLE_SNAPSHOT, ControlLoop, Progress
 from app.flight.perceive import PerceptionLoops
 from app.flight.phase import Phase
-from app.flight.preflight import ensure_autopilot, read_hover_thrust
+from app.flight.preflight import ensure_autopilot, read_hover_thrust, read_takeoff_acceptance, takeoff_request_m
 from app.flight.requests import Requests
 from app.flight.stream import SetpointStream
 from app.flight.supervisor import GoalProgress, mission_verdict
@@ -160,6 +160,7 @@ class Runtime:
         # the brake is built again with it then.
         self.brake = self._brake_for(settings.vehicle.hover_thrust or 0.5)
         self.mission_limits = mission_limits(settings, mission)
+        self._takeoff_accept_m = 0.0  # the autopilot's take-off altitude acceptance (preflight), m
         self.phase = Phase()
         self.req = Requests()
         self.goal = GoalProgress(mission.path_m()[-1])
@@ -343,6 +344,7 @@ class Runtime:
         if hover.mismatch:
             self._fault("hover_thrust_mismatch", hover.reason)
         self._use_hover_thrust(hover.hover_thrust)
+        self._takeoff_accept_m = await read_takeoff_acceptance(self.fc, self._preflight_note)
 
     async def _take_off(self) -> None:
         """Arm, the autopilot's take-off, until it holds at the mission's altitude; not before
@@ -352,7 +354,8 @@ class Runtime:
         self._set_state(MissionState.ARMING)
         await self.fc.arm()
         self._set_state(MissionState.TAKING_OFF)
-        await self.fc.takeoff(alt_m)
+        fence = self.mission.geofence  # asked NAV_MC_ALT_RAD higher: PX4 calls it done that far short
+        await self.fc.takeoff(takeoff_request_m(alt_m, self._takeoff_accept_m, fence.max_altitude_m if fence else None))
         seen_takeoff = False
 
         def at_altitude() -> bool:

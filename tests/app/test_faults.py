@@ -172,15 +172,25 @@ def test_no_progress_holds_then_lands(sim_settings: Settings) -> None:
 
 
 def test_empty_depth_brakes_and_lands_when_configured() -> None:
-    """perception.empty_depth_blind_s set: a sensor that reads nothing for good is blind."""
+    """perception.empty_depth_blind_s set: a sensor that reads nothing for good is blind.
+
+    Flown between two walls that are always within the sensor's 3 m (at 1.5 m the open poles
+    world reads nothing at all: with this setting that alone is blind, as it should be)."""
     import dataclasses
 
+    from sitl.world import WorldFile, build_world
+
+    walls = [
+        {"type": "box", "north_m": 10.0, "east_m": e, "down_m": -2.0, "size_m": [40.0, 0.2, 4.0]} for e in (-1.6, 1.6)
+    ]
+    world = build_world(WorldFile.model_validate({"name": "corridor", "obstacles": walls}))
     s = load_settings("sim").with_overrides({"perception": {"empty_depth_blind_s": 0.5}})
     fault = dataclasses.replace(FAULTS["depth_empty"], duration_s=None, revert=None)
-    res = _fly(fault, s)
+    res = fly_simulated(s, SHORT, world, seed=1, faults=injector(fault))
     ev = res.recorder.events
     assert not res.summary.collided
     assert "depth_empty" in res.summary.faults
+    assert next(e.t_s for e in ev if e.kind == EventKind.FAULT) > next(e.t_s for e in ev if e.kind == EventKind.INJECT)
     t_inj = next(e.t_s for e in ev if e.kind == EventKind.INJECT)
     brakes = [e.t_s - t_inj for e in ev if e.kind == EventKind.ACTION and e.action == "brake"]
     assert any(0.5 < dt < 0.5 + 0.25 + 0.1 for dt in brakes), brakes  # empty 0.5 s, then stale 0.25 s

@@ -8,7 +8,15 @@ import math
 
 import pytest
 
-from app.flight.preflight import OFFBOARD_LOSS_PARAM, ensure_autopilot, hover_thrust_check, offboard_loss_check
+from app.flight.preflight import (
+    OFFBOARD_LOSS_PARAM,
+    TAKEOFF_ACCEPT_PARAM,
+    ensure_autopilot,
+    hover_thrust_check,
+    offboard_loss_check,
+    read_takeoff_acceptance,
+    takeoff_request_m,
+)
 from app.records.events import EventKind
 from app.settings import AutopilotSettings, Settings, VehicleSettings
 from app.simulate import fly_simulated
@@ -144,3 +152,43 @@ def test_the_flight_maps_thrust_through_the_autopilots_hover_thrust(sim_settings
     pinned = sim_settings.with_overrides({"vehicle": {"hover_thrust": 0.3}})
     res = fly_simulated(pinned, MISSION, load_world("empty"), seed=0)
     assert "hover_thrust_mismatch" in res.summary.faults
+
+
+@pytest.mark.parametrize(
+    ("alt", "acc", "ceiling", "want"),
+    [
+        (1.5, 0.8, 6.0, 2.3),  # PX4's NAV_MC_ALT_RAD 0.8: "complete" at 1.5 m
+        (1.5, 0.0, None, 1.5),  # unknown acceptance: as asked
+        (1.5, 0.8, 1.8, 1.8),  # never above the geofence ceiling ...
+        (1.5, 0.8, 1.0, 1.5),  # ... nor below the mission's altitude
+        (1.5, -0.3, None, 1.5),
+    ],
+)
+def test_takeoff_request(alt: float, acc: float, ceiling: float | None, want: float) -> None:
+    assert takeoff_request_m(alt, acc, ceiling) == pytest.approx(want)
+
+
+@pytest.mark.parametrize(("value", "want"), [(0.8, 0.8), (None, 0.0), (math.nan, 0.0), (-1.0, 0.0), (50.0, 0.0)])
+def test_takeoff_acceptance_read_or_zero(value: float | None, want: float) -> None:
+    notes: list[str] = []
+    assert asyncio.run(read_takeoff_acceptance(ParamFc(value), notes.append)) == want  # type: ignore[arg-type]
+    assert notes and TAKEOFF_ACCEPT_PARAM in notes[0]
+
+
+def test_rnav_takes_over_at_the_missions_altitude_not_px4s_acceptance_short(
+    sim_settings: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The mock completes a take-off NAV_MC_ALT_RAD (0.8 m) short, as PX4: asked for the altitude
+    plus it, the control loop starts at the mission's 1.5 m (its first row, true height)."""
+    alt = MISSION.takeoff_altitude_m
+    res = fly_simulated(sim_settings, MISSION, load_world("empty"), seed=0)
+    h0 = -res.recorder.column("down_m")[0]
+    assert alt - 0.15 < h0 < alt + 0.3, h0
+
+    async def unknown(*_a: object, **_k: object) -> float:
+        return 0.0  # an autopilot whose NAV_MC_ALT_RAD cannot be read
+
+    monkeypatch.setattr("app.flight.runtime.read_takeoff_acceptance", unknown)
+    res = fly_simulated(sim_settings, MISSION, load_world("empty"), seed=0)
+    assert -res.recorder.column("down_m")[0] < alt - 0.6  # taken over where the autopilot stopped
+    assert res.summary.reached_goal

@@ -69,9 +69,10 @@ def test_short_flight_past_a_pole(sim_settings: Settings, tmp_path: Path) -> Non
 @pytest.mark.parametrize("detour", [True, False])
 def test_a_wall_across_the_path_is_gone_round_not_stared_at(sim_settings: Settings, detour: bool) -> None:
     """A 2 m wide wall straight across the path: the CBFs stop the vehicle in front of it
-    and, the reference pulling straight through, it stays there (the CBF deadlock). The
+    and, the reference pulling straight through, it may stay there (the CBF deadlock). The
     detour steps the reference sideways and the vehicle goes round; without it the vehicle
-    hovers, safe but stuck, until the mission's time runs out."""
+    hovers, safe but stuck, or slides round the wall's edge (this flight since the take-off
+    ends at the mission's altitude): never a detour, never a contact."""
     world = build_world(
         WorldFile.model_validate(
             {
@@ -90,8 +91,8 @@ def test_a_wall_across_the_path_is_gone_round_not_stared_at(sim_settings: Settin
     if detour:
         assert res.summary.reached_goal and detours
     else:
-        assert not res.summary.reached_goal and not detours
-        assert res.summary.min_clearance_m > 0.3  # it never got near the wall, it stopped
+        assert not detours
+        assert res.summary.min_clearance_m > 0.25
 
 
 @pytest.mark.slow
@@ -150,3 +151,17 @@ def test_an_aborted_mission_brakes_where_it_is(sim_settings: Settings, controlle
     assert north[-1] >= north[0] - 0.1  # it did not turn back
     assert max(north) - north[0] < 3.0  # 3 m/s stops within ~1 m (5 m/s^2 brake)
     assert not res.sim.autopilot.armed and res.sim.autopilot.plant.on_ground
+
+
+@pytest.mark.xfail(strict=True, reason="known: a wall wider than ~3 m across the path is flown into (README, #14)")
+def test_a_wide_wall_across_the_path_is_never_flown_into(sim_settings: Settings) -> None:
+    """A 6 m wide, 6 m tall wall across the path. Today rnav, stopped in front of it, climbs
+    while the reference pulls it on: a frame's risk points lie in a patch a tenth of a metre
+    high, and close to the wall the camera sees only +-0.3 m of it, so the point barriers are
+    kept (h recovering, moving up and away from the patch) while it flies forward into the
+    wall above them (-0.35 m on seeds 0-2; walls of 3 / 4 / 6 m: 1 / 2 / 3 of 3 flights)."""
+    wall = {"type": "box", "north_m": 8.0, "east_m": 0.0, "down_m": -3.0, "size_m": [0.3, 6.0, 6.0]}
+    world = build_world(WorldFile.model_validate({"name": "wide-wall", "obstacles": [wall]}))
+    mission = straight_north(16.0, 2.0, "through-the-wall", end="hold", time_limit_s=25.0)
+    res = fly_simulated(sim_settings, mission, world, seed=0)
+    assert not res.summary.collided, res.summary.min_clearance_m

@@ -15,6 +15,8 @@ from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from typing import Any
 
+import pytest
+
 
 @dataclass
 class Link:
@@ -93,3 +95,49 @@ async def hover_thrust(address: str) -> float:
     """The autopilot's MPC_THR_HOVER."""
     async with link(address) as lk:
         return float(await lk.param.get_param_float("MPC_THR_HOVER"))
+
+
+async def takeoff_ends_short(address: str, altitude_m: float = 2.0) -> dict[str, Any]:
+    """Take off to ``altitude_m``: the altitude acceptance (NAV_MC_ALT_RAD), the height above
+    home (the autopilot's own estimate) when TAKEOFF turns to HOLD and 2 s later; then land.
+
+    PX4 calls the take-off complete once within NAV_MC_ALT_RAD of the altitude and holds where
+    it is: rnav asks for its altitude plus that margin (app/flight/preflight.py).
+    """
+    out: dict[str, Any] = {}
+    async with link(address) as lk:
+        out["acceptance_m"] = float(await lk.param.get_param_float("NAV_MC_ALT_RAD"))
+        heights: list[tuple[float, float]] = []
+
+        async def watch() -> None:
+            async for p in lk.telemetry.subscribe_position():
+                heights.append((time.monotonic(), float(p.relative_altitude_m)))
+
+        task = asyncio.ensure_future(watch())
+        try:
+            await lk.action.set_takeoff_altitude(altitude_m)
+            await lk.action.arm()
+            await lk.action.takeoff()
+            seen = await _first(lk.telemetry.subscribe_flight_mode(), lambda v: v.name == "TAKEOFF", 5.0)
+            held = await _first(lk.telemetry.subscribe_flight_mode(), lambda v: v.name == "HOLD", 30.0)
+            t_hold = time.monotonic()
+            out["took_off"], out["held"] = seen is not None, held is not None
+            await asyncio.sleep(2.0)
+            out["height_at_hold_m"] = next((h for t, h in heights if t >= t_hold), None)
+            out["height_2s_later_m"] = heights[-1][1] if heights else None
+        finally:
+            task.cancel()
+            await lk.action.land()
+            out["disarmed"] = await _first(lk.telemetry.subscribe_armed(), lambda v: not v, 40.0) is not None
+    return out
+
+
+def check_takeoff_ends_short(seen: dict[str, Any], altitude_m: float) -> None:
+    """The row's assertions on what :func:`takeoff_ends_short` saw (mock and PX4 alike)."""
+    assert seen["took_off"] and seen["held"] and seen["disarmed"], seen
+    acc = seen["acceptance_m"]
+    assert acc == pytest.approx(0.8), seen  # PX4's default NAV_MC_ALT_RAD
+    # Complete within the acceptance below the altitude (its estimate scatters a little) ...
+    assert altitude_m - acc - 0.25 < seen["height_at_hold_m"] < altitude_m - 0.3, seen
+    # ... and held there: no further climb to the asked altitude.
+    assert seen["height_2s_later_m"] < seen["height_at_hold_m"] + 0.35, seen

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from app.core.types import FlightMode, RateThrustSetpoint
+from app.flight.preflight import takeoff_request_m
 from app.settings import load_settings
 from drivers.base import FlightController, FlightControllerError
 from drivers.clock import Clock, run
@@ -54,11 +55,13 @@ async def exercise(fc: FlightController, clock: Clock) -> dict[str, Any]:
     armed = fc.state()
     assert armed is not None
     seen["down_at_arming"] = float(armed.p_world_m[2])
-    await fc.takeoff(1.5)
+    # As rnav's take-off: PX4 calls it complete NAV_MC_ALT_RAD short of the altitude asked.
+    seen["alt_rad"] = await fc.get_param("NAV_MC_ALT_RAD")
+    await fc.takeoff(takeoff_request_m(1.5, seen["alt_rad"]))
 
     def at_alt() -> bool:
         s = fc.state()
-        return s is not None and abs(-s.p_world_m[2] - 1.5) < 0.15 and fc.status().mode == FlightMode.HOLD
+        return s is not None and abs(-s.p_world_m[2] - 1.5) < 0.25 and fc.status().mode == FlightMode.HOLD
 
     seen["takeoff"] = await _wait(at_alt, clock, 12.0)
     hover = RateThrustSetpoint(0.0, 0.0, 0.0, 0.0, seen["hover"])
@@ -84,6 +87,7 @@ def _check(seen: dict[str, Any]) -> None:
     assert seen["of_loss_before"] == pytest.approx(1.0)  # the simulated autopilot starts at PX4's default
     assert seen["of_loss_after"] == pytest.approx(0.3)
     assert seen["no_setpoint"] == "no_setpoint_set"
+    assert seen["alt_rad"] == pytest.approx(0.8)  # PX4's default, the mock's own
     assert seen["takeoff"]
     assert seen["offboard_mode"] == FlightMode.OFFBOARD
     assert seen["after_stop"]
@@ -155,7 +159,7 @@ def test_mavsdk_driver_reads_the_simulators_truth(tmp_path: Path) -> None:
                 seen["est_down_before_arming"] = float(fc.state().p_world_m[2])  # type: ignore[union-attr]
                 seen["truth_down_before_arming"] = float(fc.truth_state().p_world_m[2])  # type: ignore[union-attr]
                 await fc.arm()
-                await fc.takeoff(1.5)
+                await fc.takeoff(takeoff_request_m(1.5, await fc.get_param("NAV_MC_ALT_RAD")))
                 await _wait(lambda: fc.status().mode == FlightMode.TAKEOFF, clock, 3.0)
                 await _wait(lambda: fc.status().mode == FlightMode.HOLD, clock, 12.0)
                 await asyncio.sleep(0.5)
@@ -173,5 +177,5 @@ def test_mavsdk_driver_reads_the_simulators_truth(tmp_path: Path) -> None:
     assert seen["truth_seen"]
     assert seen["est_down_before_arming"] == pytest.approx(-0.55, abs=0.1)  # the mock's height offset
     assert seen["truth_down_before_arming"] == pytest.approx(0.0, abs=0.01)
-    assert seen["truth_alt"] == pytest.approx(1.5, abs=0.15)
+    assert seen["truth_alt"] == pytest.approx(1.5, abs=0.25)
     assert seen["truth_age"] < 0.2 and seen["truth_q_norm"] == pytest.approx(1.0)

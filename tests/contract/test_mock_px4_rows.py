@@ -2,7 +2,8 @@
 
 The same probes run against PX4 in tests/px4/test_px4_rows.py. Rows here: offboard accepted
 right after one setpoint from an independent MAVSDK client; hover thrust 0.5 of its own; a
-height estimate offset from the truth. Offboard loss (RTL), the landing-detection delay and
+height estimate offset from the truth; a take-off complete
+NAV_MC_ALT_RAD short of its altitude, held there. Offboard loss (RTL), the landing-detection delay and
 the mode after the disarm are checked on whole flights in test_mavlink_flight.py.
 """
 
@@ -54,3 +55,9 @@ def test_the_height_estimate_is_offset_from_the_truth(tmp_path: Path) -> None:
     mean = sum(downs) / len(downs)
     assert mean == pytest.approx(-0.55, abs=0.05)
     assert max(downs) - min(downs) > 0.02  # noisy, not a constant
+
+
+def test_a_takeoff_completes_nav_mc_alt_rad_short_and_holds_there(tmp_path: Path) -> None:
+    with mock_px4(tmp_path) as (port, _truth):
+        seen = asyncio.run(autopilot_rows.takeoff_ends_short(f"udpin://127.0.0.1:{port}", 2.0))
+    autopilot_rows.check_takeoff_ends_short(seen, 2.0)

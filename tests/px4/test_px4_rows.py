@@ -29,3 +29,9 @@ def test_an_independent_client_gets_offboard_after_one_setpoint(px4_build: Path,
 def test_hover_thrust_is_half(px4_build: Path, tmp_path: Path) -> None:
     with px4_sih(px4_build, tmp_path / "px4.log"):
         assert asyncio.run(autopilot_rows.hover_thrust(ADDRESS)) == pytest.approx(0.5)
+
+
+def test_a_takeoff_completes_nav_mc_alt_rad_short_and_holds_there(px4_build: Path, tmp_path: Path) -> None:
+    with px4_sih(px4_build, tmp_path / "px4.log"):
+        seen = asyncio.run(autopilot_rows.takeoff_ends_short(ADDRESS, 2.0))
+    autopilot_rows.check_takeoff_ends_short(seen, 2.0)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -34,12 +36,27 @@ def test_takeoff_hold_and_land_with_auto_disarm(ap: SimAutopilot) -> None:
     assert ap.takeoff(0.0, 2.0) == CommandResult.ACCEPTED
     t = _fly(ap, 0.0, 6.0)
     assert ap.mode == FlightMode.HOLD
-    assert -ap.plant.x[2] == pytest.approx(2.0, abs=0.05)
+    # As PX4: complete NAV_MC_ALT_RAD (0.8 m) short of the altitude, then held where it was
+    # (PX4 SIH, campaign of 953cb6c: HOLD at 0.7-0.8 m above home for a 1.5 m take-off).
+    assert ap.param("NAV_MC_ALT_RAD") == 0.8
+    assert 1.2 <= -ap.plant.x[2] < 1.5
     assert np.linalg.norm(ap.plant.x[3:6]) < 0.05
+    z_hold = ap.plant.x[2]
+    t = _fly(ap, t, t + 2.0)
+    assert ap.plant.x[2] == pytest.approx(z_hold, abs=0.02)  # it climbs no further
     assert ap.land(t) == CommandResult.ACCEPTED
     t = _fly(ap, t, t + 8.0)
     assert ap.plant.on_ground and not ap.armed
     assert ap.plant.max_impact_m_s < 1.0
+
+
+def test_takeoff_acceptance_is_a_parameter_within_px4s_range(ap: SimAutopilot) -> None:
+    assert not ap.set_param("NAV_MC_ALT_RAD", 0.0) and not ap.set_param("NAV_MC_ALT_RAD", math.nan)
+    assert ap.set_param("NAV_MC_ALT_RAD", 0.1)
+    ap.arm(0.0)
+    ap.takeoff(0.0, 2.0)
+    _fly(ap, 0.0, 6.0)
+    assert -ap.plant.x[2] == pytest.approx(2.0, abs=0.12)
 
 
 def test_commands_are_refused_when_they_should_be(ap: SimAutopilot) -> None:
@@ -99,7 +116,7 @@ def test_start_clock_moves_the_time_origin_without_integrating_the_gap(ap: SimAu
     assert ap.arm(1e5 + 0.5) == CommandResult.ACCEPTED
     assert ap.takeoff(1e5 + 0.5, 2.0) == CommandResult.ACCEPTED
     _fly(ap, 1e5 + 0.5, 1e5 + 6.5)
-    assert -ap.plant.x[2] == pytest.approx(2.0, abs=0.05)
+    assert ap.mode == FlightMode.HOLD and 1.2 <= -ap.plant.x[2] < 1.5  # NAV_MC_ALT_RAD short
     ap.start_clock(2e5)  # once something ran, the origin stays
     assert ap.t_s == pytest.approx(1e5 + 6.5)
 

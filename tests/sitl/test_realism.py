@@ -50,12 +50,12 @@ def _offboard_hover(cfg: AutopilotConfig, seconds: float) -> SimAutopilot:
     """Take off, then hold MPC_THR_HOVER in offboard for ``seconds``."""
     ap = SimAutopilot(Plant(Settings().plant_quad(), 1000.0, 0.02), cfg)
     ap.arm(0.0)
-    ap.takeoff(0.0, 1.5)
+    ap.takeoff(0.0, 1.5 + cfg.takeoff_alt_acceptance_m)  # complete at 1.5 m (NAV_MC_ALT_RAD short)
     t = 0.0
     while t < 4.0:
         t += 0.01
         ap.advance_to(t)
-    assert ap.mode == FlightMode.HOLD and -ap.plant.x[2] == pytest.approx(1.5, abs=0.05)  # its own mode compensates
+    assert ap.mode == FlightMode.HOLD and -ap.plant.x[2] == pytest.approx(1.5, abs=0.1)  # its own mode compensates
     ap.set_rates(t, np.zeros(3), ap.hover_thrust_norm)
     ap.set_offboard(t)
     t_end = t + seconds
