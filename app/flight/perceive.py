@@ -24,6 +24,7 @@ from app.core.perception.ttc import RiskMemory
 from app.core.state_history import StateHistory
 from app.core.types import PerceptionResult, RgbdFrame
 from app.flight.faultlog import FaultLog
+from app.records.events import EventKind
 from app.records.record import FlightRecorder
 from app.records.view import FlightView
 from app.settings import Settings
@@ -120,6 +121,8 @@ class PerceptionLoops:
                 self._episode(msg[1], msg[2], msg[3])
             elif kind == "network_ms":
                 self.rec.network_ms.append(msg[1])
+            elif kind == "jit":
+                self.rec.event(self.clock.now(), EventKind.JIT, f"perception process compiled {msg[1]}")
             elif kind in ("error", "exit"):
                 self.faults.fault("perception_process", f"perception process {kind}: {msg[1]}")
                 if kind == "exit":

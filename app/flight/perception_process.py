@@ -290,13 +290,17 @@ class PerceptionProcess:
             self._messages.append(("exit", why))
 
     def drain(self) -> None:
-        """Forget the messages not yet taken (a new mission starts from the child's next frame)."""
+        """Forget the messages not yet taken (a new mission starts from the child's next frame),
+        but its compilations (``jit``): the flight's record says what compiled before it."""
+        kept = [m for m in self._messages if m[0] == "jit"]
         self._messages.clear()
+        self._messages.extend(kept)
 
     async def next_message(self) -> tuple[Any, ...]:
         """The next message from the child: ``("result", source, FrameStamp, PerceptionResult,
         frame | None, PerceptionDebug | None, rel | None)``, ``("episode", kind, active,
-        detail)``, ``("network_ms", ms)``, ``("exit", why)`` (the child is gone)."""
+        detail)``, ``("network_ms", ms)``, ``("jit", kernel)`` (a numba kernel compiled after
+        ready), ``("exit", why)`` (the child is gone)."""
         while not self._messages:
             self._wake.clear()
             await self._wake.wait()
@@ -387,6 +391,43 @@ class _NetTimes:
         self.send(("network_ms", ms))
 
 
+class _JitWatch:
+    """Numba compilations in this process from :meth:`start` on (qualified names), for the
+    parent's record: a kernel compiled after ``ready`` is a stall of tens to hundreds of ms
+    of perception (the vehicle brakes at ``runtime.perception_hover_age_s``). The listener
+    may fire on any thread; :meth:`take` is called on the event loop."""
+
+    def __init__(self) -> None:
+        self._names: collections.deque[str] = collections.deque()
+
+    def start(self) -> _JitWatch:
+        import numba.core.event as ev
+
+        names = self._names
+
+        class _Listener(ev.Listener):
+            def on_start(self, event: Any) -> None:
+                d = event.data.get("dispatcher") if isinstance(event.data, dict) else None
+                names.append(getattr(getattr(d, "py_func", None), "__qualname__", "?"))
+
+            def on_end(self, event: Any) -> None:
+                pass
+
+        ev.register("numba:compile", _Listener())
+        return self
+
+    def take(self) -> list[str]:
+        out = []
+        while self._names:
+            out.append(self._names.popleft())
+        return out
+
+    def forward(self, send: Callable[[tuple[Any, ...]], None]) -> None:
+        """Each compilation since the last call as a ``("jit", name)`` message."""
+        for name in self.take():
+            send(("jit", name))
+
+
 def child_main(conn: Connection, spec: ChildSpec) -> None:
     """The child process: build the camera, the network and perception, then run both
     perception loops until told to stop (or the parent is gone)."""
@@ -423,6 +464,7 @@ async def _child(conn: Connection, spec: ChildSpec, clock: Any) -> None:
         warm()  # the renderer's kernels compiled before ready, not in the first frames
     loops = _ChildLoops(settings, camera, net, clock, history, conn.send, spec.view_frame_hz)
     await camera.start()
+    jit = _JitWatch().start()  # compilations from here on go to the parent's record
     conn.send(("ready", camera.intrinsics))
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -440,6 +482,7 @@ async def _child(conn: Connection, spec: ChildSpec, clock: Any) -> None:
     async def pull() -> None:
         while True:
             feed.pull()
+            jit.forward(conn.send)
             await clock.sleep(0.005)
 
     async def first_frame() -> None:

@@ -30,6 +30,7 @@ class EventKind(StrEnum):
     ABORT = "abort"  #: the service aborted the flight
     INJECT = "inject"  #: a fault was injected (``fault``: its name; ``what``)
     INJECT_END = "inject_end"  #: an injected fault was reverted (``fault``)
+    JIT = "jit"  #: a numba kernel compiled in the perception process after it was ready (``detail``)
 
 
 @dataclass(frozen=True, slots=True)
