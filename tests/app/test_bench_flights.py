@@ -32,6 +32,17 @@ def test_scenarios_are_fixed_by_the_seed() -> None:
     assert n[0] < n[1] < n[2]
 
 
+def test_the_wall_stands_across_the_line() -> None:
+    """The ``wall`` world type: one 2-8 m wide, 6 m tall wall, seeded, which the straight line
+    from the take-off to the goal at the mission's altitude runs into."""
+    for seed in range(20):
+        w, goal = B.scenario("wall", seed)
+        ((_n, _e, _d, _sx, sy, sz, *_q),) = w.boxes
+        assert 1.0 <= sy <= 4.0 and sz == 3.0  # half sizes
+        line = np.linspace([0.0, 0.0, -B.ALTITUDE_M], goal, 400)
+        assert min(w.distance(p) for p in line) < 0.0, seed
+
+
 def test_moving_obstacles_are_timed_to_meet_the_vehicle() -> None:
     """dynamic_crossing: each person reaches the line within 1 s of when a vehicle at cruise
     passes there; dynamic_oncoming: the sphere, flying at it along the line, is where the

@@ -36,7 +36,13 @@ STATIC_WORLD_TYPES = ("forest_sparse", "forest_medium", "forest_dense", "poles",
 #: to meet the vehicle; a sphere flying at it along the line at 2-3 m/s. Not in the default
 #: grid (``--only world_types=dynamic_crossing,dynamic_oncoming``).
 DYNAMIC_WORLD_TYPES = ("dynamic_crossing", "dynamic_oncoming")
-WORLD_TYPES = (*STATIC_WORLD_TYPES, *DYNAMIC_WORLD_TYPES)
+#: A wall across the line (#14: rnav flew into walls wider than ~3 m): 2-8 m wide, 6 m tall,
+#: 0.2-0.4 m thick, 8-14 m ahead, its centre up to 1.5 m beside the line (the line at least
+#: 0.5 m inside its ends), turned up to 20 deg.
+#: A wall wider than the detour reaches may stop the mission (a timeout, safe); flying into
+#: it never is. Not in the default grid (``--only world_types=wall``).
+WALL_WORLD_TYPES = ("wall",)
+WORLD_TYPES = (*STATIC_WORLD_TYPES, *DYNAMIC_WORLD_TYPES, *WALL_WORLD_TYPES)
 FOREST_DENSITY = {"forest_sparse": 0.05, "forest_medium": 0.1, "forest_dense": 0.2}
 SPEEDS = (1.0, 3.0, 5.0, 7.0, 10.0)
 CONTROLLERS = ("rnav", "rnav_fixed_weights", "rnav_static", "cbf_qp", "tracking")
@@ -153,7 +159,7 @@ def scenario(world_type: str, seed: int, speed_m_s: float = COURSE_SPEED_M_S) ->
 
 def scenario_file(world_type: str, seed: int, speed_m_s: float = COURSE_SPEED_M_S) -> tuple[Any, np.ndarray]:
     """(WorldFile, goal NED (3,)): the world as a file model (generators unexpanded)."""
-    from sitl.world import Cylinder, Forest, Region, WorldFile, load_world_file
+    from sitl.world import Box, Cylinder, Forest, Region, WorldFile, load_world_file
 
     L = goal_distance_m(world_type, seed, speed_m_s)
     goal = np.array([L, 0.0, -ALTITUDE_M])
@@ -188,6 +194,21 @@ def scenario_file(world_type: str, seed: int, speed_m_s: float = COURSE_SPEED_M_
         wf = load_world_file(world_type)
     elif world_type in DYNAMIC_WORLD_TYPES:
         wf = _dynamic_world(world_type, seed, L, speed_m_s)
+    elif world_type == "wall":
+        rng = np.random.default_rng([seed, zlib.crc32(world_type.encode())])
+        size = (float(rng.uniform(0.2, 0.4)), float(rng.uniform(2.0, 8.0)), 6.0)
+        north = float(rng.uniform(8.0, 14.0))
+        # Off the line by up to 1.5 m, but across it by 0.5 m at least.
+        east = float(rng.uniform(-1.0, 1.0)) * min(1.5, size[1] / 2 - 0.5)
+        wall = Box(
+            type="box",
+            north_m=north,
+            east_m=east,
+            down_m=-3.0,
+            size_m=size,
+            yaw_deg=float(rng.uniform(-20.0, 20.0)),
+        )
+        wf = WorldFile(name=f"wall-{seed}", obstacles=[wall])  # type: ignore[list-item]
     else:
         raise ValueError(f"unknown world type {world_type!r}; one of {', '.join(WORLD_TYPES)}")
     return wf, goal
