@@ -13,7 +13,7 @@ import dataclasses
 import hashlib
 import json
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import BaseModel, Field, field_validator, model_validator
 
@@ -31,6 +31,8 @@ from sitl.settings import SimSettings, SimSpec, plant_params
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO_ROOT / "config"
+#: A continuation of a surface past the image's border, m.
+Extension = Annotated[float, Field(ge=0.0, le=5.0)]
 
 
 T = TypeVar("T")
@@ -239,6 +241,13 @@ class PerceptionSettings(StrictModel):
         gt=0,
         description="points beside the size filter are watched up to this depth, m (and only where the sensor "
         "measured it: the completion's range error makes static trunks seem to move)",
+    )
+    border_extension_m: tuple[Extension, Extension] = Field(
+        (1.0, 0.5),
+        description="(top and bottom, left and right): a surface the sensor measured at the image's border "
+        "is continued this far past it (at the same depth) as inferred risk points, m; 0 = not. Near a wall "
+        "the camera sees +-0.4 m of it at 1 m: without this the vehicle climbed or slid into the part it had "
+        "not seen (bench world type wall)",
     )
     ground_ignore_m: float | None = Field(
         0.3,

@@ -233,6 +233,50 @@ def test_size_filter_keeps_only_the_footprint() -> None:
     ]
 
 
+def test_a_surface_cut_by_the_image_border_is_continued_past_it() -> None:
+    """Close to a wall the camera sees +-0.39 m of it at 1 m (half its 42 deg vertical field):
+    for a vehicle climbing at it, the wall it will meet is above what it sees. A measured
+    surface in the border pooling cells is continued ``border_extension_m`` (top and bottom,
+    left and right) past the border at the same optical depth, as inferred points (not
+    sensed), and ranks first when the vehicle moves that way; nothing is continued where the
+    border cells measured nothing."""
+    cfg = selector_cfg(max_points=10, ground_ignore_m=None, watch_points=0, border_extension_m=(1.0, 0.0))
+    sel = RiskSelector(INTR, camera_extrinsics(), cfg)
+    wall = np.full((240, 320), 1.0, dtype=np.float32)
+    climbing = np.array([0.0, -1.0, 1.0])  # camera frame: forward and up at 45 deg
+    top = 119.5 / 307.0  # the top border's height above the axis at 1 m
+    blind = RiskSelector(INTR, camera_extrinsics(), dataclasses.replace(cfg, border_extension_m=(0.0, 0.0)))
+    seen = blind.select(wall, climbing, np.eye(3), np.zeros(3))[0]
+    assert seen and min(p.p_world_m[2] for p in seen) >= -top - 1e-9  # level camera: NED down = camera y
+    pts, _ = sel.select(wall, climbing, np.eye(3), np.zeros(3))
+    assert pts and all(p.inferred and not p.sensed for p in pts)
+    for p in pts:
+        np.testing.assert_allclose(p.p_world_m[0], 1.0)  # on the wall's plane
+        assert -(top + 1.0) - 0.01 <= p.p_world_m[2] <= -(top + 1.0) + 17 / 307.0
+    # Flying level at it, the measured wall ahead ranks first; the continuations are there too
+    # (the footprint at 1 m reaches past both borders), below and above.
+    every = RiskSelector(INTR, camera_extrinsics(), dataclasses.replace(cfg, max_points=1000))
+    level, _ = every.select(wall, np.array([0.0, 0.0, 1.0]), np.eye(3), np.zeros(3))
+    assert level[0].sensed and not level[0].inferred
+    assert {p.p_world_m[2] < 0 for p in level if p.inferred} == {True, False}
+    # Where the border rows measured nothing (the completion's extrapolation), nothing is inferred.
+    measured = np.ones(wall.shape, dtype=bool)
+    measured[:17] = measured[-17:] = False
+    assert not any(p.inferred for p in sel.select(wall, climbing, np.eye(3), np.zeros(3), measured)[0])
+    # A pole crossing the whole image at 1 m is continued in its own columns only.
+    pole = np.zeros_like(wall)
+    pole[:, 150:170] = 1.0
+    got = [p for p in every.select(pole, np.array([0.0, 0.0, 1.0]), np.eye(3), np.zeros(3))[0] if p.inferred]
+    assert got and all(150 <= p.pixel_uv[0] < 170 for p in got)
+    # Left and right alike: sliding sideways along the wall, the continuation past the side
+    # border ranks first (east = camera x at a level camera looking north).
+    side = RiskSelector(INTR, camera_extrinsics(), dataclasses.replace(cfg, border_extension_m=(0.0, 0.5)))
+    sliding, _ = side.select(wall, np.array([1.0, 0.0, 0.3]), np.eye(3), np.zeros(3))
+    right = 159.5 / 307.0  # the right border's offset at 1 m
+    assert sliding and all(p.inferred for p in sliding)
+    assert all(right - 17 / 307.0 + 0.5 - 0.01 <= p.p_world_m[1] <= right + 0.5 + 0.01 for p in sliding)
+
+
 def test_velocity_centred_footprint_follows_the_velocity() -> None:
     extr = camera_extrinsics()
     cfg = selector_cfg(

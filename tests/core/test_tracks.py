@@ -179,6 +179,22 @@ def test_a_static_object_keeps_its_points_and_the_memory_without_trackers_is_sta
     assert not static.current(0.5, np.zeros(3), np.zeros(3))[1].any()
 
 
+def test_inferred_points_are_never_tracked() -> None:
+    """A surface continued past the image's border (:attr:`RiskPoint.inferred`) is no
+    observation of an object: even with free-space evidence it is static and untracked, and no
+    evidence of a surface for the blocked-goal test."""
+    mem = _moving_memory()
+    v, c0 = np.array([0.0, -1.2, 0.0]), np.array([5.0, 1.0, -1.5])
+    for k in range(31):
+        t = k / 60
+        pts = _frame_points(c0 + v * t)
+        mem.add(t, [RiskPoint(p, 1.0, (160, -200), 3.0, moved=1, sensed=False, inferred=True) for p in pts], "raw")
+    pts, vel, _ = mem.current(0.5, np.zeros(3), np.zeros(3))
+    assert len(pts) and not vel.any()
+    assert mem.trackers is not None and not mem.trackers["raw"].tracks
+    assert mem.frames_seeing(c0, 0.6, 0.5) == 0
+
+
 def test_watched_points_are_kept_only_while_their_object_moves() -> None:
     """Points beside the size filter (``watch``) go to the tracker with the frame's others; a
     person walking towards the path from the side is constrained (with its velocity) before it

@@ -48,7 +48,11 @@ class SelectorConfig:
     dropped, m (None: none are).  watch_points : at most this many pooled points around the
     size filter (one per pooling column, in the slab of the vehicle's height +- WATCH_SLAB_M,
     within ``watch_range_m``, m, where the sensor measured the depth) are returned too, flagged
-    ``watch``, for the object tracker (0: none).
+    ``watch``, for the object tracker (0: none).  border_extension_m : (top and bottom, left and right): a surface the
+    sensor measured in the image's border pooling cells is continued this far past that
+    border (m, at the same optical depth) as inferred points (0: not): close to a wall the
+    camera sees +-0.4 m of it at 1 m, and the vehicle must not climb, sink or slide into the
+    part it has not seen.
     """
 
     pool_size_px: int
@@ -61,6 +65,7 @@ class SelectorConfig:
     ground_ignore_m: float | None
     watch_points: int
     watch_range_m: float
+    border_extension_m: tuple[float, float]
 
 
 def ttc_map(depth_m: np.ndarray, rays: np.ndarray, v_cam_m_s: FloatArray, min_speed_m_s: float) -> np.ndarray:
@@ -223,7 +228,19 @@ class RiskSelector:
         dk = depth_m[vk, uk].astype(np.float64)
         mk = np.ones(len(dk), dtype=bool) if measured is None else measured[vk, uk]
         inside, watched, edge = self._footprint(uk, vk, dk, v, mk)
-        pts = self._points(inside, tk, uk, vk, dk, edge, mk, R_world_body, p_world_m, cfg.max_points, False)
+        inferred = np.zeros(len(dk), dtype=bool)
+        if any(e > 0.0 for e in cfg.border_extension_m):
+            src, tb, ub, vb = self._past_the_border(uk, vk, dk, mk, v)
+            # A continuation counts where the surface it continues is in the size filter: the
+            # vehicle's velocity may turn towards it before the next frame.
+            ix = np.concatenate([np.arange(len(uk)), src])
+            tk, uk, vk = np.concatenate([tk, tb]), np.concatenate([uk, ub]), np.concatenate([vk, vb])
+            dk, inside, edge, watched = dk[ix], inside[ix], edge[ix], watched[ix]
+            inferred = np.arange(len(ix)) >= len(mk)
+            mk = mk[ix] & ~inferred
+            watched &= ~inferred
+        flags = (edge, mk, inferred)
+        pts = self._points(inside, tk, uk, vk, dk, flags, R_world_body, p_world_m, cfg.max_points, False)
         if watched.any():
             # One point per pooling column, its lowest TTC: every bearing beside the path is
             # watched (the K lowest TTCs would all be on the nearest thing).
@@ -234,8 +251,45 @@ class RiskSelector:
             first[1:] = col[idx][1:] != col[idx][:-1]
             one = np.zeros_like(watched)
             one[idx[first]] = True
-            pts += self._points(one, tk, uk, vk, dk, edge, mk, R_world_body, p_world_m, cfg.watch_points, True)
+            pts += self._points(one, tk, uk, vk, dk, flags, R_world_body, p_world_m, cfg.watch_points, True)
         return pts, ttc
+
+    def _past_the_border(
+        self, uk: np.ndarray, vk: np.ndarray, dk: np.ndarray, mk: np.ndarray, v_cam: FloatArray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Of the pooled pixels (column, row, depth m, measured, each (n,)), those of the border
+        pooling cells the sensor measured, continued past their border at the same optical depth
+        (``border_extension_m``: top and bottom, left and right): (their indices (m,), TTC (m,) s
+        along their own ray at ``v_cam`` (3,) m/s, columns (m,) and rows (m,), outside the
+        image), those within ``max_ttc_s``. A corner cell is continued both ways.
+
+        A wall, a trunk or a person crossing the border goes on beyond it as far as the camera
+        knows: assuming it does is the conservative reading (the ground's continuation lies
+        below the ground and is dropped with it)."""
+        cfg, i, P = self.cfg, self.intr, self.cfg.pool_size_px
+        ext_y, ext_x = cfg.border_extension_m
+        src, us, vs = [], [], []
+        if ext_y > 0.0:
+            top, bottom = vk < P, vk >= i.height - P
+            n = np.flatnonzero((top | bottom) & mk)
+            src.append(n)
+            us.append(uk[n].astype(float))
+            vs.append(vk[n] + np.where(top[n], -ext_y, ext_y) * i.fy / dk[n])
+        if ext_x > 0.0:
+            left, right = uk < P, uk >= i.width - P
+            n = np.flatnonzero((left | right) & mk)
+            src.append(n)
+            us.append(uk[n] + np.where(left[n], -ext_x, ext_x) * i.fx / dk[n])
+            vs.append(vk[n].astype(float))
+        if not src:
+            e = np.zeros(0, dtype=np.int64)
+            return e, np.zeros(0), e, e
+        ix, ub, vb = np.concatenate(src), np.round(np.concatenate(us)), np.round(np.concatenate(vs))
+        ray = np.stack([(ub - i.cx) / i.fx, (vb - i.cy) / i.fy, np.ones(len(ub))], axis=1)
+        closing = (ray / np.linalg.norm(ray, axis=1, keepdims=True)) @ v_cam
+        tb = np.where(closing > 1e-3, dk[ix] / np.maximum(closing, 1e-3), np.inf)
+        ok = tb <= cfg.max_ttc_s
+        return ix[ok], tb[ok], ub[ok].astype(uk.dtype), vb[ok].astype(vk.dtype)
 
     def _points(
         self,
@@ -244,20 +298,20 @@ class RiskSelector:
         uk: np.ndarray,
         vk: np.ndarray,
         dk: np.ndarray,
-        edge: np.ndarray,
-        mk: np.ndarray,
+        flags: tuple[np.ndarray, np.ndarray, np.ndarray],
         R_world_body: FloatArray,
         p_world_m: FloatArray,
         k: int,
         watch: bool,
     ) -> list[RiskPoint]:
         """The ``k`` lowest-TTC pooled pixels of ``sel`` (n,) bool (their TTC s, column, row, depth m,
-        edge flag, measured flag, each (n,)), back-projected with the vehicle's pose, the ground's
-        dropped."""
+        and ``flags``: at the edge, measured, inferred; each (n,)), back-projected with the
+        vehicle's pose, the ground's dropped."""
         cfg, i = self.cfg, self.intr
         if not sel.any():
             return []
-        tk, uk, vk, dk, edge, mk = tk[sel], uk[sel], vk[sel], dk[sel], edge[sel], mk[sel]
+        tk, uk, vk, dk = tk[sel], uk[sel], vk[sel], dk[sel]
+        edge, mk, inf = (f[sel] for f in flags)
         s_cam = np.stack([(uk - i.cx) * dk / i.fx, (vk - i.cy) * dk / i.fy, dk], axis=1)
         s_world = cam_to_world(s_cam, self.extr, R_world_body, p_world_m)
         if cfg.ground_ignore_m is not None:
@@ -265,7 +319,7 @@ class RiskSelector:
             # would otherwise take the K slots whenever the camera pitches down.
             above = s_world[:, 2] < -cfg.ground_ignore_m
             tk, uk, vk, dk, s_world = tk[above], uk[above], vk[above], dk[above], s_world[above]
-            edge, mk = edge[above], mk[above]
+            edge, mk, inf = edge[above], mk[above], inf[above]
         order = np.argsort(tk, kind="stable")[:k]
         return [
             RiskPoint(
@@ -276,6 +330,7 @@ class RiskSelector:
                 at_edge=bool(edge[n]),
                 sensed=bool(mk[n]),
                 watch=watch,
+                inferred=bool(inf[n]),
             )
             for n in order
         ]
@@ -384,12 +439,16 @@ class RiskMemory:
             moving = np.zeros(len(P), dtype=bool)
             seen: dict[tuple[str, int], FloatArray] = {}
             if tracker is not None:
-                moved_ev = np.array([p.moved for p in allp], dtype=int)
-                edge = np.array([p.at_edge for p in allp], dtype=bool)
-                ids = tracker.update(t_s, P, moved_ev, edge, viewpoint_m)
-                tracks = [(source, int(i)) for i in ids]
+                # Inferred points (a surface continued past the image's border) are no
+                # observation of where an object is: static, untracked.
+                obs = np.flatnonzero([not p.inferred for p in allp])
+                moved_ev = np.array([allp[j].moved for j in obs], dtype=int)
+                edge = np.array([allp[j].at_edge for j in obs], dtype=bool)
+                ids = tracker.update(t_s, P[obs], moved_ev, edge, viewpoint_m)
+                for j, i in zip(obs, ids, strict=True):
+                    tracks[j] = (source, int(i))
                 seen = {tid: tracker.velocity(tid[1]) for tid in set(tracks) if tid is not None}
-                moving = np.array([bool(seen[k].any()) for k in tracks if k is not None])
+                moving = np.array([k is not None and bool(seen[k].any()) for k in tracks], dtype=bool)
             keep = np.array([not p.watch for p in allp], dtype=bool) | moving
             m = self.merge_m
             for p, tk, kept in zip(P, tracks, keep, strict=True):

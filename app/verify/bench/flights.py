@@ -39,8 +39,8 @@ DYNAMIC_WORLD_TYPES = ("dynamic_crossing", "dynamic_oncoming")
 #: A wall across the line (#14: rnav flew into walls wider than ~3 m): 2-8 m wide, 6 m tall,
 #: 0.2-0.4 m thick, 8-14 m ahead, its centre up to 1.5 m beside the line (the line at least
 #: 0.5 m inside its ends), turned up to 20 deg.
-#: A wall wider than the detour reaches may stop the mission (a timeout, safe); flying into
-#: it never is. Not in the default grid (``--only world_types=wall``).
+#: A mission it stops (no progress, goal blocked) is safe but a false abort (there is a way
+#: round); flying into it is a collision. Not in the default grid (``--only world_types=wall``).
 WALL_WORLD_TYPES = ("wall",)
 WORLD_TYPES = (*STATIC_WORLD_TYPES, *DYNAMIC_WORLD_TYPES, *WALL_WORLD_TYPES)
 FOREST_DENSITY = {"forest_sparse": 0.05, "forest_medium": 0.1, "forest_dense": 0.2}
