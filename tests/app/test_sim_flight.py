@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -153,15 +154,32 @@ def test_an_aborted_mission_brakes_where_it_is(sim_settings: Settings, controlle
     assert not res.sim.autopilot.armed and res.sim.autopilot.plant.on_ground
 
 
-@pytest.mark.xfail(strict=True, reason="known: a wall wider than ~3 m across the path is flown into (README, #14)")
-def test_a_wide_wall_across_the_path_is_never_flown_into(sim_settings: Settings) -> None:
-    """A 6 m wide, 6 m tall wall across the path. Today rnav, stopped in front of it, climbs
-    while the reference pulls it on: a frame's risk points lie in a patch a tenth of a metre
-    high, and close to the wall the camera sees only +-0.3 m of it, so the point barriers are
-    kept (h recovering, moving up and away from the patch) while it flies forward into the
-    wall above them (-0.35 m on seeds 0-2; walls of 3 / 4 / 6 m: 1 / 2 / 3 of 3 flights)."""
-    wall = {"type": "box", "north_m": 8.0, "east_m": 0.0, "down_m": -3.0, "size_m": [0.3, 6.0, 6.0]}
+def _wall_flight(settings: Settings, width_m: float, seed: int) -> Any:
+    """16 m north at 2 m/s through a 0.3 m thick, 6 m tall wall ``width_m`` wide across the path at 8 m."""
+    wall = {"type": "box", "north_m": 8.0, "east_m": 0.0, "down_m": -3.0, "size_m": [0.3, width_m, 6.0]}
     world = build_world(WorldFile.model_validate({"name": "wide-wall", "obstacles": [wall]}))
     mission = straight_north(16.0, 2.0, "through-the-wall", end="hold", time_limit_s=25.0)
-    res = fly_simulated(sim_settings, mission, world, seed=0)
+    return fly_simulated(settings, mission, world, seed=seed)
+
+
+def test_a_wide_wall_across_the_path_is_never_flown_into(sim_settings: Settings) -> None:
+    """A 6 m wide, 6 m tall wall across the path, wider than the detour reaches. Close to it
+    the camera sees +-0.3 m of the wall: without the continuation of the measured surface
+    past the image's border (``perception.border_extension_m``) rnav, stopped in front of
+    it, climbed into the wall above the points it had (seeds 0-2: 3 of 3 collided). Now it
+    stays off the wall and the mission ends for no progress."""
+    res = _wall_flight(sim_settings, 6.0, 0)
+    assert not res.summary.collided, res.summary.min_clearance_m
+    assert res.summary.mission_reason == "no progress"
+    blind = sim_settings.with_overrides({"perception": {"border_extension_m": [0.0, 0.0]}})
+    assert _wall_flight(blind, 6.0, 0).summary.collided
+
+
+@pytest.mark.xfail(strict=True, reason="known: the detour's side switch dashes along the wall into it (README, #14)")
+def test_the_detour_does_not_dash_along_a_wall_into_it(sim_settings: Settings) -> None:
+    """A 3 m wall: the detour steps the reference 1.2 m to the right, short of the wall's end
+    plus r_safe; stalled there, it switches to the left 2.4 m away, and the NMPC (nu near 1:
+    hovering, no TTC) crosses the wall's face at 2.7 m/s, its plan climbing at 5 m/s, 0.3 m
+    from the wall, into it (-0.35 m)."""
+    res = _wall_flight(sim_settings, 3.0, 0)
     assert not res.summary.collided, res.summary.min_clearance_m
