@@ -126,9 +126,10 @@ class RiskPoint:
         completion's extrapolation of the network's relative depth).
     watch : outside the size filter, selected only to be tracked (a moving object walking
         towards the path is seen before it enters it); never constrained unless it moves.
-    inferred : not seen: a measured surface cut off by the image's top or bottom border,
-        continued past it (:attr:`app.core.perception.ttc.SelectorConfig.border_extension_m`);
-        never tracked, never evidence of a surface (``sensed`` is False).
+    inferred : not seen: a measured surface cut off by the image's border (top, bottom,
+        left or right), continued past it
+        (:attr:`app.core.perception.ttc.SelectorConfig.border_extension_m`); never tracked,
+        never evidence of a surface (``sensed`` is False).
     """
 
     p_world_m: FloatArray

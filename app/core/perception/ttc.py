@@ -48,11 +48,11 @@ class SelectorConfig:
     dropped, m (None: none are).  watch_points : at most this many pooled points around the
     size filter (one per pooling column, in the slab of the vehicle's height +- WATCH_SLAB_M,
     within ``watch_range_m``, m, where the sensor measured the depth) are returned too, flagged
-    ``watch``, for the object tracker (0: none).  border_extension_m : (top and bottom, left and right): a surface the
-    sensor measured in the image's border pooling cells is continued this far past that
-    border (m, at the same optical depth) as inferred points (0: not): close to a wall the
-    camera sees +-0.4 m of it at 1 m, and the vehicle must not climb, sink or slide into the
-    part it has not seen.
+    ``watch``, for the object tracker (0: none).  border_extension_m : (top and bottom, left
+    and right): a surface the sensor measured in the image's border pooling cells is
+    continued this far past that border (m, at the same optical depth) as inferred points
+    (0: not): close to a wall the camera sees +-0.4 m of it at 1 m, and the vehicle must not
+    climb, sink or slide into the part it has not seen.
     """
 
     pool_size_px: int
