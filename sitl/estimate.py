@@ -44,19 +44,24 @@ class EstimateModel:
         x = self._delayed(t_s, np.asarray(x_true, float))
         dt = 0.0 if self._t_last is None else max(t_s - self._t_last, 0.0)
         self._t_last = t_s
-        if c.bias_walk_m_sqrt_s > 0 and dt > 0:
-            self.bias_m[0:2] += c.bias_walk_m_sqrt_s * math.sqrt(dt) * self.rng.standard_normal(2)
+        walk = c.bias_walk_m_sqrt_s > 0 and dt > 0
+        # One draw for the sample (the generator's sequence is that of one draw per error).
+        z = self.rng.standard_normal((2 if walk else 0) + (12 if c.att_noise_rad > 0 else 9))
+        if walk:
+            self.bias_m[0:2] += c.bias_walk_m_sqrt_s * math.sqrt(dt) * z[0:2]
+            z = z[2:]
             n = float(np.linalg.norm(self.bias_m[0:2]))
             if n > c.bias_max_m:
                 self.bias_m[0:2] *= c.bias_max_m / n
         out = x.copy()
-        out[0:3] += self.bias_m + c.pos_noise_m * self.rng.standard_normal(3)
-        out[3:6] += c.vel_noise_m_s * self.rng.standard_normal(3)
+        out[0:3] += self.bias_m + c.pos_noise_m * z[0:3]
+        out[3:6] += c.vel_noise_m_s * z[3:6]
         if c.att_noise_rad > 0:
-            half = 0.5 * c.att_noise_rad * self.rng.standard_normal(3)
+            half = 0.5 * c.att_noise_rad * z[6:9]
             dq = np.array([1.0, *half])
             out[6:10] = quat_mul(out[6:10], dq / np.linalg.norm(dq))
-        out[10:13] += c.rate_noise_rad_s * self.rng.standard_normal(3)
+            z = z[3:]
+        out[10:13] += c.rate_noise_rad_s * z[6:9]
         return out
 
     def _delayed(self, t_s: float, x: FloatArray) -> FloatArray:

@@ -104,6 +104,8 @@ class Simulation:
         self.renderer = Renderer(world, self.intrinsics)
         self.sensor = D435iModel(sim.artifacts, np.random.default_rng(seed + 2))
         self.depth_net = SimulatedDepthNet(sim.depth_net, np.random.default_rng(seed + 3))
+        self.sensor.warmup()  # their kernels compile now, not in the first frames of a flight
+        self.depth_net.warmup()
         self.collisions = CollisionMonitor(world, spec.body_radius_m, sim.ground_impact_limit_m_s)
         self.estimator = EstimateModel(sim.estimate, np.random.default_rng(seed + 4))
         #: the camera link's jitter and drops (:class:`drivers.mock.camera.MockCamera`)

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
 
+import numba as nb
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -121,6 +122,30 @@ class Forest(_Strict):
 Obstacle = Annotated[Cylinder | Box | Sphere | Forest, Field(discriminator="type")]
 
 
+@nb.njit(cache=True, nogil=True)
+def _distance_kernel(pn, pe, pd, cyl, box, sph):  # pragma: no cover - compiled
+    """:meth:`World.distances` of one point (NED, m), bit for bit: the same operations in the
+    same order, obstacle by obstacle."""
+    best = math.inf
+    for i in range(cyl.shape[0]):
+        dr = np.hypot(pn - cyl[i, 0], pe - cyl[i, 1]) - cyl[i, 2]
+        dz = max(cyl[i, 3] - pd, pd - cyl[i, 4])
+        d = np.hypot(max(dr, 0.0), max(dz, 0.0)) + min(max(dr, dz), 0.0)
+        best = min(best, d)
+    for i in range(box.shape[0]):
+        r0, r1, r2 = pn - box[i, 0], pe - box[i, 1], pd - box[i, 2]
+        ln = box[i, 6] * r0 + box[i, 7] * r1
+        le = -box[i, 7] * r0 + box[i, 6] * r1
+        q0, q1, q2 = abs(ln) - box[i, 3], abs(le) - box[i, 4], abs(r2) - box[i, 5]
+        m0, m1, m2 = max(q0, 0.0), max(q1, 0.0), max(q2, 0.0)
+        d = np.sqrt(m0 * m0 + m1 * m1 + m2 * m2) + min(max(max(q0, q1), q2), 0.0)
+        best = min(best, d)
+    for i in range(sph.shape[0]):
+        r0, r1, r2 = pn - sph[i, 0], pe - sph[i, 1], pd - sph[i, 2]
+        best = min(best, np.sqrt(r0 * r0 + r1 * r1 + r2 * r2) - sph[i, 3])
+    return best
+
+
 class WorldFile(_Strict):
     name: str = Field("world", min_length=1, max_length=100)
     description: str = ""
@@ -178,8 +203,10 @@ class World:
         return [(kind, i, m.velocity(t_s)) for kind, i, m in self.motions]
 
     def distance(self, p: FloatArray) -> float:
-        """Signed distance (m) from point ``p`` (3,) NED to the nearest obstacle surface (not the ground)."""
-        return float(self.distances(np.asarray(p, dtype=float).reshape(1, 3))[0])
+        """Signed distance (m) from point ``p`` (3,) NED to the nearest obstacle surface (not the
+        ground); :meth:`distances` for one point (compiled: the simulator asks at every step)."""
+        q = np.asarray(p, dtype=float).reshape(3)
+        return float(_distance_kernel(q[0], q[1], q[2], self.cylinders, self.boxes, self.spheres))
 
     def distances(self, P: FloatArray, chunk: int = 4096) -> FloatArray:
         """Signed distances (n,), m, from points ``P`` (n, 3) NED to the nearest obstacle surface

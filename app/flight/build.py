@@ -12,6 +12,7 @@ from app.core.control.hover import HoverEstimatorConfig, HoverFeed, HoverThrustE
 from app.core.control.latency import predict_state
 from app.core.control.nmpc import Nmpc, NmpcConfig
 from app.core.control.quad_model import QuadParams
+from app.core.control.trajectory import warmup_kernels as warm_up_reference
 from app.core.perception.tracks import PointTracker, TrackerConfig
 from app.core.perception.ttc import RiskMemory
 from app.core.types import VehicleState
@@ -69,7 +70,9 @@ def mission_limits(settings: Settings, mission: Mission) -> MissionLimits:
 
 def warm_up_control(cfg: NmpcConfig, quad: QuadParams) -> None:
     """Compile (or load from the cache) the control step's numba kernels before the flight:
-    the latency compensation's prediction (the NMPC's own are built with it)."""
+    the reference table's lookup (a table is built when offboard flight begins, after arming)
+    and the latency compensation's prediction (the NMPC's own are built with it)."""
+    warm_up_reference()
     if cfg.rate_tau_s is not None:
         x = VehicleState.hover(0.0).as_vector()
         predict_state(x, 0.0, 0.01, np.zeros(1), cfg.inputs.hover(quad)[None], 0.005, quad, cfg.inputs)

@@ -155,6 +155,8 @@ class PoseCamera(_SlotCamera):
         from app.core.types import VehicleState
 
         self._capture(VehicleState.hover(0.0), 0)
+        self.sensor.warmup()
+        self.depth_net.warmup()
 
     def _capture(self, state, seq: int) -> RgbdFrame:
         from app.core.geometry import quat_to_rot

@@ -20,6 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import casadi as ca
+import numba as nb
 import numpy as np
 
 from app.core.control.quad_model import GRAVITY_M_S2, QuadParams, allocation_matrix, motors_from_wrench
@@ -333,6 +334,34 @@ def flat_states(
     return np.concatenate([p, v, q, np.stack([p_rate, q_rate, r_rate], axis=1)], axis=1), T
 
 
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _lookup_kernel(t, dt, X, U, x, u):  # pragma: no cover - compiled
+    """:meth:`ReferenceTable.lookup` into ``x`` (n, 13) and ``u`` (n, 4), bit for bit the numpy
+    formulation ``(1 - w) * X[i0] + w * X[i0 + 1]``, quaternion columns 6:10 divided by their norm."""
+    last = X.shape[0] - 1.0
+    for j in range(t.shape[0]):
+        f = min(max(t[j] / dt, 0.0), last)
+        i0 = min(int(f), X.shape[0] - 2)
+        w = f - i0
+        a = 1 - w
+        for k in range(X.shape[1]):
+            x[j, k] = a * X[i0, k] + w * X[i0 + 1, k]
+        s = 0.0
+        for k in range(6, 10):
+            s += x[j, k] * x[j, k]
+        n = np.sqrt(s)
+        for k in range(6, 10):
+            x[j, k] /= n
+        for k in range(U.shape[1]):
+            u[j, k] = a * U[i0, k] + w * U[i0 + 1, k]
+
+
+def warmup_kernels() -> None:
+    """Compile (or load) the reference table's kernel now: a table is built when offboard
+    flight begins, after arming, where a compilation would stall the control path."""
+    _lookup_kernel(np.zeros(1), 0.01, np.ones((2, 13)), np.ones((2, 4)), np.empty((1, 13)), np.empty((1, 4)))
+
+
 class ReferenceTable:
     """The trajectory's desired states and motor thrusts, tabulated for cheap lookups.
 
@@ -370,7 +399,8 @@ class ReferenceTable:
         J = np.asarray(params.inertia_kg_m2)
         tau = J * wdot + np.cross(w, J * w)
         wrench = np.concatenate([T[:, None], tau], axis=1)
-        self.u = np.clip(np.linalg.solve(allocation_matrix(params), wrench.T).T, 0.0, params.motor_thrust_max_N)
+        u = np.clip(np.linalg.solve(allocation_matrix(params), wrench.T).T, 0.0, params.motor_thrust_max_N)
+        self.u: FloatArray = np.ascontiguousarray(u)  # row-major, as the lookup's kernel was compiled
         self._v_rows: list[list[float]] = self.x[:, 3:6].tolist()  # for speed_at, as Python floats
 
     @property
@@ -396,13 +426,13 @@ class ReferenceTable:
         return math.sqrt(sum(((1.0 - w) * a[k] + w * b[k]) ** 2 for k in range(3)))
 
     def lookup(self, t_s: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Desired states (n, 13) and motor thrusts (n, 4) at times ``t_s`` (n,), held at the ends."""
-        f = np.clip(np.asarray(t_s, dtype=float) / self.dt_s, 0.0, len(self.t_s) - 1.0)
-        i0 = np.minimum(f.astype(int), len(self.t_s) - 2)
-        w = (f - i0)[:, None]
-        x = (1 - w) * self.x[i0] + w * self.x[i0 + 1]
-        x[:, 6:10] /= np.linalg.norm(x[:, 6:10], axis=1, keepdims=True)
-        u = (1 - w) * self.u[i0] + w * self.u[i0 + 1]
+        """Desired states (n, 13) and motor thrusts (n, 4) at times ``t_s`` (n,), held at the ends
+        (linear interpolation, the quaternion renormalised; compiled: the control step asks
+        three times a step)."""
+        t = np.ascontiguousarray(t_s, dtype=float).reshape(-1)
+        x = np.empty((len(t), self.x.shape[1]))
+        u = np.empty((len(t), self.u.shape[1]))
+        _lookup_kernel(t, self.dt_s, self.x, self.u, x, u)
         return x, u
 
 
