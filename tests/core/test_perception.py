@@ -412,6 +412,36 @@ def test_kernels_match_the_array_formulation(rng: np.random.Generator) -> None:
     np.testing.assert_array_equal(cv, vs)
 
 
+def test_the_measured_depth_kernel_is_the_numpy_masks(rng: np.random.Generator) -> None:
+    from app.core.perception.kernels import measured_depth
+
+    depth = rng.uniform(0.0, 6.0, (240, 320)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.2] = 0.0
+    depth[rng.random(depth.shape) < 0.05] = np.float32(3.0)  # on the trusted range's limit
+    for max_m in (3.0, 2.9999999, 0.1):
+        measured, raw = np.empty(depth.shape, bool), np.empty_like(depth)
+        n = measured_depth(depth, np.float32(max_m), measured, raw)
+        want = (depth > 0.0) & (depth <= max_m)
+        np.testing.assert_array_equal(measured, want)
+        np.testing.assert_array_equal(raw, np.where(want, depth, np.float32(np.inf)).astype(np.float32))
+        assert n == int(want.sum())
+
+
+def test_frames_seeing_counts_frames_added_out_of_order() -> None:
+    """Both perception loops add, the completed one's frames older: the evidence is counted
+    and pruned by the frames' times, whatever the order they came in."""
+    mem = RiskMemory(memory_s=1.0, max_points=5)
+    q = np.array([5.0, 0.0, -1.5])
+    times = [0.0, 0.3, 0.1, 0.6, 0.45, 1.05, 0.9, 1.5, 1.35]
+    for t in times:
+        mem.add(t, [RiskPoint(q + np.array([0.0, 0.01 * t, 0.0]), 1.0, (0, 0), 5.0)])
+    newest = max(times)
+    kept = [t for t in times if t >= newest - 1.0]
+    for t_ask in (0.9, 1.2, 1.5, 2.0):
+        want = sum(1 for t in kept if t_ask - 1.0 <= t <= t_ask)
+        assert mem.frames_seeing(q, 0.3, t_ask) == want
+
+
 def test_broken_network_output_falls_back_to_sensed_depth(rng: np.random.Generator) -> None:
     comp = DepthCompletion(completion_cfg(order=1, space="disparity", ema_alpha=None))
     sensed = rng.uniform(0.5, 3.0, (60, 80)).astype(np.float32)

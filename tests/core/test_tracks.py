@@ -284,3 +284,44 @@ def test_the_nmpc_plans_around_where_a_moving_point_will_be(nmpc_rates: Nmpc) ->
         assert clearance(results["static"]) < r
     assert clearance(results["moving"]) > r - 0.05
     assert clearance(results["moving"]) > clearance(results["static"]) + 0.2
+
+
+def test_the_free_space_kernel_is_the_per_point_numpy_test_bit_for_bit() -> None:
+    """The compiled patch test (:func:`app.core.perception.kernels.free_space_test`) against
+    the numpy loop it replaced, on depth with holes and points on, before and behind it."""
+    from app.core.perception.kernels import free_space_test
+
+    rng = np.random.default_rng(2)
+    H, W, fx, fy, cx, cy, w, tol_m, tol_rel = 240, 320, 307.0, 307.0, 159.5, 119.5, 2, 0.12, 0.03
+    D = rng.uniform(1.0, 8.0, (H, W)).astype(np.float32)
+    D[rng.random((H, W)) < 0.2] = np.inf
+    D[rng.random((H, W)) < 0.1] = 0.0
+    n = 4000
+    z = rng.uniform(-0.5, 9.0, n)
+    u, v = rng.uniform(-20, W + 20, n), rng.uniform(-20, H + 20, n)
+    s = np.column_stack([(u - cx) * z / fx, (v - cy) * z / fy, z])
+    k = rng.integers(0, n, 800)  # some exactly on the depth of their pixel
+    s[k, 2] = D[np.clip(np.round(v[k]).astype(int), 0, H - 1), np.clip(np.round(u[k]).astype(int), 0, W - 1)]
+    s[~np.isfinite(s[:, 2]), 2] = 3.0
+    want = np.full(n, -1, dtype=int)
+    for m in range(n):
+        zz = s[m, 2]
+        if zz <= 0.05:
+            continue
+        uu = round(fx * s[m, 0] / zz + cx)
+        vv = round(fy * s[m, 1] / zz + cy)
+        if not (w <= uu < W - w and w <= vv < H - w):
+            continue
+        patch = D[vv - w : vv + w + 1, uu - w : uu + w + 1]
+        seen = patch[np.isfinite(patch) & (patch > 0)]
+        if not len(seen):
+            continue
+        tol = tol_m + tol_rel * zz
+        if np.any(np.abs(seen - zz) <= tol):
+            want[m] = 0
+        elif np.all(seen > zz + tol):
+            want[m] = 1
+    got = np.full(n, -1, dtype=int)
+    free_space_test(s, D, fx, fy, cx, cy, w, tol_m, tol_rel, got)
+    np.testing.assert_array_equal(got, want)
+    assert {-1, 0, 1} <= set(got.tolist())

@@ -41,6 +41,25 @@ def sanitize_depth(d_in, d_out, max_m):  # pragma: no cover - compiled
 
 
 @_jit
+def measured_depth(depth, max_m, measured, raw):  # pragma: no cover - compiled
+    """Where the sensor measured the depth within its trusted range, in one pass: ``measured``
+    = ``(depth > 0) & (depth <= max_m)`` (``max_m`` float32: numpy compares a float32 image
+    with a Python float in float32), ``raw`` = the depth there, inf elsewhere (float32).
+    Returns the pixels measured."""
+    H, W = depth.shape
+    inf = np.float32(np.inf)
+    n = 0
+    for v in range(H):
+        for u in range(W):
+            x = depth[v, u]
+            m = (x > 0.0) & (x <= max_m)
+            measured[v, u] = m
+            raw[v, u] = x if m else inf
+            n += m
+    return n
+
+
+@_jit
 def gather_valid(depth, rel, max_n, x_out, y_out):  # pragma: no cover - compiled
     """Samples for the fit: every k-th pixel with valid depth and a finite relative depth.
 
@@ -219,3 +238,38 @@ def ttc_pool(depth, rays, vx, vy, vz, P, ttc_out, cell_t, cell_u, cell_v):  # pr
                                 break
             cell_u[ci, cj] = bu
             cell_v[ci, cj] = bv if bu >= 0 else -1
+
+
+@_jit
+def free_space_test(s, D, fx, fy, cx, cy, w, tol_m, tol_rel, out):  # pragma: no cover - compiled
+    """:meth:`app.core.perception.tracks.FreeSpaceEvidence.test`'s per-point loop, bit for bit
+    its numpy formulation: points ``s`` (n, 3) in the old frame's camera (m), projected into its
+    depth ``D`` (H, W) float32 m (inf / 0: none); in the (2w + 1)^2 patch there, ``out[n]`` = 0
+    when a depth lies within ``tol_m + tol_rel z`` of the point's, 1 when every one lies
+    farther, left as it is (-1) when the patch is outside, empty or the point behind."""
+    H, W = D.shape
+    for n in range(s.shape[0]):
+        z = s[n, 2]
+        if z <= 0.05:
+            continue
+        u = round(fx * s[n, 0] / z + cx)
+        v = round(fy * s[n, 1] / z + cy)
+        if not (w <= u < W - w and w <= v < H - w):
+            continue
+        tol = tol_m + tol_rel * z
+        seen, near, far = False, False, True
+        for vv in range(v - w, v + w + 1):
+            for uu in range(u - w, u + w + 1):
+                d = D[vv, uu]
+                if np.isfinite(d) and d > 0:
+                    seen = True
+                    if abs(d - z) <= tol:
+                        near = True
+                    if not d > z + tol:
+                        far = False
+        if not seen:
+            continue
+        if near:
+            out[n] = 0
+        elif far:
+            out[n] = 1

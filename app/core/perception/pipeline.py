@@ -17,7 +17,7 @@ import numpy as np
 
 from app.core.geometry import quat_to_rot
 from app.core.perception.completion import CompletionConfig, DepthCompletion
-from app.core.perception.kernels import sanitize_depth
+from app.core.perception.kernels import measured_depth, sanitize_depth
 from app.core.perception.tracks import EvidenceConfig, FreeSpaceEvidence
 from app.core.perception.ttc import RiskSelector, SelectorConfig
 from app.core.types import CameraExtrinsics, CameraIntrinsics, PerceptionResult, RgbdFrame, VehicleState
@@ -68,6 +68,7 @@ class Perception:
         self.completion.reset()
         if self.evidence is not None:
             self.evidence.clear()
+            self.evidence.warmup()
 
     def sanitize(self, depth_m: np.ndarray) -> tuple[np.ndarray, int, int]:
         """Sensed depth with NaN, inf, negative and saturated (> 65 m) values invalid (0).
@@ -90,22 +91,24 @@ class Perception:
         diag: dict[str, float | str] = {}
         if n_bad:
             diag["bad_depth_px"] = float(n_bad)
-        # Measured, not extrapolated: the sensor had a depth within its trusted range there.
-        measured = (depth > 0.0) & (depth <= self.cfg.raw_depth_max_m)
+        # Measured, not extrapolated: the sensor had a depth within its trusted range there;
+        # `raw`: that depth, inf elsewhere (what is used without a completion).
+        measured = np.empty(depth.shape, dtype=bool)
+        raw = np.empty_like(depth)
+        n_measured = measured_depth(depth, np.float32(self.cfg.raw_depth_max_m), measured, raw)
         if rel is not None and rel.shape == depth.shape:
             comp = self.completion.complete(depth, rel)
             completed = comp.depth_m
             source = "completed" if comp.status != "none" else "raw"
             if comp.status == "none":
-                # Sensed depth only, within the sensor's trusted range.
-                completed = np.where(measured, depth, np.float32(np.inf))
+                completed = raw  # sensed depth only, within the sensor's trusted range
             diag.update(comp.diagnostics)
             diag["completion"] = comp.status
         else:
-            completed = np.where(measured, depth, np.float32(np.inf)).astype(np.float32)
+            completed = raw
             source = "raw"
             diag["completion"] = "off" if rel is None else "network output of another shape"
-        if source == "raw" and not np.isfinite(completed).any():
+        if source == "raw" and not n_measured:
             source = "none"
         R_wb = quat_to_rot(state.q_wxyz)
         v_cam = self.extr.R_body_cam.T @ (R_wb.T @ state.v_world_m_s)

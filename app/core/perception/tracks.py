@@ -49,6 +49,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from app.core.geometry import world_to_cam
+from app.core.perception.kernels import free_space_test
 from app.core.types import CameraExtrinsics, CameraIntrinsics, FloatArray
 
 
@@ -298,6 +299,13 @@ class FreeSpaceEvidence:
     def clear(self) -> None:
         self._frames.clear()
 
+    def warmup(self) -> None:
+        """Compile (or load) the patch test's kernel now (a point behind a blank frame)."""
+        i, cfg = self.intr, self.cfg
+        D = np.zeros((i.height, i.width), dtype=np.float32)
+        out = np.full(1, -1, dtype=int)
+        free_space_test(np.zeros((1, 3)), D, i.fx, i.fy, i.cx, i.cy, cfg.window_px, cfg.tol_m, cfg.tol_rel, out)
+
     def test(
         self, t_s: float, points_m: FloatArray, depth_m: np.ndarray, R_world_body: FloatArray, p_world_m: FloatArray
     ) -> np.ndarray:
@@ -315,25 +323,9 @@ class FreeSpaceEvidence:
             _t, D, R, p = old
             i = self.intr
             s = world_to_cam(np.asarray(points_m, dtype=float), self.extr, R, p)
-            H, W = D.shape
-            w = cfg.window_px
-            for n in range(len(s)):
-                z = s[n, 2]
-                if z <= 0.05:
-                    continue
-                u = round(i.fx * s[n, 0] / z + i.cx)
-                v = round(i.fy * s[n, 1] / z + i.cy)
-                if not (w <= u < W - w and w <= v < H - w):
-                    continue
-                patch = D[v - w : v + w + 1, u - w : u + w + 1]
-                seen = patch[np.isfinite(patch) & (patch > 0)]
-                if not len(seen):
-                    continue
-                tol = cfg.tol_m + cfg.tol_rel * z
-                if np.any(np.abs(seen - z) <= tol):
-                    out[n] = 0
-                elif np.all(seen > z + tol):
-                    out[n] = 1
+            free_space_test(
+                np.ascontiguousarray(s), D, i.fx, i.fy, i.cx, i.cy, cfg.window_px, cfg.tol_m, cfg.tol_rel, out
+            )
         self._frames.append(
             (t_s, np.array(depth_m, dtype=np.float32, copy=True), R_world_body.copy(), p_world_m.copy())
         )

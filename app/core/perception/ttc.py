@@ -22,8 +22,8 @@ vehicle off the ground.
 
 from __future__ import annotations
 
+import bisect
 import math
-from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
@@ -401,10 +401,13 @@ class RiskMemory:
         self._arrays: tuple[list[tuple[int, int, int]], FloatArray, FloatArray, FloatArray, np.ndarray] | None = None
         # The last memory_s of frames' static points as they were seen, one (t_s, (n, 3)) a
         # frame: the evidence behind a cell (how many frames saw something there).
-        self._frames: deque[tuple[float, FloatArray]] = deque()
+        # Kept sorted by time (both loops add, the completed one's frames older).
+        self._frame_t: list[float] = []
+        self._frames: list[FloatArray] = []
 
     def clear(self) -> None:
         self._cells.clear()
+        self._frame_t.clear()
         self._frames.clear()
         self._track_cells.clear()
         self._track_v.clear()
@@ -468,11 +471,14 @@ class RiskMemory:
             # The evidence of a surface (frames_seeing): static points the sensor measured.
             sensed = np.array([p.sensed for p in allp], dtype=bool) & ~moving & keep
             if sensed.any():
-                self._frames.append((t_s, P[sensed]))
+                i = bisect.bisect_right(self._frame_t, t_s)
+                self._frame_t.insert(i, t_s)
+                self._frames.insert(i, P[sensed])
         # Both perception loops add, the completed one's frames older: prune by time, not order.
-        newest = max((f[0] for f in self._frames), default=t_s)
-        if self._frames and min(f[0] for f in self._frames) < newest - self.memory_s:
-            self._frames = deque(f for f in self._frames if f[0] >= newest - self.memory_s)
+        if self._frame_t:
+            k = bisect.bisect_left(self._frame_t, self._frame_t[-1] - self.memory_s)
+            if k:
+                del self._frame_t[:k], self._frames[:k]
 
     def frames_seeing(self, q_m: FloatArray, radius_m: float, t_s: float) -> int:
         """How many frames of the last ``memory_s`` before ``t_s`` (s) put a static, sensed point
@@ -481,26 +487,25 @@ class RiskMemory:
         surfaces in the sky and just above the ground, measured), so only what the sensor
         measured is evidence; a moving object passing by is not either."""
         r2 = radius_m * radius_m
-        return sum(
-            1
-            for t, pts in self._frames
-            if t_s - self.memory_s <= t <= t_s and float(np.min(np.sum((pts - q_m) ** 2, axis=1))) < r2
-        )
+        lo = bisect.bisect_left(self._frame_t, t_s - self.memory_s)
+        hi = bisect.bisect_right(self._frame_t, t_s)
+        return sum(1 for pts in self._frames[lo:hi] if float(np.min(np.sum((pts - q_m) ** 2, axis=1))) < r2)
 
     def _cell_arrays(self) -> tuple[list[tuple[int, int, int]], FloatArray, FloatArray, FloatArray, np.ndarray]:
         """(keys, times (n,) s, points (n, 3) NED m, velocities (n, 3) m/s, transient (n,) bool:
         of a track that has moved)."""
         if self._arrays is None:
             keys = list(self._cells)
-            cells = [self._cells[k] for k in keys]
-            zero = np.zeros(3)
-            self._arrays = (
-                keys,
-                np.array([c[0] for c in cells]),
-                np.array([c[1] for c in cells]).reshape(-1, 3),
-                np.array([zero if c[2] is None else self._track_v[c[2]] for c in cells]).reshape(-1, 3),
-                np.array([c[2] is not None and c[2] in self._track_moved for c in cells], dtype=bool),
-            )
+            cells = list(self._cells.values())
+            n = len(cells)
+            P = np.concatenate([c[1] for c in cells]).reshape(-1, 3) if n else np.zeros((0, 3))
+            V = np.zeros((n, 3))
+            M = np.zeros(n, dtype=bool)
+            for j, c in enumerate(cells):
+                if c[2] is not None:
+                    V[j] = self._track_v[c[2]]
+                    M[j] = c[2] in self._track_moved
+            self._arrays = (keys, np.fromiter((c[0] for c in cells), float, n), P, V, M)
         return self._arrays
 
     def _drop_cell(self, track: tuple[str, int], key: tuple[int, int, int]) -> None:
