@@ -83,6 +83,7 @@ def fly_simulated(
         background_nice=settings.runtime.background_nice,
     )
     sim = built[0].sim
+    sim.close()  # the frames still rendering when the flight ended: counted, or not, always alike
     labels = (world_label or world.name, mission_label or mission.name)
     summary = _summarize(
         settings, mission, world, seed, labels, rec, outcome, sim, time.perf_counter() - wall0, realtime

@@ -78,7 +78,7 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         self._vtime += dt
 
 
-Lane = Literal["control", "background"]
+Lane = Literal["control", "background", "overlap"]
 
 
 def lower_thread_priority(nice: int) -> None:
@@ -143,8 +143,8 @@ class Clock:
     def _pool(self, lane: Lane) -> ThreadPoolExecutor:
         pool = self._pools.get(lane)
         if pool is None:
-            if lane == "control":
-                pool = ThreadPoolExecutor(1, thread_name_prefix="rnav-control")
+            if lane in ("control", "overlap"):
+                pool = ThreadPoolExecutor(1, thread_name_prefix=f"rnav-{lane}")
             else:
                 pool = ThreadPoolExecutor(
                     2,
@@ -156,11 +156,28 @@ class Clock:
         return pool
 
     async def offload(
-        self, fn: Callable[..., T], *args: Any, sim_latency_s: float = 0.0, lane: Lane = "background"
+        self,
+        fn: Callable[..., T],
+        *args: Any,
+        sim_latency_s: float = 0.0,
+        lane: Lane = "background",
+        overlap: bool = False,
     ) -> T:
         """Run ``fn(*args)`` off the event loop (a thread of ``lane``) or, lock-step, inline plus
-        a modelled latency (s)."""
+        a modelled latency (s).
+
+        ``overlap`` (lock-step, with a latency): ``fn`` touches nothing that anything else in
+        the flight reads or writes (its own state only), so it may run on a worker thread while
+        the simulated latency passes and the other tasks run: the same result at the same
+        simulated time, in less wall time where ``fn`` releases the GIL. One worker, so such
+        calls run in the order made. An exception then surfaces at the end of the latency
+        (inline: at its start).
+        """
         if self.lockstep:
+            if overlap and sim_latency_s > 0:
+                job = self._pool("overlap").submit(fn, *args)
+                await asyncio.sleep(sim_latency_s)
+                return job.result()
             out = fn(*args)
             if sim_latency_s > 0:
                 await asyncio.sleep(sim_latency_s)

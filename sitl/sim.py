@@ -8,6 +8,8 @@ the simulation is deterministic for a given seed under the lock-step clock.
 from __future__ import annotations
 
 import math
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -113,6 +115,7 @@ class Simulation:
         self.frames_rendered = 0
         self.render_ms: list[float] = []
         self._t0_s = self.autopilot.t_s
+        self._render_pool: ThreadPoolExecutor | None = None  # the render thread (capture_later)
 
     @property
     def t_s(self) -> float:
@@ -162,13 +165,36 @@ class Simulation:
         return p, R_wb @ self.extrinsics.R_body_cam
 
     def capture(self, t_s: float, seq: int) -> RgbdFrame:
-        """Render and sense one frame at ``t_s``."""
-        import time
+        """Render and sense one frame at ``t_s`` (waits for it: :meth:`capture_later`)."""
+        return self.capture_later(t_s, seq).result()
 
+    def capture_later(self, t_s: float, seq: int) -> Future[RgbdFrame]:
+        """Begin the frame exposed at ``t_s``: the plant is advanced and the camera's pose taken
+        now; rendering and the D435i model run on the simulation's render thread, one frame
+        after another in the order asked (the sensor's noise is drawn in frame order), and the
+        future holds the frame.
+
+        The kernels release the GIL, so the caller goes on meanwhile: a lock-step camera
+        renders during the link's modelled latency (:class:`drivers.mock.camera.MockCamera`).
+        The render thread touches only the renderer and the sensor model, so the frames are
+        the same as rendered inline, whatever the timing.
+        """
         self.advance_to(t_s)
-        t0 = time.perf_counter()
         p, R = self.camera_pose()
-        view = self.renderer.render(p, R, self.world_t_s)
+        if self._render_pool is None:
+            self._render_pool = ThreadPoolExecutor(1, thread_name_prefix="sim-render")
+        return self._render_pool.submit(self._render, t_s, seq, p, R, self.world_t_s)
+
+    def close(self) -> None:
+        """Wait for the frames still rendering and end the render thread (a later capture starts
+        a new one): a flight's frame count and render times are then complete."""
+        if self._render_pool is not None:
+            self._render_pool.shutdown(wait=True)
+            self._render_pool = None
+
+    def _render(self, t_s: float, seq: int, p: FloatArray, R: FloatArray, world_t_s: float) -> RgbdFrame:
+        t0 = time.perf_counter()
+        view = self.renderer.render(p, R, world_t_s)
         self.render_ms.append((time.perf_counter() - t0) * 1e3)
         depth = self.sensor.sense(view.depth_m)
         self.frames_rendered += 1

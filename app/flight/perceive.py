@@ -216,7 +216,13 @@ class PerceptionLoops:
             latency = net.sim_latency_s
             try:
                 rel = await wait_timeout(
-                    self.clock.offload(net.relative_depth_for, frame, sim_latency_s=latency), deadline_s
+                    self.clock.offload(
+                        net.relative_depth_for,
+                        frame,
+                        sim_latency_s=latency,
+                        overlap=getattr(net, "self_contained", False),
+                    ),
+                    deadline_s,
                 )
             except Timeout:
                 self._episode(

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+from concurrent.futures import Future
 
 from app.core.types import CameraIntrinsics, RgbdFrame
 from drivers.clock import Clock
@@ -80,6 +81,7 @@ class MockCamera(_SlotCamera):
         self.paused = False
         self.extra_delay_s = 0.0
         self.transform = None  # optional callable(frame) -> frame, for corrupted-data faults
+        self._failed: Exception | None = None  # a render on the render thread failed
 
     @property
     def intrinsics(self) -> CameraIntrinsics:
@@ -90,12 +92,21 @@ class MockCamera(_SlotCamera):
         while True:
             t_next += self.period_s
             await self.clock.sleep_until(t_next)
+            if self._failed is not None:
+                raise self._failed
             if self.paused:
                 continue
             self._seq += 1
-            frame = self.sim.capture(t_next, self._seq)
-            if self.transform is not None:
-                frame = self.transform(frame)
+            frame: RgbdFrame | Future[RgbdFrame]
+            if self.clock.lockstep and self.transform is None:
+                # Lock-step: the frame renders on the simulation's render thread while the
+                # flight goes on, and is waited for when the link delivers it (the same frame,
+                # in the same simulated time, as rendered here and now).
+                frame = self.sim.capture_later(t_next, self._seq)
+            else:
+                frame = self.sim.capture(t_next, self._seq)
+                if self.transform is not None:
+                    frame = self.transform(frame)
             if self.drop_fraction > 0 and self.sim.camera_rng.random() < self.drop_fraction:
                 self.dropped += 1  # lost on the link: rnav never sees it
                 continue
@@ -106,9 +117,20 @@ class MockCamera(_SlotCamera):
                 delay = self._last_at - now
             self._last_at = now + delay
             if delay > 0:
-                asyncio.get_running_loop().call_later(delay, self._slot.put, frame)
+                asyncio.get_running_loop().call_later(delay, self._deliver, frame)
             else:
-                self._slot.put(frame)
+                self._deliver(frame)
+
+    def _deliver(self, frame: RgbdFrame | Future[RgbdFrame]) -> None:
+        """Put a frame into the slot (waiting for its render); a render that failed ends the
+        camera's task at its next frame, as a failure in :meth:`_run` itself does."""
+        if isinstance(frame, Future):
+            try:
+                frame = frame.result()
+            except Exception as e:
+                self._failed = e
+                return
+        self._slot.put(frame)
 
 
 class PoseCamera(_SlotCamera):

@@ -130,3 +130,46 @@ def test_goal_blocked_when_a_risk_point_is_within_r_safe_of_it() -> None:
     assert goal_blocked(goal, pts, 0.5)
     assert not goal_blocked(goal, pts[:1], 0.5)
     assert not goal_blocked(goal, np.array([[10.0, 0.51, -1.5]]), 0.5)
+
+
+def test_lockstep_overlap_runs_beside_the_other_tasks_and_returns_at_the_same_simulated_time() -> None:
+    """``offload(..., overlap=True)``: the work runs on a worker thread while its modelled
+    latency passes and the other tasks go on; it returns when an inline call would (the
+    result, the simulated time), calls run in the order made, an exception comes at the end
+    of the latency."""
+    import threading
+
+    ran: list[tuple[str, str]] = []
+
+    def work(name: str) -> str:
+        ran.append((name, threading.current_thread().name))
+        return name.upper()
+
+    def fail() -> None:
+        raise ValueError("network down")
+
+    async def ticker(clock: Clock, seen: list[float]) -> None:
+        for _ in range(4):
+            await clock.sleep(0.005)
+            seen.append(clock.now())
+
+    async def main(clock: Clock) -> tuple[str, str, float, list[float], float]:
+        seen: list[float] = []
+        tick = asyncio.create_task(ticker(clock, seen))
+        a, b = await asyncio.gather(
+            clock.offload(work, "a", sim_latency_s=0.019, overlap=True),
+            clock.offload(work, "b", sim_latency_s=0.019, overlap=True),
+        )
+        t_done = clock.now()
+        await tick
+        with pytest.raises(ValueError, match="network down"):
+            await clock.offload(fail, sim_latency_s=0.01, overlap=True)
+        return a, b, t_done, seen, clock.now()
+
+    a, b, t_done, seen, t_fail = run(main, lockstep=True)
+    assert (a, b) == ("A", "B")
+    assert t_done == pytest.approx(0.019)
+    assert seen == pytest.approx([0.005, 0.010, 0.015, 0.020])  # the ticker went on meanwhile
+    assert [r[0] for r in ran] == ["a", "b"]
+    assert all(r[1].startswith("rnav-overlap") for r in ran)
+    assert t_fail == pytest.approx(0.03)  # the failure came after its latency

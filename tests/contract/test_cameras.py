@@ -85,6 +85,54 @@ def test_mock_camera_latency_jitter_and_drops() -> None:
     assert dropped >= lost > 5  # about a fifth of ~75 frames
 
 
+def test_a_lockstep_mock_camera_delivers_the_frames_rendered_inline() -> None:
+    """Lock-step, the mock camera renders on the simulation's render thread while the link's
+    latency passes: every delivered frame is the one a twin simulation renders inline at the
+    same exposure (depth, RGB, truth, bit for bit), dropped frames included in the noise's
+    sequence, and the vehicle moves between frames (the pose is taken at the exposure)."""
+    from drivers.mock.camera import MockCamera
+    from sitl.sim import Simulation
+    from sitl.world import load_world
+
+    s = load_settings("sim")
+
+    def sim() -> Simulation:
+        out = Simulation(s.sim_spec(), load_world("forest"), 3)
+        out.plant.x[2] = -1.5
+        out.plant.x[3] = 2.0  # flying north at 2 m/s: each frame from another place
+        return out
+
+    async def main(clock: Clock) -> tuple[list, Simulation]:
+        live = sim()
+        cam = MockCamera(live, clock, 60.0, latency_s=0.045, jitter_s=0.01, drop_fraction=0.2)
+        await cam.start()
+        got, seq = [], 0
+        while len(got) < 20:
+            f = await cam.wait_frame(seq, timeout_s=1.0)
+            assert f is not None
+            seq = f.seq
+            got.append(f)
+        await cam.stop()
+        return got, live
+
+    got, live = run(main, lockstep=True)
+    twin = sim()
+    seqs = [f.seq for f in got]
+    assert seqs[-1] - seqs[0] + 1 > len(seqs)  # some frames were dropped on the link
+    frames, t = {}, 0.0
+    for q in range(1, seqs[-1] + 1):  # every frame rendered, delivered or not, in order
+        t += 1.0 / 60.0  # the camera's own clock: period by period
+        frames[q] = twin.capture(t, q)
+    assert len({f.truth_depth_m.tobytes() for f in got}) == len(got)  # each from another place
+    for f in got:
+        ref = frames[f.seq]
+        assert f.t_s == ref.t_s
+        np.testing.assert_array_equal(f.depth_m, ref.depth_m)
+        np.testing.assert_array_equal(f.rgb, ref.rgb)
+        np.testing.assert_array_equal(f.truth_depth_m, ref.truth_depth_m)
+    assert live.frames_rendered >= seqs[-1]
+
+
 def test_pose_camera_renders_at_the_reported_pose() -> None:
     from drivers.mock.camera import PoseCamera
     from sitl.world import load_world

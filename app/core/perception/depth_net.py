@@ -295,6 +295,9 @@ class SimulatedNet:
 
     name = "simulated"
     device = "cpu"
+    #: its model touches only its own state (the simulator's network model and its noise):
+    #: lock-step may run it while its latency passes (:meth:`drivers.clock.Clock.offload`)
+    self_contained = True
 
     def __init__(self, model: Callable[[np.ndarray, float], np.ndarray], sim_latency_s: float = 0.0) -> None:
         self._model = model
