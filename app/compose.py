@@ -89,6 +89,9 @@ def _simulated(settings: Settings, clock: Clock, world: Any, seed: int, net: Dep
     from sitl.sim import Simulation
 
     sim = Simulation(settings.sim_spec(), world, seed)
+    net = net if net is not None else build_net(settings, sim.depth_net)
+    # The colour image is shaded only for what looks at its pixels: a real network, the view.
+    sim.shade_rgb = settings.viz.rerun is not None or (net is not None and type(net) is not SimulatedNet)
     return Parts(
         MockDrone(sim, clock, settings.sim.telemetry_rate_hz),
         MockCamera(
@@ -99,7 +102,7 @@ def _simulated(settings: Settings, clock: Clock, world: Any, seed: int, net: Dep
             sim.settings.camera_jitter_s,
             sim.settings.camera_drop_fraction,
         ),
-        net if net is not None else build_net(settings, sim.depth_net),
+        net,
         sim,
         truth=sim.truth,
         truth_clearance=sim.clearance,

@@ -254,6 +254,15 @@ def _shade(o, tbuf, nbuf, oid, dz, dirs_unused, colors, depth, rgb, Rwc, fx, fy,
             rgb[v, u, 2] = np.uint8(min(base2 * f, 255.0))
 
 
+@nb.njit(cache=True, nogil=True)
+def _depth_only(tbuf, oid, dz, depth):  # pragma: no cover - compiled
+    """:func:`_shade`'s depth without its colours: optical-axis depth, inf where nothing was hit."""
+    H, W = tbuf.shape
+    for v in range(H):
+        for u in range(W):
+            depth[v, u] = np.inf if oid[v, u] < 0 else tbuf[v, u] * dz[v, u]
+
+
 class Renderer:
     """Renders a :class:`~sitl.world.World` through a pinhole camera.
 
@@ -271,10 +280,18 @@ class Renderer:
         self._n = np.zeros((H, W, 3))
         self._dz = np.empty((H, W))
         self._colors = world.colors if len(world.colors) else np.zeros((1, 3), dtype=np.uint8)
+        self._black = np.zeros((H, W, 3), dtype=np.uint8)
+        self._black.flags.writeable = False
 
-    def render(self, p_world_cam_m: FloatArray, R_world_cam: FloatArray, world_t_s: float = 0.0) -> Render:
+    def render(
+        self, p_world_cam_m: FloatArray, R_world_cam: FloatArray, world_t_s: float = 0.0, rgb: bool = True
+    ) -> Render:
         """Render from camera centre ``p_world_cam_m`` (3,) with orientation ``R_world_cam`` (3, 3),
-        the obstacles where they are at ``world_t_s`` (s from the simulation's start)."""
+        the obstacles where they are at ``world_t_s`` (s from the simulation's start).
+
+        ``rgb`` False: the colour image is not shaded (a third of a frame's time): ``rgb`` is then
+        one black, read-only image, for a flight where nothing looks at the pixels (the simulated
+        network reads the true depth); the depth is the same."""
         i = self.intr
         world = self.world.at(world_t_s)
         o = np.ascontiguousarray(p_world_cam_m, dtype=np.float64)
@@ -297,6 +314,9 @@ class Renderer:
             self._dz,
         )
         depth = np.empty((i.height, i.width), dtype=np.float32)
-        rgb = np.empty((i.height, i.width, 3), dtype=np.uint8)
-        _shade(o, self._t, self._n, oid, self._dz, None, self._colors, depth, rgb, R, i.fx, i.fy, i.cx, i.cy)
-        return Render(depth, rgb, oid)
+        if not rgb:
+            _depth_only(self._t, oid, self._dz, depth)
+            return Render(depth, self._black, oid)
+        image = np.empty((i.height, i.width, 3), dtype=np.uint8)
+        _shade(o, self._t, self._n, oid, self._dz, None, self._colors, depth, image, R, i.fx, i.fy, i.cx, i.cy)
+        return Render(depth, image, oid)

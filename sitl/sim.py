@@ -116,6 +116,9 @@ class Simulation:
         self.render_ms: list[float] = []
         self._t0_s = self.autopilot.t_s
         self._render_pool: ThreadPoolExecutor | None = None  # the render thread (capture_later)
+        #: shade the colour image (False: black, where nothing reads its pixels: the composition
+        #: root knows, :func:`app.compose.build`)
+        self.shade_rgb = True
 
     @property
     def t_s(self) -> float:
@@ -194,7 +197,7 @@ class Simulation:
 
     def _render(self, t_s: float, seq: int, p: FloatArray, R: FloatArray, world_t_s: float) -> RgbdFrame:
         t0 = time.perf_counter()
-        view = self.renderer.render(p, R, world_t_s)
+        view = self.renderer.render(p, R, world_t_s, rgb=self.shade_rgb)
         self.render_ms.append((time.perf_counter() - t0) * 1e3)
         depth = self.sensor.sense(view.depth_m)
         self.frames_rendered += 1

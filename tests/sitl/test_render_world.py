@@ -136,3 +136,32 @@ def test_free_way_starts_beside_a_trunk() -> None:
     assert w.distance(start) < 0.5
     assert w.free_way(start, np.array([10.0, 0.0, -1.5]), 0.5, margin_m=3.0)
     assert not w.free_way(start, np.array([10.0, 0.0, -1.5]), 0.5, margin_m=3.0, start_radius_m=0.05)
+
+
+def test_an_unshaded_render_has_the_same_depth_and_a_black_read_only_image() -> None:
+    intr = CameraIntrinsics(320, 240, 307.0, 307.0, 159.5, 119.5)
+    r = Renderer(load_world("indoor"), intr)
+    p = np.array([1.0, 0.5, -1.5])
+    shaded, plain = r.render(p, R_BODY_CAM_FORWARD), r.render(p, R_BODY_CAM_FORWARD, rgb=False)
+    np.testing.assert_array_equal(plain.depth_m, shaded.depth_m)
+    np.testing.assert_array_equal(plain.object_id, shaded.object_id)
+    assert shaded.rgb.any() and not plain.rgb.any() and not plain.rgb.flags.writeable
+
+
+def test_the_colour_image_is_shaded_only_where_its_pixels_are_read() -> None:
+    """The simulated network reads the true depth: without a view the mock camera's frames
+    are not shaded; a view, or a network that reads pixels, gets them shaded."""
+    from app.compose import build
+    from app.settings import load_settings
+    from drivers.clock import Clock
+
+    s = load_settings("sim")
+    world = load_world("forest")
+    assert not build(s, "sim", Clock(lockstep=True), world=world).sim.shade_rgb
+    viewed = s.with_overrides({"viz": {"rerun": "out/x.rrd"}})
+    assert build(viewed, "sim", Clock(lockstep=True), world=world).sim.shade_rgb
+
+    class PixelNet:  # any other network reads the image
+        name, device, sim_latency_s = "pixels", "cpu", 0.0
+
+    assert build(s, "sim", Clock(lockstep=True), world=world, net=PixelNet()).sim.shade_rgb  # type: ignore[arg-type]
