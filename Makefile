@@ -40,9 +40,12 @@ test-px4: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/rnav bench nmpc --json out/bench/nmpc.json
 	$(BIN)/rnav bench perception --json out/bench/perception.json
+	$(BIN)/rnav bench sim --json out/bench/sim.json
 
-# CI's smoke test of the closed-loop benchmarks (a few minutes): a few flights, a few faults.
+# CI's smoke test of the closed-loop benchmarks (a few minutes): a few flights, a few faults,
+# the lock-step speed and determinism (the same flight twice).
 bench-smoke: $(STAMP)
+	$(BIN)/rnav bench sim --repeats 2 --only empty --json out/bench/sim-quick.json
 	$(BIN)/rnav bench flights --quick --workers 2 --out out/bench/flights-quick --json out/bench/flights-quick.json
 	$(BIN)/rnav bench faults --quick --out out/bench/faults-quick --json out/bench/faults-quick.json
 

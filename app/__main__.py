@@ -97,18 +97,10 @@ def _link_latest(out: Path, run_name: str) -> None:
         pass
 
 
-def with_realism(settings: Settings, ideal: bool) -> Settings:
-    """``rnav sim``'s simulator: realistic unless ``--ideal``; a settings file that sets
-    ``sim.realism`` decides itself."""
-    if "realism" in settings.sim.model_fields_set:
-        return settings
-    return settings.with_overrides({"sim": {"realism": "ideal" if ideal else "realistic"}})
-
-
 def cmd_sim(args: argparse.Namespace) -> int:
     from app.mission import load_mission
     from app.settings import load_settings
-    from app.simulate import fly_simulated, save
+    from app.simulate import fly_simulated, save, with_realism
     from sitl.world import load_world
 
     settings = with_rerun(with_realism(load_settings(args.config), args.ideal), args.rerun)
@@ -385,6 +377,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         run_p(args.json, quick=args.quick, network=not args.no_network)
         return 0
+    if args.what == "sim":
+        from app.verify.bench.sim_speed import run as run_s
+
+        worlds = tuple(x for item in args.only for x in item.split(",")) or None
+        run_s(args.json, worlds=worlds, repeats=args.repeats or (1 if args.quick else 3))
+        return 0
     if args.what == "flights":
         _bench_flights(args)
         return 0
@@ -558,10 +556,12 @@ def _add_perception_parser(sub: Any) -> None:
 def _add_bench_parser(sub: Any) -> None:
     b = sub.add_parser("bench", help="benchmarks (print a table, write JSON)")
     b.add_argument(
-        "what", choices=["render", "perception", "nmpc", "flights", "faults", "golden", "viz"], help="which benchmark"
+        "what",
+        choices=["render", "perception", "nmpc", "sim", "flights", "faults", "golden", "viz"],
+        help="which benchmark",
     )
     b.add_argument("--quick", action="store_true", help="a small subset (CI smoke test)")
-    b.add_argument("--repeats", type=int, default=None, help="viz: flights per case (default 3)")
+    b.add_argument("--repeats", type=int, default=None, help="viz, sim: flights per case (default 3)")
     b.add_argument("--check", default=None, help="golden: compare against this golden.json (exit 1 if any differs)")
     b.add_argument("--no-network", action="store_true", help="perception: skip the depth-network timings")
     b.add_argument("--json", default=None, help="write the figures to this JSON file")

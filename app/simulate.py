@@ -247,6 +247,14 @@ def _truth_figures(
     }
 
 
+def with_realism(settings: Settings, ideal: bool) -> Settings:
+    """``rnav sim``'s simulator: realistic unless ``--ideal``; a settings file that sets
+    ``sim.realism`` decides itself."""
+    if "realism" in settings.sim.model_fields_set:
+        return settings
+    return settings.with_overrides({"sim": {"realism": "ideal" if ideal else "realistic"}})
+
+
 def save(result: SimResult, folder: Path, report: bool = True) -> Path:
     """Write flight.csv, record.json, summary.json and (optionally) report.png into ``folder``."""
     folder = Path(folder)

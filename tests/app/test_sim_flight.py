@@ -113,8 +113,8 @@ def test_default_mission_from_the_command_line(tmp_path: Path, capsys: pytest.Ca
 
 
 def test_rnav_sim_is_realistic_unless_told(tmp_path: Path) -> None:
-    from app.__main__ import with_realism
     from app.settings import load_settings
+    from app.simulate import with_realism
 
     assert with_realism(load_settings("sim"), ideal=False).sim.realism == "realistic"
     assert with_realism(load_settings("sim"), ideal=True).sim.realism == "ideal"
