@@ -20,6 +20,8 @@ import numpy as np
 from sitl.settings import SensorArtifacts, SimDepthNet
 
 _NONE = np.zeros((0, 0), dtype=np.float32)  # an artefact switched off
+#: a strided (4, 4) view, the array kind of the bank's fields: what the kernels' warm-ups pass
+_FIELD = np.zeros((4, 8), dtype=np.float32)[:, ::2]
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
@@ -156,9 +158,8 @@ class D435iModel:
         if not cfg.enabled:
             return
         f32 = np.float32
-        field = np.zeros((4, 8), dtype=np.float32)[:, ::2]
-        normal = field if cfg.noise_coeff_1_m > 0 else _NONE
-        uniform = field if cfg.invalid_fraction > 0 else _NONE
+        normal = _FIELD if cfg.noise_coeff_1_m > 0 else _NONE
+        uniform = _FIELD if cfg.invalid_fraction > 0 else _NONE
         z = np.ones((4, 4), dtype=np.float32)
         edges = cfg.edge_width_px if cfg.edge_threshold_m > 0 else 0
         _sense_kernel(z, normal, uniform, f32(0.2), f32(3.0), f32(0.01), f32(0.3), edges, f32(0.0), np.empty_like(z))
@@ -210,7 +211,7 @@ class SimulatedDepthNet:
     def warmup(self) -> None:
         """Compile (or load) the kernel now, for the array kinds a flight passes, drawing nothing."""
         f32 = np.float32
-        normal = np.zeros((4, 8), dtype=np.float32)[:, ::2] if self.cfg.noise_std > 0 else _NONE
+        normal = _FIELD if self.cfg.noise_std > 0 else _NONE
         z = np.ones((4, 4), dtype=np.float32)
         _relative_kernel(z, f32(80.0), f32(1.0), f32(self.cfg.gamma), f32(0.01), normal, f32(0.0), np.empty_like(z))
 

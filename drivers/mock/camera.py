@@ -176,8 +176,7 @@ class PoseCamera(_SlotCamera):
         the first frames of a flight)."""
         from app.core.types import VehicleState
 
-        self._capture(VehicleState.hover(0.0), 0)
-        self.sensor.warmup()
+        self._capture(VehicleState.hover(0.0), 0)  # the renderer's and the D435i model's kernels
         self.depth_net.warmup()
 
     def _capture(self, state, seq: int) -> RgbdFrame:

@@ -12,8 +12,8 @@ from drivers.base import RgbdCamera
 from drivers.clock import Clock, run
 
 
-async def _exercise(cam: RgbdCamera, clock: Clock, n: int = 12) -> list:
-    await cam.start()
+async def _take(cam: RgbdCamera, clock: Clock, n: int) -> list:
+    """The next ``n`` frames the camera delivers, each with its time of arrival (s)."""
     frames, seq = [], 0
     while len(frames) < n:
         f = await cam.wait_frame(seq, timeout_s=1.0)
@@ -21,6 +21,13 @@ async def _exercise(cam: RgbdCamera, clock: Clock, n: int = 12) -> list:
         assert f.seq > seq
         seq = f.seq
         frames.append((f, clock.now()))
+    return frames
+
+
+async def _exercise(cam: RgbdCamera, clock: Clock, n: int = 12) -> list:
+    await cam.start()
+    frames = await _take(cam, clock, n)
+    seq = frames[-1][0].seq
     # A slow consumer: sleep several frame periods, then the newest frame comes, not the next one.
     await clock.sleep(0.1)
     f = await cam.wait_frame(seq, timeout_s=1.0)
@@ -68,12 +75,7 @@ def test_mock_camera_latency_jitter_and_drops() -> None:
         sim.plant.x[2] = -1.5
         cam = MockCamera(sim, clock, 60.0, latency_s=0.04, jitter_s=0.01, drop_fraction=0.2)
         await cam.start()
-        got, seq = [], 0
-        while len(got) < 60:
-            f = await cam.wait_frame(seq, timeout_s=1.0)
-            assert f is not None
-            seq = f.seq
-            got.append((f.seq, f.t_s, clock.now()))
+        got = [(f.seq, f.t_s, t_recv) for f, t_recv in await _take(cam, clock, 60)]
         await cam.stop()
         return got, cam.dropped
 
@@ -106,12 +108,7 @@ def test_a_lockstep_mock_camera_delivers_the_frames_rendered_inline() -> None:
         live = sim()
         cam = MockCamera(live, clock, 60.0, latency_s=0.045, jitter_s=0.01, drop_fraction=0.2)
         await cam.start()
-        got, seq = [], 0
-        while len(got) < 20:
-            f = await cam.wait_frame(seq, timeout_s=1.0)
-            assert f is not None
-            seq = f.seq
-            got.append(f)
+        got = [f for f, _ in await _take(cam, clock, 20)]
         await cam.stop()
         return got, live
 

@@ -399,9 +399,9 @@ class RiskMemory:
         # The cells as arrays (:meth:`_cell_arrays`), rebuilt after a change: the control step
         # asks at 200 Hz, frames add at the camera's rate.
         self._arrays: tuple[list[tuple[int, int, int]], FloatArray, FloatArray, FloatArray, np.ndarray] | None = None
-        # The last memory_s of frames' static points as they were seen, one (t_s, (n, 3)) a
-        # frame: the evidence behind a cell (how many frames saw something there).
-        # Kept sorted by time (both loops add, the completed one's frames older).
+        # The last memory_s of frames' static points as they were seen, a frame's time (s) and
+        # its points (n, 3) at the same index, sorted by time (both loops add, the completed
+        # one's frames older): the evidence behind a cell (how many frames saw something there).
         self._frame_t: list[float] = []
         self._frames: list[FloatArray] = []
 

@@ -22,11 +22,10 @@ from pathlib import Path
 from typing import Any
 
 from app.verify.bench.common import machine, table, write_json
+from sitl.world import shipped_worlds
 
 #: The worlds shipped in ``sitl/worlds`` (``rnav sim --world``).
-SHIPPED_WORLDS: tuple[str, ...] = tuple(
-    sorted(p.stem for p in (Path(__file__).parents[3] / "sitl" / "worlds").glob("*.yaml"))
-)
+SHIPPED_WORLDS: tuple[str, ...] = tuple(shipped_worlds())
 
 
 class NotDeterministic(RuntimeError):
