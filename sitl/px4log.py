@@ -203,6 +203,24 @@ def _rate_lag_ms(ulog: Any, off_iv: Intervals) -> float:
     return float(np.mean(lags))
 
 
+def modes_and_true_height(path: str | Path) -> tuple[list[tuple[float, str]], np.ndarray, np.ndarray]:
+    """PX4's mode changes ``[(t s, name)]`` (:data:`NAV_NAMES`) and SIH's true height above the
+    ground (t (n,) s, h (n,) m) from the ULog at ``path``; times are PX4's (s since its boot)."""
+    from pyulog import ULog
+
+    ulog = ULog(str(path))
+    gt = _topic(ulog, "vehicle_local_position_groundtruth")
+    st = _topic(ulog, "vehicle_status")
+    if gt is None or st is None:
+        raise ValueError(f"{path}: no vehicle_local_position_groundtruth / vehicle_status (not an SIH log?)")
+    changes: list[tuple[float, str]] = []
+    for t, n in zip(st["timestamp"] * 1e-6, st["nav_state"].astype(int), strict=True):
+        name = NAV_NAMES.get(int(n), str(int(n)))
+        if not changes or changes[-1][1] != name:
+            changes.append((float(t), name))
+    return changes, gt["timestamp"] * 1e-6, -np.asarray(gt["z"], dtype=float)
+
+
 def newest_ulog(build: str | Path, after_unix_s: float = 0.0) -> Path | None:
     """The newest ``.ulg`` under ``build/rootfs/log`` written after ``after_unix_s``."""
     logs = [p for p in Path(build, "rootfs", "log").rglob("*.ulg") if p.stat().st_mtime >= after_unix_s]

@@ -132,12 +132,35 @@ async def takeoff_ends_short(address: str, altitude_m: float = 2.0) -> dict[str,
     return out
 
 
-def check_takeoff_ends_short(seen: dict[str, Any], altitude_m: float) -> None:
-    """The row's assertions on what :func:`takeoff_ends_short` saw (mock and PX4 alike)."""
+def takeoff_truth(modes: list[tuple[float, str]], t_s: Any, height_m: Any) -> dict[str, float]:
+    """The true heights of a take-off: at the switch from TAKEOFF to HOLD (``at_hold_m``) and
+    the highest until the next mode (``peak_in_hold_m``, the row's LAND); ``modes`` the mode
+    changes ``[(t s, name)]``, ``t_s``/``height_m`` (n,) the truth's times and heights above the
+    ground, m, on the same clock (PX4's ULog, or the mock autopilot's truth log)."""
+    import numpy as np
+
+    t, h = np.asarray(t_s, dtype=float), np.asarray(height_m, dtype=float)
+    names = [m for _t, m in modes]
+    k = next(i for i in range(1, len(names)) if names[i - 1] == "takeoff" and names[i] == "hold")
+    t_hold = modes[k][0]
+    t_next = modes[k + 1][0] if k + 1 < len(modes) else float(t[-1])
+    in_hold = (t >= t_hold) & (t <= t_next)
+    peak = float(h[in_hold].max())
+    return {"at_hold_m": float(np.interp(t_hold, t, h)), "peak_in_hold_m": peak, "hold_s": t_next - t_hold}
+
+
+def check_takeoff_ends_short(seen: dict[str, Any], truth: dict[str, float], altitude_m: float) -> None:
+    """The row's assertions (mock and PX4 alike) on what :func:`takeoff_ends_short` saw and on
+    the truth (:func:`takeoff_truth`). Judged by the true height: PX4 judges the take-off by
+    its own estimate, and in SIH that rose 0.05-0.53 m above the truth during the take-off,
+    differently each run (nine runs, 2026-12-18), so the height above home read through
+    MAVSDK at the switch scattered 1.8-2.15 m where the truth was 1.16-1.35 m."""
     assert seen["took_off"] and seen["held"] and seen["disarmed"], seen
     acc = seen["acceptance_m"]
     assert acc == pytest.approx(0.8), seen  # PX4's default NAV_MC_ALT_RAD
-    # Complete within the acceptance below the altitude (its estimate scatters a little) ...
-    assert altitude_m - acc - 0.25 < seen["height_at_hold_m"] < altitude_m - 0.3, seen
-    # ... and held there: no further climb to the asked altitude.
-    assert seen["height_2s_later_m"] < seen["height_at_hold_m"] + 0.35, seen
+    # Complete about the acceptance below the altitude (less the estimate's offset) ...
+    assert altitude_m - acc - 0.5 < truth["at_hold_m"] < altitude_m - 0.3, (seen, truth)
+    # ... and HOLD brakes the climb where it is: it does not go on past the asked altitude
+    # (PX4 SIH: switched at 0.56-0.74 m/s up, it climbed on 0.4-0.67 m in 2.3-2.9 s; the mock
+    # 0.14 m: a difference noted in sitl/README, not modelled yet).
+    assert truth["peak_in_hold_m"] < altitude_m + 0.1, (seen, truth)

@@ -58,6 +58,9 @@ def test_the_height_estimate_is_offset_from_the_truth(tmp_path: Path) -> None:
 
 
 def test_a_takeoff_completes_nav_mc_alt_rad_short_and_holds_there(tmp_path: Path) -> None:
-    with mock_px4(tmp_path) as (port, _truth):
+    with mock_px4(tmp_path) as (port, truth_path):
         seen = asyncio.run(autopilot_rows.takeoff_ends_short(f"udpin://127.0.0.1:{port}", 2.0))
-    autopilot_rows.check_takeoff_ends_short(seen, 2.0)
+    log = read_truth(truth_path)
+    t, h = [row[0] for row in log["trajectory"]], [-row[3] for row in log["trajectory"]]
+    truth = autopilot_rows.takeoff_truth([(float(tm), str(m)) for tm, m in log["modes"]], t, h)
+    autopilot_rows.check_takeoff_ends_short(seen, truth, 2.0)

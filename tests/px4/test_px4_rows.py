@@ -6,6 +6,7 @@ The same probes as tests/contract/test_mock_px4_rows.py, against PX4.
 from __future__ import annotations
 
 import asyncio
+import time
 from pathlib import Path
 
 import pytest
@@ -32,6 +33,12 @@ def test_hover_thrust_is_half(px4_build: Path, tmp_path: Path) -> None:
 
 
 def test_a_takeoff_completes_nav_mc_alt_rad_short_and_holds_there(px4_build: Path, tmp_path: Path) -> None:
+    from sitl.px4log import modes_and_true_height, newest_ulog
+
+    t0 = time.time()
     with px4_sih(px4_build, tmp_path / "px4.log"):
         seen = asyncio.run(autopilot_rows.takeoff_ends_short(ADDRESS, 2.0))
-    autopilot_rows.check_takeoff_ends_short(seen, 2.0)
+    log = newest_ulog(px4_build, after_unix_s=t0)
+    assert log is not None, "PX4 wrote no ULog"
+    truth = autopilot_rows.takeoff_truth(*modes_and_true_height(log))
+    autopilot_rows.check_takeoff_ends_short(seen, truth, 2.0)
