@@ -68,6 +68,28 @@ def _topic(ulog: Any, name: str) -> dict[str, np.ndarray] | None:
     return None
 
 
+def _sih_log(path: str | Path) -> tuple[Any, dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """The ULog at ``path`` and its SIH truth and status topics (ValueError if it has none)."""
+    from pyulog import ULog
+
+    ulog = ULog(str(path))
+    gt = _topic(ulog, "vehicle_local_position_groundtruth")
+    st = _topic(ulog, "vehicle_status")
+    if gt is None or st is None:
+        raise ValueError(f"{path}: no vehicle_local_position_groundtruth / vehicle_status (not an SIH log?)")
+    return ulog, gt, st
+
+
+def _mode_changes(st: dict[str, np.ndarray]) -> list[tuple[float, str]]:
+    """``vehicle_status``'s navigation state at each change: ``[(t s, name)]`` (:data:`NAV_NAMES`)."""
+    changes: list[tuple[float, str]] = []
+    for t, n in zip(st["timestamp"] * 1e-6, st["nav_state"].astype(int), strict=True):
+        name = NAV_NAMES.get(int(n), str(int(n)))
+        if not changes or changes[-1][1] != name:
+            changes.append((float(t), name))
+    return changes
+
+
 def _intervals(t: np.ndarray, on: np.ndarray, t_end: float) -> list[tuple[float, float]]:
     """[start, end) intervals where the step signal ``on`` (sampled at ``t``) is true."""
     out: list[tuple[float, float]] = []
@@ -85,24 +107,14 @@ def _intervals(t: np.ndarray, on: np.ndarray, t_end: float) -> list[tuple[float,
 
 def judge_ulog(path: str | Path, world: World) -> Px4Verdict:
     """The :class:`Px4Verdict` of the ULog at ``path`` against ``world`` (the world rnav saw)."""
-    from pyulog import ULog
-
-    ulog = ULog(str(path))
-    gt = _topic(ulog, "vehicle_local_position_groundtruth")
-    st = _topic(ulog, "vehicle_status")
-    if gt is None or st is None:
-        raise ValueError(f"{path}: no vehicle_local_position_groundtruth / vehicle_status (not an SIH log?)")
+    ulog, gt, st = _sih_log(path)
     t_gt = gt["timestamp"] * 1e-6
     p = np.stack([gt["x"], gt["y"], gt["z"]], axis=1)
     h = -p[:, 2]
     t_st = st["timestamp"] * 1e-6
     nav, arm = st["nav_state"].astype(int), st["arming_state"].astype(int)
     t_end = float(max(t_gt[-1], t_st[-1]))
-    modes: list[str] = []
-    for n in nav:
-        name = NAV_NAMES.get(int(n), str(int(n)))
-        if not modes or modes[-1] != name:
-            modes.append(name)
+    modes = [name for _t, name in _mode_changes(st)]
 
     def in_intervals(ivs: list[tuple[float, float]]) -> np.ndarray:
         m = np.zeros(len(t_gt), bool)
@@ -206,19 +218,8 @@ def _rate_lag_ms(ulog: Any, off_iv: Intervals) -> float:
 def modes_and_true_height(path: str | Path) -> tuple[list[tuple[float, str]], np.ndarray, np.ndarray]:
     """PX4's mode changes ``[(t s, name)]`` (:data:`NAV_NAMES`) and SIH's true height above the
     ground (t (n,) s, h (n,) m) from the ULog at ``path``; times are PX4's (s since its boot)."""
-    from pyulog import ULog
-
-    ulog = ULog(str(path))
-    gt = _topic(ulog, "vehicle_local_position_groundtruth")
-    st = _topic(ulog, "vehicle_status")
-    if gt is None or st is None:
-        raise ValueError(f"{path}: no vehicle_local_position_groundtruth / vehicle_status (not an SIH log?)")
-    changes: list[tuple[float, str]] = []
-    for t, n in zip(st["timestamp"] * 1e-6, st["nav_state"].astype(int), strict=True):
-        name = NAV_NAMES.get(int(n), str(int(n)))
-        if not changes or changes[-1][1] != name:
-            changes.append((float(t), name))
-    return changes, gt["timestamp"] * 1e-6, -np.asarray(gt["z"], dtype=float)
+    _ulog, gt, st = _sih_log(path)
+    return _mode_changes(st), gt["timestamp"] * 1e-6, -np.asarray(gt["z"], dtype=float)
 
 
 def newest_ulog(build: str | Path, after_unix_s: float = 0.0) -> Path | None:
