@@ -631,7 +631,7 @@ def _add_export_onnx_parser(sub: Any) -> None:
     ex = sub.add_parser("export-onnx", help="export a local Depth Anything V2 checkpoint to ONNX")
     ex.add_argument("--weights", required=True, help="checkpoint folder (save_pretrained) or .safetensors")
     ex.add_argument("--encoder", choices=["vits", "vitb", "vitl"], default="vits")
-    ex.add_argument("--input", default="322x238", help="network input WxH (multiples of 14)")
+    ex.add_argument("--input", default="420x238", help="network input WxH (multiples of 14)")
     ex.add_argument("--out", required=True, help="the .onnx file to write")
     ex.set_defaults(func=cmd_export_onnx)
 

@@ -118,7 +118,7 @@ class IntrinsicsSettings(StrictModel):
 
     fx: float = Field(307.0, gt=0, description="focal length, px")
     fy: float = Field(307.0, gt=0, description="focal length, px")
-    cx: float = Field(159.5, description="principal point column, px")
+    cx: float = Field(211.5, description="principal point column, px")
     cy: float = Field(119.5, description="principal point row, px")
 
 
@@ -128,7 +128,7 @@ class ExtrinsicsSettings(StrictModel):
 
 
 class CameraSettings(StrictModel):
-    width: int = Field(320, ge=32, le=1920, description="image width, px")
+    width: int = Field(424, ge=32, le=1920, description="image width, px")
     height: int = Field(240, ge=24, le=1080, description="image height, px")
     rate_hz: float = Field(60.0, gt=0, le=120, description="frame rate, Hz")
     intrinsics: IntrinsicsSettings = IntrinsicsSettings()
@@ -151,7 +151,7 @@ class DepthNetSettings(StrictModel):
     encoder: Literal["vits", "vitb", "vitl"] = Field("vits", description="Depth Anything V2 encoder size")
     device: Literal["auto", "cpu", "cuda"] = Field("auto", description="torch device; auto = CUDA when available")
     half: bool = Field(False, description="run the network in float16 (CUDA only)")
-    input_width: int = Field(322, ge=14, description="network input width, px (rounded to a multiple of 14)")
+    input_width: int = Field(420, ge=14, description="network input width, px (rounded to a multiple of 14)")
     input_height: int = Field(238, ge=14, description="network input height, px (rounded to a multiple of 14)")
     onnx_providers: tuple[str, ...] = Field(
         ("CPUExecutionProvider",), description="onnxruntime execution providers, in order of preference"
@@ -240,7 +240,23 @@ class PerceptionSettings(StrictModel):
         8.0,
         gt=0,
         description="points beside the size filter are watched up to this depth, m (and only where the sensor "
-        "measured it: the completion's range error makes static trunks seem to move)",
+        "measured it unless watch_completed)",
+    )
+    watch_completed: bool = Field(
+        True,
+        description="watch points beside the size filter on the completed depth too, beyond the sensor's "
+        "range (a person crossing towards the path is seen at 3-8 m, not first at the sensor's ~3 m); their "
+        "tracker keeps only the motion across the line of sight (the completion's range is off by up to "
+        "10 %, differently frame to frame) and needs completed_track_window_s of it",
+    )
+    completed_track_window_s: float = Field(
+        0.8, gt=0, le=3, description="the completed depth's object tracker fits its velocity over this window, s"
+    )
+    completed_track_min_frames: int = Field(
+        8, ge=2, le=60, description="the completed depth's tracker fits an object seen in this many frames"
+    )
+    completed_moving_min_speed_m_s: float = Field(
+        0.7, ge=0, description="an object the completed depth's tracker finds slower than this is static, m/s"
     )
     border_extension_m: tuple[Extension, Extension] = Field(
         (1.0, 0.5),

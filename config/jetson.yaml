@@ -10,7 +10,7 @@ drivers:
 perception:
   depth_net:
     backend: onnx
-    weights: /var/lib/rnav/models/depth_anything_v2_vits_322x238.onnx
+    weights: /var/lib/rnav/models/depth_anything_v2_vits_420x238.onnx
     onnx_providers: [TensorrtExecutionProvider, CUDAExecutionProvider, CPUExecutionProvider]
     deadline_ms: 40.0
 nmpc:

@@ -109,7 +109,7 @@ class RealSenseCamera:
 
     def __init__(
         self,
-        width: int = 320,
+        width: int = 424,
         height: int = 240,
         fps: int = 60,
         serial: str | None = None,

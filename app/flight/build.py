@@ -43,7 +43,12 @@ def build_memory(settings: Settings) -> RiskMemory:
     trackers = None
     if p.track_motion:
         tc = TrackerConfig(min_speed_m_s=p.moving_min_speed_m_s)
-        lateral = TrackerConfig(min_speed_m_s=p.moving_min_speed_m_s, radial=False)
+        lateral = TrackerConfig(
+            min_speed_m_s=p.completed_moving_min_speed_m_s,
+            window_s=p.completed_track_window_s,
+            min_frames=p.completed_track_min_frames,
+            radial=False,
+        )
         trackers = {"raw": PointTracker(tc), "completed": PointTracker(lateral)}
     return RiskMemory(
         p.point_memory_s,

@@ -215,17 +215,24 @@ def test_size_filter_keeps_only_the_footprint() -> None:
     for p in watch:
         du, dv = abs(p.pixel_uv[0] - 159.5), abs(p.pixel_uv[1] - 119.5)
         assert (du > half or dv > half) and dv <= slab
-    # Only what the sensor measured is watched: the completion's far field beside the path
-    # (the right half here) is not; a footprint point keeps its measured flag either way.
+    # Without watch_completed only what the sensor measured is watched: the completion's far
+    # field beside the path (the right half here) is not; a footprint point keeps its measured
+    # flag either way.
     measured = np.ones(depth.shape, dtype=bool)
     measured[:, 160:] = False
-    pts_m, _ = sel.select(depth, np.array([0.0, 0.0, 2.0]), np.eye(3), np.zeros(3), measured)
+    sel_m = RiskSelector(INTR, extr, dataclasses.replace(sel.cfg, watch_completed=False))
+    pts_m, _ = sel_m.select(depth, np.array([0.0, 0.0, 2.0]), np.eye(3), np.zeros(3), measured)
     watch_m = [p for p in pts_m if p.watch]
     assert watch_m and all(p.pixel_uv[0] < 160 and p.sensed for p in watch_m)
     assert {p.pixel_uv for p in watch_m} == {p.pixel_uv for p in watch if p.pixel_uv[0] < 160}
     risk_m = [p for p in pts_m if not p.watch]
     assert [p.pixel_uv for p in risk_m] == [p.pixel_uv for p in risk]
     assert all(p.sensed == (p.pixel_uv[0] < 160) for p in risk_m) and not all(p.sensed for p in risk_m)
+    # With it (the default), the completed half is watched as well, flagged as not sensed.
+    pts_c, _ = sel.select(depth, np.array([0.0, 0.0, 2.0]), np.eye(3), np.zeros(3), measured)
+    watch_c = [p for p in pts_c if p.watch]
+    assert {p.pixel_uv for p in watch_c} == {p.pixel_uv for p in watch}
+    assert all(p.sensed == (p.pixel_uv[0] < 160) for p in watch_c)
     # Without watching (track_motion off), only the footprint.
     sel0 = RiskSelector(INTR, extr, dataclasses.replace(sel.cfg, watch_points=0))
     assert [p.pixel_uv for p in sel0.select(depth, np.array([0.0, 0.0, 2.0]), np.eye(3), np.zeros(3))[0]] == [

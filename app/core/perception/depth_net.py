@@ -178,7 +178,7 @@ class DepthAnythingNet:
         encoder: Literal["vits", "vitb", "vitl"] = "vits",
         device: Literal["auto", "cpu", "cuda"] = "auto",
         half: bool = False,
-        input_size: tuple[int, int] = (322, 238),
+        input_size: tuple[int, int] = (420, 238),
         model: Any | None = None,
     ) -> None:
         import torch
@@ -212,7 +212,7 @@ class DepthAnythingNet:
         return self.relative_depth(frame.rgb)
 
 
-def export_onnx(model: Any, out_path: Path, input_size: tuple[int, int] = (322, 238), opset: int = 17) -> Path:
+def export_onnx(model: Any, out_path: Path, input_size: tuple[int, int] = (420, 238), opset: int = 17) -> Path:
     """Export a Depth Anything model to ONNX (input ``pixel_values`` (1, 3, h, w), output ``predicted_depth``)."""
     import torch
 

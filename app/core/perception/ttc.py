@@ -47,12 +47,14 @@ class SelectorConfig:
     TTCs are no threat, s.  ground_ignore_m : points less than this above the take-off ground are
     dropped, m (None: none are).  watch_points : at most this many pooled points around the
     size filter (one per pooling column, in the slab of the vehicle's height +- WATCH_SLAB_M,
-    within ``watch_range_m``, m, where the sensor measured the depth) are returned too, flagged
-    ``watch``, for the object tracker (0: none).  border_extension_m : (top and bottom, left
-    and right): a surface the sensor measured in the image's border pooling cells is
-    continued this far past that border (m, at the same optical depth) as inferred points
-    (0: not): close to a wall the camera sees +-0.4 m of it at 1 m, and the vehicle must not
-    climb, sink or slide into the part it has not seen.
+    within ``watch_range_m``, m, where the sensor measured the depth, or anywhere when
+    ``watch_completed``) are returned too, flagged ``watch``, for the object tracker (0: none).
+    border_extension_m : (top and bottom, left and right): a surface the sensor measured in
+    the image's border pooling cells is continued this far past that border (m, at the same
+    optical depth) as inferred points (0: not): close to a wall the camera sees +-0.4 m of it
+    at 1 m, and the vehicle must not climb, sink or slide into the part it has not seen.
+    watch_completed : watch beside the size filter on the completed depth too, not only
+    where the sensor measured.
     """
 
     pool_size_px: int
@@ -65,6 +67,7 @@ class SelectorConfig:
     ground_ignore_m: float | None
     watch_points: int
     watch_range_m: float
+    watch_completed: bool
     border_extension_m: tuple[float, float]
 
 
@@ -150,10 +153,11 @@ class RiskSelector:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The size filter on pooled pixels (columns ``uk``, rows ``vk``, depths ``dk`` m, the
         sensor ``measured`` them, each (n,)): (inside (n,) bool; watched (n,) bool: outside it, in
-        the slab of the vehicle's height +- WATCH_SLAB_M, within ``watch_range_m``, measured, when
-        ``watch_points``; at the edge (n,) bool: within a pooling cell of the image's left or right
-        border or, unless watched points continue the object there, the footprint's, where an
-        object is partly cut off and its points' centre slides as more of it comes in)."""
+        the slab of the vehicle's height +- WATCH_SLAB_M, within ``watch_range_m``, measured (or
+        not, with ``watch_completed``), when ``watch_points``; at the edge (n,) bool: within a
+        pooling cell of the image's left or right border or, unless watched points continue the
+        object there, the footprint's, where an object is partly cut off and its points' centre
+        slides as more of it comes in)."""
         cfg, i = self.cfg, self.intr
         uc, vc = self.footprint_center(v_cam)
         half_x = (cfg.size_m[0] / 2 + cfg.footprint_margin_m) * i.fx / dk
@@ -163,11 +167,13 @@ class RiskSelector:
         watched = np.zeros_like(inside)
         edge = (uk < P) | (uk >= i.width - P)
         if cfg.watch_points > 0:
-            # Motion beside the path is judged on measured depth only: the completion's range
-            # error changes frame to frame by tenths of a metre at 5-8 m, and trunks watched
-            # there were tracked as moving (up to 5 m/s, then forgotten as moving points are:
-            # development seeds of the static forests).
-            near = (dk <= cfg.watch_range_m) & measured
+            # On the completed depth only when asked: its range error changes frame to frame by
+            # tenths of a metre at 5-8 m, and trunks watched there were tracked as moving (up to
+            # 5 m/s: development seeds of the static forests) until its tracker kept only the
+            # motion across the line of sight, over a longer window.
+            near = dk <= cfg.watch_range_m
+            if not cfg.watch_completed:
+                near &= measured
             # Beside the path, in the slab the vehicle flies through (its own height, half a
             # metre more): the completion's far field puts phantoms just above the ground and
             # in the sky, not at the vehicle's height in front of a nearer object.
@@ -386,7 +392,8 @@ class RiskMemory:
         self.moving_memory_s = min(moving_memory_s, memory_s)
         # One point per merge_m grid cell, the newest: bounded by space, not by frame count.
         # A cell: (t seen s, point (3,) NED m, its track (source, id) or None).
-        self._cells: dict[tuple[int, int, int], tuple[float, FloatArray, tuple[str, int] | None]] = {}
+        # key -> (seen at s, NED m (3,), its track, the sensor measured it)
+        self._cells: dict[tuple[int, int, int], tuple[float, FloatArray, tuple[str, int] | None, bool]] = {}
         # The cells of each track, and each track's velocity (3,) m/s (kept after the tracker
         # drops the track: its points go on moving until forgotten).
         self._track_cells: dict[tuple[str, int], set[tuple[int, int, int]]] = {}
@@ -398,7 +405,11 @@ class RiskMemory:
         self._track_moved: set[tuple[str, int]] = set()
         # The cells as arrays (:meth:`_cell_arrays`), rebuilt after a change: the control step
         # asks at 200 Hz, frames add at the camera's rate.
-        self._arrays: tuple[list[tuple[int, int, int]], FloatArray, FloatArray, FloatArray, np.ndarray] | None = None
+        self._arrays: (
+            tuple[list[tuple[int, int, int]], FloatArray, FloatArray, FloatArray, np.ndarray, np.ndarray] | None
+        ) = None
+        #: After :meth:`current`: which of the points it returned the sensor measured, (n,) bool.
+        self.sensed = np.zeros(0, dtype=bool)
         # The last memory_s of frames' static points as they were seen, a frame's time (s) and
         # its points (n, 3) at the same index, sorted by time (both loops add, the completed
         # one's frames older): the evidence behind a cell (how many frames saw something there).
@@ -454,14 +465,15 @@ class RiskMemory:
                 moving = np.array([k is not None and bool(seen[k].any()) for k in tracks], dtype=bool)
             keep = np.array([not p.watch for p in allp], dtype=bool) | moving
             m = self.merge_m
-            for p, tk, kept in zip(P, tracks, keep, strict=True):
+            measured = [p.sensed for p in allp]
+            for p, tk, kept, sn in zip(P, tracks, keep, measured, strict=True):
                 if not kept:
                     continue
                 key = (math.floor(p[0] / m), math.floor(p[1] / m), math.floor(p[2] / m))
                 old = self._cells.get(key)
                 if old is not None and old[2] is not None and old[2] != tk:
                     self._drop_cell(old[2], key)
-                self._cells[key] = (t_s, p, tk)
+                self._cells[key] = (t_s, p, tk, sn)
                 if tk is not None:
                     self._track_cells.setdefault(tk, set()).add(key)
             if tracker is not None:  # after the cells: a track emptied above may be this frame's
@@ -491,9 +503,11 @@ class RiskMemory:
         hi = bisect.bisect_right(self._frame_t, t_s)
         return sum(1 for pts in self._frames[lo:hi] if float(np.min(np.sum((pts - q_m) ** 2, axis=1))) < r2)
 
-    def _cell_arrays(self) -> tuple[list[tuple[int, int, int]], FloatArray, FloatArray, FloatArray, np.ndarray]:
+    def _cell_arrays(
+        self,
+    ) -> tuple[list[tuple[int, int, int]], FloatArray, FloatArray, FloatArray, np.ndarray, np.ndarray]:
         """(keys, times (n,) s, points (n, 3) NED m, velocities (n, 3) m/s, transient (n,) bool:
-        of a track that has moved)."""
+        of a track that has moved, sensed (n,) bool: the sensor measured it)."""
         if self._arrays is None:
             keys = list(self._cells)
             cells = list(self._cells.values())
@@ -505,7 +519,8 @@ class RiskMemory:
                 if c[2] is not None:
                     V[j] = self._track_v[c[2]]
                     M[j] = c[2] in self._track_moved
-            self._arrays = (keys, np.fromiter((c[0] for c in cells), float, n), P, V, M)
+            S = np.fromiter((c[3] for c in cells), bool, n)
+            self._arrays = (keys, np.fromiter((c[0] for c in cells), float, n), P, V, M, S)
         return self._arrays
 
     def _drop_cell(self, track: tuple[str, int], key: tuple[int, int, int]) -> None:
@@ -518,13 +533,14 @@ class RiskMemory:
             self._track_moved.discard(track)
 
     def _forget(self, keep: np.ndarray) -> None:
-        keys, T, P, V, M = self._cell_arrays()
+        keys, T, P, V, M, S = self._cell_arrays()
         for k, kept in zip(keys, keep, strict=True):
             if not kept:
                 tk = self._cells.pop(k)[2]
                 if tk is not None:
                     self._drop_cell(tk, k)
-        self._arrays = ([k for k, kept in zip(keys, keep, strict=True) if kept], T[keep], P[keep], V[keep], M[keep])
+        kept_keys = [k for k, kept in zip(keys, keep, strict=True) if kept]
+        self._arrays = (kept_keys, T[keep], P[keep], V[keep], M[keep], S[keep])
 
     def positions(self) -> FloatArray:
         """(n, 3) every remembered point where it was seen, NED, m (not a copy: do not change it)."""
@@ -543,9 +559,10 @@ class RiskMemory:
         even if the object has stopped since (seen again, it is added again).
         """
         none = np.zeros((0, 3))
+        self.sensed = np.zeros(0, dtype=bool)
         if not self._cells:
             return none, none, math.inf
-        _keys, T, P, V, moving = self._cell_arrays()
+        _keys, T, P, V, moving, S = self._cell_arrays()
         age = t_s - T
         if V.any():
             P = P + V * age[:, None]
@@ -554,10 +571,12 @@ class RiskMemory:
         keep = np.where(moving, age <= self.moving_memory_s, (age <= self.memory_s) | (dist <= self.keep_near_m))
         if not keep.all():
             self._forget(keep)
-            P, V, d, dist = P[keep], V[keep], d[keep], dist[keep]
+            P, V, d, dist, S = P[keep], V[keep], d[keep], dist[keep], S[keep]
+        self.sensed = np.zeros(0, dtype=bool)
         if not len(P) or self.max_points == 0:
             return none, none, math.inf
         closing, ttc = closing_ttc(d, dist, v_world_m_s - V if V.any() else v_world_m_s)
         score = (dist - self.r_safe_m) / np.maximum(closing, self.v_floor_m_s)
         chosen = np.argsort(score, kind="stable")[: self.max_points]
+        self.sensed = S[chosen]
         return P[chosen], V[chosen], float(ttc[chosen].min())
