@@ -519,6 +519,20 @@ class RuntimeSettings(StrictModel):
         "(breaks the CBF deadlock), m; 0 = never",
     )
     detour_stall_s: float = Field(1.0, gt=0, description="stopped this long in front of an obstacle: detour, s")
+    detour_hold_margin_m: float | None = Field(
+        0.3,
+        ge=0,
+        le=5,
+        description="while detouring, the reference stays r_safe plus this short of the risk points its "
+        "shifted line runs into (a wall wider than the step), m; null = not held",
+    )
+    detour_max_offset_m: float = Field(
+        4.0,
+        ge=0,
+        le=20,
+        description="while held short, the step grows to the first gap between the points ahead on its side "
+        "(the wall's end, as the camera uncovers it), up to this, m; at most detour_offset_m: it never grows",
+    )
     landed_timeout_s: float = Field(
         30.0, gt=0, description="after the landing command, wait this long for the disarm, s"
     )

@@ -121,7 +121,12 @@ def build_control_step(
         cfg.inputs,
         cfg.horizon_steps,
         cfg.dt_s,
-        DetourConfig(offset_m=rt.detour_offset_m, stall_s=rt.detour_stall_s),
+        DetourConfig(
+            offset_m=rt.detour_offset_m,
+            stall_s=rt.detour_stall_s,
+            hold_clear_m=0.0 if rt.detour_hold_margin_m is None else s.vehicle.r_safe_m + rt.detour_hold_margin_m,
+            max_offset_m=rt.detour_max_offset_m,
+        ),
         events,
     )
     output = OutputMap(s.drivers.mavsdk.setpoint_mode, quad, hover, cfg.dt_s, s.nmpc.rate_lookahead_s, cfg)

@@ -223,7 +223,7 @@ class ControlStep:
         self.min_ttc_s, self.n_points = min_ttc, len(pts)
         nu = sigmoid_nu(min_ttc, *self.sigmoid) if self.adaptive_weights else 1.0
         follow = ctx.following and not braking
-        ref, p_ref = self.reference.at(now, state, pts, follow)
+        ref, p_ref = self.reference.at(now, state, pts, follow, self.memory.sensed)
         req = None
         if ctx.commanding:  # else the autopilot flies (take-off, its landing): nothing to solve
             t_plan, x_plan = self._planning_state(now, state, ctx.in_offboard)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.core.control.detour import Detour, DetourConfig
+from app.core.control.detour import Detour, DetourConfig, hold_short_of_points
 from app.core.control.nmpc import NmpcReference
 from app.core.control.quad_model import InputModel, QuadParams
 from app.core.control.trajectory import MinJerkTrajectory, ReferenceTable, TrajectoryError, progress_times
@@ -85,10 +85,17 @@ class Reference:
         self.hold_point = state.p_world_m.copy() if point is None else np.asarray(point, float).copy()
         self.hold_yaw = quat_to_euler(state.q_wxyz)[2]
 
-    def at(self, now: float, state: VehicleState, pts: np.ndarray, follow: bool) -> tuple[NmpcReference, np.ndarray]:
-        """(reference over the horizon, position of its first node (3,))."""
+    def at(
+        self, now: float, state: VehicleState, pts: np.ndarray, follow: bool, sensed: np.ndarray | None = None
+    ) -> tuple[NmpcReference, np.ndarray]:
+        """(reference over the horizon, position of its first node (3,)).
+
+        ``pts`` (n, 3) NED m: the risk points constrained now; ``sensed`` (n,) bool: which of
+        them the sensor measured (None: all). A detour's reference is held short of, and its
+        step grown past, measured points only: the completion's far field puts phantom
+        surfaces beside a wall's end, frame after frame, that would stall it for nothing."""
         if self.table is not None and follow:
-            return self._follow(now, state, pts)
+            return self._follow(now, state, pts, pts if sensed is None else pts[sensed])
         hold = self.hold_point if self.hold_point is not None else state.p_world_m
         xr = np.zeros((self.N, 13))
         xr[:, 0:3] = hold
@@ -98,7 +105,9 @@ class Reference:
         ur = np.tile(self.inputs.hover(self.quad), (self.N, 1))
         return NmpcReference(xr, ur), hold
 
-    def _follow(self, now: float, state: VehicleState, pts: np.ndarray) -> tuple[NmpcReference, np.ndarray]:
+    def _follow(
+        self, now: float, state: VehicleState, pts: np.ndarray, measured: np.ndarray
+    ) -> tuple[NmpcReference, np.ndarray]:
         table = self.table
         assert table is not None
         self.tau, ts, scale = progress_times(
@@ -110,9 +119,8 @@ class Reference:
             traj = table.traj
             leg = traj.leg_at(self.tau)
             shifts = self.detour.shifts
-            off = self.detour.update(
-                now, state.p_world_m, state.v_world_m_s, traj.waypoints_m[leg + 1] - traj.waypoints_m[leg], pts
-            )
+            path_dir = traj.waypoints_m[leg + 1] - traj.waypoints_m[leg]
+            off = self.detour.update(now, state.p_world_m, state.v_world_m_s, path_dir, pts, xr[0, 0:3], measured)
             if self.detour.shifts != shifts:
                 self.events(
                     now,
@@ -121,6 +129,9 @@ class Reference:
                     f"to the {self.detour.side} of the path",
                 )
             xr[:, 0:3] += off
+            clear = self.detour.cfg.hold_clear_m
+            if clear > 0.0 and (self.detour.active or bool(np.any(off))):
+                hold_short_of_points(xr, path_dir, measured, clear, state.p_world_m)
         xu, um = table.lookup(np.concatenate([[self.tau], ts[:-1]]))
         ur = self.inputs.from_motors(um, xu[:, 10:13])
         self.speed_scale = float(scale[0])

@@ -163,23 +163,26 @@ def _wall_flight(settings: Settings, width_m: float, seed: int) -> Any:
 
 
 def test_a_wide_wall_across_the_path_is_never_flown_into(sim_settings: Settings) -> None:
-    """A 6 m wide, 6 m tall wall across the path, wider than the detour reaches. Close to it
-    the camera sees +-0.3 m of the wall: without the continuation of the measured surface
-    past the image's border (``perception.border_extension_m``) rnav, stopped in front of
-    it, climbed into the wall above the points it had (seeds 0-2: 3 of 3 collided). Now it
-    stays off the wall and the mission ends for no progress."""
+    """A 6 m wide, 6 m tall wall across the path. Stopped in front of it, the detour steps the
+    reference aside; a 1.2 m step is not past the wall's end, and the shifted reference ran on
+    into the wall: with the camera's whole 69 deg view the NMPC, its barrier softened, followed
+    it in (-0.34 m). Held short of the wall's measured points (``runtime.detour_hold_margin_m``),
+    the step grows along it to its end (``runtime.detour_max_offset_m``) and the vehicle flies
+    round it to the goal."""
     res = _wall_flight(sim_settings, 6.0, 0)
     assert not res.summary.collided, res.summary.min_clearance_m
-    assert res.summary.mission_reason == "no progress"
-    blind = sim_settings.with_overrides({"perception": {"border_extension_m": [0.0, 0.0]}})
-    assert _wall_flight(blind, 6.0, 0).summary.collided
+    assert res.summary.reached_goal
+    unheld = sim_settings.with_overrides({"runtime": {"detour_hold_margin_m": None}})
+    assert _wall_flight(unheld, 6.0, 0).summary.collided
 
 
-@pytest.mark.xfail(strict=True, reason="known: the detour's side switch dashes along the wall into it (README, #14)")
-def test_the_detour_does_not_dash_along_a_wall_into_it(sim_settings: Settings) -> None:
-    """A 3 m wall: the detour steps the reference 1.2 m to the right, short of the wall's end
-    plus r_safe; stalled there, it switches to the left 2.4 m away, and the NMPC (nu near 1:
-    hovering, no TTC) crosses the wall's face at 2.7 m/s, its plan climbing at 5 m/s, 0.3 m
-    from the wall, into it (-0.35 m)."""
+def test_the_detour_finds_the_end_of_a_wall_and_passes_it(sim_settings: Settings) -> None:
+    """A 3 m wall: the 1.2 m step is short of its end plus r_safe. Once the step switched sides
+    (2.4 m across the wall's face, nu near 1) the vehicle dashed along the wall into it (-0.35 m,
+    320x240 camera, before the hold). Now the reference is held short of the wall, the step
+    grows to the wall's end plus r_safe + 0.3 m as the camera uncovers it, the side does not flip
+    while the vehicle is still sliding along, and it passes the end to the goal."""
     res = _wall_flight(sim_settings, 3.0, 0)
     assert not res.summary.collided, res.summary.min_clearance_m
+    assert res.summary.reached_goal
+    assert res.summary.min_clearance_m > 0.3
