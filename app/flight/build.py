@@ -61,6 +61,18 @@ def build_memory(settings: Settings) -> RiskMemory:
     )
 
 
+def detour_config(settings: Settings) -> DetourConfig:
+    """The deadlock breaker's configuration (``runtime.detour_*``; held ``r_safe`` + the margin short)."""
+    rt = settings.runtime
+    margin = rt.detour_hold_margin_m
+    return DetourConfig(
+        offset_m=rt.detour_offset_m,
+        stall_s=rt.detour_stall_s,
+        hold_clear_m=0.0 if margin is None else settings.vehicle.r_safe_m + margin,
+        max_offset_m=rt.detour_max_offset_m,
+    )
+
+
 def mission_limits(settings: Settings, mission: Mission) -> MissionLimits:
     rt = settings.runtime
     return MissionLimits(
@@ -121,12 +133,7 @@ def build_control_step(
         cfg.inputs,
         cfg.horizon_steps,
         cfg.dt_s,
-        DetourConfig(
-            offset_m=rt.detour_offset_m,
-            stall_s=rt.detour_stall_s,
-            hold_clear_m=0.0 if rt.detour_hold_margin_m is None else s.vehicle.r_safe_m + rt.detour_hold_margin_m,
-            max_offset_m=rt.detour_max_offset_m,
-        ),
+        detour_config(s),
         events,
     )
     output = OutputMap(s.drivers.mavsdk.setpoint_mode, quad, hover, cfg.dt_s, s.nmpc.rate_lookahead_s, cfg)

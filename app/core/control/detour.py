@@ -113,24 +113,9 @@ class Detour:
         d = points - p_world_m if len(points) else np.zeros((0, 3))
         dist = np.sqrt((d * d).sum(axis=1))
         near = dist <= cfg.near_m
-        stalled = float(v_world_m_s @ th) < cfg.stall_speed_m_s and bool(near.any())
-        if stalled:
-            if self._stalled_since is None:
-                self._stalled_since = t_s
-        else:
-            self._stalled_since = None
-        if self._active and float(np.hypot(v_world_m_s[0], v_world_m_s[1])) >= cfg.stall_speed_m_s:
-            self._stalled_since = t_s  # moving along the obstacle to the shift: not stuck yet
-        waited = 0.0 if self._stalled_since is None else t_s - self._stalled_since
+        waited = self._stalled_for(t_s, v_world_m_s, th, bool(near.any()))
         if not self._active and waited >= cfg.stall_s:
-            # Away from the nearby points' side (nearer points weigh more); right on a tie.
-            w = 1.0 / np.maximum(dist[near], 0.3)
-            m = float((w * (d[near] @ lateral)).sum() / w.sum())
-            self._side = -1.0 if m > 0.05 else 1.0
-            self._active, self._stalled_since = True, t_s
-            self._s_start = s_now + max(0.0, float((d[near] @ th).min()))
-            self._grown = cfg.offset_m
-            self.shifts += 1
+            self._begin(t_s, s_now, d[near], dist[near], th, lateral)
         elif self._active and waited >= cfg.retry_s:
             self._side, self._stalled_since = -self._side, t_s
             self._s_start = max(self._s_start, s_now)
@@ -150,6 +135,34 @@ class Detour:
         step = cfg.rate_m_s * dt
         self._off += float(np.clip(target - self._off, -step, step))
         return self._off * lateral
+
+    def _begin(
+        self, t_s: float, s_now: float, d: FloatArray, dist: FloatArray, th: FloatArray, lateral: FloatArray
+    ) -> None:
+        """A shift begins, away from the nearby points (``d`` (k, 3) from the vehicle, m, at
+        ``dist`` (k,) m; nearer ones weigh more; right on a tie); it fades ``clear_m`` past the
+        nearest of them along the path (``s_now``: the vehicle's progress, m)."""
+        w = 1.0 / np.maximum(dist, 0.3)
+        m = float((w * (d @ lateral)).sum() / w.sum())
+        self._side = -1.0 if m > 0.05 else 1.0
+        self._active, self._stalled_since = True, t_s
+        self._s_start = s_now + max(0.0, float((d @ th).min()))
+        self._grown = self.cfg.offset_m
+        self.shifts += 1
+
+    def _stalled_for(self, t_s: float, v_world_m_s: FloatArray, th: FloatArray, blocked: bool) -> float:
+        """How long the vehicle has been stalled (s): slower than ``stall_speed_m_s`` along the
+        path with a point near (``blocked``); while a shift is on, moving at all (sliding
+        along the obstacle towards the shift) is not stalled."""
+        cfg = self.cfg
+        if float(v_world_m_s @ th) < cfg.stall_speed_m_s and blocked:
+            if self._stalled_since is None:
+                self._stalled_since = t_s
+        else:
+            self._stalled_since = None
+        if self._active and float(np.hypot(v_world_m_s[0], v_world_m_s[1])) >= cfg.stall_speed_m_s:
+            self._stalled_since = t_s
+        return 0.0 if self._stalled_since is None else t_s - self._stalled_since
 
     def _gap(
         self, p_ref_m: FloatArray, p_world_m: FloatArray, th: FloatArray, lateral: FloatArray, points: FloatArray

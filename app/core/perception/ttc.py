@@ -465,8 +465,7 @@ class RiskMemory:
                 moving = np.array([k is not None and bool(seen[k].any()) for k in tracks], dtype=bool)
             keep = np.array([not p.watch for p in allp], dtype=bool) | moving
             m = self.merge_m
-            measured = [p.sensed for p in allp]
-            for p, tk, kept, sn in zip(P, tracks, keep, measured, strict=True):
+            for p, tk, kept, sn in zip(P, tracks, keep, (q.sensed for q in allp), strict=True):
                 if not kept:
                     continue
                 key = (math.floor(p[0] / m), math.floor(p[1] / m), math.floor(p[2] / m))
