@@ -103,12 +103,10 @@ class Detour:
         cfg = self.cfg
         dt = 0.0 if self._t_last is None else max(0.0, t_s - self._t_last)
         self._t_last = t_s
-        th = np.array([path_dir[0], path_dir[1], 0.0])
-        n = float(np.linalg.norm(th))
-        if n < 1e-6:
+        frame = _path_frame(path_dir)
+        if frame is None:
             return np.zeros(3)
-        th /= n
-        lateral = np.array([-th[1], th[0], 0.0])  # to the right of the path (east when flying north)
+        th, lateral = frame
         s_now = float(p_world_m @ th)
         d = points - p_world_m if len(points) else np.zeros((0, 3))
         dist = np.sqrt((d * d).sum(axis=1))
@@ -188,6 +186,17 @@ class Detour:
         return float(min(off, cfg.max_offset_m))
 
 
+def _path_frame(path_dir: FloatArray) -> tuple[FloatArray, FloatArray] | None:
+    """(along (3,), right-hand lateral (3,)): the path's horizontal unit direction and the one
+    to its right (east when flying north), NED; None for a vertical or zero ``path_dir``."""
+    th = np.array([path_dir[0], path_dir[1], 0.0])
+    n = float(np.linalg.norm(th))
+    if n < 1e-6:
+        return None
+    th /= n
+    return th, np.array([-th[1], th[0], 0.0])
+
+
 def hold_short_of_points(
     xr: FloatArray, path_dir: FloatArray, points: FloatArray, clear_m: float, p_world_m: FloatArray
 ) -> bool:
@@ -209,14 +218,10 @@ def hold_short_of_points(
 
     Returns whether any node was held.
     """
-    if len(points) == 0:
+    frame = _path_frame(path_dir)
+    if len(points) == 0 or frame is None:
         return False
-    th = np.array([path_dir[0], path_dir[1], 0.0])
-    n = float(np.linalg.norm(th))
-    if n < 1e-6:
-        return False
-    th /= n
-    lateral = np.array([-th[1], th[0], 0.0])
+    th, lateral = frame
     line = xr[0, 0:3]
     d = points - line
     s_pt = d @ th

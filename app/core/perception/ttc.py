@@ -391,8 +391,7 @@ class RiskMemory:
         self.trackers = trackers
         self.moving_memory_s = min(moving_memory_s, memory_s)
         # One point per merge_m grid cell, the newest: bounded by space, not by frame count.
-        # A cell: (t seen s, point (3,) NED m, its track (source, id) or None).
-        # key -> (seen at s, NED m (3,), its track, the sensor measured it)
+        # A cell: (t seen s, point (3,) NED m, its track (source, id) or None, the sensor measured it).
         self._cells: dict[tuple[int, int, int], tuple[float, FloatArray, tuple[str, int] | None, bool]] = {}
         # The cells of each track, and each track's velocity (3,) m/s (kept after the tracker
         # drops the track: its points go on moving until forgotten).
@@ -464,8 +463,9 @@ class RiskMemory:
                 seen = {tid: tracker.velocity(tid[1]) for tid in set(tracks) if tid is not None}
                 moving = np.array([k is not None and bool(seen[k].any()) for k in tracks], dtype=bool)
             keep = np.array([not p.watch for p in allp], dtype=bool) | moving
+            measured = np.array([p.sensed for p in allp], dtype=bool)
             m = self.merge_m
-            for p, tk, kept, sn in zip(P, tracks, keep, (q.sensed for q in allp), strict=True):
+            for p, tk, kept, sn in zip(P, tracks, keep, measured.tolist(), strict=True):
                 if not kept:
                     continue
                 key = (math.floor(p[0] / m), math.floor(p[1] / m), math.floor(p[2] / m))
@@ -480,8 +480,7 @@ class RiskMemory:
                 self._track_moved.update(k for k, v in seen.items() if k in self._track_cells and v.any())
             self._arrays = None
             # The evidence of a surface (frames_seeing): static points the sensor measured.
-            sensed = np.array([p.sensed for p in allp], dtype=bool) & ~moving & keep
-            if sensed.any():
+            if (sensed := measured & ~moving & keep).any():
                 i = bisect.bisect_right(self._frame_t, t_s)
                 self._frame_t.insert(i, t_s)
                 self._frames.insert(i, P[sensed])
@@ -571,7 +570,6 @@ class RiskMemory:
         if not keep.all():
             self._forget(keep)
             P, V, d, dist, S = P[keep], V[keep], d[keep], dist[keep], S[keep]
-        self.sensed = np.zeros(0, dtype=bool)
         if not len(P) or self.max_points == 0:
             return none, none, math.inf
         closing, ttc = closing_ttc(d, dist, v_world_m_s - V if V.any() else v_world_m_s)
