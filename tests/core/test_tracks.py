@@ -83,6 +83,27 @@ def test_tracks_stay_apart_and_edge_frames_are_not_fitted() -> None:
     assert not tr.velocity(ib).any()
 
 
+def test_the_centroid_is_the_profiles_where_an_object_has_one() -> None:
+    """An object at 1.2 m/s seen as one profile point a column plus a pile of the size
+    filter's points in one column, a column that jumps 0.4 m half way through (the filter's border
+    crossing the object): the velocity comes from the profile; all points' mean is off."""
+    out = []
+    for profile in (True, False):
+        tr = PointTracker()
+        for k in range(24):
+            t = k / 60
+            c = np.array([4.0, 1.0 - 1.2 * t, -1.5])
+            prof = _frame_points(c)
+            pile = np.tile(c + np.array([-0.3, 0.2 if k < 12 else -0.2, 0.0]), (10, 1))
+            pile[:, 2] += np.linspace(-0.5, 0.5, 10)
+            pts = np.vstack([prof, pile])
+            flags = np.r_[np.ones(len(prof), dtype=bool), np.zeros(len(pile), dtype=bool)]
+            ids = tr.update(t, pts, np.ones(len(pts), dtype=int), profile=flags if profile else None)
+        out.append(tr.tracks[int(ids[0])].velocity_m_s)
+    np.testing.assert_allclose(out[0], [0.0, -1.2, 0.0], atol=0.02)
+    assert np.abs(out[1] - [0.0, -1.2, 0.0]).max() > 0.2
+
+
 def test_a_moving_object_at_the_border_keeps_its_velocity_for_hold_s() -> None:
     """Walking out of the view (or the vehicle turning away from it), a moving object's frames
     at the border are not fitted, and its velocity is held for ``hold_s``: dropped to zero there,

@@ -158,6 +158,7 @@ class PointTracker:
         moved: np.ndarray | None = None,
         at_edge: np.ndarray | None = None,
         viewpoint_m: FloatArray | None = None,
+        profile: np.ndarray | None = None,
     ) -> np.ndarray:
         """Associate one frame's points (n, 3) NED m at ``t_s`` (s); returns their track ids (n,).
 
@@ -167,7 +168,10 @@ class PointTracker:
         object's centroid this frame is not fitted (a partly cut-off object's centroid
         slides as more of it comes in: 0.8 m/s towards the camera, measured, for a person
         walking in from the side). ``viewpoint_m`` (3,) NED m: where the vehicle was (the
-        line of sight, for ``radial`` False)."""
+        line of sight, for ``radial`` False). ``profile`` (n,) bool: the points that sample the
+        objects' outlines once a pooling column (the watched ones): an object's centroid is
+        theirs where it has any (the size filter's K points pile up in a column or two, and
+        which columns changes as the filter's border crosses the object), else all its points'."""
         cfg = self.cfg
         for k in [k for k, tr in self.tracks.items() if t_s - tr.last_t > cfg.timeout_s]:
             del self.tracks[k]
@@ -177,7 +181,8 @@ class PointTracker:
             return ids
         labels = clusters(points_m, cfg.cluster_m)
         m = int(labels.max()) + 1
-        cents = np.array([points_m[labels == c].mean(axis=0) for c in range(m)])
+        prof = np.zeros(n, dtype=bool) if profile is None else np.asarray(profile, dtype=bool)
+        cents = np.array([_centroid(points_m[labels == c], prof[labels == c]) for c in range(m)])
         extents = [_extent(points_m[labels == c]) for c in range(m)]
         owner = self._associate(t_s, cents)
         for c in range(m):
@@ -260,6 +265,12 @@ class PointTracker:
         (also for a track no longer kept)."""
         tr = self.tracks.get(track_id)
         return tr.velocity_m_s.copy() if tr is not None and tr.moving else np.zeros(3)
+
+
+def _centroid(points_m: FloatArray, profile: np.ndarray) -> FloatArray:
+    """(3,) NED m: the mean of an object's ``profile`` points (n,) bool of ``points_m`` (n, 3) m,
+    or of all of them where none is."""
+    return (points_m[profile] if profile.any() else points_m).mean(axis=0)
 
 
 def _extent(points_m: FloatArray) -> tuple[float, float]:
