@@ -120,12 +120,15 @@ class RiskPoint:
     depth_m : completed depth at that pixel (optical z), m.
     moved : 1 it came into space an earlier frame saw free (a moving object), 0 it lies on
         what was seen there, -1 unknown (:class:`app.core.perception.tracks.FreeSpaceEvidence`).
-    at_edge : within a pooling cell of the size filter's or the image's left or right border
-        (its object may be partly cut off there).
+    at_edge : its object may be partly cut off: its surface reaches the image's left or right
+        border in its pooling cell's rows, or it is within a pooling cell of the size filter's
+        border.
     sensed : its depth was measured by the sensor within its trusted range (False: the
         completion's extrapolation of the network's relative depth).
-    watch : outside the size filter, selected only to be tracked (a moving object walking
-        towards the path is seen before it enters it); never constrained unless it moves.
+    watch : one point a pooling column across the vehicle's height slab, in the size filter
+        and beside it, selected only to be tracked (a moving object walking towards the path is
+        seen before it enters it, its whole profile as it does); never constrained unless it
+        moves.
     inferred : not seen: a measured surface cut off by the image's border (top, bottom,
         left or right), continued past it
         (:attr:`app.core.perception.ttc.SelectorConfig.border_extension_m`); never tracked,
@@ -158,7 +161,7 @@ class PerceptionResult:
     corrupt_fraction : fraction with corrupt sensed depth (NaN, inf, negative, saturated),
         0..1 (a frame that is mostly corrupt is blind, not perception: see the runtime).
     viewpoint_m : (3,) the vehicle's position at the frame, NED m (None: not known).
-    watch : points outside the size filter, for the object tracker only (:attr:`RiskPoint.watch`).
+    watch : the watched points, for the object tracker only (:attr:`RiskPoint.watch`).
     """
 
     t_s: float

@@ -186,6 +186,20 @@ def test_min_pool_keeps_partial_border_cells() -> None:
     assert tmin[0, 0] == 2.0 and (us[0, 0], vs[0, 0]) == (4, 3)
 
 
+def test_a_point_is_at_the_edge_only_where_its_surface_reaches_the_border() -> None:
+    """A post 2 m ahead in the right border's pooling cell, the background 10 m behind it: cut
+    off (its centroid would slide as more comes in) only when it reaches the last column;
+    ending 6 px inside it, it is wholly in view."""
+    sel = RiskSelector(INTR, camera_extrinsics(), selector_cfg(max_points=50, border_extension_m=(0.0, 0.0)))
+    P = sel.cfg.pool_size_px
+    for last, cut in ((INTR.width - 1, True), (INTR.width - 7, False)):
+        depth = np.full((240, 320), 10.0, dtype=np.float32)
+        depth[60:180, last - 20 : last + 1] = 2.0
+        pts, _ = sel.select(depth, np.array([0.0, 0.0, 2.0]), np.eye(3), np.zeros(3))
+        border = [p for p in pts if p.pixel_uv[0] >= INTR.width - P and p.depth_m < 3.0]
+        assert border and all(p.at_edge == cut for p in border), (last, [(p.pixel_uv, p.at_edge) for p in border])
+
+
 def test_size_filter_keeps_only_the_footprint() -> None:
     extr = camera_extrinsics()
     sel = RiskSelector(
@@ -206,15 +220,15 @@ def test_size_filter_keeps_only_the_footprint() -> None:
     assert risk
     for p in risk:
         assert abs(p.pixel_uv[0] - 159.5) <= half and abs(p.pixel_uv[1] - 119.5) <= half
-    # Around it, watched for the tracker: one point per pooling column (19 of 17 px) outside
-    # the footprint, in the slab the vehicle flies through (its height and 0.5 m more each way).
+    # Watched for the tracker: one point per pooling column (19 of 17 px), the footprint's
+    # columns too (an object's whole profile), in the slab the vehicle flies through (its
+    # height and 0.5 m more each way).
     watch = [p for p in pts if p.watch]
     cols = [p.pixel_uv[0] // 17 for p in watch]
     assert len(cols) == len(set(cols)) == 19
     slab = (0.2 + 0.5) * 307.0 / 4.0
-    for p in watch:
-        du, dv = abs(p.pixel_uv[0] - 159.5), abs(p.pixel_uv[1] - 119.5)
-        assert (du > half or dv > half) and dv <= slab
+    assert all(abs(p.pixel_uv[1] - 119.5) <= slab for p in watch)
+    assert any(abs(p.pixel_uv[0] - 159.5) <= half for p in watch)
     # Without watch_completed only what the sensor measured is watched: the completion's far
     # field beside the path (the right half here) is not; a footprint point keeps its measured
     # flag either way.

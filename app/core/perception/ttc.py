@@ -45,16 +45,15 @@ class SelectorConfig:
     size in the size filter, m.  footprint_center : the filter's centre (principal point or the
     velocity's image).  min_speed_m_s : the slowest closing speed assumed, m/s.  max_ttc_s : larger
     TTCs are no threat, s.  ground_ignore_m : points less than this above the take-off ground are
-    dropped, m (None: none are).  watch_points : at most this many pooled points around the
-    size filter (one per pooling column, in the slab of the vehicle's height +- WATCH_SLAB_M,
+    dropped, m (None: none are).  watch_points : at most this many pooled points across and
+    beside the size filter (one per pooling column, in the slab of the vehicle's height +- WATCH_SLAB_M,
     within ``watch_range_m``, m, where the sensor measured the depth, or anywhere when
     ``watch_completed``) are returned too, flagged ``watch``, for the object tracker (0: none).
     border_extension_m : (top and bottom, left and right): a surface the sensor measured in
     the image's border pooling cells is continued this far past that border (m, at the same
     optical depth) as inferred points (0: not): close to a wall the camera sees +-0.4 m of it
     at 1 m, and the vehicle must not climb, sink or slide into the part it has not seen.
-    watch_completed : watch beside the size filter on the completed depth too, not only
-    where the sensor measured.
+    watch_completed : watch on the completed depth too, not only where the sensor measured.
     """
 
     pool_size_px: int
@@ -148,16 +147,38 @@ class RiskSelector:
                 return i.fx * v_cam[0] / v_cam[2] + i.cx, i.fy * v_cam[1] / v_cam[2] + i.cy
         return i.cx, i.cy
 
+    def _cut_off(self, uk: np.ndarray, vk: np.ndarray, dk: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
+        """(n,) bool: the pooled pixel (column ``uk``, row ``vk``, depth ``dk`` m, each (n,)) is in a
+        pooling cell at the image's left or right border and its surface reaches that border:
+        some pixel of the border column in the cell's rows is no farther than ``dk`` + 0.3 m +
+        15 % (a cylinder's flank a radius behind its nearest point). An object whose outline
+        ends inside the border cell, with the background behind it there, is wholly in view
+        (flagging it cut off kept a person walking in beside the path untracked, measured)."""
+        i, P = self.intr, self.cfg.pool_size_px
+        out = np.zeros(len(uk), dtype=bool)
+        for n in np.flatnonzero((uk < P) | (uk >= i.width - P)):
+            col = 0 if uk[n] < P else i.width - 1
+            r0 = (int(vk[n]) // P) * P
+            border = depth_m[r0 : min(r0 + P, i.height), col]
+            out[n] = bool((border <= dk[n] * 1.15 + 0.3).any())
+        return out
+
     def _footprint(
-        self, uk: np.ndarray, vk: np.ndarray, dk: np.ndarray, v_cam: FloatArray, measured: np.ndarray
+        self,
+        uk: np.ndarray,
+        vk: np.ndarray,
+        dk: np.ndarray,
+        v_cam: FloatArray,
+        measured: np.ndarray,
+        depth_m: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The size filter on pooled pixels (columns ``uk``, rows ``vk``, depths ``dk`` m, the
-        sensor ``measured`` them, each (n,)): (inside (n,) bool; watched (n,) bool: outside it, in
+        sensor ``measured`` them, each (n,)): (inside (n,) bool; watched (n,) bool: in
         the slab of the vehicle's height +- WATCH_SLAB_M, within ``watch_range_m``, measured (or
-        not, with ``watch_completed``), when ``watch_points``; at the edge (n,) bool: within a
-        pooling cell of the image's left or right border or, unless watched points continue the
-        object there, the footprint's, where an object is partly cut off and its points' centre
-        slides as more of it comes in)."""
+        not, with ``watch_completed``), when ``watch_points``; at the edge (n,) bool: cut off by
+        the image's left or right border (:meth:`_cut_off`, on ``depth_m`` (H, W) m) or, unless
+        watched points continue the object there, the footprint's, where an object is partly cut
+        off and its points' centre slides as more of it comes in)."""
         cfg, i = self.cfg, self.intr
         uc, vc = self.footprint_center(v_cam)
         half_x = (cfg.size_m[0] / 2 + cfg.footprint_margin_m) * i.fx / dk
@@ -165,7 +186,7 @@ class RiskSelector:
         inside = (np.abs(uk - uc) <= half_x) & (np.abs(vk - vc) <= half_y)
         P = cfg.pool_size_px
         watched = np.zeros_like(inside)
-        edge = (uk < P) | (uk >= i.width - P)
+        edge = self._cut_off(uk, vk, dk, depth_m)
         if cfg.watch_points > 0:
             # On the completed depth only when asked: its range error changes frame to frame by
             # tenths of a metre at 5-8 m, and trunks watched there were tracked as moving (up to
@@ -178,7 +199,11 @@ class RiskSelector:
             # metre more): the completion's far field puts phantoms just above the ground and
             # in the sky, not at the vehicle's height in front of a nearer object.
             slab = np.abs(vk - vc) <= (cfg.size_m[1] / 2 + WATCH_SLAB_M) * i.fy / dk
-            watched = slab & ~inside & near
+            # Inside the size filter too: the tracker then sees an object's whole profile, one
+            # point a pooling column, as it walks into the filter (watched only beside it, the
+            # columns it showed changed as it entered and its centroid jumped: 0.2 m/s off on a
+            # person walking in beside the path, measured).
+            watched = slab & near
             edge |= (np.abs(uk - uc) > half_x - P) & ~near
         else:
             edge |= np.abs(uk - uc) > half_x - P
@@ -233,7 +258,7 @@ class RiskSelector:
         tk, uk, vk = tmin[keep], us[keep], vs[keep]
         dk = depth_m[vk, uk].astype(np.float64)
         mk = np.ones(len(dk), dtype=bool) if measured is None else measured[vk, uk]
-        inside, watched, edge = self._footprint(uk, vk, dk, v, mk)
+        inside, watched, edge = self._footprint(uk, vk, dk, v, mk, depth_m)
         inferred = np.zeros(len(dk), dtype=bool)
         if any(e > 0.0 for e in cfg.border_extension_m):
             src, tb, ub, vb = self._past_the_border(uk, vk, dk, mk, v)
@@ -439,9 +464,10 @@ class RiskMemory:
     ) -> None:
         """Add a frame's points (seen at ``t_s``, s, by perception ``source`` from the vehicle at
         ``viewpoint_m`` (3,) NED m); a point replaces the older one of its grid cell. ``watch``:
-        the frame's points beside the size filter (:attr:`RiskPoint.watch`): tracked with the
-        others, kept only while their object moves (a static one beside the path is no threat;
-        a person walking towards it is)."""
+        the frame's watched points (:attr:`RiskPoint.watch`): tracked with the others (an
+        object's centroid is its watched points' where it has any), kept only while their
+        object moves (a static one beside the path is no threat; a person walking towards it
+        is)."""
         tracker = None if self.trackers is None else self.trackers.get(source)
         if tracker is None:
             watch = ()
@@ -457,7 +483,8 @@ class RiskMemory:
                 obs = np.flatnonzero([not p.inferred for p in allp])
                 moved_ev = np.array([allp[j].moved for j in obs], dtype=int)
                 edge = np.array([allp[j].at_edge for j in obs], dtype=bool)
-                ids = tracker.update(t_s, P[obs], moved_ev, edge, viewpoint_m)
+                profile = np.array([allp[j].watch for j in obs], dtype=bool)
+                ids = tracker.update(t_s, P[obs], moved_ev, edge, viewpoint_m, profile)
                 for j, i in zip(obs, ids, strict=True):
                     tracks[j] = (source, int(i))
                 seen = {tid: tracker.velocity(tid[1]) for tid in set(tracks) if tid is not None}
