@@ -244,35 +244,31 @@ def _track_through_the_pipeline(world, cam_v: np.ndarray, t_end: float, cam0: np
     return out
 
 
-FLYING_AT_424 = (
-    "known since the 424x240 view (README, #19): flown at, the person comes in through the wider view's "
-    "border beside the path, 2.8 m ahead, and for 0.2 s is seen only as 2-5 watched points a frame, whose "
-    "track is not fitted; it is constrained static for 0.1-0.2 s after entering the size filter"
-)
-
-
 @pytest.mark.parametrize(
     "cam_speed",
-    [0.0, pytest.param(1.5, marks=pytest.mark.xfail(strict=True, reason=FLYING_AT_424))],
+    [0.0, 1.5],
     ids=["hovering", "flying"],
 )
 def test_a_crossing_cylinders_velocity_is_estimated_within_0_2_m_s_after_0_3_s(cam_speed: float) -> None:
     """A person-sized cylinder walks at 1.2 m/s into the view and across, 1.9 m ahead or more, seen by
     the sensed-depth loop (the D435i's range) from a hovering or a flying camera: from 0.3 s
-    after it is wholly in view (its first point off the border) on, the points constrained
+    after it is wholly in view on, the points constrained
     carry its velocity within 0.2 m/s (the nearest points slide round it: their speed is the
     cylinder's x (1 - r / distance), 0.18 m/s less here, 0.1 m/s at 3 m). "Wholly in view":
-    from the camera's intrinsics and the sensor's range, not from the points' border flags
-    (the wider the view, the farther away it would come in)."""
+    its silhouette inside the view's borders (the tangents from the camera, r x hypot(1, tan)
+    beside its axis at the border's bearing) and within the sensor's range, from the camera's
+    intrinsics, not from the points' border flags."""
     from app.settings import load_settings
 
     s = load_settings("sim")
     i, width = s.camera.intrinsics, s.camera.width
     r, v_walk, north0 = 0.28, 1.2, 1.9 + cam_speed * 1.4
-    # It comes wholly into view through the view's right border at t_in (1.8 m ahead of the
-    # hovering camera; 2.8 m ahead of the flying one, inside the sensor's 3 m range).
+    right, left = (width - 1 - i.cx) / i.fx, i.cx / i.fx  # tangents of the view's half angles
+    # Its outline touches the view's right border last at t_in (1.8 m ahead of the hovering
+    # camera; 2.8 m ahead of the flying one, inside the sensor's 3 m range): the tangent from
+    # the camera at the border's bearing passes r from its axis.
     t_in = 0.55 if cam_speed == 0.0 else 0.75
-    east0 = (width - 1 - i.cx) / i.fx * (north0 - 0.08 - cam_speed * t_in) - r + v_walk * t_in
+    east0 = right * (north0 - 0.08 - cam_speed * t_in) - r * math.hypot(1.0, right) + v_walk * t_in
     w = _world(
         {
             "type": "cylinder",
@@ -290,8 +286,8 @@ def test_a_crossing_cylinders_velocity_is_estimated_within_0_2_m_s_after_0_3_s(c
         east = east0 - v_walk * t
         return (
             d - r <= s.perception.raw_depth_max_m
-            and (east + r) / d <= (width - 1 - i.cx) / i.fx
-            and (east - r) / d >= -i.cx / i.fx
+            and east + r * math.hypot(1.0, right) <= right * d
+            and east - r * math.hypot(1.0, left) >= -left * d
         )
 
     first = next(t for t, _v, _p, _e in frames if wholly_in_view(t))
