@@ -96,6 +96,13 @@ class Track:
     def last_t(self) -> float:
         return self.seen_t
 
+    def forget_before(self, t_s: float) -> None:
+        """Drop the centroids and the evidence of frames before ``t_s`` (s)."""
+        while self.history and self.history[0][0] < t_s:
+            self.history.popleft()
+        while self.evidence and self.evidence[0][0] < t_s:
+            self.evidence.popleft()
+
     def predict(self, t_s: float) -> FloatArray:
         """The centroid expected at ``t_s`` (NED m): the last one moved by the velocity if moving."""
         c = self.last_c
@@ -186,12 +193,7 @@ class PointTracker:
         extents = [_extent(points_m[labels == c]) for c in range(m)]
         owner = self._associate(t_s, cents)
         for c in range(m):
-            if owner[c] < 0:
-                tr = Track(self._next_id)
-                self._next_id += 1
-                self.tracks[tr.id] = tr
-                owner[c] = tr.id
-            tr = self.tracks[owner[c]]
+            tr = self.tracks[owner[c]] if owner[c] >= 0 else self._new_track()
             mine = labels == c
             mv = np.full(int(mine.sum()), -1) if moved is None else moved[mine]
             tr.evidence.append((t_s, int((mv == 1).sum()), int((mv >= 0).sum())))
@@ -203,10 +205,7 @@ class PointTracker:
             if fitted:
                 tr.history.append((t_s, cents[c], *extents[c]))
                 tr.fitted_t = t_s
-            while tr.history and tr.history[0][0] < t_s - cfg.window_s:
-                tr.history.popleft()
-            while tr.evidence and tr.evidence[0][0] < t_s - cfg.window_s:
-                tr.evidence.popleft()
+            tr.forget_before(t_s - cfg.window_s)
             # At the border a moving object keeps its velocity for hold_s (it walks out of the
             # view or the vehicle turns away from it: dropped to zero there, a person walking
             # into the vehicle's side was constrained where it was last fitted, measured).
@@ -214,6 +213,12 @@ class PointTracker:
                 self._fit(tr)
             ids[labels == c] = tr.id
         return ids
+
+    def _new_track(self) -> Track:
+        tr = Track(self._next_id)
+        self._next_id += 1
+        self.tracks[tr.id] = tr
+        return tr
 
     def _associate(self, t_s: float, cents: FloatArray) -> list[int]:
         """Each centroid's (m, 3) track id, nearest prediction first within ``gate_m``; -1: new."""

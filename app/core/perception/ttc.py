@@ -376,6 +376,34 @@ def closing_ttc(d: FloatArray, dist: FloatArray, v_world_m_s: FloatArray) -> tup
     return closing, np.where(closing > 1e-3, dist / np.maximum(closing, 1e-3), np.inf)
 
 
+def _track(
+    tracker: PointTracker | None,
+    source: str,
+    t_s: float,
+    allp: list[RiskPoint],
+    P: FloatArray,
+    viewpoint_m: FloatArray | None,
+) -> tuple[list[tuple[str, int] | None], np.ndarray, dict[tuple[str, int], FloatArray]]:
+    """A frame's points ``allp`` (at ``P`` (n, 3) NED m, seen at ``t_s`` s by ``source``) through
+    its ``tracker``: (each point's track (source, id) or None (n,), moving (n,) bool: its track
+    has a velocity, each track's velocity (3,) m/s). No tracker: no tracks, nothing moves."""
+    tracks: list[tuple[str, int] | None] = [None] * len(P)
+    if tracker is None:
+        return tracks, np.zeros(len(P), dtype=bool), {}
+    # Inferred points (a surface continued past the image's border) are no observation of
+    # where an object is: static, untracked.
+    obs = np.flatnonzero([not p.inferred for p in allp])
+    moved_ev = np.array([allp[j].moved for j in obs], dtype=int)
+    edge = np.array([allp[j].at_edge for j in obs], dtype=bool)
+    profile = np.array([allp[j].watch for j in obs], dtype=bool)
+    ids = tracker.update(t_s, P[obs], moved_ev, edge, viewpoint_m, profile)
+    for j, i in zip(obs, ids, strict=True):
+        tracks[j] = (source, int(i))
+    seen = {tid: tracker.velocity(tid[1]) for tid in set(tracks) if tid is not None}
+    moving = np.array([k is not None and bool(seen[k].any()) for k in tracks], dtype=bool)
+    return tracks, moving, seen
+
+
 class RiskMemory:
     """Keeps recent frames' risk points for ``memory_s`` and chooses the K to constrain now.
 
@@ -474,21 +502,7 @@ class RiskMemory:
         allp = [*points, *watch]
         if allp:
             P = np.array([p.p_world_m for p in allp], dtype=float).reshape(-1, 3)
-            tracks: list[tuple[str, int] | None] = [None] * len(P)
-            moving = np.zeros(len(P), dtype=bool)
-            seen: dict[tuple[str, int], FloatArray] = {}
-            if tracker is not None:
-                # Inferred points (a surface continued past the image's border) are no
-                # observation of where an object is: static, untracked.
-                obs = np.flatnonzero([not p.inferred for p in allp])
-                moved_ev = np.array([allp[j].moved for j in obs], dtype=int)
-                edge = np.array([allp[j].at_edge for j in obs], dtype=bool)
-                profile = np.array([allp[j].watch for j in obs], dtype=bool)
-                ids = tracker.update(t_s, P[obs], moved_ev, edge, viewpoint_m, profile)
-                for j, i in zip(obs, ids, strict=True):
-                    tracks[j] = (source, int(i))
-                seen = {tid: tracker.velocity(tid[1]) for tid in set(tracks) if tid is not None}
-                moving = np.array([k is not None and bool(seen[k].any()) for k in tracks], dtype=bool)
+            tracks, moving, seen = _track(tracker, source, t_s, allp, P, viewpoint_m)
             keep = np.array([not p.watch for p in allp], dtype=bool) | moving
             measured = np.array([p.sensed for p in allp], dtype=bool)
             m = self.merge_m
