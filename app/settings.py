@@ -227,16 +227,6 @@ class PerceptionSettings(StrictModel):
         1.0, gt=0, description="a moving risk point is forgotten after this, s (a static one after point_memory_s)"
     )
     moving_min_speed_m_s: float = Field(0.5, ge=0, description="an object tracked slower than this is static, m/s")
-    confirm_baseline_m: float = Field(
-        0.0,
-        ge=0,
-        description="an experiment, off (0): a risk point the sensor did not measure (the completion's) is "
-        "constrained only once a frame of the last confirm_window_s seen from a viewpoint at least this far "
-        "away put one within confirm_radius_m of it: a real surface stays where it is, a phantom of the "
-        "completion's far field rides with the vehicle, m",
-    )
-    confirm_radius_m: float = Field(0.3, gt=0, description="see confirm_baseline_m, m")
-    confirm_window_s: float = Field(1.0, gt=0, description="see confirm_baseline_m, s")
     watch_points: int = Field(
         30,
         ge=0,

@@ -14,7 +14,7 @@ from app.core.control.nmpc import Nmpc, NmpcConfig
 from app.core.control.quad_model import QuadParams
 from app.core.control.trajectory import warmup_kernels as warm_up_reference
 from app.core.perception.tracks import PointTracker, TrackerConfig
-from app.core.perception.ttc import Confirmation, RiskMemory
+from app.core.perception.ttc import RiskMemory
 from app.core.types import VehicleState
 from app.flight.control import ControlStep, Episodes
 from app.flight.controllers import Controller, NmpcController, OutputMap, TrackingController
@@ -58,7 +58,6 @@ def build_memory(settings: Settings) -> RiskMemory:
         keep_near_m=p.point_keep_near_m,
         trackers=trackers,
         moving_memory_s=p.moving_point_memory_s,
-        confirm=Confirmation(p.confirm_baseline_m, p.confirm_radius_m, p.confirm_window_s),
     )
 
 

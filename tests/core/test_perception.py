@@ -19,7 +19,7 @@ from app.core.geometry import (
 )
 from app.core.perception.completion import CompletionConfig, DepthCompletion
 from app.core.perception.pipeline import Perception, PerceptionConfig
-from app.core.perception.ttc import Confirmation, RiskMemory, RiskSelector, SelectorConfig, min_pool, ttc_map
+from app.core.perception.ttc import RiskMemory, RiskSelector, SelectorConfig, min_pool, ttc_map
 from app.core.types import CameraIntrinsics, RgbdFrame, RiskPoint, VehicleState
 from app.settings import Settings
 
@@ -391,38 +391,6 @@ def test_risk_memory_keeps_what_is_near_the_vehicle_past_its_age() -> None:
     assert len(pts) == 1 and np.allclose(pts[0], pole.p_world_m)  # the far one aged out
     assert len(mem.current(31.0, here + np.array([3.0, 0, 0]), np.zeros(3))[0]) == 0  # moved on: gone
     assert len(mem) == 0
-
-
-def test_confirmation_constrains_a_completed_point_once_seen_again_from_elsewhere() -> None:
-    """Confirmation (an experiment, off by default): the completion's points (not sensed) are
-    constrained once a frame from a viewpoint >= baseline_m away saw one within radius_m; a
-    phantom that keeps its place ahead of the moving vehicle never is; measured points and
-    a memory without it are unaffected."""
-    conf = Confirmation(baseline_m=0.5, radius_m=0.3, window_s=1.0)
-    v = np.array([3.0, 0.0, 0.0])
-    trunk = np.array([8.0, 0.5, -1.5])
-
-    def frame(mem: RiskMemory, t: float, vp: np.ndarray, sensed: bool = False) -> int:
-        pts = [
-            RiskPoint(trunk + np.array([0.0, 0.05 * (t * 10 % 2), 0.0]), 2.0, (200, 120), 8.0, sensed=sensed),
-            RiskPoint(vp + np.array([6.0, -0.5, 1.2]), 2.0, (160, 200), 6.0, sensed=sensed),  # rides along
-        ]
-        mem.add(t, pts, "completed", vp)
-        return len(mem.current(t, vp, v)[0])
-
-    here = np.array([0.0, 0.0, -1.5])
-    mem = RiskMemory(memory_s=3.0, max_points=10, r_safe_m=0.5, confirm=conf)
-    assert frame(mem, 0.0, here) == 0  # seen once: not yet
-    assert frame(mem, 0.1, here + v * 0.1) == 0  # 0.3 m on: too close a viewpoint
-    assert frame(mem, 0.2, here + v * 0.2) == 1  # 0.6 m from the first: the trunk, not the phantom
-    for k in range(3, 10):
-        frame(mem, k / 10, here + v * k / 10)
-    P = mem.positions()
-    assert len(P) >= 1 and np.all(np.linalg.norm(P[:, :2] - trunk[:2], axis=1) < 0.2)  # never the phantom
-    sensed = RiskMemory(memory_s=3.0, max_points=10, r_safe_m=0.5, confirm=conf)
-    assert frame(sensed, 0.0, here, sensed=True) == 2  # measured: constrained at once
-    off = RiskMemory(memory_s=3.0, max_points=10, r_safe_m=0.5, confirm=Confirmation(baseline_m=0.0))
-    assert frame(off, 0.0, here) == 2
 
 
 def test_risk_memory_counts_the_frames_that_saw_a_place() -> None:

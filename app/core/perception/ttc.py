@@ -376,22 +376,6 @@ def closing_ttc(d: FloatArray, dist: FloatArray, v_world_m_s: FloatArray) -> tup
     return closing, np.where(closing > 1e-3, dist / np.maximum(closing, 1e-3), np.inf)
 
 
-@dataclass(frozen=True)
-class Confirmation:
-    """Which unmeasured risk points (the completion's, :attr:`RiskPoint.sensed` False) a
-    :class:`RiskMemory` constrains: one seen again at the same place in the world (within
-    ``radius_m``, m) by a frame of the last ``window_s`` (s) whose viewpoint was at least
-    ``baseline_m`` (m) away. A real surface stays where it is as the vehicle moves; a phantom
-    of the completion's far field (4-15 m ahead, just above the ground or in the sky, frame
-    after frame) rides with the vehicle and is never confirmed. ``baseline_m`` 0: off (all
-    are constrained). An experiment: a hovering vehicle confirms nothing of the completion,
-    and a moving object seen only by it is not confirmed either."""
-
-    baseline_m: float = 0.0
-    radius_m: float = 0.3
-    window_s: float = 1.0
-
-
 def _track(
     tracker: PointTracker | None,
     source: str,
@@ -454,12 +438,8 @@ class RiskMemory:
         keep_near_m: float = 0.0,
         trackers: dict[str, PointTracker] | None = None,
         moving_memory_s: float = 1.0,
-        confirm: Confirmation | None = None,
     ) -> None:
         self.memory_s, self.max_points, self.r_safe_m = memory_s, max_points, r_safe_m
-        self.confirm = confirm if confirm is not None and confirm.baseline_m > 0.0 else None
-        # With ``confirm``: recent frames' unmeasured points, (t s, viewpoint (3,) m, points (n, 3) m).
-        self._unmeasured: list[tuple[float, FloatArray, FloatArray]] = []
         self.merge_m, self.v_floor_m_s, self.keep_near_m = merge_m, v_floor_m_s, keep_near_m
         self.trackers = trackers
         self.moving_memory_s = min(moving_memory_s, memory_s)
@@ -495,7 +475,6 @@ class RiskMemory:
         self._track_cells.clear()
         self._track_v.clear()
         self._track_moved.clear()
-        self._unmeasured.clear()
         self._arrays = None
         for tr in (self.trackers or {}).values():
             tr.clear()
@@ -526,8 +505,6 @@ class RiskMemory:
             tracks, moving, seen = _track(tracker, source, t_s, allp, P, viewpoint_m)
             keep = np.array([not p.watch for p in allp], dtype=bool) | moving
             measured = np.array([p.sensed for p in allp], dtype=bool)
-            if self.confirm is not None and viewpoint_m is not None:
-                keep &= self._confirmed(t_s, allp, P, np.asarray(viewpoint_m, dtype=float))
             m = self.merge_m
             for p, tk, kept, sn in zip(P, tracks, keep, measured.tolist(), strict=True):
                 if not kept:
@@ -553,29 +530,6 @@ class RiskMemory:
             k = bisect.bisect_left(self._frame_t, self._frame_t[-1] - self.memory_s)
             if k:
                 del self._frame_t[:k], self._frames[:k]
-
-    def _confirmed(self, t_s: float, allp: list[RiskPoint], P: FloatArray, viewpoint_m: FloatArray) -> np.ndarray:
-        """(n,) bool: which of a frame's points ``allp`` (at ``P`` (n, 3) NED m, seen at ``t_s`` s
-        from ``viewpoint_m`` (3,) m) may be constrained under :attr:`confirm`: the measured and
-        the inferred ones, and the unmeasured ones seen again (:class:`Confirmation`). The
-        frame's unmeasured points are remembered for the next frames."""
-        c = self.confirm
-        assert c is not None
-        ok = np.ones(len(allp), dtype=bool)
-        cand = np.flatnonzero([not (p.sensed or p.inferred) for p in allp])
-        newest = max([t_s, *(f[0] for f in self._unmeasured)])
-        self._unmeasured = [f for f in self._unmeasured if f[0] >= newest - c.window_s]
-        if not len(cand):
-            return ok
-        Q = P[cand]
-        seen = np.zeros(len(cand), dtype=bool)
-        for t, v, old in self._unmeasured:
-            if t_s - c.window_s <= t < t_s and float(np.linalg.norm(v - viewpoint_m)) >= c.baseline_m and len(old):
-                d2 = ((Q[:, None, :] - old[None, :, :]) ** 2).sum(axis=2)
-                seen |= d2.min(axis=1) <= c.radius_m**2
-        ok[cand] = seen
-        self._unmeasured.append((t_s, viewpoint_m.copy(), Q.copy()))
-        return ok
 
     def frames_seeing(self, q_m: FloatArray, radius_m: float, t_s: float) -> int:
         """How many frames of the last ``memory_s`` before ``t_s`` (s) put a static, sensed point
