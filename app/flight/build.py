@@ -14,6 +14,7 @@ from app.core.control.nmpc import Nmpc, NmpcConfig
 from app.core.control.quad_model import QuadParams
 from app.core.control.trajectory import warmup_kernels as warm_up_reference
 from app.core.perception.tracks import PointTracker, TrackerConfig
+from app.core.perception.tracks import warmup_kernels as warm_up_tracker
 from app.core.perception.ttc import RiskMemory
 from app.core.types import VehicleState
 from app.flight.control import ControlStep, Episodes
@@ -50,6 +51,7 @@ def build_memory(settings: Settings) -> RiskMemory:
             radial=False,
         )
         trackers = {"raw": PointTracker(tc), "completed": PointTracker(lateral)}
+        warm_up_tracker()  # its kernel compiled now, not in the first frames after arming
     return RiskMemory(
         p.point_memory_s,
         cfg.max_points,

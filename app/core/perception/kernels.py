@@ -273,3 +273,39 @@ def free_space_test(s, D, fx, fy, cx, cy, w, tol_m, tol_rel, out):  # pragma: no
             out[n] = 0
         elif far:
             out[n] = 1
+
+
+@_jit
+def single_linkage(P, link2, labels):  # pragma: no cover - compiled
+    """:func:`app.core.perception.tracks.clusters`' labels into ``labels`` (n,) int64 for points
+    ``P`` (n, 3) m linked below squared distance ``link2`` (m^2), as its numpy formulation
+    gave them: squared distances summed x, y, z in that order (numpy's), pairs (i < j) in row
+    order, union by the smaller root, components numbered by their smallest index."""
+    n = P.shape[0]
+    parent = np.arange(n)
+    for i in range(n):
+        for j in range(i + 1, n):
+            dx = P[i, 0] - P[j, 0]
+            dy = P[i, 1] - P[j, 1]
+            dz = P[i, 2] - P[j, 2]
+            if (dx * dx + dy * dy) + dz * dz < link2:
+                ri = _root(parent, i)
+                rj = _root(parent, j)
+                if ri != rj:
+                    parent[max(ri, rj)] = min(ri, rj)
+    first = np.full(n, -1)
+    m = 0
+    for i in range(n):
+        r = _root(parent, i)
+        if first[r] < 0:
+            first[r] = m
+            m += 1
+        labels[i] = first[r]
+
+
+@_jit
+def _root(parent, i):  # pragma: no cover - compiled
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = parent[i]
+    return i

@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from app.core.geometry import world_to_cam
-from app.core.perception.kernels import free_space_test
+from app.core.perception.kernels import free_space_test, single_linkage
 from app.core.types import CameraExtrinsics, CameraIntrinsics, FloatArray
 
 
@@ -111,25 +111,17 @@ class Track:
 
 
 def clusters(points_m: FloatArray, link_m: float) -> np.ndarray:
-    """Single-linkage labels (n,) int, 0..m-1, of points ``points_m`` (n, 3) m."""
-    n = len(points_m)
-    parent = np.arange(n)
+    """Single-linkage labels (n,) int, 0..m-1 in the order of each cluster's first point, of
+    points ``points_m`` (n, 3) m: two points closer than ``link_m`` (m) are in one cluster."""
+    labels = np.zeros(len(points_m), dtype=np.int64)
+    if len(points_m) > 1:
+        single_linkage(np.ascontiguousarray(points_m, dtype=float), link_m * link_m, labels)
+    return labels
 
-    def root(i: int) -> int:
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = int(parent[i])
-        return i
 
-    if n > 1:
-        d2 = ((points_m[:, None, :] - points_m[None, :, :]) ** 2).sum(axis=2)
-        for i, j in zip(*np.nonzero(np.triu(d2 < link_m * link_m, 1)), strict=True):
-            ri, rj = root(int(i)), root(int(j))
-            if ri != rj:
-                parent[max(ri, rj)] = min(ri, rj)
-    roots = np.array([root(i) for i in range(n)], dtype=int)
-    _, labels = np.unique(roots, return_inverse=True)
-    return labels.astype(int)
+def warmup_kernels() -> None:
+    """Compile (or load) the tracker's kernel now, not in the first frames of a flight."""
+    clusters(np.zeros((2, 3)), 0.5)
 
 
 def fit_velocity(ts: FloatArray, cs: FloatArray) -> tuple[FloatArray, float]:

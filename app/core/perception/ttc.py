@@ -30,6 +30,7 @@ from typing import Literal
 import numpy as np
 
 from app.core.geometry import cam_to_world, pixel_rays
+from app.core.perception.cells import CellTable
 from app.core.perception.kernels import ttc_pool
 from app.core.perception.tracks import PointTracker
 from app.core.types import CameraExtrinsics, CameraIntrinsics, FloatArray, RiskPoint
@@ -443,23 +444,13 @@ class RiskMemory:
         self.merge_m, self.v_floor_m_s, self.keep_near_m = merge_m, v_floor_m_s, keep_near_m
         self.trackers = trackers
         self.moving_memory_s = min(moving_memory_s, memory_s)
-        # One point per merge_m grid cell, the newest: bounded by space, not by frame count.
-        # A cell: (t seen s, point (3,) NED m, its track (source, id) or None, the sensor measured it).
-        self._cells: dict[tuple[int, int, int], tuple[float, FloatArray, tuple[str, int] | None, bool]] = {}
-        # The cells of each track, and each track's velocity (3,) m/s (kept after the tracker
-        # drops the track: its points go on moving until forgotten).
-        self._track_cells: dict[tuple[str, int], set[tuple[int, int, int]]] = {}
-        self._track_v: dict[tuple[str, int], FloatArray] = {}
-        # The tracks that have moved: their points stay transient (forgotten after
-        # moving_memory_s, never kept for being near) even when the object stops: where a
-        # person stood is no wall to keep beside the vehicle (a hover next to such points
-        # ended a dev flight "no progress").
-        self._track_moved: set[tuple[str, int]] = set()
-        # The cells as arrays (:meth:`_cell_arrays`), rebuilt after a change: the control step
-        # asks at 200 Hz, frames add at the camera's rate.
-        self._arrays: (
-            tuple[list[tuple[int, int, int]], FloatArray, FloatArray, FloatArray, np.ndarray, np.ndarray] | None
-        ) = None
+        # One point per merge_m grid cell, the newest: bounded by space, not by frame count;
+        # with its track, the track's velocity (kept after the tracker drops the track: its
+        # points go on moving until forgotten) and whether it has moved: such points stay
+        # transient (forgotten after moving_memory_s, never kept for being near) even when the
+        # object stops: where a person stood is no wall to keep beside the vehicle (a hover
+        # next to such points ended a dev flight "no progress").
+        self._cells = CellTable()
         #: After :meth:`current`: which of the points it returned the sensor measured, (n,) bool.
         self.sensed = np.zeros(0, dtype=bool)
         # The last memory_s of frames' static points as they were seen, a frame's time (s) and
@@ -472,10 +463,6 @@ class RiskMemory:
         self._cells.clear()
         self._frame_t.clear()
         self._frames.clear()
-        self._track_cells.clear()
-        self._track_v.clear()
-        self._track_moved.clear()
-        self._arrays = None
         for tr in (self.trackers or {}).values():
             tr.clear()
 
@@ -506,20 +493,14 @@ class RiskMemory:
             keep = np.array([not p.watch for p in allp], dtype=bool) | moving
             measured = np.array([p.sensed for p in allp], dtype=bool)
             m = self.merge_m
-            for p, tk, kept, sn in zip(P, tracks, keep, measured.tolist(), strict=True):
-                if not kept:
-                    continue
-                key = (math.floor(p[0] / m), math.floor(p[1] / m), math.floor(p[2] / m))
-                old = self._cells.get(key)
-                if old is not None and old[2] is not None and old[2] != tk:
-                    self._drop_cell(old[2], key)
-                self._cells[key] = (t_s, p, tk, sn)
-                if tk is not None:
-                    self._track_cells.setdefault(tk, set()).add(key)
-            if tracker is not None:  # after the cells: a track emptied above may be this frame's
-                self._track_v.update({k: v for k, v in seen.items() if k in self._track_cells})
-                self._track_moved.update(k for k, v in seen.items() if k in self._track_cells and v.any())
-            self._arrays = None
+            cells = self._cells
+            for p, tk, kept, sn in zip(P, tracks, keep.tolist(), measured.tolist(), strict=True):
+                if kept:
+                    cells.put((math.floor(p[0] / m), math.floor(p[1] / m), math.floor(p[2] / m)), t_s, p, sn, tk)
+            # After the cells: a track emptied above may be this frame's.
+            for tk_seen, v in seen.items():
+                if cells.has_track(tk_seen):
+                    cells.set_track(tk_seen, v, bool(v.any()))
             # The evidence of a surface (frames_seeing): static points the sensor measured.
             if (sensed := measured & ~moving & keep).any():
                 i = bisect.bisect_right(self._frame_t, t_s)
@@ -542,48 +523,9 @@ class RiskMemory:
         hi = bisect.bisect_right(self._frame_t, t_s)
         return sum(1 for pts in self._frames[lo:hi] if float(np.min(np.sum((pts - q_m) ** 2, axis=1))) < r2)
 
-    def _cell_arrays(
-        self,
-    ) -> tuple[list[tuple[int, int, int]], FloatArray, FloatArray, FloatArray, np.ndarray, np.ndarray]:
-        """(keys, times (n,) s, points (n, 3) NED m, velocities (n, 3) m/s, transient (n,) bool:
-        of a track that has moved, sensed (n,) bool: the sensor measured it)."""
-        if self._arrays is None:
-            keys = list(self._cells)
-            cells = list(self._cells.values())
-            n = len(cells)
-            P = np.concatenate([c[1] for c in cells]).reshape(-1, 3) if n else np.zeros((0, 3))
-            V = np.zeros((n, 3))
-            M = np.zeros(n, dtype=bool)
-            for j, c in enumerate(cells):
-                if c[2] is not None:
-                    V[j] = self._track_v[c[2]]
-                    M[j] = c[2] in self._track_moved
-            S = np.fromiter((c[3] for c in cells), bool, n)
-            self._arrays = (keys, np.fromiter((c[0] for c in cells), float, n), P, V, M, S)
-        return self._arrays
-
-    def _drop_cell(self, track: tuple[str, int], key: tuple[int, int, int]) -> None:
-        """``key`` no longer holds a point of ``track``; a track without cells is forgotten."""
-        cells = self._track_cells[track]
-        cells.discard(key)
-        if not cells:
-            del self._track_cells[track]
-            del self._track_v[track]
-            self._track_moved.discard(track)
-
-    def _forget(self, keep: np.ndarray) -> None:
-        keys, T, P, V, M, S = self._cell_arrays()
-        for k, kept in zip(keys, keep, strict=True):
-            if not kept:
-                tk = self._cells.pop(k)[2]
-                if tk is not None:
-                    self._drop_cell(tk, k)
-        kept_keys = [k for k, kept in zip(keys, keep, strict=True) if kept]
-        self._arrays = (kept_keys, T[keep], P[keep], V[keep], M[keep], S[keep])
-
     def positions(self) -> FloatArray:
-        """(n, 3) every remembered point where it was seen, NED, m (not a copy: do not change it)."""
-        return self._cell_arrays()[2]
+        """(n, 3) every remembered point where it was seen, NED, m (a copy)."""
+        return self._cells.arrays()[1].copy()
 
     def current(
         self, t_s: float, p_world_m: FloatArray, v_world_m_s: FloatArray
@@ -599,21 +541,28 @@ class RiskMemory:
         """
         none = np.zeros((0, 3))
         self.sensed = np.zeros(0, dtype=bool)
-        if not self._cells:
+        if not len(self._cells):
             return none, none, math.inf
-        _keys, T, P, V, moving, S = self._cell_arrays()
+        cells = self._cells
+        T, P, V, moving, S = cells.arrays()
         age = t_s - T
-        if V.any():
+        any_v = cells.any_velocity
+        if any_v:
             P = P + V * age[:, None]
         d = P - p_world_m
-        dist = np.sqrt((d * d).sum(axis=1))
-        keep = np.where(moving, age <= self.moving_memory_s, (age <= self.memory_s) | (dist <= self.keep_near_m))
+        # Column by column: bit for bit the row sums of d * d, at a fifth of their cost.
+        dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
+        dist = np.sqrt(dx * dx + dy * dy + dz * dz)
+        keep = (age <= self.memory_s) | (dist <= self.keep_near_m)
+        if cells.any_transient:
+            keep = np.where(moving, age <= self.moving_memory_s, keep)
         if not keep.all():
-            self._forget(keep)
-            P, V, d, dist, S = P[keep], V[keep], d[keep], dist[keep], S[keep]
+            P, V, d, dist, S = P[keep], V[keep], d[keep], dist[keep], S[keep]  # copies, before the
+            cells.keep(keep)  # rows (whose views P and S were) are compacted
+            any_v = any_v and bool(V.any())
         if not len(P) or self.max_points == 0:
             return none, none, math.inf
-        closing, ttc = closing_ttc(d, dist, v_world_m_s - V if V.any() else v_world_m_s)
+        closing, ttc = closing_ttc(d, dist, v_world_m_s - V if any_v else v_world_m_s)
         score = (dist - self.r_safe_m) / np.maximum(closing, self.v_floor_m_s)
         chosen = np.argsort(score, kind="stable")[: self.max_points]
         self.sensed = S[chosen]

@@ -1,0 +1,119 @@
+"""The risk memory's incremental cell table (#18) against the dict of cells it replaced: the
+same rows in the same order (the ranking's stable sort breaks ties by it), the same track
+velocities and transient flags, tracks forgotten with their last cell; and the compiled
+single-linkage clusters against their numpy formulation, label for label."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from app.core.perception.cells import CellTable
+from app.core.perception.tracks import clusters
+
+
+class _DictModel:
+    """The storage RiskMemory had before #18: a dict of cells in insertion order."""
+
+    def __init__(self) -> None:
+        self.cells: dict[tuple[int, int, int], tuple[float, np.ndarray, tuple[str, int] | None, bool]] = {}
+        self.track_cells: dict[tuple[str, int], set[tuple[int, int, int]]] = {}
+        self.v: dict[tuple[str, int], np.ndarray] = {}
+        self.moved: set[tuple[str, int]] = set()
+
+    def drop(self, tk: tuple[str, int], key: tuple[int, int, int]) -> None:
+        self.track_cells[tk].discard(key)
+        if not self.track_cells[tk]:
+            del self.track_cells[tk]
+            self.v.pop(tk, None)
+            self.moved.discard(tk)
+
+    def put(self, key, t, p, sn, tk) -> None:  # type: ignore[no-untyped-def]
+        old = self.cells.get(key)
+        if old is not None and old[2] is not None and old[2] != tk:
+            self.drop(old[2], key)
+        self.cells[key] = (t, p, tk, sn)
+        if tk is not None:
+            self.track_cells.setdefault(tk, set()).add(key)
+
+    def set_track(self, tk, v, moved) -> None:  # type: ignore[no-untyped-def]
+        self.v[tk] = v
+        if moved:
+            self.moved.add(tk)
+
+    def keep(self, keep: np.ndarray) -> None:
+        for k, kept in zip(list(self.cells), keep, strict=True):
+            if not kept:
+                tk = self.cells.pop(k)[2]
+                if tk is not None:
+                    self.drop(tk, k)
+
+    def arrays(self):  # type: ignore[no-untyped-def]
+        cells = list(self.cells.values())
+        V = np.array([self.v.get(c[2], np.zeros(3)) if c[2] is not None else np.zeros(3) for c in cells])
+        M = np.array([c[2] is not None and c[2] in self.moved for c in cells], dtype=bool)
+        return (
+            np.array([c[0] for c in cells]),
+            np.array([c[1] for c in cells]).reshape(-1, 3),
+            V.reshape(-1, 3),
+            M,
+            np.array([c[3] for c in cells], dtype=bool),
+        )
+
+
+def test_cell_table_keeps_the_rows_and_tracks_of_the_dict_it_replaced(rng: np.random.Generator) -> None:
+    table, model = CellTable(capacity=4), _DictModel()
+    for step in range(3000):
+        r = rng.random()
+        if r < 0.7:  # a point into one of 64 cells, of one of 8 tracks or none
+            i, j, k = (int(x) for x in rng.integers(0, 4, 3))
+            key = (i, j, k)
+            tk = None if rng.random() < 0.4 else ("raw", int(rng.integers(0, 8)))
+            p, sn = rng.normal(size=3), bool(rng.random() < 0.5)
+            table.put(key, float(step), p, sn, tk)
+            model.put(key, float(step), p, sn, tk)
+        elif r < 0.85:  # a track's velocity, for a track with cells
+            tk = ("raw", int(rng.integers(0, 8)))
+            assert table.has_track(tk) == (tk in model.track_cells)
+            if table.has_track(tk):
+                v = rng.normal(size=3) if rng.random() < 0.5 else np.zeros(3)
+                table.set_track(tk, v, bool(v.any()))
+                model.set_track(tk, v, bool(v.any()))
+        else:  # forget some rows
+            keep = rng.random(len(table)) < 0.8
+            table.keep(keep)
+            model.keep(keep)
+        assert len(table) == len(model.cells)
+        if step % 7 == 0:
+            for a, b in zip(table.arrays(), model.arrays(), strict=True):
+                np.testing.assert_array_equal(a, b)
+            assert table.any_velocity == bool(model.arrays()[2].any())
+            assert table.any_transient == bool(model.arrays()[3].any())
+    assert set(table._track_slot) == set(model.track_cells)  # forgotten with their last cell
+
+
+def _clusters_numpy(points_m: np.ndarray, link_m: float) -> np.ndarray:
+    """The numpy formulation the kernel replaced (union-find over the pair matrix)."""
+    n = len(points_m)
+    parent = np.arange(n)
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = int(parent[i])
+        return i
+
+    if n > 1:
+        d2 = ((points_m[:, None, :] - points_m[None, :, :]) ** 2).sum(axis=2)
+        for i, j in zip(*np.nonzero(np.triu(d2 < link_m * link_m, 1)), strict=True):
+            ri, rj = root(int(i)), root(int(j))
+            if ri != rj:
+                parent[max(ri, rj)] = min(ri, rj)
+    roots = np.array([root(i) for i in range(n)], dtype=int)
+    return np.unique(roots, return_inverse=True)[1].astype(int)
+
+
+def test_compiled_clusters_give_the_numpy_formulations_labels(rng: np.random.Generator) -> None:
+    for _ in range(500):
+        n = int(rng.integers(0, 40))
+        pts = rng.uniform(-2, 2, (n, 3)) * rng.uniform(0.1, 1.0)
+        np.testing.assert_array_equal(clusters(pts, 0.6), _clusters_numpy(pts, 0.6))
