@@ -145,6 +145,20 @@ class RiskPoint:
     watch: bool = False
     inferred: bool = False
 
+    def with_moved(self, moved: int) -> RiskPoint:
+        """This point with ``moved`` set (``dataclasses.replace`` costs ~5x this, per point)."""
+        return RiskPoint(
+            self.p_world_m,
+            self.ttc_s,
+            self.pixel_uv,
+            self.depth_m,
+            moved,
+            self.at_edge,
+            self.sensed,
+            self.watch,
+            self.inferred,
+        )
+
 
 @dataclass(frozen=True, eq=False)
 class PerceptionResult:

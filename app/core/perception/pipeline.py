@@ -8,7 +8,6 @@ sensor's range.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -116,7 +115,7 @@ class Perception:
         if self.evidence is not None:
             pw = np.array([p.p_world_m for p in selected], dtype=float).reshape(-1, 3)
             moved = self.evidence.test(frame.t_s, pw, completed, R_wb, state.p_world_m)
-            selected = [dataclasses.replace(p, moved=int(m)) for p, m in zip(selected, moved, strict=True)]
+            selected = [p.with_moved(m) for p, m in zip(selected, moved.tolist(), strict=True)]
         points = tuple(p for p in selected if not p.watch)
         min_ttc = min((p.ttc_s for p in points), default=math.inf)
         diag["perception_ms"] = (time.perf_counter() - t0) * 1e3

@@ -180,14 +180,15 @@ class PointTracker:
             return ids
         labels = clusters(points_m, cfg.cluster_m)
         m = int(labels.max()) + 1
+        # Each cluster's point indices, ascending (as a mask of labels == c would take them).
+        members = np.split(np.argsort(labels, kind="stable"), np.cumsum(np.bincount(labels, minlength=m))[:-1])
         prof = np.zeros(n, dtype=bool) if profile is None else np.asarray(profile, dtype=bool)
-        cents = np.array([_centroid(points_m[labels == c], prof[labels == c]) for c in range(m)])
-        extents = [_extent(points_m[labels == c]) for c in range(m)]
+        cents = np.array([_centroid(points_m[ix], prof[ix]) for ix in members])
+        extents = [_extent(points_m[ix]) for ix in members]
         owner = self._associate(t_s, cents)
-        for c in range(m):
+        for c, mine in enumerate(members):
             tr = self.tracks[owner[c]] if owner[c] >= 0 else self._new_track()
-            mine = labels == c
-            mv = np.full(int(mine.sum()), -1) if moved is None else moved[mine]
+            mv = np.full(len(mine), -1) if moved is None else moved[mine]
             tr.evidence.append((t_s, int((mv == 1).sum()), int((mv >= 0).sum())))
             tr.seen_t = t_s
             tr.last_c = cents[c]
@@ -203,7 +204,7 @@ class PointTracker:
             # into the vehicle's side was constrained where it was last fitted, measured).
             if fitted or not (tr.moving and t_s - tr.fitted_t <= cfg.hold_s):
                 self._fit(tr)
-            ids[labels == c] = tr.id
+            ids[mine] = tr.id
         return ids
 
     def _new_track(self) -> Track:

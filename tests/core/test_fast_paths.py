@@ -1,14 +1,19 @@
-"""The risk memory's incremental cell table (#18) against the dict of cells it replaced: the
-same rows in the same order (the ranking's stable sort breaks ties by it), the same track
-velocities and transient flags, tracks forgotten with their last cell; and the compiled
-single-linkage clusters against their numpy formulation, label for label."""
+"""The lock-step speed-ups (#18) against what they replaced, result for result: the risk
+memory's incremental cell table against the dict of cells (the same rows in the same order:
+the ranking's stable sort breaks ties by it; the same track velocities and transient flags;
+tracks forgotten with their last cell), the compiled single-linkage clusters against their
+numpy formulation, label for label, and ``RiskPoint.with_moved`` against
+``dataclasses.replace``."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 
 from app.core.perception.cells import CellTable
 from app.core.perception.tracks import clusters
+from app.core.types import RiskPoint
 
 
 class _DictModel:
@@ -117,3 +122,11 @@ def test_compiled_clusters_give_the_numpy_formulations_labels(rng: np.random.Gen
         n = int(rng.integers(0, 40))
         pts = rng.uniform(-2, 2, (n, 3)) * rng.uniform(0.1, 1.0)
         np.testing.assert_array_equal(clusters(pts, 0.6), _clusters_numpy(pts, 0.6))
+
+
+def test_with_moved_is_replace() -> None:
+    p = RiskPoint(np.array([1.0, 2.0, 3.0]), 0.7, (4, 5), 3.2, -1, True, False, True, True)
+    q, r = p.with_moved(1), dataclasses.replace(p, moved=1)
+    for f in dataclasses.fields(RiskPoint):  # every field, also one added later
+        assert getattr(q, f.name) is getattr(r, f.name) or getattr(q, f.name) == getattr(r, f.name), f.name
+    assert q.moved == 1 and p.moved == -1
