@@ -2,8 +2,8 @@
 memory's incremental cell table against the dict of cells (the same rows in the same order:
 the ranking's stable sort breaks ties by it; the same track velocities and transient flags;
 tracks forgotten with their last cell), the compiled single-linkage clusters against their
-numpy formulation, label for label, and ``RiskPoint.with_moved`` against
-``dataclasses.replace``."""
+numpy formulation, label for label, ``RiskPoint.with_moved`` against
+``dataclasses.replace``, the selector's vectorised border test against its loop."""
 
 from __future__ import annotations
 
@@ -11,9 +11,12 @@ import dataclasses
 
 import numpy as np
 
+from app.core.geometry import R_BODY_CAM_FORWARD
 from app.core.perception.cells import CellTable
 from app.core.perception.tracks import clusters
-from app.core.types import RiskPoint
+from app.core.perception.ttc import RiskSelector
+from app.core.types import CameraExtrinsics, CameraIntrinsics, RiskPoint
+from app.settings import Settings
 
 
 class _DictModel:
@@ -130,3 +133,32 @@ def test_with_moved_is_replace() -> None:
     for f in dataclasses.fields(RiskPoint):  # every field, also one added later
         assert getattr(q, f.name) is getattr(r, f.name) or getattr(q, f.name) == getattr(r, f.name), f.name
     assert q.moved == 1 and p.moved == -1
+
+
+def _cut_off_loop(sel: RiskSelector, uk, vk, dk, depth_m):  # type: ignore[no-untyped-def]
+    """The per-cell loop RiskSelector._cut_off was before #18."""
+    i, P = sel.intr, sel.cfg.pool_size_px
+    out = np.zeros(len(uk), dtype=bool)
+    for n in np.flatnonzero((uk < P) | (uk >= i.width - P)):
+        col = 0 if uk[n] < P else i.width - 1
+        r0 = (int(vk[n]) // P) * P
+        border = depth_m[r0 : min(r0 + P, i.height), col]
+        out[n] = bool((border <= dk[n] * 1.15 + 0.3).any())
+    return out
+
+
+def test_vectorised_border_test_is_the_loop(rng: np.random.Generator) -> None:
+    intr = CameraIntrinsics(322, 238, 300.0, 300.0, 160.5, 118.5)  # partial cells at both borders
+    sel = RiskSelector(intr, CameraExtrinsics(R_BODY_CAM_FORWARD, np.zeros(3)), Settings().perception_config().selector)
+    seen = set()
+    for _ in range(200):
+        shape = (intr.height, intr.width)  # a far background, a few near pixels
+        depth = np.where(rng.random(shape) < 0.03, rng.uniform(0.5, 3.0, shape), 9.0).astype(np.float32)
+        n = int(rng.integers(0, 60))
+        uk = np.concatenate([rng.integers(0, 12, n), rng.integers(intr.width - 12, intr.width, n)])
+        vk = rng.integers(0, intr.height, 2 * n)
+        dk = rng.uniform(0.3, 4.0, 2 * n)
+        got = sel._cut_off(uk, vk, dk, depth)
+        np.testing.assert_array_equal(got, _cut_off_loop(sel, uk, vk, dk, depth))
+        seen |= set(got.tolist())
+    assert seen == {True, False}

@@ -157,11 +157,13 @@ class RiskSelector:
         (flagging it cut off kept a person walking in beside the path untracked, measured)."""
         i, P = self.intr, self.cfg.pool_size_px
         out = np.zeros(len(uk), dtype=bool)
-        for n in np.flatnonzero((uk < P) | (uk >= i.width - P)):
-            col = 0 if uk[n] < P else i.width - 1
-            r0 = (int(vk[n]) // P) * P
-            border = depth_m[r0 : min(r0 + P, i.height), col]
-            out[n] = bool((border <= dk[n] * 1.15 + 0.3).any())
+        n = np.flatnonzero((uk < P) | (uk >= i.width - P))
+        if len(n):
+            col = np.where(uk[n] < P, 0, i.width - 1)
+            rows = (vk[n].astype(np.int64) // P * P)[:, None] + np.arange(P)  # the cell's rows
+            inside = rows < i.height
+            border = depth_m[np.minimum(rows, i.height - 1), col[:, None]]
+            out[n] = ((border <= (dk[n] * 1.15 + 0.3)[:, None]) & inside).any(axis=1)
         return out
 
     def _footprint(
@@ -353,18 +355,13 @@ class RiskSelector:
             tk, uk, vk, dk, s_world = tk[above], uk[above], vk[above], dk[above], s_world[above]
             edge, mk, inf = edge[above], mk[above], inf[above]
         order = np.argsort(tk, kind="stable")[:k]
+        cols = zip(
+            order.tolist(), tk[order].tolist(), uk[order].tolist(), vk[order].tolist(), dk[order].tolist(),
+            edge[order].tolist(), mk[order].tolist(), inf[order].tolist(), strict=True,
+        )  # fmt: skip
         return [
-            RiskPoint(
-                s_world[n],
-                float(tk[n]),
-                (int(uk[n]), int(vk[n])),
-                float(dk[n]),
-                at_edge=bool(edge[n]),
-                sensed=bool(mk[n]),
-                watch=watch,
-                inferred=bool(inf[n]),
-            )
-            for n in order
+            RiskPoint(s_world[n], t, (int(u), int(v)), d, at_edge=e, sensed=m, watch=watch, inferred=f)
+            for n, t, u, v, d, e, m, f in cols
         ]
 
 
