@@ -14,7 +14,6 @@ from app.core.control.nmpc import Nmpc, NmpcConfig
 from app.core.control.quad_model import QuadParams
 from app.core.control.trajectory import warmup_kernels as warm_up_reference
 from app.core.perception.tracks import PointTracker, TrackerConfig
-from app.core.perception.tracks import warmup_kernels as warm_up_tracker
 from app.core.perception.ttc import RiskMemory
 from app.core.types import VehicleState
 from app.flight.control import ControlStep, Episodes
@@ -51,8 +50,7 @@ def build_memory(settings: Settings) -> RiskMemory:
             radial=False,
         )
         trackers = {"raw": PointTracker(tc), "completed": PointTracker(lateral)}
-        warm_up_tracker()  # its kernel compiled now, not in the first frames after arming
-    return RiskMemory(
+    memory = RiskMemory(
         p.point_memory_s,
         cfg.max_points,
         cfg.r_safe_m,
@@ -61,6 +59,8 @@ def build_memory(settings: Settings) -> RiskMemory:
         trackers=trackers,
         moving_memory_s=p.moving_point_memory_s,
     )
+    memory.warmup()  # its kernels compiled now, not in the first steps after arming
+    return memory
 
 
 def detour_config(settings: Settings) -> DetourConfig:

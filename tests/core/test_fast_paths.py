@@ -3,18 +3,20 @@ memory's incremental cell table against the dict of cells (the same rows in the 
 the ranking's stable sort breaks ties by it; the same track velocities and transient flags;
 tracks forgotten with their last cell), the compiled single-linkage clusters against their
 numpy formulation, label for label, ``RiskPoint.with_moved`` against
-``dataclasses.replace``, the selector's vectorised border test against its loop."""
+``dataclasses.replace``, the selector's vectorised border test against its loop, and the
+memory's compiled ranking of static points against its numpy formulation."""
 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
 from app.core.geometry import R_BODY_CAM_FORWARD
 from app.core.perception.cells import CellTable
 from app.core.perception.tracks import clusters
-from app.core.perception.ttc import RiskSelector
+from app.core.perception.ttc import RiskMemory, RiskSelector, closing_ttc
 from app.core.types import CameraExtrinsics, CameraIntrinsics, RiskPoint
 from app.settings import Settings
 
@@ -162,3 +164,39 @@ def test_vectorised_border_test_is_the_loop(rng: np.random.Generator) -> None:
         np.testing.assert_array_equal(got, _cut_off_loop(sel, uk, vk, dk, depth))
         seen |= set(got.tolist())
     assert seen == {True, False}
+
+
+def _current_numpy(T, P, S, t_s, p, v, mem: RiskMemory):  # type: ignore[no-untyped-def]
+    """RiskMemory.current's numpy formulation for static points (before #18's kernels)."""
+    age = t_s - T
+    d = P - p
+    dist = np.sqrt((d * d).sum(axis=1))
+    keep = (age <= mem.memory_s) | (dist <= mem.keep_near_m)
+    P, d, dist, S = P[keep], d[keep], dist[keep], S[keep]
+    closing, ttc = closing_ttc(d, dist, v)
+    score = (dist - mem.r_safe_m) / np.maximum(closing, mem.v_floor_m_s)
+    chosen = np.argsort(score, kind="stable")[: mem.max_points]
+    return P[chosen], S[chosen], float(ttc[chosen].min()) if len(chosen) else math.inf, keep
+
+
+def test_static_current_is_its_numpy_formulation(rng: np.random.Generator) -> None:
+    for trial in range(200):
+        mem = RiskMemory(memory_s=1.0, max_points=int(rng.integers(1, 12)), r_safe_m=0.5, keep_near_m=1.0)
+        for f in range(int(rng.integers(1, 30))):
+            # Coarse coordinates: equal scores (ties) and points exactly at the vehicle happen.
+            pts = [
+                RiskPoint(np.round(rng.uniform([-3, -3, -2], [8, 3, 0]), 0 if trial % 3 == 0 else 3), 1.0, (0, 0), 1.0,
+                          sensed=bool(rng.random() < 0.5))
+                for _ in range(int(rng.integers(0, 25)))
+            ]  # fmt: skip
+            mem.add(f * 0.05, pts)
+        t, p = float(rng.uniform(0.5, 2.5)), np.round(rng.uniform(-1, 1, 3), 1 if trial % 3 == 0 else 4)
+        v = rng.normal(0, 2, 3)
+        T, P, _V, _M, S = (a.copy() for a in mem._cells.arrays())
+        want_P, want_S, want_ttc, keep = _current_numpy(T, P, S, t, p, v, mem)
+        got_P, got_V, got_ttc = mem.current(t, p, v)
+        np.testing.assert_array_equal(got_P, want_P)
+        np.testing.assert_array_equal(mem.sensed, want_S)
+        assert got_ttc == want_ttc or (math.isnan(got_ttc) and math.isnan(want_ttc))
+        assert not got_V.any()
+        np.testing.assert_array_equal(mem._cells.arrays()[1], P[keep])  # the others forgotten

@@ -30,9 +30,10 @@ from typing import Literal
 import numpy as np
 
 from app.core.geometry import cam_to_world, pixel_rays
-from app.core.perception.cells import CellTable
+from app.core.perception.cells import CellTable, rank_static, static_offsets
 from app.core.perception.kernels import ttc_pool
 from app.core.perception.tracks import PointTracker
+from app.core.perception.tracks import warmup_kernels as warmup_tracker_kernels
 from app.core.types import CameraExtrinsics, CameraIntrinsics, FloatArray, RiskPoint
 
 
@@ -466,6 +467,18 @@ class RiskMemory:
     def __len__(self) -> int:
         return len(self._cells)
 
+    def warmup(self) -> None:
+        """Compile (or load) the memory's and its trackers' kernels now (a point of no tracker's
+        source added, asked for and forgotten; the trackers untouched): numba compiles on first
+        use, which must not be in flight."""
+        self.add(0.0, [RiskPoint(np.array([1.0, 0.0, 0.0]), 1.0, (0, 0), 1.0)], source="warmup")
+        self.current(0.0, np.zeros(3), np.array([1.0, 0.0, 0.0]))
+        self._cells.clear()
+        self._frame_t.clear()
+        self._frames.clear()
+        if self.trackers is not None:
+            warmup_tracker_kernels()
+
     def add(
         self,
         t_s: float,
@@ -542,6 +555,8 @@ class RiskMemory:
             return none, none, math.inf
         cells = self._cells
         T, P, V, moving, S = cells.arrays()
+        if not (cells.any_velocity or cells.any_transient):
+            return self._current_static(t_s, p_world_m, v_world_m_s)
         age = t_s - T
         any_v = cells.any_velocity
         if any_v:
@@ -564,3 +579,26 @@ class RiskMemory:
         chosen = np.argsort(score, kind="stable")[: self.max_points]
         self.sensed = S[chosen]
         return P[chosen], V[chosen], float(ttc[chosen].min())
+
+    def _current_static(
+        self, t_s: float, p_world_m: FloatArray, v_world_m_s: FloatArray
+    ) -> tuple[FloatArray, FloatArray, float]:
+        """:meth:`current` where no point moves: the same result from two compiled passes (the
+        closing speeds' products stay numpy's ``d @ v``, whose bits BLAS decides)."""
+        cells = self._cells
+        T, P, _V, _M, S = cells.arrays()
+        n = len(T)
+        d, dist, keep = np.empty((n, 3)), np.empty(n), np.empty(n, dtype=bool)
+        p = np.ascontiguousarray(p_world_m, dtype=float)
+        if not static_offsets(T, P, p, t_s, self.memory_s, self.keep_near_m, d, dist, keep):
+            P, d, dist, S = P[keep], d[keep], dist[keep], S[keep]  # copies, before the rows are compacted
+            cells.keep(keep)
+        none = np.zeros((0, 3))
+        if not len(P) or self.max_points == 0:
+            return none, none, math.inf
+        dv = d @ v_world_m_s
+        k = self.max_points
+        chosen, ttc = np.empty(min(k, len(P)), dtype=np.int64), np.empty(min(k, len(P)))
+        rank_static(dv, dist, self.r_safe_m, self.v_floor_m_s, len(chosen), chosen, ttc)
+        self.sensed = S[chosen]
+        return P[chosen], np.zeros((len(chosen), 3)), float(ttc.min())
