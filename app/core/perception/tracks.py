@@ -217,9 +217,11 @@ class PointTracker:
         """Each centroid's (m, 3) track id, nearest prediction first within ``gate_m``; -1: new."""
         live = [tr for tr in self.tracks.values() if tr.last_t < t_s]
         pairs: list[tuple[float, int, int]] = []
-        for ti, tr in enumerate(live):
-            dist = np.linalg.norm(cents - tr.predict(t_s), axis=1)
-            pairs.extend((float(dist[c]), ti, c) for c in range(len(cents)) if dist[c] <= self.cfg.gate_m)
+        if live:
+            d = cents[None, :, :] - np.array([tr.predict(t_s) for tr in live])[:, None, :]
+            dist = np.sqrt((d * d).sum(axis=2))  # (live, m): each row np.linalg.norm(..., axis=1)'s bits
+            ti, c = np.nonzero(dist <= self.cfg.gate_m)
+            pairs = list(zip(dist[ti, c].tolist(), ti.tolist(), c.tolist(), strict=True))
         taken: set[int] = set()
         owner = [-1] * len(cents)
         for _d, ti, c in sorted(pairs):
