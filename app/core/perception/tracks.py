@@ -220,8 +220,8 @@ class PointTracker:
         if live:
             d = cents[None, :, :] - np.array([tr.predict(t_s) for tr in live])[:, None, :]
             dist = np.sqrt((d * d).sum(axis=2))  # (live, m): each row np.linalg.norm(..., axis=1)'s bits
-            ti, c = np.nonzero(dist <= self.cfg.gate_m)
-            pairs = list(zip(dist[ti, c].tolist(), ti.tolist(), c.tolist(), strict=True))
+            near_t, near_c = np.nonzero(dist <= self.cfg.gate_m)
+            pairs = list(zip(dist[near_t, near_c].tolist(), near_t.tolist(), near_c.tolist(), strict=True))
         taken: set[int] = set()
         owner = [-1] * len(cents)
         for _d, ti, c in sorted(pairs):
