@@ -1,4 +1,4 @@
-"""Per-pixel passes of the perception pipeline, compiled with numba (cached on disk).
+"""Per-pixel and per-point passes of the perception pipeline, compiled with numba (cached on disk).
 
 Each function is one pass over the image where the numpy formulation needs ten to twenty
 (masks, temporaries, divisions, pads, transposes). The loops are written so that LLVM
@@ -309,3 +309,56 @@ def _root(parent, i):  # pragma: no cover - compiled
         parent[i] = parent[parent[i]]
         i = parent[i]
     return i
+
+
+@_jit
+def static_offsets(T, P, p, t_s, memory_s, keep_near_m, d, dist, keep):  # pragma: no cover - compiled
+    """For rows of static points (times ``T`` (n,) s, points ``P`` (n, 3) NED m) seen from
+    ``p`` (3,): offsets ``d`` (n, 3) = P - p, distances ``dist`` (n,), ``keep`` (n,) = not
+    older than ``memory_s`` or within ``keep_near_m``; returns whether every row is kept. Bit
+    for bit :meth:`app.core.perception.ttc.RiskMemory.current`'s numpy formulation (squares
+    summed x, y, z in order)."""
+    every = True
+    for i in range(T.shape[0]):
+        dx = P[i, 0] - p[0]
+        dy = P[i, 1] - p[1]
+        dz = P[i, 2] - p[2]
+        d[i, 0] = dx
+        d[i, 1] = dy
+        d[i, 2] = dz
+        r = np.sqrt(dx * dx + dy * dy + dz * dz)
+        dist[i] = r
+        k = (t_s - T[i] <= memory_s) | (r <= keep_near_m)
+        keep[i] = k
+        every &= k
+    return every
+
+
+@_jit
+def rank_static(dv, dist, r_safe_m, v_floor_m_s, k, chosen, ttc):  # pragma: no cover - compiled
+    """The ``k`` lowest-scoring rows into ``chosen`` (k,) (returns how many), as a stable argsort
+    of ``(dist - r_safe) / max(closing, v_floor)`` gives them (NaN last, ties by index); their
+    TTC into ``ttc`` (k,): closing = ``dv`` (n,) / max(dist, 1e-6), TTC = dist / max(closing,
+    1e-3) where closing > 1e-3, else inf (closing_ttc's formulation)."""
+    n = dv.shape[0]
+    score = np.empty(k)
+    m = 0
+    for i in range(n):
+        closing = dv[i] / max(dist[i], 1e-6)
+        s = (dist[i] - r_safe_m) / max(closing, v_floor_m_s)
+        # Insert after every kept score not after s in the sort order (stable).
+        j = m
+        while j > 0 and (s < score[j - 1] or (score[j - 1] != score[j - 1] and s == s)):
+            j -= 1
+        if j >= k:
+            continue
+        last = min(m, k - 1)
+        for q in range(last, j, -1):
+            score[q] = score[q - 1]
+            chosen[q] = chosen[q - 1]
+            ttc[q] = ttc[q - 1]
+        score[j] = s
+        chosen[j] = i
+        ttc[j] = dist[i] / max(closing, 1e-3) if closing > 1e-3 else np.inf
+        m = min(m + 1, k)
+    return m

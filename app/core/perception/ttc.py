@@ -30,8 +30,8 @@ from typing import Literal
 import numpy as np
 
 from app.core.geometry import cam_to_world, pixel_rays
-from app.core.perception.cells import CellTable, rank_static, static_offsets
-from app.core.perception.kernels import ttc_pool
+from app.core.perception.cells import CellTable
+from app.core.perception.kernels import rank_static, static_offsets, ttc_pool
 from app.core.perception.tracks import PointTracker
 from app.core.perception.tracks import warmup_kernels as warmup_tracker_kernels
 from app.core.types import CameraExtrinsics, CameraIntrinsics, FloatArray, RiskPoint
@@ -469,13 +469,11 @@ class RiskMemory:
 
     def warmup(self) -> None:
         """Compile (or load) the memory's and its trackers' kernels now (a point of no tracker's
-        source added, asked for and forgotten; the trackers untouched): numba compiles on first
-        use, which must not be in flight."""
+        source added, asked for and forgotten): numba compiles on first use, which must not be
+        in flight. Call it before flying: it clears the memory."""
         self.add(0.0, [RiskPoint(np.array([1.0, 0.0, 0.0]), 1.0, (0, 0), 1.0)], source="warmup")
         self.current(0.0, np.zeros(3), np.array([1.0, 0.0, 0.0]))
-        self._cells.clear()
-        self._frame_t.clear()
-        self._frames.clear()
+        self.clear()
         if self.trackers is not None:
             warmup_tracker_kernels()
 
@@ -556,7 +554,7 @@ class RiskMemory:
         cells = self._cells
         T, P, V, moving, S = cells.arrays()
         if not (cells.any_velocity or cells.any_transient):
-            return self._current_static(t_s, p_world_m, v_world_m_s)
+            return self._current_static(t_s, p_world_m, v_world_m_s, T, P, S)
         age = t_s - T
         any_v = cells.any_velocity
         if any_v:
@@ -581,12 +579,12 @@ class RiskMemory:
         return P[chosen], V[chosen], float(ttc[chosen].min())
 
     def _current_static(
-        self, t_s: float, p_world_m: FloatArray, v_world_m_s: FloatArray
+        self, t_s: float, p_world_m: FloatArray, v_world_m_s: FloatArray, T: FloatArray, P: FloatArray, S: np.ndarray
     ) -> tuple[FloatArray, FloatArray, float]:
-        """:meth:`current` where no point moves: the same result from two compiled passes (the
-        closing speeds' products stay numpy's ``d @ v``, whose bits BLAS decides)."""
+        """:meth:`current` where no point moves (the cells' times ``T``, points ``P`` and sensed
+        flags ``S``): the same result from two compiled passes (the closing speeds' products
+        stay numpy's ``d @ v``, whose bits BLAS decides)."""
         cells = self._cells
-        T, P, _V, _M, S = cells.arrays()
         n = len(T)
         d, dist, keep = np.empty((n, 3)), np.empty(n), np.empty(n, dtype=bool)
         p = np.ascontiguousarray(p_world_m, dtype=float)
