@@ -180,6 +180,14 @@ class CompletionSettings(StrictModel):
         description="what the fit puts at or beyond depth_max_m: none = no surface (inf: the far field and the sky "
         "are no obstacle), clamp = depth_max_m (a wall at the clamp, the risk points of which are phantoms)",
     )
+    max_extrapolation: float | None = Field(
+        3.0,
+        gt=0,
+        description="the completion reaches only this far past its fit's support, in widths of the sensed "
+        "disparity's (or depth's) 5th-95th percentile band: past it the extrapolation's error grows to tens of "
+        "per cent (measured against the simulator's truth) and its risk points are phantoms; beyond_range says what "
+        "lies past it; null = up to depth_max_m",
+    )
 
     @model_validator(mode="after")
     def _range(self) -> CompletionSettings:

@@ -79,6 +79,36 @@ def test_beyond_the_far_limit_is_no_surface(rng: np.random.Generator) -> None:
     np.testing.assert_array_equal(out["none"][near], out["clamp"][near])
 
 
+def test_the_completion_reaches_only_so_far_past_its_fit(rng: np.random.Generator) -> None:
+    """With a narrow band sensed (the ground 2.5-3 m away, all an open field shows) the fit is
+    trusted ``max_extrapolation`` widths of its disparity band past it: nearer, the completed
+    depth is the fit's; farther, no surface (or a wall at that reach with beyond_range clamp);
+    without the bound, the fit up to depth_max_m. A wide band reaches depth_max_m."""
+    depth = rng.uniform(2.5, 40.0, (60, 80)).astype(np.float32)
+    rel = (2.0 / depth + 0.05).astype(np.float32)
+    sensed = np.where(depth < 3.0, depth, 0.0).astype(np.float32)
+    base = completion_cfg(order=1, ema_alpha=None, keep_sensed=False, min_valid_px=50, max_extrapolation=3.0)
+    res = DepthCompletion(base).complete(sensed, rel)
+    lo, hi = np.percentile(1.0 / sensed[sensed > 0].astype(np.float64), (5.0, 95.0))
+    reach = 1.0 / (lo - 3.0 * (hi - lo))
+    assert 5.0 < reach < 9.0
+    assert res.diagnostics["trusted_depth_m"] == pytest.approx(reach, rel=1e-6)
+    near, far = depth < 0.999 * reach, depth > 1.001 * reach
+    assert near.sum() > 100 and far.sum() > 1000
+    np.testing.assert_allclose(res.depth_m[near], depth[near], rtol=1e-4)
+    assert np.isinf(res.depth_m[far]).all()
+    clamp = DepthCompletion(dataclasses.replace(base, beyond_range="clamp")).complete(sensed, rel)
+    np.testing.assert_allclose(clamp.depth_m[far], reach, rtol=1e-5)
+    unbounded = DepthCompletion(dataclasses.replace(base, max_extrapolation=None)).complete(sensed, rel)
+    within = depth < 19.9
+    np.testing.assert_allclose(unbounded.depth_m[within], depth[within], rtol=1e-4)
+    assert unbounded.diagnostics["trusted_depth_m"] == base.depth_max_m
+    wide_depth = rng.uniform(0.5, 40.0, (60, 80)).astype(np.float32)
+    wide = np.where(wide_depth < 3.0, wide_depth, 0.0).astype(np.float32)
+    res = DepthCompletion(base).complete(wide, (2.0 / wide_depth + 0.05).astype(np.float32))
+    assert res.diagnostics["trusted_depth_m"] == base.depth_max_m
+
+
 def test_masked_pixels_do_not_influence_the_fit(rng: np.random.Generator) -> None:
     rel = rng.uniform(0.2, 2.0, (60, 80)).astype(np.float32)
     true = (1.5 * rel + 0.5).astype(np.float32)

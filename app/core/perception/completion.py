@@ -7,6 +7,18 @@ outputs affine-invariant inverse depth). The completed depth is the fit evaluate
 everywhere (inverted back in disparity space), clamped to a configured range; where the
 sensor measured, its value is kept.
 
+The fit is trusted only so far past what it was fitted on: its error grows with the distance
+of the extrapolation in units of the samples' spread (the 5th-95th percentile band of the
+fit's target, disparity or depth). On development seed 0 of the shipped forest, poles and
+empty worlds (the simulated network against the renderer's truth), the completed depth's 5th
+percentile ratio to the truth was >= 0.86 within 2 widths past the band and 0.36-0.70 beyond
+3, and the completed risk points past 3 widths were 79-88 % phantoms against <= 2 % within
+2: with the ground alone in view (2.3-3.3 m of it sensed from 1.5 m up) the band is narrow
+and the far field and the sky came out metres too near. With ``max_extrapolation`` the
+completion's range ends there (or at ``depth_max_m``, the nearer); ``beyond_range`` says
+what lies past it. rnav's default is 3 widths: at 2, a bar swinging across the path (the
+shipped ``swinging`` world) was seen too late and hit.
+
 Fits with too few valid pixels or ill-conditioned normal equations keep the previous
 coefficients (and say so in the diagnostics); without any previous fit, the frame has
 only its sensed depth.
@@ -40,6 +52,7 @@ class CompletionConfig:
     max_condition: float
     keep_sensed: bool
     beyond_range: Literal["none", "clamp"]
+    max_extrapolation: float | None
 
 
 @dataclass
@@ -113,16 +126,38 @@ class DepthCompletion:
             raise ValueError(f"completion order must be 1, 2 or 3, got {cfg.order}")
         self.cfg = cfg
         self._coeffs: FloatArray | None = None
+        #: the fit's support: 5th and 95th percentiles of its target (1/m or m), EMA'd with the
+        #: coefficients and kept with them
+        self._support: tuple[float, float] | None = None
         self._rng = np.random.default_rng(seed)
         self._x = np.empty(cfg.max_fit_px, dtype=np.float32)
         self._y = np.empty(cfg.max_fit_px, dtype=np.float32)
 
     def reset(self) -> None:
         self._coeffs = None
+        self._support = None
 
     @property
     def coeffs(self) -> FloatArray | None:
         return self._coeffs
+
+    def trusted_depth_m(self) -> float:
+        """How far the completion reaches now, m: ``depth_max_m``, or nearer where the fit's
+        extrapolation would go past ``max_extrapolation`` widths of its support."""
+        cfg = self.cfg
+        if cfg.max_extrapolation is None or self._support is None:
+            return cfg.depth_max_m
+        lo, hi = self._support
+        w = hi - lo
+        if cfg.space == "disparity":
+            t_far = lo - cfg.max_extrapolation * w
+            return cfg.depth_max_m if t_far * cfg.depth_max_m <= 1.0 else max(1.0 / t_far, cfg.depth_min_m)
+        return min(hi + cfg.max_extrapolation * w, cfg.depth_max_m)
+
+    def _new_support(self, y_depth: np.ndarray) -> tuple[float, float]:
+        t = np.asarray(self._target(y_depth), dtype=np.float64)
+        lo, hi = np.percentile(t, (5.0, 95.0))
+        return float(lo), float(hi)
 
     def _target(self, depth: FloatArray) -> FloatArray:
         return 1.0 / depth if self.cfg.space == "disparity" else depth
@@ -174,6 +209,30 @@ class DepthCompletion:
         c, cond = _fit_poly(x[best_inl], y[best_inl], cfg.order)
         return c, cond, "ransac"
 
+    def _fit_frame(self, n_taken: int, diag: dict[str, float | str]) -> FloatArray | None:
+        """This frame's coefficients from its ``n_taken`` samples, smoothed by the EMA (and the
+        support with them), or None (ill-conditioned: the previous ones stand)."""
+        cfg = self.cfg
+        x = self._x[:n_taken]
+        y = self._y[:n_taken]
+        if cfg.robust != "none":
+            x, y = x.astype(np.float64), y.astype(np.float64)
+        c, cond, how = self.fit(x, y)
+        diag["condition"] = cond
+        diag["fit"] = how
+        if c is None or not np.all(np.isfinite(c)) or cond > cfg.max_condition:
+            diag["fallback"] = "ill-conditioned fit"
+            return None
+        sup = self._new_support(y) if cfg.max_extrapolation is not None else None
+        if cfg.ema_alpha is not None and self._coeffs is not None:
+            a = cfg.ema_alpha
+            c = a * c + (1 - a) * self._coeffs
+            if sup is not None and self._support is not None:
+                sup = (a * sup[0] + (1 - a) * self._support[0], a * sup[1] + (1 - a) * self._support[1])
+        self._support = sup
+        diag["fit_rmse"] = float(fit_rmse(x, y, np.asarray(c, dtype=np.float64), cfg.space == "disparity"))
+        return c
+
     def complete(self, depth_sensed_m: np.ndarray, rel: np.ndarray) -> CompletionResult:
         """Complete one frame.
 
@@ -193,21 +252,9 @@ class DepthCompletion:
             out = np.where(depth_sensed_m > 0, depth_sensed_m, np.float32(np.inf)).astype(np.float32)
             return CompletionResult(out, "none", None, n_valid, diag)
         if n_valid >= cfg.min_valid_px:
-            x = self._x[:n_taken]
-            y = self._y[:n_taken]
-            if cfg.robust != "none":
-                x, y = x.astype(np.float64), y.astype(np.float64)
-            c, cond, how = self.fit(x, y)
-            diag["condition"] = cond
-            diag["fit"] = how
-            if c is None or not np.all(np.isfinite(c)) or cond > cfg.max_condition:
+            coeffs = self._fit_frame(n_taken, diag)
+            if coeffs is None:
                 status = "previous"
-                diag["fallback"] = "ill-conditioned fit"
-            else:
-                if cfg.ema_alpha is not None and self._coeffs is not None:
-                    c = cfg.ema_alpha * c + (1 - cfg.ema_alpha) * self._coeffs
-                coeffs = c
-                diag["fit_rmse"] = float(fit_rmse(x, y, np.asarray(c, dtype=np.float64), cfg.space == "disparity"))
         else:
             status = "previous"
             diag["fallback"] = f"{n_valid} valid pixels < {cfg.min_valid_px}"
@@ -221,13 +268,15 @@ class DepthCompletion:
         if coeffs is None:
             out[...] = np.where(depth_sensed_m > 0, depth_sensed_m, np.float32(np.inf))
             return CompletionResult(out, status, None, n_valid, diag)
+        reach = self.trusted_depth_m()
+        diag["trusted_depth_m"] = reach
         apply_completion(
             depth_sensed_m,
             rel32,
             np.asarray(coeffs, dtype=np.float64),
             cfg.space == "disparity",
             cfg.depth_min_m,
-            cfg.depth_max_m,
+            reach,
             cfg.keep_sensed,
             cfg.beyond_range == "none",
             out,
