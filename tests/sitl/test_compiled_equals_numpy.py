@@ -7,6 +7,8 @@ held to equality, not to a tolerance.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import math
 
 import numpy as np
@@ -55,6 +57,22 @@ def _sense_numpy(model: D435iModel, depth_true_m: np.ndarray) -> np.ndarray:
     return np.where(valid, z_f, 0.0).astype(np.float32)
 
 
+_LIBM = ctypes.CDLL(ctypes.util.find_library("m"))
+_LIBM.powf.restype = ctypes.c_float
+_LIBM.powf.argtypes = (ctypes.c_float, ctypes.c_float)
+
+
+def _powf(a: np.ndarray, g: float) -> np.ndarray:
+    """``a ** g`` element by element with the C library's ``powf``, float32.
+
+    What numpy's float32 ``np.power`` computed on the machines the kernel was written on; on a
+    CPU with AVX-512 (X86_V4) numpy dispatches it to its own SIMD routine instead, whose last
+    bit differs from ``powf`` on ~20 % of the elements, so the reference would depend on the
+    machine. The kernel calls ``powf`` (numba lowers float32 ``**`` to it) on every machine."""
+    g32 = float(np.float32(g))
+    return np.array([_LIBM.powf(x, g32) for x in a.ravel().tolist()], dtype=np.float32).reshape(a.shape)
+
+
 def _relative_numpy(net: SimulatedDepthNet, depth_true_m: np.ndarray, t_s: float) -> np.ndarray:
     """``SimulatedDepthNet.relative_depth`` as it was in numpy (commit 35e2a74), on ``net``'s generator."""
     cfg = net.cfg
@@ -68,7 +86,7 @@ def _relative_numpy(net: SimulatedDepthNet, depth_true_m: np.ndarray, t_s: float
     np.maximum(z, np.float32(0.05), out=z)
     inv = np.float32(net.scale) / z
     if cfg.gamma != 1.0:
-        np.power(inv, np.float32(cfg.gamma), out=inv)
+        inv = _powf(inv, cfg.gamma)
     if cfg.noise_std > 0:
         if net._bank is None or net._bank.shape != z.shape:
             net._bank = NoiseBank(z.shape, net.rng)  # type: ignore[arg-type]
