@@ -396,7 +396,9 @@ class NmpcSettings(StrictModel):
     r_rate: float = Field(
         0.5, gt=0, description="'rates' model: weight on the rate command off the reference's rates, (rad/s)^-2"
     )
-    cbf_lambda: float = Field(3.0, gt=0, description="lambda of the second-order CBF, 1/s (paper: 2)")
+    cbf_lambda: float = Field(
+        4.0, gt=0, description="lambda of the second-order CBF, 1/s (paper: 2; the pace past a point grows with it)"
+    )
     sigmoid_a: float = Field(3.0, gt=0, description="slope of nu = 1/(1+exp(-a (T* - b))), 1/s")
     sigmoid_b: float = Field(1.0, ge=0, description="TTC at which nu = 0.5, s")
     adaptive_weights: bool = Field(True, description="scale Q by nu (the paper's heuristic); false = nu = 1")
