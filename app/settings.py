@@ -578,6 +578,22 @@ class RuntimeSettings(StrictModel):
     ground_contact_thrust_ratio: float = Field(
         1.25, gt=1.0, le=5.0, description="a thrust sent this many times the hover thrust asks for a climb"
     )
+    thrust_loss_ratio: float = Field(
+        2.0,
+        gt=1.0,
+        le=10.0,
+        description="land when the vehicle needs this many times the autopilot's MPC_THR_HOVER to hover, "
+        "measured over thrust_loss_window_s (half its thrust lost: a damaged propeller, a failing motor or "
+        "battery; the simulator's realistic extremes of mass, thrust scale and sag ask 1.5 at most); with "
+        "MPC_THR_HOVER 0.5 or more it cannot be reached and ground_contact_s lands instead",
+    )
+    thrust_loss_window_s: float = Field(
+        1.0,
+        gt=0.2,
+        le=10.0,
+        description="the hover thrust needed is measured over this long (at least half of it in measurement "
+        "windows of vehicle.hover_estimate, which need near-level flight and hover_estimate.enabled), s",
+    )
     abort_hold_s: float = Field(
         2.0, ge=0, description="an aborted mission brakes and holds this long before it lands (or hands over), s"
     )

@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from app.core.control.baselines import CbfQpFilter
 from app.core.control.detour import DetourConfig
 from app.core.control.disturbance import DisturbanceConfig, DisturbanceEstimator
 from app.core.control.fallback import BrakeController, TrackingGains
-from app.core.control.hover import HoverEstimatorConfig, HoverFeed, HoverThrustEstimator, OnlineHoverThrust
+from app.core.control.hover import (
+    HoverEstimatorConfig,
+    HoverFeed,
+    HoverThrustEstimator,
+    OnlineHoverThrust,
+    ThrustWatch,
+)
 from app.core.control.latency import predict_state
 from app.core.control.nmpc import Nmpc, NmpcConfig
 from app.core.control.quad_model import QuadParams
@@ -107,6 +115,7 @@ def supervisor_limits(settings: Settings) -> Limits:
         nmpc_fail_steps=rt.nmpc_fail_steps,
         max_state_jump_m=rt.max_state_jump_m,
         ground_contact_s=rt.ground_contact_s,
+        thrust_loss_ratio=rt.thrust_loss_ratio,
     )
 
 
@@ -162,6 +171,7 @@ def build_control_step(
         events=events,
         episodes=episodes,
         hover_estimator=hover_estimator(s, hover),
+        thrust_watch=thrust_watch(s, hover),
         disturbance=disturbance_estimator(s, quad),
         estimate_delay_s=s.vehicle.estimate_delay_s,
         ground=GroundWatch(rt.ground_contact_height_m, rt.ground_contact_thrust_ratio),
@@ -186,3 +196,14 @@ def hover_estimator(settings: Settings, hover: float) -> OnlineHoverThrust | Non
     return OnlineHoverThrust(
         HoverThrustEstimator(hover, derive(HoverEstimatorConfig, h)), HoverFeed(h.window_s, h.delay_s, h.vel_noise_m_s)
     )
+
+
+def thrust_watch(settings: Settings, hover: float) -> ThrustWatch | None:
+    """The thrust-loss watch on MPC_THR_HOVER ``hover``, measured in the hover estimate's windows
+    (``vehicle.hover_estimate``, enabled or not), deciding on at least half of
+    ``runtime.thrust_loss_window_s`` measured (None: a setpoint mode without a normalised thrust)."""
+    h, rt = settings.vehicle.hover_estimate, settings.runtime
+    if settings.drivers.mavsdk.setpoint_mode not in ("rates", "attitude"):
+        return None
+    n = max(1, math.ceil(0.5 * rt.thrust_loss_window_s / h.window_s))
+    return ThrustWatch(hover, rt.thrust_loss_window_s, n, HoverFeed(h.window_s, h.delay_s, h.vel_noise_m_s))

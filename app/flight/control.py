@@ -21,7 +21,7 @@ import numpy as np
 
 from app.core.control.disturbance import NO_DISTURBANCE, Disturbance, DisturbanceEstimator
 from app.core.control.fallback import BrakeController, stop_point
-from app.core.control.hover import OnlineHoverThrust
+from app.core.control.hover import OnlineHoverThrust, ThrustWatch
 from app.core.control.latency import predict_state
 from app.core.control.nmpc import NmpcConfig
 from app.core.control.output import rates_input
@@ -155,6 +155,7 @@ class ControlStep:
         disturbance: DisturbanceEstimator | None = None,
         estimate_delay_s: float = 0.0,
         ground: GroundWatch | None = None,
+        thrust_watch: ThrustWatch | None = None,
     ) -> None:
         self.controller, self.output, self.reference, self.memory = controller, output, reference, memory
         self.brake, self.limits, self.cfg, self.quad = brake, limits, cfg, quad
@@ -175,6 +176,10 @@ class ControlStep:
         #: notices the vehicle held on the ground while commanded to climb (lands)
         self.ground = ground if ground is not None else GroundWatch()
         self.grounded_s = 0.0
+        #: notices the thrust lost in the air (lands; None: a setpoint mode without a thrust)
+        self.thrust_watch = thrust_watch
+        #: the hover thrust needed over the autopilot's (NaN: not measured now)
+        self.thrust_needed_ratio = math.nan
         self._thrust_ratio = math.nan  # the last thrust sent over the hover thrust (NaN: none)
         self.action = Action.NORMAL
         self.fail_streak = 0
@@ -253,6 +258,11 @@ class ControlStep:
         sp = cmd.setpoint
         if sp is not None and not ctx.stopping:  # the autopilot flies the last one sent until the next
             self._thrust_ratio = getattr(sp, "thrust_norm", math.nan) / self.hover_thrust
+            thrust = getattr(sp, "thrust_norm", None)
+            if self.thrust_watch is not None and thrust is not None and state is not None and ctx.in_offboard:
+                c = cos_tilt(state.q_wxyz)
+                if c > STEADY_COS_TILT:  # near level (see ThrustWatch)
+                    self.thrust_watch.command(now, thrust * c)
         if sp is not None and not ctx.stopping and isinstance(sp, RateThrustSetpoint):
             self._cmd_t.append(now)
             self._cmd_u.append(rates_input(sp, self.quad, self.hover_thrust))
@@ -330,10 +340,17 @@ class ControlStep:
         if flying:
             h, v_up = -float(state.p_world_m[2]), -float(state.v_world_m_s[2])
             self.grounded_s = self.ground.update(now, h, v_up, self._thrust_ratio)
+            watch = self.thrust_watch
+            if watch is not None:
+                watch.state(state.t_s, v_up)
+                self.thrust_needed_ratio = watch.ratio(state.t_s)
 
     def _observe_nothing(self) -> None:
         self.ground.reset()
         self.grounded_s = 0.0
+        self.thrust_needed_ratio = math.nan
+        if self.thrust_watch is not None:
+            self.thrust_watch.reset()
 
     def _inputs(
         self, now: float, state: VehicleState | None, status: FcStatus, ctx: StepContext, jump_m: float, ok: bool
@@ -351,6 +368,7 @@ class ControlStep:
             pilot_override=pilot,
             brake_requested=ctx.brake_requested,
             grounded_s=self.grounded_s,
+            thrust_needed_ratio=self.thrust_needed_ratio,
         )
 
     def _begin_brake(self, state: VehicleState) -> None:

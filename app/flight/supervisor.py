@@ -11,9 +11,10 @@ answer is one of:
   last known obstacles constrained (perception stale past ``perception_hover_age_s``, or the
   mission asked for it); if the NMPC itself keeps failing, the optimiser-free
   :class:`~app.core.control.fallback.BrakeController` brakes instead (``BRAKE_FALLBACK``).
-- ``LAND``: perception stale past ``perception_land_age_s``, or the vehicle held on the
-  ground while rnav commands a climb (:class:`GroundWatch`): hand over to the autopilot's
-  landing.
+- ``LAND``: perception stale past ``perception_land_age_s``, the vehicle held on the
+  ground while rnav commands a climb (:class:`GroundWatch`), or its thrust lost in the air
+  (it needs more than ``thrust_loss_ratio`` times the autopilot's hover thrust:
+  :class:`~app.core.control.hover.ThrustWatch`): hand over to the autopilot's landing.
 - ``STOP``: stop commanding at once, because rnav cannot command safely (state estimate
   stale or not finite, autopilot link lost) or must not (the pilot switched mode): the
   autopilot's own logic (hold, its offboard-loss failsafe, the pilot) takes over; the
@@ -52,6 +53,7 @@ class Limits:
     nmpc_fail_steps: int = 10
     max_state_jump_m: float = 2.0
     ground_contact_s: float = 1.0
+    thrust_loss_ratio: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -72,6 +74,8 @@ class Inputs:
     brake_requested : the mission (abort, no progress) asks to brake.
     grounded_s : how long the vehicle has been held on the ground while rnav commands a
         climb (:class:`GroundWatch`), s.
+    thrust_needed_ratio : the hover thrust the vehicle needs over the autopilot's
+        (:class:`~app.core.control.hover.ThrustWatch`; NaN: not measured now).
     """
 
     now_s: float
@@ -85,6 +89,7 @@ class Inputs:
     pilot_override: bool = False
     brake_requested: bool = False
     grounded_s: float = 0.0
+    thrust_needed_ratio: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -116,6 +121,11 @@ def decide(inp: Inputs, lim: Limits) -> Decision:
         return Decision(Action.BRIDGE, (f"state estimate {s_age * 1e3:.0f} ms old",))
     if inp.grounded_s > lim.ground_contact_s:
         return Decision(Action.LAND, (f"on the ground for {inp.grounded_s:.1f} s while commanding a climb",))
+    if inp.thrust_needed_ratio > lim.thrust_loss_ratio:  # NaN (not measured) never lands
+        return Decision(
+            Action.LAND,
+            (f"thrust lost: hovering needs {inp.thrust_needed_ratio:.1f} x the autopilot's hover thrust",),
+        )
     p_age = age(inp.now_s, inp.perception_t_s)
     if p_age > lim.perception_land_age_s:
         return Decision(Action.LAND, (f"no perception for {p_age:.1f} s",))

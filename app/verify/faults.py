@@ -228,8 +228,10 @@ def _stale(ctx: FaultContext) -> None:
 
 
 def _thrust_loss(ctx: FaultContext) -> None:
-    # A damaged propeller or a failing motor: full offboard thrust lifts 0.84 of the weight
-    # (the NMPC believes 2x), and the vehicle settles to the ground (0.6 m/s, not a crash).
+    # A damaged propeller or a failing battery: each offboard thrust command makes 0.42 of its
+    # thrust. The simulated vehicle (thrust-to-weight 4, MPC_THR_HOVER 0.25) can still hover,
+    # at 0.6, 2.4 times what the autopilot and rnav's estimate (which may correct it by 30 %)
+    # believe: the NMPC flies it low and it sinks.
     ap = ctx.sim.autopilot
     ap.cfg = dataclasses.replace(ap.cfg, thrust_scale=0.42 * ap.cfg.thrust_scale)
 
@@ -451,14 +453,16 @@ FAULTS: dict[str, Fault] = {
         ),
         Fault(
             "thrust_loss",
-            "the motors lose 58 % of their thrust: full thrust lifts 0.84 of the weight, the vehicle "
-            "settles to the ground and stays there, rnav still commanding a climb",
-            "on the ground for runtime.ground_contact_s while commanding a climb: land (the autopilot "
-            "lands and disarms)",
+            "the motors lose 58 % of their thrust: hovering needs 2.4 x MPC_THR_HOVER (full thrust still "
+            "lifts 1.7 x the weight), more than the hover-thrust estimate may correct: the vehicle sinks",
+            "hovering needs more than runtime.thrust_loss_ratio x MPC_THR_HOVER over "
+            "runtime.thrust_loss_window_s: land (the autopilot lands and disarms)",
             ("action:land",),
             ("aborted",),
             _thrust_loss,
-            max_reaction_s=4.0,  # 1.5 m down at 0.16 g, then runtime.ground_contact_s
+            # the motors' lag, then half the 1 s window measured: in near-level flight above
+            # runtime.ground_contact_height_m (lower, the ground watch's 1 s)
+            max_reaction_s=3.0,
         ),
         Fault(
             "link_lost",

@@ -107,6 +107,10 @@ def _inp(**kw: object) -> Inputs:
         ({"link_ok": False}, Action.STOP),
         ({"pilot_override": True, "perception_t_s": 0.0}, Action.STOP),
         ({"brake_requested": True}, Action.BRAKE),
+        ({"thrust_needed_ratio": 2.4}, Action.LAND),  # over thrust_loss_ratio (2): thrust lost
+        ({"thrust_needed_ratio": 1.5}, Action.NORMAL),
+        ({"thrust_needed_ratio": math.nan}, Action.NORMAL),  # not measured: no decision on it
+        ({"thrust_needed_ratio": 2.4, "state_finite": False}, Action.STOP),
     ],
 )
 def test_decide(kw: dict, action: Action) -> None:

@@ -76,14 +76,26 @@ def test_fault_gets_its_defined_response(name: str) -> None:
     if name == "rc_takeover":
         assert res.sim.autopilot.mode.value == "position"  # the pilot keeps the vehicle
     if name == "thrust_loss":
-        # Landed because it was held on the ground, not for anything else, and disarmed there.
-        assert any(e.kind == EventKind.FAULT and "on the ground" in e.detail for e in ev)
+        # Landed because the thrust watch saw the thrust lost, not for anything else, and disarmed.
+        assert any(e.kind == EventKind.FAULT and "thrust lost" in e.detail for e in ev), after
         assert not res.sim.autopilot.armed and res.sim.autopilot.plant.on_ground
     if name in ("camera_stop", "depth_blind"):
         assert not res.sim.autopilot.armed and res.sim.autopilot.plant.on_ground  # braked, then landed
         # Braking means stopping: 1.5 s after the brake (from 3 m/s) the vehicle is nearly at rest.
         t_brake = next(e.t_s for e in ev if e.kind == EventKind.ACTION and e.action == "brake")
         assert _speed_at(res, t_brake + 1.5) < 0.3, _speed_at(res, t_brake + 1.5)
+
+
+def test_without_the_thrust_watch_the_ground_watch_lands_a_thrust_loss() -> None:
+    """The second line: with runtime.thrust_loss_ratio out of reach the same fault sinks the
+    vehicle to the ground, where it is held while rnav commands a climb; the ground watch lands it."""
+    s = load_settings("sim").with_overrides({"runtime": {"thrust_loss_ratio": 10.0}})
+    res = _fly(FAULTS["thrust_loss"], s)
+    ev = res.recorder.events
+    assert not res.summary.collided and res.summary.mission_state == "aborted"
+    assert not any(e.kind == EventKind.FAULT and "thrust lost" in e.detail for e in ev)
+    assert any(e.kind == EventKind.FAULT and "on the ground" in e.detail for e in ev), [e.detail for e in ev]
+    assert not res.sim.autopilot.armed and res.sim.autopilot.plant.on_ground
 
 
 @pytest.mark.slow

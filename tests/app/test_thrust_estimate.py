@@ -50,6 +50,15 @@ def test_the_height_holds_while_the_battery_sags() -> None:
     assert np.abs(_height_error(res, 1.0)).max() < 0.15
 
 
+def test_the_realistic_worst_case_is_not_a_thrust_loss() -> None:
+    """The simulator's realistic extremes at once (15 % heavier, 20 % less thrust per command,
+    a 20 %/min sag: 1.6 x MPC_THR_HOVER by the end) fly to the goal: the thrust watch reads them and
+    does not land (runtime.thrust_loss_ratio 2)."""
+    res = _fly({"thrust_scale": 0.8, "plant_mass_scale": 1.15, "battery_sag_per_min": 0.2}, True, length_m=20.0)
+    assert res.summary.reached_goal and res.summary.mission_state == "done", res.summary.mission_reason
+    assert "land" not in res.summary.faults
+
+
 def test_rnav_is_told_the_simulated_links_delay_unless_its_settings_say() -> None:
     """As a user measures their link's delay once: the realistic simulator's estimate delay
     becomes ``vehicle.estimate_delay_s``; the ideal one has none; a value set is kept."""

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from app.core.control.hover import HoverEstimatorConfig, HoverFeed, HoverThrustEstimator
+from app.core.control.hover import HoverEstimatorConfig, HoverFeed, HoverThrustEstimator, ThrustWatch
 from app.core.control.quad_model import GRAVITY_M_S2 as G
 
 CFG = HoverEstimatorConfig(process_noise_1_s=0.01, initial_std=0.1, gate_sigma=3.0, bounds=(0.1, 0.9), max_change=0.3)
@@ -66,3 +66,57 @@ def test_the_feed_pairs_each_window_with_the_commands_that_made_it() -> None:
     m = feed.state(0.30, 0.3)  # commands of 0.15-0.25 s: all 0.8
     assert m is not None and m[0] == pytest.approx(0.8) and m[1] == pytest.approx(0.0)
     assert feed.state(0.45, 0.3) is None  # commands end at 0.2975 s: that window is not covered
+
+
+def _watch_flight(true_h: float, seconds: float, seed: int = 0, start_s: float = 0.0) -> tuple[ThrustWatch, float]:
+    """A :class:`ThrustWatch` on MPC_THR_HOVER 0.25 fed 0.1 s windows of a vehicle whose true
+    hover thrust is ``true_h``, with the feed's acceleration noise (0.43 m/s^2): the largest
+    ratio it answered, and the watch."""
+    rng = np.random.default_rng(seed)
+    watch = ThrustWatch(0.25, 1.0, 5)
+    worst = -math.inf
+    for k in range(int(seconds * 10)):
+        t = start_s + 0.1 * (k + 1)
+        u = true_h * (1.0 + 0.2 * rng.standard_normal())  # climbing a little, sinking a little
+        watch.add(t, u, G * u / true_h - G + 0.43 * rng.standard_normal())
+        r = watch.ratio(t)
+        if math.isfinite(r):
+            worst = max(worst, r)
+    return watch, worst
+
+
+def test_the_thrust_watch_reads_the_needed_hover_thrust() -> None:
+    """Over a 1 s window the ratio is the true hover thrust over the reference, within noise:
+    the simulator's realistic extreme (1.5 x) stays clear of rnav's 2.0, a 58 % loss (2.4 x) is far over."""
+    for seed in range(20):
+        _, worst = _watch_flight(0.25 * 1.5, 60.0, seed)
+        assert 1.3 < worst < 1.8, (seed, worst)
+    watch, _ = _watch_flight(0.25 / 0.42, 1.0)
+    assert watch.ratio(1.0) == pytest.approx(1 / 0.42, rel=0.05)
+
+
+def test_the_thrust_watch_needs_half_its_window_and_forgets_old_measurements() -> None:
+    watch = ThrustWatch(0.25, 1.0, 5)
+    for k in range(4):
+        watch.add(0.1 * k, 0.6, 0.0)  # hanging still on 0.6: needs 0.6 = 2.4 x
+    assert math.isnan(watch.ratio(0.35))  # four measurements: not enough to decide
+    watch.add(0.4, 0.6, 0.0)
+    assert watch.ratio(0.45) == pytest.approx(0.6 / 0.25)
+    assert math.isnan(watch.ratio(1.35))  # the oldest four have left the window: one is not enough
+    watch.add(1.4, float("nan"), 0.0)  # not kept
+    watch.add(1.4, 0.01, 0.0)  # no thrust commanded: says nothing about the thrust
+    assert math.isnan(watch.ratio(1.45))
+
+
+def test_the_thrust_watch_in_free_fall_answers_inf() -> None:
+    watch = ThrustWatch(0.25, 1.0, 3)
+    for k in range(3):
+        watch.add(0.1 * k, 0.5, -G)  # full fall on half thrust
+    assert watch.ratio(0.25) == math.inf
+
+
+def test_the_thrust_watch_refuses_a_bad_configuration() -> None:
+    with pytest.raises(ValueError):
+        ThrustWatch(0.0, 1.0, 5)
+    with pytest.raises(ValueError):
+        ThrustWatch(0.25, 1.0, 0)

@@ -12,6 +12,12 @@ acceleration (up, m/s^2) a thrust command ``u`` (its vertical part ``u cos(tilt)
 so one scalar Kalman filter on ``h`` fuses measured accelerations: predict ``P += q dt``;
 update with ``H = -g u_z / h^2``, innovation ``a_meas - a_pred``, gated at ``gate_sigma``.
 Pure and synchronous: the flight feeds it windowed averages (see :class:`HoverFeed`).
+
+The estimate corrects MPC_THR_HOVER within ``max_change``, and a step beyond its gate is never
+fused: a vehicle that lost half its thrust in the air (a damaged propeller, a failing motor or
+battery) keeps an estimate near the old value and sinks. :class:`ThrustWatch` sees that from
+the same measurements, fused or not: the hover thrust they need over the last second, as a
+multiple of MPC_THR_HOVER (the flight lands beyond ``runtime.thrust_loss_ratio``).
 """
 
 from __future__ import annotations
@@ -104,6 +110,11 @@ class HoverFeed:
         """A thrust command was sent at ``t_s`` (its vertical part, normalised)."""
         self._cmd.append((t_s, thrust_z))
 
+    def reset(self) -> None:
+        """Forget the commands and the window begun."""
+        self._cmd.clear()
+        self._start = None
+
     def state(self, t_s: float, v_up_m_s: float) -> tuple[float, float, float] | None:
         """A velocity estimate (up, m/s) at ``t_s``; at a window's end returns (mean vertical
         thrust command, upward acceleration m/s^2, its variance), else None."""
@@ -124,6 +135,65 @@ class HoverFeed:
         accel = (v_up_m_s - v0) / dt
         var = 2.0 * (self.vel_noise_m_s / dt) ** 2 + 0.05**2  # the velocity noise at both ends, the model's
         return float(np.mean(cmds)), accel, var
+
+
+class ThrustWatch:
+    """The hover thrust the measurements need, as a multiple of a reference (MPC_THR_HOVER).
+
+    Keeps every measurement of the last ``window_s`` seconds (the mean vertical thrust command
+    ``u_z``, normalised, and the upward acceleration ``a`` it made, m/s^2) and answers
+    ``g sum(u_z) / sum(a + g)`` over them, the thrust that would have held the vehicle, over
+    ``reference_hover``. Sums, not a mean of ratios: a window in free fall (``a`` near ``-g``)
+    does not blow up; all of them there answer inf. Fewer than ``min_measurements`` in the
+    window (a hard manoeuvre, not commanding): NaN.
+
+    Its own ``feed`` (a :class:`HoverFeed`; :meth:`command`, :meth:`state`) is fed more widely
+    than the estimate's: every command in near-level flight, rates or not (the vertical part
+    of a command sent within 20 degrees of level is off by 6 % at most when the tilt changes
+    before it acts; the estimate, which is fused, wants better), and at any height (a vehicle
+    held on the ground at twice its hover thrust has lost it as surely as one that sinks).
+    """
+
+    def __init__(
+        self, reference_hover: float, window_s: float, min_measurements: int, feed: HoverFeed | None = None
+    ) -> None:
+        if not (0.0 < reference_hover < 1.0) or window_s <= 0 or min_measurements < 1:
+            raise ValueError(f"ThrustWatch({reference_hover}, {window_s}, {min_measurements})")
+        self.reference_hover, self.window_s, self.min_measurements = reference_hover, window_s, min_measurements
+        self.feed = feed
+        self._m: collections.deque[tuple[float, float, float]] = collections.deque()
+
+    def command(self, t_s: float, thrust_z: float) -> None:
+        """A thrust command was sent at ``t_s`` (its vertical part, normalised) to the feed."""
+        if self.feed is not None:
+            self.feed.command(t_s, thrust_z)
+
+    def state(self, t_s: float, v_up_m_s: float) -> None:
+        """A velocity estimate (up, m/s) at ``t_s`` to the feed; a finished window is kept."""
+        m = self.feed.state(t_s, v_up_m_s) if self.feed is not None else None
+        if m is not None:
+            self.add(t_s, m[0], m[1])
+
+    def add(self, t_s: float, thrust_z: float, accel_up_m_s2: float) -> None:
+        """One measurement at ``t_s`` (non-finite ones and near-zero thrust are not kept)."""
+        if math.isfinite(thrust_z) and math.isfinite(accel_up_m_s2) and thrust_z > 0.05:
+            self._m.append((t_s, thrust_z, accel_up_m_s2))
+
+    def ratio(self, now_s: float) -> float:
+        """The needed hover thrust over ``reference_hover`` at ``now_s`` (NaN: too few measurements)."""
+        while self._m and self._m[0][0] <= now_s - self.window_s:
+            self._m.popleft()
+        if len(self._m) < self.min_measurements:
+            return math.nan
+        u = sum(m[1] for m in self._m)
+        lift = sum(m[2] + GRAVITY_M_S2 for m in self._m)
+        return math.inf if lift <= 1e-6 else GRAVITY_M_S2 * u / lift / self.reference_hover
+
+    def reset(self) -> None:
+        """Forget the measurements and the feed's window (the flight stopped commanding)."""
+        self._m.clear()
+        if self.feed is not None:
+            self.feed.reset()
 
 
 class OnlineHoverThrust:
