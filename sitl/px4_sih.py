@@ -89,6 +89,35 @@ def wait_px4(what: str, timeout_s: float, gcs_port: int = 14550) -> float | None
         conn.close()
 
 
+def set_px4_params(params: dict[str, float], timeout_s: float = 10.0, gcs_port: int = 14550) -> None:
+    """Set PX4 parameters over its ground-station link (udp ``gcs_port``), as QGroundControl
+    would, each confirmed by PX4's PARAM_VALUE echo (floats only: SIH's and MPC_'s are)."""
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=254, dialect="common")
+    try:
+        if conn.wait_heartbeat(timeout=timeout_s) is None:
+            raise RuntimeError(f"no PX4 heartbeat on udp {gcs_port} in {timeout_s:.0f} s")
+        for name, value in params.items():
+            t_end = time.monotonic() + timeout_s
+            while True:
+                if time.monotonic() > t_end:
+                    raise RuntimeError(f"PX4 did not confirm {name} = {value} in {timeout_s:.0f} s")
+                conn.mav.param_set_send(
+                    conn.target_system,
+                    conn.target_component,
+                    name.encode(),
+                    float(value),
+                    mavutil.mavlink.MAV_PARAM_TYPE_REAL32,
+                )
+                echo = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=1.0)
+                if echo is not None and echo.param_id == name and math.isclose(echo.param_value, value, rel_tol=1e-6):
+                    break
+    finally:
+        conn.close()
+
+
 @dataclass
 class Flight:
     """One rnav flight against PX4: rnav's exit code and summary, PX4's verdict."""

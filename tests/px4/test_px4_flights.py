@@ -136,14 +136,20 @@ def test_a_60_ms_stall_mid_flight_is_bridged(px4_build: Path, tmp_path: Path, wh
 
 
 def _fly_and_act(
-    px4_build: Path, tmp_path: Path, world: str, after_s: float, act: Callable[[Any, Any, Any], Awaitable[None]]
+    px4_build: Path,
+    tmp_path: Path,
+    world: str,
+    after_s: float,
+    act: Callable[[Any, Any, Any], Awaitable[None]],
+    params: dict[str, float] | None = None,
 ) -> tuple[Any, dict[str, Any], list[float]]:
-    """Fly the default mission against a fresh PX4 SIH; ``after_s`` into offboard, ``await
-    act(rt, fc, cam)``; wait for PX4's disarm. Returns (rnav's outcome, PX4's verdict, [when acted])."""
+    """Fly the default mission against a fresh PX4 SIH (``params`` set over its ground-station
+    link first); ``after_s`` into offboard, ``await act(rt, fc, cam)``; wait for PX4's disarm.
+    Returns (rnav's outcome, PX4's verdict, [when acted])."""
     from app.fly import fly
     from app.mission import load_mission
     from app.settings import load_settings
-    from sitl.px4_sih import wait_px4
+    from sitl.px4_sih import set_px4_params, wait_px4
     from sitl.px4log import judge_ulog, newest_ulog
     from sitl.world import load_world
 
@@ -161,6 +167,8 @@ def _fly_and_act(
 
     t0 = time.time()
     with px4_sih(px4_build, tmp_path / "px4.log"):
+        if params:
+            set_px4_params(params)
         _summary, outcome = fly(
             load_settings("sim_mavlink"),
             load_mission("default"),
@@ -175,18 +183,37 @@ def _fly_and_act(
     return outcome, judge_ulog(ulg, load_world(world)).as_dict(), acted
 
 
-def test_held_on_the_ground_by_lost_thrust_rnav_lands(px4_build: Path, tmp_path: Path) -> None:
+def test_lost_thrust_that_cannot_hover_rnav_lands(px4_build: Path, tmp_path: Path) -> None:
     """SIH's motors lose 58 % of their thrust 3 s into offboard (``SIH_T_MAX`` 5 -> 2.1 N, set
-    over rnav's own link: full thrust lifts 0.86 of the weight): the vehicle settles to the
-    ground; rnav notices it is held there while commanding a climb and lands; PX4 disarms."""
+    over rnav's own link: full thrust lifts 0.84 of the weight): the vehicle sinks; rnav lands,
+    from the air (its thrust watch: at full thrust hovering needs 2.4 x MPC_THR_HOVER 0.5) or
+    from the ground (held there while commanding a climb); PX4 disarms."""
 
     async def weaken(rt: Any, fc: Any, cam: Any) -> None:
         await fc.set_param("SIH_T_MAX", 2.1)
 
     outcome, v, acted = _fly_and_act(px4_build, tmp_path, "empty", 3.0, weaken)
     assert acted
-    assert outcome.state.value == "aborted" and "on the ground" in outcome.reason, (outcome.state, outcome.reason)
+    assert outcome.state.value == "aborted", (outcome.state, outcome.reason)
+    assert "thrust lost" in outcome.reason or "on the ground" in outcome.reason, outcome.reason
     assert "land" in v["modes"] and v["ended_disarmed"], v
+
+
+def test_lost_thrust_in_the_air_rnav_lands(px4_build: Path, tmp_path: Path) -> None:
+    """The mock's ``thrust_loss`` fault on PX4: SIH made a thrust-to-weight-4 vehicle before
+    take-off (``SIH_T_MAX`` 10 N, ``MPC_THR_HOVER`` 0.25, over the ground-station link); 3 s
+    into offboard its motors lose 58 % (4.2 N): it can still hover, at 0.6, 2.4 x what PX4 and
+    rnav were told. rnav's thrust watch lands it from the air, not on the ground; PX4 disarms."""
+
+    async def weaken(rt: Any, fc: Any, cam: Any) -> None:
+        await fc.set_param("SIH_T_MAX", 4.2)
+
+    params = {"SIH_T_MAX": 10.0, "MPC_THR_HOVER": 0.25}
+    outcome, v, acted = _fly_and_act(px4_build, tmp_path, "empty", 3.0, weaken, params=params)
+    assert acted
+    assert outcome.state.value == "aborted" and "thrust lost" in outcome.reason, (outcome.state, outcome.reason)
+    assert "land" in v["modes"] and v["ended_disarmed"], v
+    assert v["on_ground_offboard_s"] == 0.0, v
 
 
 def test_a_perception_process_that_dies_mid_flight_brakes_then_lands(px4_build: Path, tmp_path: Path) -> None:
