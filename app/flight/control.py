@@ -173,18 +173,15 @@ class ControlStep:
         #: how old a state estimate is on arrival, s (the NMPC predicts from its own time)
         self.estimate_delay_s = estimate_delay_s
         self.events, self.episodes = events, episodes
-        #: notices the vehicle held on the ground while commanded to climb (lands)
+        #: notice the vehicle held on the ground while commanded to climb, and the thrust lost in
+        #: the air (both land; thrust_watch None: a setpoint mode without a normalised thrust)
         self.ground = ground if ground is not None else GroundWatch()
-        self.grounded_s = 0.0
-        #: notices the thrust lost in the air (lands; None: a setpoint mode without a thrust)
         self.thrust_watch = thrust_watch
-        #: the hover thrust needed over the autopilot's (NaN: not measured now)
-        self.thrust_needed_ratio = math.nan
+        #: seconds held so far; the hover thrust needed over the autopilot's (NaN: not measured now)
+        self.grounded_s, self.thrust_needed_ratio = 0.0, math.nan
         self._thrust_ratio = math.nan  # the last thrust sent over the hover thrust (NaN: none)
-        self.action = Action.NORMAL
-        self.fail_streak = 0
-        self.min_ttc_s = math.inf
-        self.n_points = 0
+        self.action, self.fail_streak = Action.NORMAL, 0
+        self.min_ttc_s, self.n_points = math.inf, 0
         self.last_result: ControlResult | None = None  # the newest result (status display)
         self._plan: NmpcResult | None = None  # the newest flown NMPC plan (bridging)
         self._plan_t = -math.inf
