@@ -236,6 +236,13 @@ def _thrust_loss(ctx: FaultContext) -> None:
     ap.cfg = dataclasses.replace(ap.cfg, thrust_scale=0.42 * ap.cfg.thrust_scale)
 
 
+def _thrust_sag(ctx: FaultContext) -> None:
+    # The boundary's other side: each command makes 0.7 of its thrust (a tired battery under
+    # load); hovering needs 1.43 x MPC_THR_HOVER, under runtime.thrust_loss_ratio.
+    ap = ctx.sim.autopilot
+    ap.cfg = dataclasses.replace(ap.cfg, thrust_scale=0.7 * ap.cfg.thrust_scale)
+
+
 def _link(ctx: FaultContext) -> None:
     ctx.drone.link_lost = True
 
@@ -463,6 +470,15 @@ FAULTS: dict[str, Fault] = {
             # the motors' lag, then half the 1 s window measured: in near-level flight above
             # runtime.ground_contact_height_m (lower, the ground watch's 1 s)
             max_reaction_s=3.0,
+        ),
+        Fault(
+            "thrust_sag",
+            "the motors lose 30 % of their thrust: hovering needs 1.43 x MPC_THR_HOVER",
+            "fly on: under runtime.thrust_loss_ratio the thrust watch does not land; the hover-thrust "
+            "estimate corrects MPC_THR_HOVER by up to 30 %",
+            (),
+            ("done",),
+            _thrust_sag,
         ),
         Fault(
             "link_lost",

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 
 from app.records.events import Event, EventKind
@@ -79,6 +80,11 @@ def test_fault_gets_its_defined_response(name: str) -> None:
         # Landed because the thrust watch saw the thrust lost, not for anything else, and disarmed.
         assert any(e.kind == EventKind.FAULT and "thrust lost" in e.detail for e in ev), after
         assert not res.sim.autopilot.armed and res.sim.autopilot.plant.on_ground
+    if name == "thrust_sag":  # under the thrust watch's ratio: no landing, the estimate at its limit
+        assert not any(e.kind == EventKind.FAULT and "thrust lost" in e.detail for e in ev)
+        assert s.mission_state == "done"
+        h = res.recorder.column("hover_thrust")  # pinned at MPC_THR_HOVER 0.25 + 30 %: it flies a little low
+        assert np.nanmax(h) == pytest.approx(0.25 * 1.3)
     if name in ("camera_stop", "depth_blind"):
         assert not res.sim.autopilot.armed and res.sim.autopilot.plant.on_ground  # braked, then landed
         # Braking means stopping: 1.5 s after the brake (from 3 m/s) the vehicle is nearly at rest.
