@@ -592,7 +592,8 @@ class RuntimeSettings(StrictModel):
         gt=0.2,
         le=10.0,
         description="the hover thrust needed is measured over this long (at least half of it in measurement "
-        "windows of vehicle.hover_estimate, which need near-level flight and hover_estimate.enabled), s",
+        "windows of vehicle.hover_estimate's length, in flight within 20 deg of level; whether or not "
+        "hover_estimate is enabled), s",
     )
     abort_hold_s: float = Field(
         2.0, ge=0, description="an aborted mission brakes and holds this long before it lands (or hands over), s"

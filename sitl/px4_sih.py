@@ -65,14 +65,21 @@ def px4_sih(build: str | Path, log_path: Path, ready_timeout_s: float = 60.0) ->
             proc.wait(3)
 
 
-def wait_px4(what: str, timeout_s: float, gcs_port: int = 14550) -> float | None:
-    """Wait until PX4's heartbeat on its ground-station link (udp ``gcs_port``) says ``what``
-    (``offboard``: armed in OFFBOARD; ``disarmed``); the seconds it took, None on timeout."""
+def _gcs_link(gcs_port: int) -> Any:
+    """A pymavlink connection on PX4's ground-station link (udp ``gcs_port``), as system 254."""
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink import mavutil
 
+    return mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=254, dialect="common")
+
+
+def wait_px4(what: str, timeout_s: float, gcs_port: int = 14550) -> float | None:
+    """Wait until PX4's heartbeat on its ground-station link (udp ``gcs_port``) says ``what``
+    (``offboard``: armed in OFFBOARD; ``disarmed``); the seconds it took, None on timeout."""
+    from pymavlink import mavutil
+
     main_offboard = mavutil.px4_map["OFFBOARD"][1]
-    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=254, dialect="common")
+    conn = _gcs_link(gcs_port)
     t0 = time.monotonic()
     try:
         while time.monotonic() < t0 + timeout_s:
@@ -92,10 +99,9 @@ def wait_px4(what: str, timeout_s: float, gcs_port: int = 14550) -> float | None
 def set_px4_params(params: dict[str, float], timeout_s: float = 10.0, gcs_port: int = 14550) -> None:
     """Set PX4 parameters over its ground-station link (udp ``gcs_port``), as QGroundControl
     would, each confirmed by PX4's PARAM_VALUE echo (floats only: SIH's and MPC_'s are)."""
-    os.environ.setdefault("MAVLINK20", "1")
     from pymavlink import mavutil
 
-    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=254, dialect="common")
+    conn = _gcs_link(gcs_port)
     try:
         if conn.wait_heartbeat(timeout=timeout_s) is None:
             raise RuntimeError(f"no PX4 heartbeat on udp {gcs_port} in {timeout_s:.0f} s")

@@ -193,9 +193,13 @@ def hover_estimator(settings: Settings, hover: float) -> OnlineHoverThrust | Non
     h = settings.vehicle.hover_estimate
     if not h.enabled or settings.drivers.mavsdk.setpoint_mode not in ("rates", "attitude"):
         return None
-    return OnlineHoverThrust(
-        HoverThrustEstimator(hover, derive(HoverEstimatorConfig, h)), HoverFeed(h.window_s, h.delay_s, h.vel_noise_m_s)
-    )
+    return OnlineHoverThrust(HoverThrustEstimator(hover, derive(HoverEstimatorConfig, h)), _hover_feed(settings))
+
+
+def _hover_feed(settings: Settings) -> HoverFeed:
+    """Measurement windows of ``vehicle.hover_estimate`` (the estimate and the thrust watch each have their own)."""
+    h = settings.vehicle.hover_estimate
+    return HoverFeed(h.window_s, h.delay_s, h.vel_noise_m_s)
 
 
 def thrust_watch(settings: Settings, hover: float) -> ThrustWatch | None:
@@ -206,4 +210,4 @@ def thrust_watch(settings: Settings, hover: float) -> ThrustWatch | None:
     if settings.drivers.mavsdk.setpoint_mode not in ("rates", "attitude"):
         return None
     n = max(1, math.ceil(0.5 * rt.thrust_loss_window_s / h.window_s))
-    return ThrustWatch(hover, rt.thrust_loss_window_s, n, HoverFeed(h.window_s, h.delay_s, h.vel_noise_m_s))
+    return ThrustWatch(hover, rt.thrust_loss_window_s, n, _hover_feed(settings))

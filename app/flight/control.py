@@ -254,8 +254,8 @@ class ControlStep:
         cmd = self._command(now, state, decision, result)
         sp = cmd.setpoint
         if sp is not None and not ctx.stopping:  # the autopilot flies the last one sent until the next
-            self._thrust_ratio = getattr(sp, "thrust_norm", math.nan) / self.hover_thrust
             thrust = getattr(sp, "thrust_norm", None)
+            self._thrust_ratio = (math.nan if thrust is None else thrust) / self.hover_thrust
             if self.thrust_watch is not None and thrust is not None and state is not None and ctx.in_offboard:
                 c = cos_tilt(state.q_wxyz)
                 if c > STEADY_COS_TILT:  # near level (see ThrustWatch)

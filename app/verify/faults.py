@@ -227,20 +227,18 @@ def _stale(ctx: FaultContext) -> None:
     ctx.drone.telemetry_paused = True
 
 
-def _thrust_loss(ctx: FaultContext) -> None:
-    # A damaged propeller or a failing battery: each offboard thrust command makes 0.42 of its
-    # thrust. The simulated vehicle (thrust-to-weight 4, MPC_THR_HOVER 0.25) can still hover,
-    # at 0.6, 2.4 times what the autopilot and rnav's estimate (which may correct it by 30 %)
-    # believe: the NMPC flies it low and it sinks.
-    ap = ctx.sim.autopilot
-    ap.cfg = dataclasses.replace(ap.cfg, thrust_scale=0.42 * ap.cfg.thrust_scale)
+def _thrust_times(factor: float) -> Callable[[FaultContext], None]:
+    """From now on each offboard thrust command makes ``factor`` of its thrust (the simulated
+    vehicle: thrust-to-weight 4, MPC_THR_HOVER 0.25; rnav's estimate corrects that by 30 % at most).
+    0.42 (a damaged propeller, a failing battery): it can still hover, at 0.6 = 2.4 x what the
+    autopilot and rnav believe, and the NMPC flies it low: it sinks. 0.7 (a tired battery under
+    load): hovering needs 1.43 x, under runtime.thrust_loss_ratio."""
 
+    def apply(ctx: FaultContext) -> None:
+        ap = ctx.sim.autopilot
+        ap.cfg = dataclasses.replace(ap.cfg, thrust_scale=factor * ap.cfg.thrust_scale)
 
-def _thrust_sag(ctx: FaultContext) -> None:
-    # The boundary's other side: each command makes 0.7 of its thrust (a tired battery under
-    # load); hovering needs 1.43 x MPC_THR_HOVER, under runtime.thrust_loss_ratio.
-    ap = ctx.sim.autopilot
-    ap.cfg = dataclasses.replace(ap.cfg, thrust_scale=0.7 * ap.cfg.thrust_scale)
+    return apply
 
 
 def _link(ctx: FaultContext) -> None:
@@ -466,7 +464,7 @@ FAULTS: dict[str, Fault] = {
             "runtime.thrust_loss_window_s: land (the autopilot lands and disarms)",
             ("action:land",),
             ("aborted",),
-            _thrust_loss,
+            _thrust_times(0.42),
             # the motors' lag, then half the 1 s window measured: in near-level flight above
             # runtime.ground_contact_height_m (lower, the ground watch's 1 s)
             max_reaction_s=3.0,
@@ -478,7 +476,7 @@ FAULTS: dict[str, Fault] = {
             "estimate corrects MPC_THR_HOVER by up to 30 %",
             (),
             ("done",),
-            _thrust_sag,
+            _thrust_times(0.7),
         ),
         Fault(
             "link_lost",
