@@ -388,3 +388,29 @@ def test_rates_model_setpoint_is_the_first_rate_command(nmpc: Nmpc) -> None:
     tau = nmpc.cfg.rate_tau_s[0]
     expect = r.u0[1] * (1 - math.exp(-nmpc.cfg.dt_s / tau))
     assert r.x_pred[1, 10] == pytest.approx(expect, rel=0.05)
+
+
+@BOTH
+def test_a_point_that_cannot_be_kept_softens_only_its_own_rows(nmpc: Nmpc) -> None:
+    """Hovering 1 m from a wall of points with one more point (noise) 0.1 m behind the
+    vehicle, inside r_safe: the QP must be softened, and only that point's rows give way; the
+    wall's (linearised) rows hold at every node. With one slack per node shared by all its
+    points the wall's rows gave way by 2.3 too, and the plan closed on the wall."""
+    nmpc.reset()
+    cfg, N, K, nz = nmpc.cfg, nmpc.N, nmpc.K, nmpc.nz
+    x = np.zeros(13)
+    x[2], x[6] = -1.5, 1.0
+    wall = [(1.0, e, d) for e in (-0.6, -0.2, 0.2, 0.6) for d in (-1.0, -1.5, -2.0)]
+    pts = np.array([(-0.1, 0.0, -1.5), *wall][:K])
+    ref = _forward_ref(N, cfg.dt_s, 0.0, 3.0, nmpc.hover_input())
+    r = nmpc.step(0.0, x, ref, 0.1, pts)
+    assert r.status == NmpcStatus.SOFTENED
+    # The QP of that step is in the solver's buffers: solve its soft form again, read its rows.
+    z, flag, _ = nmpc._solve_soft(nmpc._H, nmpc._gvec)
+    assert flag >= 0
+    A, bl = nmpc._Abuf, nmpc._bl[nz:]
+    residual = (A[7 * N :] @ z[:nz] - bl[7 * N :]).reshape(-1, N, K)  # (row kind, node, point)
+    assert residual[:, :, 0].min() < -1.0  # the point behind gave way
+    assert residual[:, :, 1 : len(pts)].min() >= -1e-6  # every row of the wall held
+    s_points = z[nz + 2 * N :]
+    assert s_points[0] > 1.0 and np.abs(s_points[1:]).max() < 1e-6

@@ -463,10 +463,10 @@ class Nmpc:
 
         First as a hard QP, warm-started from the previous active set (one or two
         iterations in steady flight). Only if that QP is infeasible is it solved again with
-        one slack per node shared by that node's CBF and state-bound rows, under an exact L1
-        penalty (``cbf_penalty`` per unit of CBF violation, ``bound_penalty`` per unit of
-        state-bound violation, through row scaling): that QP always has a solution, and
-        when the hard one is feasible the exact penalty returns the same point. (DAQP's
+        slacks under an exact L1 penalty (:meth:`_solve_soft`: ``cbf_penalty`` per unit of
+        CBF violation, one slack per point; ``bound_penalty`` per unit of state-bound
+        violation, one per node): that QP always has a solution, and when the hard one is
+        feasible the exact penalty returns the same point. (DAQP's
         built-in soft constraints were measured at hundreds to thousands of iterations on
         these QPs, 5 to 15 ms; explicit slacks take tens.)
         """
@@ -507,21 +507,27 @@ class Nmpc:
         return z[:nz], flag, iters + it2, float(z[nz:].max(initial=0.0))
 
     def _solve_soft(self, H: FloatArray, g: FloatArray) -> tuple[FloatArray, int, int]:
-        """The slack QP: variables [dz (4N), s (N), s_g (N)].
+        """The slack QP: variables [dz (4N), s_b (N), s_g (N), s_p (K)].
 
-        Rows [tilt, rate lo, rate hi, speed, ground floor, ground ceiling, CBF]. ``s`` (one per
-        node) softens that node's CBF and state-bound rows; the ground barrier's rows have their
+        Rows [tilt, rate lo, rate hi, speed, ground floor, ground ceiling, CBF]. ``s_b`` (one
+        per node) softens that node's state-bound rows; the ground barrier's rows have their
         own ``s_g`` under ``ground_penalty``, so no amount of CBF violation makes ground
-        violation cheaper.
+        violation cheaper; ``s_p`` (one per point, over all nodes) softens that point's CBF
+        rows alone. A point that cannot be kept (noise placing it inside ``r_safe``, two
+        trunks too close to pass between at this speed) relaxes its own rows, not those of
+        the points around it: with one slack per node shared by all its points, the first
+        softened plans near a wall (dev seed 0, 3 m/s) were free to slide into the rest of it.
         """
         N, K, nz = self.N, self.K, self.nz
-        n = nz + 2 * N
+        nc = self.m - 7 * N
+        kp = K if nc else 0
+        n = nz + 2 * N + kp
         sc = self.cfg.bound_penalty / self.cfg.cbf_penalty
         Hs = np.zeros((n, n))
         Hs[:nz, :nz] = H
-        Hs[nz:, nz:] = np.eye(2 * N) * 1e-3
-        gs = np.concatenate([g, np.full(N, self.cfg.cbf_penalty), np.full(N, self.cfg.ground_penalty)])
-        nc = self.m - 7 * N
+        Hs[nz:, nz:] = np.eye(n - nz) * 1e-3
+        pen = self.cfg.cbf_penalty
+        gs = np.concatenate([g, np.full(N, pen), np.full(N, self.cfg.ground_penalty), np.full(kp, pen)])
         m = 12 * N + nc
         As = np.zeros((m, n))
         lo = np.full(n + m, -BIG)
@@ -561,7 +567,8 @@ class Nmpc:
             r += 2 * N
         if nc:
             As[r:, :nz] = A[7 * N :]
-            As[r + np.arange(nc), nz + np.tile(np.repeat(nodes, K), nc // (K * N))] = 1.0
+            # CBF rows are node-major, K points a node, then the same again per row kind.
+            As[r + np.arange(nc), nz + 2 * N + np.tile(np.arange(K), nc // K)] = 1.0
             lo[o + r :] = bl[7 * N :]
         z, _f, flag, info = daqp.solve(
             Hs, gs, As, hi, lo, np.zeros(n + m, dtype=np.int32), iter_limit=max(self.cfg.qp_iter_limit, 1000)

@@ -8,9 +8,9 @@ rate), so the figures are the solver's and nothing else's.
 
 Per K and on one pinned core: the time of the whole call from Python (parameter update,
 one RTI iteration, result), its median, p95 and max, the QP iterations; then, in the same
-run, the same OCP (same model, cost, nu, CBF and psi1 rows, bounds, one slack per node)
-solved to convergence by CasADi's IPOPT, warm-started from the previous solution (primal
-and dual), in the same closed loop, and the ratio of the medians. Also the closed-loop
+run, the same OCP (same model, cost, nu, CBF and psi1 rows, bounds; the slacks one per point,
+one per node for the bounds) solved to convergence by CasADi's IPOPT, warm-started from the
+previous solution (primal and dual), in the same closed loop, and the ratio of the medians. Also the closed-loop
 quality: min distance from the body centre to the pole's surface, whether the goal was
 reached, and the failed steps.
 """
@@ -82,6 +82,7 @@ class IpoptOcp:
         U = ca.SX.sym("U", 4, N)
         S = ca.SX.sym("S", N)
         Sg = ca.SX.sym("Sg", N)  # the ground barrier's own slack
+        Sp = ca.SX.sym("Sp", K)  # each point's own slack (over the nodes), as in Nmpc._solve_soft
         x0 = ca.SX.sym("x0", 13)
         xr = ca.SX.sym("xr", 13, N)
         ur = ca.SX.sym("ur", 4, N)
@@ -91,7 +92,7 @@ class IpoptOcp:
         Qd = np.concatenate([cfg.q_pos, cfg.q_vel, cfg.q_att, cfg.q_rate])
         rw = cfg.inputs.weights(cfg.r_thrust, cfg.r_rate)
         mask = nu_mask(cfg.nu_scales)
-        J = 0
+        J = cfg.cbf_penalty * ca.sum1(Sp) + 1e-3 * ca.sumsqr(Sp)
         g, lbg, ubg = [X[:, 0] - x0], [0.0] * 13, [0.0] * 13
         lam, r2 = cfg.cbf_lambda, cfg.r_safe_m**2
         cos_t = math.cos(math.radians(cfg.tilt_max_deg))
@@ -131,14 +132,14 @@ class IpoptOcp:
                 hd = -2 * ca.dot(d, xj[3:6])
                 hdd = 2 * ca.sumsqr(xj[3:6]) - 2 * ca.dot(d, a_j)
                 off = (1 - act[k]) * 1e6  # an inactive slot is always satisfied
-                g += [hdd + 2 * lam * hd + lam**2 * h + S[j] + off]
+                g += [hdd + 2 * lam * hd + lam**2 * h + Sp[k] + off]
                 lbg += [0.0]
                 ubg += [ca.inf]
                 if cfg.first_order_rows:
-                    g += [hd + lam * h + S[j] + off]
+                    g += [hd + lam * h + Sp[k] + off]
                     lbg += [0.0]
                     ubg += [ca.inf]
-        z = ca.vertcat(ca.vec(X), ca.vec(U), S, Sg)
+        z = ca.vertcat(ca.vec(X), ca.vec(U), S, Sg, Sp)
         p = ca.vertcat(x0, ca.vec(xr), ca.vec(ur), nu, ca.vec(pts), act)
         self.nz = z.shape[0]
         self.solver = ca.nlpsol(
