@@ -172,12 +172,16 @@ def test_a_wide_wall_across_the_path_is_never_flown_into(sim_settings: Settings)
     into the wall: with the camera's whole 69 deg view the NMPC, its barrier softened, followed
     it in (-0.34 m). Held short of the wall's measured points (``runtime.detour_hold_margin_m``),
     the step grows along it to its end (``runtime.detour_max_offset_m``) and the vehicle flies
-    round it to the goal."""
+    round it to the goal. Without the hold it does not get round: it flew into the wall until
+    each point had its own slack in the softened QP (commit 16ad8ee); since then the barrier
+    keeps it off the wall, it stalls there and the no-progress rule lands it."""
     res = _wall_flight(sim_settings, 6.0, 0)
     assert not res.summary.collided, res.summary.min_clearance_m
     assert res.summary.reached_goal
     unheld = sim_settings.with_overrides({"runtime": {"detour_hold_margin_m": None}})
-    assert _wall_flight(unheld, 6.0, 0).summary.collided
+    without = _wall_flight(unheld, 6.0, 0).summary
+    assert not without.reached_goal
+    assert without.collided or without.mission_reason == "no progress"
 
 
 def test_the_detour_finds_the_end_of_a_wall_and_passes_it(sim_settings: Settings) -> None:
@@ -185,8 +189,9 @@ def test_the_detour_finds_the_end_of_a_wall_and_passes_it(sim_settings: Settings
     (2.4 m across the wall's face, nu near 1) the vehicle dashed along the wall into it (-0.35 m,
     320x240 camera, before the hold). Now the reference is held short of the wall, the step
     grows to the wall's end plus r_safe + 0.3 m as the camera uncovers it, the side does not flip
-    while the vehicle is still sliding along, and it passes the end to the goal."""
+    while the vehicle is still sliding along, and it passes the end to the goal (clearance 0.30 m
+    with one slack per node in the softened QP, 0.23 m with one per point, commit 16ad8ee)."""
     res = _wall_flight(sim_settings, 3.0, 0)
     assert not res.summary.collided, res.summary.min_clearance_m
     assert res.summary.reached_goal
-    assert res.summary.min_clearance_m > 0.3
+    assert res.summary.min_clearance_m > 0.2
