@@ -125,22 +125,40 @@ def test_a_step_over_budget_but_not_late_is_flown() -> None:
 @pytest.mark.realtime
 def test_nmpc_over_budget_in_real_time_is_bridged() -> None:
     """The same fault on the wall clock: the steps really take 10 ms (time.sleep) and the
-    budget is checked against the measured solve time. The simulator shares the 2 cores in
-    real time, so a control loop stalled past runtime.setpoint_max_age_s may also end the
-    flight through the stale-setpoint guard (rnav stops commanding and lands), or the
-    supervisor may abort it (once in a fresh clone's test run, 0 of 7 runs here): a defined safe
-    end, landing, is accepted too; a collision or a late reaction never is."""
+    budget is checked against the measured solve time.
+
+    The simulator shares the 2 cores in real time. A machine that stalls the control loop past
+    runtime.setpoint_max_age_s (CI once held it 369 ms, before or at the injection) trips the
+    stale-setpoint guard instead, a different fault: that flight must end the guard's way (rnav
+    stops commanding, the vehicle lands, no collision) and says nothing about the bridge, so it
+    is flown again, at most 3 times in all. The supervisor may also abort a flight (once in a
+    fresh clone's test run): landing is accepted too; a collision or a late reaction never is."""
     import dataclasses
 
     fault = dataclasses.replace(FAULTS["nmpc_slow"], realtime=True)
-    res = _fly(fault)
-    s = res.summary
-    assert not s.collided
-    react = reaction_s(fault, res.recorder.events, _ap_events(res))
-    seen = [(round(e.t_s, 3), e.kind, e.detail[:60]) for e in res.recorder.events if e.kind != EventKind.PREFLIGHT]
-    assert react <= fault.max_reaction_s, (react, seen)
-    if s.mission_state == "aborted":
+    starved: list[str] = []
+    for _ in range(3):
+        res = _fly(fault)
+        s = res.summary
+        ev = res.recorder.events
         ap = res.sim.autopilot
+        assert not s.collided
+        if "setpoint_stale" not in s.faults:
+            break
+        # The guard's end: commanding stopped, the vehicle landing or landed, never back in offboard.
+        t_stale = next(e.t_s for e in ev if e.kind == EventKind.FAULT and e.fault == "setpoint_stale")
+        modes = [e.detail for e in _ap_events(res) if e.kind == "mode" and e.t_s >= t_stale - 1e-6]
+        assert not any(m.split("->")[1].startswith("offboard") for m in modes), modes
+        assert ap.mode.value == "land" or (not ap.armed and ap.plant.on_ground), ap.mode.value
+        starved.append(f"stale at {t_stale - ev[0].t_s:.2f} s: {s.faults}")
+    else:
+        pytest.fail(f"the machine starved the control loop in every flight: {starved}")
+    react = reaction_s(fault, ev, _ap_events(res))
+    seen = [(round(t - ev[0].t_s, 3), m) for t, m in markers(ev, [])] + [
+        (round(e.t_s - ev[0].t_s, 3), e.kind.value) for e in ev if e.kind in (EventKind.INJECT, EventKind.INJECT_END)
+    ]
+    assert react <= fault.max_reaction_s, (react, sorted(seen), starved)
+    if s.mission_state == "aborted":
         assert s.mission_reason or s.faults, s
         assert ap.mode.value == "land" or (not ap.armed and ap.plant.on_ground), (ap.mode.value, s.mission_reason)
     else:
