@@ -35,6 +35,15 @@ def _ap_events(res: SimResult) -> list[AutopilotEvent]:
     return res.sim.autopilot.events
 
 
+def _modes_from(res: SimResult, t_s: float) -> list[str]:
+    """The autopilot's mode changes ("a->b") at or after ``t_s`` (the autopilot's clock: float sums)."""
+    return [e.detail for e in _ap_events(res) if e.kind == "mode" and e.t_s >= t_s - 1e-6]
+
+
+def _back_in_offboard(modes: list[str]) -> bool:
+    return any(m.split("->")[1].startswith("offboard") for m in modes)
+
+
 def _speed_at(res: SimResult, t_s: float) -> float:
     """Ground-truth speed in the flight record at ``t_s``, m/s."""
     from app.records.record import COLUMNS
@@ -72,8 +81,8 @@ def test_fault_gets_its_defined_response(name: str) -> None:
             assert any(e.kind == EventKind.REPLAN for e in ev), name
     if "action:stop" in fault.safe:
         # rnav stopped commanding at once and never took control back.
-        modes_after = [e.detail for e in _ap_events(res) if e.kind == "mode" and e.t_s >= t_inj - 1e-6]
-        assert modes_after and not any(m.split("->")[1].startswith("offboard") for m in modes_after), modes_after
+        modes_after = _modes_from(res, t_inj)
+        assert modes_after and not _back_in_offboard(modes_after), modes_after
     if name == "rc_takeover":
         assert res.sim.autopilot.mode.value == "position"  # the pilot keeps the vehicle
     if name == "thrust_loss":
@@ -147,8 +156,8 @@ def test_nmpc_over_budget_in_real_time_is_bridged() -> None:
             break
         # The guard's end: commanding stopped, the vehicle landing or landed, never back in offboard.
         t_stale = next(e.t_s for e in ev if e.kind == EventKind.FAULT and e.fault == "setpoint_stale")
-        modes = [e.detail for e in _ap_events(res) if e.kind == "mode" and e.t_s >= t_stale - 1e-6]
-        assert not any(m.split("->")[1].startswith("offboard") for m in modes), modes
+        modes = _modes_from(res, t_stale)
+        assert not _back_in_offboard(modes), modes
         assert ap.mode.value == "land" or (not ap.armed and ap.plant.on_ground), ap.mode.value
         starved.append(f"stale at {t_stale - ev[0].t_s:.2f} s: {s.faults}")
     else:
