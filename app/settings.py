@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
 
@@ -399,6 +400,16 @@ class NmpcSettings(StrictModel):
     cbf_lambda: float = Field(
         4.0, gt=0, description="lambda of the second-order CBF, 1/s (paper: 2; the pace past a point grows with it)"
     )
+    fov_margin_deg: float | None = Field(
+        None,
+        ge=0,
+        lt=40,
+        description="keep the velocity this far inside the camera's field of view (horizontal and vertical), "
+        "deg, above fov_free_speed_m_s: never fly where the camera has not looked; null: no such rows",
+    )
+    fov_free_speed_m_s: float = Field(
+        0.3, ge=0, description="sideways or vertical speed allowed outside the field of view whatever the speed, m/s"
+    )
     sigmoid_a: float = Field(3.0, gt=0, description="slope of nu = 1/(1+exp(-a (T* - b))), 1/s")
     sigmoid_b: float = Field(1.0, ge=0, description="TTC at which nu = 0.5, s")
     adaptive_weights: bool = Field(True, description="scale Q by nu (the paper's heuristic); false = nu = 1")
@@ -769,7 +780,28 @@ class Settings(StrictModel):
             self.vehicle,
             max_points=self.perception.max_points if n.max_points is None else n.max_points,
             rate_tau_s=self.vehicle.rate_time_constant_s if n.input_model == "rates" else None,
+            fov=self._velocity_fov(),
         )
+
+    def _velocity_fov(self) -> tuple[float, float, float, float] | None:
+        """The NMPC's field-of-view rows (:class:`NmpcConfig` ``fov``): the tangents of the
+        camera's half-angles less ``nmpc.fov_margin_deg`` (the vertical ones about its pitch),
+        and the free speed; or None."""
+        margin = self.nmpc.fov_margin_deg
+        if margin is None:
+            return None
+        c = self.camera
+        half_h = math.degrees(math.atan(c.width / (2.0 * c.intrinsics.fx))) - margin
+        half_v = math.degrees(math.atan(c.height / (2.0 * c.intrinsics.fy))) - margin
+        pitch = c.extrinsics.pitch_up_deg
+        up, down = half_v + pitch, half_v - pitch
+        if min(half_h, up, down) <= 1.0:
+            raise ValueError(
+                f"nmpc.fov_margin_deg: {margin} deg leaves no field of view "
+                f"({half_h + margin:.0f} x {half_v + margin:.0f} deg half-angles, pitched up {pitch:.0f} deg)"
+            )
+        t = math.tan(math.radians(half_h)), math.tan(math.radians(up)), math.tan(math.radians(down))
+        return (*t, self.nmpc.fov_free_speed_m_s)
 
     def perception_config(self, loop: Literal["raw", "completed"] = "raw") -> PerceptionConfig:
         """The perception pipeline's configuration for one loop: every field from these settings.

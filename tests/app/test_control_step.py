@@ -361,7 +361,7 @@ def test_the_core_configs_come_whole_from_the_settings(settings: Settings) -> No
     assert settings.perception_config().selector.size_m == settings.vehicle.size_m
     assert settings.perception_config().completion.order == settings.perception.completion.order
     with pytest.raises(TypeError, match="r_safe_m: no setting gives it"):
-        derive(NmpcConfig, settings.nmpc, rate_tau_s=None)
+        derive(NmpcConfig, settings.nmpc, rate_tau_s=None, fov=None)
     with pytest.raises(TypeError, match="no field"):
         derive(NmpcConfig, settings.nmpc, settings.vehicle, rate_tau_s=None, max_points=20, typo=1)
 

@@ -9,7 +9,7 @@ import pytest
 
 from app.core.control.cbf import barrier_terms, cbf_gradients, cbf_value
 from app.core.control.condensing import condense
-from app.core.control.nmpc import Nmpc, NmpcReference
+from app.core.control.nmpc import Nmpc, NmpcReference, fov_rows_input
 from app.core.control.quad_model import export_casadi_model, rk4_numpy
 from app.core.control.weights import sigmoid_nu
 from app.core.types import NmpcStatus
@@ -116,11 +116,11 @@ def test_condensed_cbf_rows_match_finite_differences(
         X, A, B, acc, dax, dau, np.tile(np.r_[np.zeros(6), 1.0, np.zeros(6)], (N, 1)), np.zeros(nz), u, nmpc._W,
         np.ones(13), nmpc._r_diag, nmpc._pts, nmpc._vel, cfg.dt_s, K, cfg.cbf_lambda, cfg.r_safe_m**2,
         nmpc._cos_tilt, nmpc._rmax,
-        cfg.speed_max_m_s**2, -cfg.min_altitude_m, -1e30, cfg.ground_lambda, nmpc._u_lo, nmpc._u_hi,
+        cfg.speed_max_m_s**2, -cfg.min_altitude_m, -1e30, cfg.ground_lambda, nmpc._fov, nmpc._u_lo, nmpc._u_hi,
         nmpc._G, nmpc._H, nmpc._gvec, nmpc._Abuf, nmpc._bl, nmpc._bu,
     )  # fmt: skip
     c0, psi0 = cvals(u)
-    base = 7 * N
+    base = nmpc._ns
     np.testing.assert_allclose(-nmpc._bl[nz + base : nz + base + K * N].reshape(N, K), c0, rtol=1e-9, atol=1e-8)
     np.testing.assert_allclose(-nmpc._bl[nz + base + K * N :].reshape(N, K), psi0, rtol=1e-9, atol=1e-8)
     rows = nmpc._Abuf[base:]
@@ -132,6 +132,32 @@ def test_condensed_cbf_rows_match_finite_differences(
         cm, pm = cvals(u - du)
         fd = np.concatenate([((cp - cm) / (2 * eps)).ravel(), ((pp - pm) / (2 * eps)).ravel()])
         np.testing.assert_allclose(rows[:, i], fd, rtol=1e-5, atol=1e-5)
+
+
+def _condense_without_points(
+    nmpc: Nmpc,
+    x0: np.ndarray,
+    u: np.ndarray,
+    floor_d: float,
+    ceil_d: float,
+    fov: np.ndarray,
+    Amat: np.ndarray,
+    bl: np.ndarray,
+    bu: np.ndarray,
+) -> None:
+    """Linearise ``nmpc`` at (x0, u) and condense its QP without points into (Amat, bl, bu)."""
+    cfg, N, nz = nmpc.cfg, nmpc.N, nmpc.nz
+    nmpc._x0_in[:] = x0
+    nmpc._u_in[:] = u
+    assert nmpc._fn() == 0
+    X, A, B, acc, dax, dau = nmpc._lin_out
+    condense(
+        X, A, B, acc, dax, dau, np.tile(np.r_[np.zeros(6), 1.0, np.zeros(6)], (N, 1)), np.zeros(nz), u, nmpc._W,
+        np.ones(13), nmpc._r_diag, nmpc._pts, nmpc._vel, cfg.dt_s, 0, cfg.cbf_lambda, cfg.r_safe_m**2,
+        nmpc._cos_tilt, nmpc._rmax,
+        cfg.speed_max_m_s**2, floor_d, ceil_d, cfg.ground_lambda, fov, nmpc._u_lo, nmpc._u_hi,
+        nmpc._G, nmpc._H, nmpc._gvec, Amat, bl, bu,
+    )  # fmt: skip
 
 
 @BOTH
@@ -158,17 +184,7 @@ def test_condensed_ground_rows_match_finite_differences(nmpc: Nmpc, rng: np.rand
             g2.append(a[2] + 2 * lg * x[5] + lg**2 * x[2])
         return np.concatenate([g1, g2])
 
-    nmpc._x0_in[:] = x0
-    nmpc._u_in[:] = u
-    assert nmpc._fn() == 0
-    X, A, B, acc, dax, dau = nmpc._lin_out
-    condense(
-        X, A, B, acc, dax, dau, np.tile(np.r_[np.zeros(6), 1.0, np.zeros(6)], (N, 1)), np.zeros(nz), u, nmpc._W,
-        np.ones(13), nmpc._r_diag, nmpc._pts, nmpc._vel, cfg.dt_s, 0, cfg.cbf_lambda, cfg.r_safe_m**2,
-        nmpc._cos_tilt, nmpc._rmax,
-        cfg.speed_max_m_s**2, floor_d, ceil_d, lg, nmpc._u_lo, nmpc._u_hi,
-        nmpc._G, nmpc._H, nmpc._gvec, nmpc._Abuf, nmpc._bl, nmpc._bu,
-    )  # fmt: skip
+    _condense_without_points(nmpc, x0, u, floor_d, ceil_d, nmpc._fov, nmpc._Abuf, nmpc._bl, nmpc._bu)
     g0 = gvals(u)
     rows = slice(5 * N, 7 * N)
     bound = np.r_[np.full(N, lg), np.full(N, lg**2)]
@@ -180,6 +196,61 @@ def test_condensed_ground_rows_match_finite_differences(nmpc: Nmpc, rng: np.rand
         du[i] = eps
         fd = (gvals(u + du) - gvals(u - du)) / (2 * eps)
         np.testing.assert_allclose(nmpc._Abuf[rows, i], fd, rtol=1e-5, atol=1e-5)
+
+
+@BOTH
+def test_condensed_field_of_view_rows_match_finite_differences(nmpc: Nmpc, rng: np.random.Generator) -> None:
+    """The field-of-view rows are the linearisation (in the velocity and the yaw: the QP may turn
+    the camera) of lat - tan_h fwd <= v_free, lat + tan_h fwd >= -v_free, up - tan_up
+    fwd <= v_free and up + tan_down fwd >= -v_free at every node."""
+    cfg, quad = nmpc.cfg, nmpc.quad
+    N, K, nz = nmpc.N, nmpc.K, nmpc.nz
+    t_h, t_up, t_dn, v_free = 0.6, 0.4, 0.25, 0.3
+    x0 = np.zeros(13)
+    x0[2], x0[3:6] = -1.5, [1.0, 5.0, -3.0]  # sideways and climbing: outside the view
+    x0[6:10] = [0.97, 0.1, -0.2, 0.15]
+    x0[6:10] /= np.linalg.norm(x0[6:10])
+    u = _random_inputs(nmpc, rng)
+    model = export_casadi_model(quad, cfg.dt_s, cfg.rk4_substeps, inputs=nmpc.inputs)
+
+    def rollout(uu: np.ndarray) -> list[np.ndarray]:
+        x, out = x0.copy(), []
+        for j in range(N):
+            x = np.array(model.f_disc(x, uu[4 * j : 4 * j + 4])).ravel()
+            out.append(x)
+        return out
+
+    def yaw(q: np.ndarray) -> float:
+        w, qx, qy, qz = q
+        return math.atan2(2 * (w * qz + qx * qy), 1 - 2 * (qy**2 + qz**2))
+
+    def fvals(uu: np.ndarray) -> np.ndarray:
+        out = []
+        for x in rollout(uu):
+            psi = yaw(x[6:10])
+            f = math.cos(psi) * x[3] + math.sin(psi) * x[4]
+            lat = -math.sin(psi) * x[3] + math.cos(psi) * x[4]
+            up = -x[5]
+            out += [lat - t_h * f, lat + t_h * f, up - t_up * f, up + t_dn * f]
+        return np.array(out)
+
+    m = 11 * N + 2 * K * N
+    Amat, bl, bu = np.zeros((m, nz)), np.zeros(nz + m), np.zeros(nz + m)
+    fov = fov_rows_input((t_h, t_up, t_dn, v_free))
+    _condense_without_points(nmpc, x0, u, -cfg.min_altitude_m, -1e30, fov, Amat, bl, bu)
+    f0 = fvals(u)
+    rows = slice(7 * N, 11 * N)
+    upper = np.tile([True, False, True, False], N)
+    np.testing.assert_allclose(bu[nz:][rows][upper], v_free - f0[upper], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(bl[nz:][rows][~upper], -v_free - f0[~upper], rtol=1e-9, atol=1e-9)
+    assert (bl[nz:][rows][upper] < -1e29).all() and (bu[nz:][rows][~upper] > 1e29).all()
+    assert (f0[upper] > v_free).any(), f"the test should start outside the view on some node: {f0}"
+    eps = 1e-5
+    for i in range(0, nz, 3):
+        du = np.zeros(nz)
+        du[i] = eps
+        fd = (fvals(u + du) - fvals(u - du)) / (2 * eps)
+        np.testing.assert_allclose(Amat[rows, i], fd, rtol=1e-5, atol=1e-6)
 
 
 @BOTH
@@ -222,6 +293,72 @@ def test_ground_is_kept_when_the_points_must_be_softened(nmpc: Nmpc) -> None:
     psi1 = -r.x_pred[1:, 5] + cfg.ground_lambda * h
     assert psi1.min() >= -1e-3, psi1
     assert h.min() >= -1e-3
+
+
+def _sideways_flight(nmpc: Nmpc, seconds: float = 2.0) -> list[tuple[float, float, float, float]]:
+    """Closed loop on the model: a reference east at 3 m/s and 0.5 m/s up, the heading held north
+    (the camera looking north); returns (forward, lateral, up) speed in the heading frame and the
+    heading (rad) per step."""
+    nmpc.reset()
+    quad, dt, N = nmpc.quad, 0.005, nmpc.N
+    x = np.zeros(13)
+    x[2], x[6] = -2.0, 1.0
+    out = []
+    for k in range(int(seconds / dt)):
+        t = k * dt
+        xr = np.zeros((N, 13))
+        tau = t + nmpc.cfg.dt_s * np.arange(1, N + 1)
+        xr[:, 1], xr[:, 2], xr[:, 4], xr[:, 5], xr[:, 6] = 3.0 * tau, -2.0 - 0.5 * tau, 3.0, -0.5, 1.0
+        r = nmpc.step(t, x, NmpcReference(xr, np.tile(nmpc.hover_input(), (N, 1))), 1.0)
+        assert r.ok, r.status
+        x = rk4_numpy(x, r.u0, dt, quad, inputs=nmpc.inputs)
+        w, qx, qy, qz = x[6:10]
+        psi = math.atan2(2 * (w * qz + qx * qy), 1 - 2 * (qy**2 + qz**2))
+        c, s = math.cos(psi), math.sin(psi)
+        out.append((c * x[3] + s * x[4], -s * x[3] + c * x[4], -x[5], psi))
+    return out
+
+
+def test_the_velocity_stays_inside_the_cameras_view(settings: Settings) -> None:
+    """A reference sideways (east, and climbing) while the camera looks north: without the
+    field-of-view rows the vehicle flies it blind (east at > 2 m/s, heading north); with them
+    its lateral speed stays within tan_h times its forward speed plus the free speed and its
+    climb likewise, at every step (to the linearisation's error), and it turns the camera
+    towards where it goes."""
+    plain = _sideways_flight(Nmpc(settings.controller_quad(), settings.nmpc_config()))
+    assert max(abs(lat) for _f, lat, _u, _y in plain) > 2.0
+    assert max(abs(y) for *_v, y in plain) < math.radians(10)
+    fov_settings = settings.with_overrides({"nmpc": {"fov_margin_deg": 5.0}})
+    cfg = fov_settings.nmpc_config()
+    assert cfg.fov is not None
+    t_h, t_up, _t_dn, v_free = cfg.fov
+    seen = _sideways_flight(Nmpc(fov_settings.controller_quad(), cfg))
+    for f, lat, up, _y in seen:
+        assert abs(lat) <= t_h * f + v_free + 0.1, (f, lat)
+        assert up <= t_up * f + v_free + 0.1, (f, up)
+    assert seen[-1][3] > math.radians(30)  # the camera turned east
+
+
+def test_a_blind_start_is_softened_and_turned_into_view(settings: Settings) -> None:
+    """Flying east at 4 m/s with the camera north (no input reaches the view within a node
+    step): the QP is softened through the state bounds' slack, the step succeeds, and the plan
+    brings the velocity back towards the view, turning the camera and slowing the drift."""
+    fov_settings = settings.with_overrides({"nmpc": {"fov_margin_deg": 5.0}})
+    nmpc = Nmpc(fov_settings.controller_quad(), fov_settings.nmpc_config())
+    t_h = fov_settings.nmpc_config().fov[0]  # type: ignore[index]
+    x = np.zeros(13)
+    x[2], x[4], x[6] = -2.0, 4.0, 1.0
+    r = nmpc.step(0.0, x, _hover_ref(nmpc.N, np.array([0.0, 4.0, -2.0]), nmpc.hover_input()), 1.0)
+    assert r.status == NmpcStatus.SOFTENED
+
+    def excess(xj: np.ndarray) -> float:
+        w, qx, qy, qz = xj[6:10]
+        psi = math.atan2(2 * (w * qz + qx * qy), 1 - 2 * (qy**2 + qz**2))
+        fwd = math.cos(psi) * xj[3] + math.sin(psi) * xj[4]
+        lat = -math.sin(psi) * xj[3] + math.cos(psi) * xj[4]
+        return abs(lat) - t_h * fwd
+
+    assert excess(r.x_pred[-1]) < excess(r.x_pred[0]) - 2.0
 
 
 @BOTH
@@ -409,7 +546,8 @@ def test_a_point_that_cannot_be_kept_softens_only_its_own_rows(nmpc: Nmpc) -> No
     z, flag, _ = nmpc._solve_soft(nmpc._H, nmpc._gvec)
     assert flag >= 0
     A, bl = nmpc._Abuf, nmpc._bl[nz:]
-    residual = (A[7 * N :] @ z[:nz] - bl[7 * N :]).reshape(-1, N, K)  # (row kind, node, point)
+    ns = nmpc._ns
+    residual = (A[ns:] @ z[:nz] - bl[ns:]).reshape(-1, N, K)  # (row kind, node, point)
     assert residual[:, :, 0].min() < -1.0  # the point behind gave way
     assert residual[:, :, 1 : len(pts)].min() >= -1e-6  # every row of the wall held
     s_points = z[nz + 2 * N :]

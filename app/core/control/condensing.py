@@ -14,7 +14,8 @@ Array conventions: the linearisation's outputs arrive as CasADi wrote them (colu
 ``X`` (13, N+1), ``A`` (13, 13N), ``B`` (13, 4N), ``acc`` (3, N), ``dax`` (3, 13N),
 ``dau`` (3, 4N). Rows of the constraint matrix (m = 7N + KN):
 [tilt_1..N, rate_x/y/z per node (3N), speed_1..N, ground psi1_1..N, ground HOCBF_1..N, CBF
-node-major (N x K)], and with the first-order option the psi1 rows (N x K) after them.
+node-major (N x K)], and with the first-order option the psi1 rows (N x K) after them; with
+the field of view (``fov[0] > 0``), 4 rows a node after the ground's (m = 11N + ...).
 
 The ground (and an optional ceiling) is a second-order barrier on the height like the
 points': with h = down_floor - down (>= 0 above the floor), psi1 = -v_d + lam_g h >= 0 (a
@@ -61,6 +62,7 @@ def condense(
     down_max,
     down_min,
     lam_g,
+    fov,
     u_lo,
     u_hi,
     G,
@@ -84,7 +86,8 @@ def condense(
     N = X.shape[1] - 1
     nz = NU * N
     K = pts.shape[0]
-    first_order = Amat.shape[0] == 7 * N + 2 * K * N
+    nf = 4 * N if fov[0] > 0.0 else 0
+    first_order = Amat.shape[0] == 7 * N + nf + 2 * K * N
 
     # --- sensitivities
     for j in range(N):
@@ -190,8 +193,59 @@ def condense(
         bu[nz + row] = lam_g * lam_g * down_max - g2
         bl[nz + row] = lam_g * lam_g * down_min - g2 if down_min > -BIG else -BIG
 
+    # --- field of view (rows 7N .. 11N-1): in the heading frame of the node's yaw,
+    # |v_lat| <= tan_h v_fwd + v_free and -(tan_down v_fwd + v_free) <= v_up <= tan_up v_fwd + v_free:
+    # the velocity inside the cone a level camera sees, less a margin. Linearised in the velocity
+    # and the yaw, so the QP may turn the camera as well as the velocity.
+    if nf:
+        tan_h, tan_up, tan_down, v_free = fov[0], fov[1], fov[2], fov[3]
+        for j in range(N):
+            qw, qx, qy, qz = X[6, j + 1], X[7, j + 1], X[8, j + 1], X[9, j + 1]
+            ya = 2.0 * (qw * qz + qx * qy)
+            yb = 1.0 - 2.0 * (qy * qy + qz * qz)
+            yaw = np.arctan2(ya, yb)
+            cy, sy = np.cos(yaw), np.sin(yaw)
+            # d yaw / d q (w, x, y, z): the QP may turn the camera as well as the velocity
+            yn = ya * ya + yb * yb
+            dq0 = yb * 2.0 * qz / yn
+            dq1 = yb * 2.0 * qy / yn
+            dq2 = (yb * 2.0 * qx + ya * 4.0 * qy) / yn
+            dq3 = (yb * 2.0 * qw + ya * 4.0 * qz) / yn
+            vn, ve = X[3, j + 1], X[4, j + 1]
+            v_fwd = cy * vn + sy * ve
+            v_lat = -sy * vn + cy * ve
+            # (north, east, down) coefficients of v_fwd, v_lat, v_up
+            fw0, fw1, fw2 = cy, sy, 0.0
+            for i in range(4):
+                if i < 2:
+                    o0, o1, o2, t = -sy, cy, 0.0, tan_h
+                    tl = t
+                else:
+                    o0, o1, o2 = 0.0, 0.0, -1.0
+                    t = tan_up
+                    tl = tan_down
+                row = 7 * N + 4 * j + i
+                # d fwd / d yaw = lat, d lat / d yaw = -fwd, d up / d yaw = 0
+                d_off = -v_fwd if i < 2 else 0.0
+                if i % 2 == 0:  # upper bound: off - t fwd <= v_free
+                    k0, k1, k2 = o0 - t * fw0, o1 - t * fw1, o2 - t * fw2
+                    ky = d_off - t * v_lat
+                else:  # lower bound: off + t fwd >= -v_free
+                    k0, k1, k2 = o0 + tl * fw0, o1 + tl * fw1, o2 + tl * fw2
+                    ky = d_off + tl * v_lat
+                val = k0 * X[3, j + 1] + k1 * X[4, j + 1] + k2 * X[5, j + 1]
+                for c in range(nz):
+                    dyaw = dq0 * G[j, 6, c] + dq1 * G[j, 7, c] + dq2 * G[j, 8, c] + dq3 * G[j, 9, c]
+                    Amat[row, c] = k0 * G[j, 3, c] + k1 * G[j, 4, c] + k2 * G[j, 5, c] + ky * dyaw
+                if i % 2 == 0:
+                    bl[nz + row] = -BIG
+                    bu[nz + row] = v_free - val
+                else:
+                    bl[nz + row] = -v_free - val
+                    bu[nz + row] = BIG
+
     # --- CBF rows: dc/du = (2a + 4 lam v)^T Gp + 4 v^T Gv + d_k^T (-2 lam^2 Gp - 4 lam Gv - 2 Ma)
-    base = 7 * N
+    base = 7 * N + nf
     common = np.empty(nz)
     T = np.empty((3, nz))
     for j in range(N):

@@ -84,6 +84,11 @@ class NmpcConfig:
         the autopilot's body-rate response time constants (roll, pitch, yaw), s (see
         :class:`~app.core.control.quad_model.InputModel`).
     cbf_lambda : lambda of the second-order CBF, 1/s.
+    fov : None, or (tan_h, tan_up, tan_down, v_free m/s): at every node, in the heading frame
+        of the node's yaw, the lateral speed at most tan_h times the forward speed plus v_free,
+        the climb at most tan_up and the descent tan_down times it plus v_free (soft like the
+        state bounds): the vehicle flies inside the cone a level camera sees.
+    fov_free_speed_m_s : (the settings' value; ``fov`` carries the one used.)
     r_safe_m : safety radius around each point, m (max(Qx, Qy) + psi).
     tilt_max_deg, rate_max_rad_s (roll, pitch, yaw), speed_max_m_s : state bounds.
     min_altitude_m : the floor of the ground barrier, m above the take-off ground.
@@ -118,6 +123,8 @@ class NmpcConfig:
     r_rate: float
     rate_tau_s: tuple[float, float, float] | None
     cbf_lambda: float
+    fov: tuple[float, float, float, float] | None
+    fov_free_speed_m_s: float
     r_safe_m: float
     tilt_max_deg: float
     rate_max_rad_s: tuple[float, float, float]
@@ -211,9 +218,16 @@ def build_linearisation(quad: QuadParams, cfg: NmpcConfig) -> ca.Function:
 
 
 def constraint_rows(cfg: NmpcConfig) -> tuple[int, int]:
-    """(state-bound rows, CBF rows) of the QP: 7 per node (tilt, 3 rates, speed, 2 ground), then K per node."""
+    """(state-bound rows, CBF rows) of the QP: 7 per node (tilt, 3 rates, speed, 2 ground) and 4
+    more with the field of view, then K per node (twice with the first-order rows)."""
     N, K = cfg.horizon_steps, cfg.max_points
-    return 7 * N, K * N * (2 if cfg.first_order_rows else 1)
+    return (11 if cfg.fov is not None else 7) * N, K * N * (2 if cfg.first_order_rows else 1)
+
+
+def fov_rows_input(fov: tuple[float, float, float, float] | None) -> FloatArray:
+    """(4,) the condensing kernel's field-of-view input: (tan_h, tan_up, tan_down, v_free m/s);
+    zeros: no such rows."""
+    return np.zeros(4) if fov is None else np.asarray(fov, dtype=float)
 
 
 class Nmpc:
@@ -275,6 +289,8 @@ class Nmpc:
         self._u_lo, self._u_hi = self.inputs.bounds(quad, self._rmax)
         self._u_hover = self.inputs.hover(quad)
         self._cos_tilt = math.cos(math.radians(cfg.tilt_max_deg))
+        self._fov = fov_rows_input(cfg.fov)
+        self._ns = ns
         self._x_pred = np.zeros((N + 1, NX))
         # Which state weights nu scales: all (the paper) or position and velocity only.
         self._nu_mask = nu_mask(cfg.nu_scales)
@@ -412,6 +428,7 @@ class Nmpc:
             -cfg.min_altitude_m,
             -BIG if cfg.max_altitude_m is None else -cfg.max_altitude_m,
             cfg.ground_lambda,
+            self._fov,
             self._u_lo,
             self._u_hi,
             self._G,
@@ -519,7 +536,8 @@ class Nmpc:
         softened plans near a wall (dev seed 0, 3 m/s) were free to slide into the rest of it.
         """
         N, K, nz = self.N, self.K, self.nz
-        nc = self.m - 7 * N
+        ns = self._ns
+        nc = self.m - ns
         kp = K if nc else 0
         n = nz + 2 * N + kp
         sc = self.cfg.bound_penalty / self.cfg.cbf_penalty
@@ -528,7 +546,7 @@ class Nmpc:
         Hs[nz:, nz:] = np.eye(n - nz) * 1e-3
         pen = self.cfg.cbf_penalty
         gs = np.concatenate([g, np.full(N, pen), np.full(N, self.cfg.ground_penalty), np.full(kp, pen)])
-        m = 12 * N + nc
+        m = 12 * N + (ns - 7 * N) + nc
         As = np.zeros((m, n))
         lo = np.full(n + m, -BIG)
         hi = np.full(n + m, BIG)
@@ -565,11 +583,21 @@ class Nmpc:
             else:
                 lo[o + r : o + r + 2 * N] = bl[5 * N : 7 * N]
             r += 2 * N
+        if ns > 7 * N:
+            # field of view (4 a node, one-sided each): upper bounds with -s, lower with +s
+            nf = ns - 7 * N
+            fov_node = np.repeat(nodes, 4)
+            upper = np.tile([True, False, True, False], N)
+            As[r : r + nf, :nz] = sc * A[7 * N : ns]
+            As[r + np.arange(nf), nz + fov_node] = np.where(upper, -1.0, 1.0)
+            hi[o + r : o + r + nf] = np.where(upper, sc * bu[7 * N : ns], BIG)
+            lo[o + r : o + r + nf] = np.where(upper, -BIG, sc * bl[7 * N : ns])
+            r += nf
         if nc:
-            As[r:, :nz] = A[7 * N :]
+            As[r:, :nz] = A[ns:]
             # CBF rows are node-major, K points a node, then the same again per row kind.
             As[r + np.arange(nc), nz + 2 * N + np.tile(np.arange(K), nc // K)] = 1.0
-            lo[o + r :] = bl[7 * N :]
+            lo[o + r :] = bl[ns:]
         z, _f, flag, info = daqp.solve(
             Hs, gs, As, hi, lo, np.zeros(n + m, dtype=np.int32), iter_limit=max(self.cfg.qp_iter_limit, 1000)
         )
