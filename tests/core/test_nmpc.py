@@ -47,6 +47,14 @@ def _random_inputs(nmpc: Nmpc, rng: np.random.Generator) -> np.ndarray:
     return np.tile(nmpc.hover_input(), nmpc.N) + rng.normal(0, 1, nmpc.nz) * np.tile(scale, nmpc.N)
 
 
+def _heading_frame(x: np.ndarray) -> tuple[float, float, float, float]:
+    """(forward, lateral, up) speed of state ``x`` in the heading frame of its yaw, m/s, and the yaw, rad."""
+    w, qx, qy, qz = x[6:10]
+    psi = math.atan2(2 * (w * qz + qx * qy), 1 - 2 * (qy**2 + qz**2))
+    c, s = math.cos(psi), math.sin(psi)
+    return c * x[3] + s * x[4], -s * x[3] + c * x[4], -x[5], psi
+
+
 def test_cbf_derivatives_match_finite_differences(rng: np.random.Generator) -> None:
     q = rng.normal(size=(5, 3)) * 3
     p, v, a = rng.normal(size=3), rng.normal(size=3) * 2, rng.normal(size=3)
@@ -106,19 +114,9 @@ def test_condensed_cbf_rows_match_finite_differences(
             psi.append(pk)
         return np.array(c), np.array(psi)
 
-    nmpc._x0_in[:] = x0
-    nmpc._u_in[:] = u
-    assert nmpc._fn() == 0
-    X, A, B, acc, dax, dau = nmpc._lin_out
     nmpc._pts[:] = pts
     nmpc._vel[:] = vel
-    condense(
-        X, A, B, acc, dax, dau, np.tile(np.r_[np.zeros(6), 1.0, np.zeros(6)], (N, 1)), np.zeros(nz), u, nmpc._W,
-        np.ones(13), nmpc._r_diag, nmpc._pts, nmpc._vel, cfg.dt_s, K, cfg.cbf_lambda, cfg.r_safe_m**2,
-        nmpc._cos_tilt, nmpc._rmax,
-        cfg.speed_max_m_s**2, -cfg.min_altitude_m, -1e30, cfg.ground_lambda, nmpc._fov, nmpc._u_lo, nmpc._u_hi,
-        nmpc._G, nmpc._H, nmpc._gvec, nmpc._Abuf, nmpc._bl, nmpc._bu,
-    )  # fmt: skip
+    _condense(nmpc, x0, u, K, -cfg.min_altitude_m, -1e30, nmpc._fov, nmpc._Abuf, nmpc._bl, nmpc._bu)
     c0, psi0 = cvals(u)
     base = nmpc._ns
     np.testing.assert_allclose(-nmpc._bl[nz + base : nz + base + K * N].reshape(N, K), c0, rtol=1e-9, atol=1e-8)
@@ -134,10 +132,11 @@ def test_condensed_cbf_rows_match_finite_differences(
         np.testing.assert_allclose(rows[:, i], fd, rtol=1e-5, atol=1e-5)
 
 
-def _condense_without_points(
+def _condense(
     nmpc: Nmpc,
     x0: np.ndarray,
     u: np.ndarray,
+    n_pts: int,
     floor_d: float,
     ceil_d: float,
     fov: np.ndarray,
@@ -145,7 +144,8 @@ def _condense_without_points(
     bl: np.ndarray,
     bu: np.ndarray,
 ) -> None:
-    """Linearise ``nmpc`` at (x0, u) and condense its QP without points into (Amat, bl, bu)."""
+    """Linearise ``nmpc`` at (x0, u) and condense its QP, with the first ``n_pts`` of its point
+    slots (``nmpc._pts``, ``nmpc._vel``), into (Amat, bl, bu)."""
     cfg, N, nz = nmpc.cfg, nmpc.N, nmpc.nz
     nmpc._x0_in[:] = x0
     nmpc._u_in[:] = u
@@ -153,7 +153,7 @@ def _condense_without_points(
     X, A, B, acc, dax, dau = nmpc._lin_out
     condense(
         X, A, B, acc, dax, dau, np.tile(np.r_[np.zeros(6), 1.0, np.zeros(6)], (N, 1)), np.zeros(nz), u, nmpc._W,
-        np.ones(13), nmpc._r_diag, nmpc._pts, nmpc._vel, cfg.dt_s, 0, cfg.cbf_lambda, cfg.r_safe_m**2,
+        np.ones(13), nmpc._r_diag, nmpc._pts, nmpc._vel, cfg.dt_s, n_pts, cfg.cbf_lambda, cfg.r_safe_m**2,
         nmpc._cos_tilt, nmpc._rmax,
         cfg.speed_max_m_s**2, floor_d, ceil_d, cfg.ground_lambda, fov, nmpc._u_lo, nmpc._u_hi,
         nmpc._G, nmpc._H, nmpc._gvec, Amat, bl, bu,
@@ -184,7 +184,7 @@ def test_condensed_ground_rows_match_finite_differences(nmpc: Nmpc, rng: np.rand
             g2.append(a[2] + 2 * lg * x[5] + lg**2 * x[2])
         return np.concatenate([g1, g2])
 
-    _condense_without_points(nmpc, x0, u, floor_d, ceil_d, nmpc._fov, nmpc._Abuf, nmpc._bl, nmpc._bu)
+    _condense(nmpc, x0, u, 0, floor_d, ceil_d, nmpc._fov, nmpc._Abuf, nmpc._bl, nmpc._bu)
     g0 = gvals(u)
     rows = slice(5 * N, 7 * N)
     bound = np.r_[np.full(N, lg), np.full(N, lg**2)]
@@ -220,24 +220,17 @@ def test_condensed_field_of_view_rows_match_finite_differences(nmpc: Nmpc, rng: 
             out.append(x)
         return out
 
-    def yaw(q: np.ndarray) -> float:
-        w, qx, qy, qz = q
-        return math.atan2(2 * (w * qz + qx * qy), 1 - 2 * (qy**2 + qz**2))
-
     def fvals(uu: np.ndarray) -> np.ndarray:
         out = []
         for x in rollout(uu):
-            psi = yaw(x[6:10])
-            f = math.cos(psi) * x[3] + math.sin(psi) * x[4]
-            lat = -math.sin(psi) * x[3] + math.cos(psi) * x[4]
-            up = -x[5]
+            f, lat, up, _psi = _heading_frame(x)
             out += [lat - t_h * f, lat + t_h * f, up - t_up * f, up + t_dn * f]
         return np.array(out)
 
     m = 11 * N + 2 * K * N
     Amat, bl, bu = np.zeros((m, nz)), np.zeros(nz + m), np.zeros(nz + m)
     fov = fov_rows_input((t_h, t_up, t_dn, v_free))
-    _condense_without_points(nmpc, x0, u, -cfg.min_altitude_m, -1e30, fov, Amat, bl, bu)
+    _condense(nmpc, x0, u, 0, -cfg.min_altitude_m, -1e30, fov, Amat, bl, bu)
     f0 = fvals(u)
     rows = slice(7 * N, 11 * N)
     upper = np.tile([True, False, True, False], N)
@@ -312,10 +305,7 @@ def _sideways_flight(nmpc: Nmpc, seconds: float = 2.0) -> list[tuple[float, floa
         r = nmpc.step(t, x, NmpcReference(xr, np.tile(nmpc.hover_input(), (N, 1))), 1.0)
         assert r.ok, r.status
         x = rk4_numpy(x, r.u0, dt, quad, inputs=nmpc.inputs)
-        w, qx, qy, qz = x[6:10]
-        psi = math.atan2(2 * (w * qz + qx * qy), 1 - 2 * (qy**2 + qz**2))
-        c, s = math.cos(psi), math.sin(psi)
-        out.append((c * x[3] + s * x[4], -s * x[3] + c * x[4], -x[5], psi))
+        out.append(_heading_frame(x))
     return out
 
 
@@ -352,10 +342,7 @@ def test_a_blind_start_is_softened_and_turned_into_view(settings: Settings) -> N
     assert r.status == NmpcStatus.SOFTENED
 
     def excess(xj: np.ndarray) -> float:
-        w, qx, qy, qz = xj[6:10]
-        psi = math.atan2(2 * (w * qz + qx * qy), 1 - 2 * (qy**2 + qz**2))
-        fwd = math.cos(psi) * xj[3] + math.sin(psi) * xj[4]
-        lat = -math.sin(psi) * xj[3] + math.cos(psi) * xj[4]
+        fwd, lat, _up, _psi = _heading_frame(xj)
         return abs(lat) - t_h * fwd
 
     assert excess(r.x_pred[-1]) < excess(r.x_pred[0]) - 2.0

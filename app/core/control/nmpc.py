@@ -88,7 +88,6 @@ class NmpcConfig:
         of the node's yaw, the lateral speed at most tan_h times the forward speed plus v_free,
         the climb at most tan_up and the descent tan_down times it plus v_free (soft like the
         state bounds): the vehicle flies inside the cone a level camera sees.
-    fov_free_speed_m_s : (the settings' value; ``fov`` carries the one used.)
     r_safe_m : safety radius around each point, m (max(Qx, Qy) + psi).
     tilt_max_deg, rate_max_rad_s (roll, pitch, yaw), speed_max_m_s : state bounds.
     min_altitude_m : the floor of the ground barrier, m above the take-off ground.
@@ -124,7 +123,6 @@ class NmpcConfig:
     rate_tau_s: tuple[float, float, float] | None
     cbf_lambda: float
     fov: tuple[float, float, float, float] | None
-    fov_free_speed_m_s: float
     r_safe_m: float
     tilt_max_deg: float
     rate_max_rad_s: tuple[float, float, float]
