@@ -12,7 +12,7 @@ from app.core.control.condensing import condense
 from app.core.control.nmpc import Nmpc, NmpcReference, fov_rows_input
 from app.core.control.quad_model import export_casadi_model, rk4_numpy
 from app.core.control.weights import sigmoid_nu
-from app.core.types import NmpcStatus
+from app.core.types import NmpcResult, NmpcStatus
 from app.settings import Settings
 
 BOTH = pytest.mark.parametrize("nmpc", ["rates", "motors"], indirect=True)
@@ -329,23 +329,38 @@ def test_the_velocity_stays_inside_the_cameras_view(settings: Settings) -> None:
     assert seen[-1][3] > math.radians(30)  # the camera turned east
 
 
-def test_a_blind_start_is_softened_and_turned_into_view(settings: Settings) -> None:
+def test_a_blind_start_turns_into_view_without_softening_the_points(settings: Settings) -> None:
     """Flying east at 4 m/s with the camera north (no input reaches the view within a node
-    step): the QP is softened through the state bounds' slack, the step succeeds, and the plan
-    brings the velocity back towards the view, turning the camera and slowing the drift."""
+    step). With a point 6 m ahead on the way, which the vehicle can keep clear of: only the
+    view rows are relaxed (the step is not SOFTENED: the point's barrier and the bounds
+    hold), and the plan turns the camera east and brings the velocity towards the view.
+    With the point 3 m ahead (too near to keep at 4 m/s) the step is SOFTENED, and its plan
+    still turns the camera (the view has its own slack there, not dropped with the points').
+    Without the view rows the plans keep the heading north."""
     fov_settings = settings.with_overrides({"nmpc": {"fov_margin_deg": 5.0}})
-    nmpc = Nmpc(fov_settings.controller_quad(), fov_settings.nmpc_config())
     t_h = fov_settings.nmpc_config().fov[0]  # type: ignore[index]
     x = np.zeros(13)
     x[2], x[4], x[6] = -2.0, 4.0, 1.0
-    r = nmpc.step(0.0, x, _hover_ref(nmpc.N, np.array([0.0, 4.0, -2.0]), nmpc.hover_input()), 1.0)
-    assert r.status == NmpcStatus.SOFTENED
+
+    def plan(s: Settings, east_m: float) -> NmpcResult:
+        nmpc = Nmpc(s.controller_quad(), s.nmpc_config())
+        ref = _hover_ref(nmpc.N, np.array([0.0, 4.0, -2.0]), nmpc.hover_input())
+        return nmpc.step(0.0, x, ref, 1.0, np.array([[0.0, east_m, -2.0]]))
 
     def excess(xj: np.ndarray) -> float:
         fwd, lat, _up, _psi = _heading_frame(xj)
         return abs(lat) - t_h * fwd
 
+    r = plan(fov_settings, 6.0)
+    assert r.status == NmpcStatus.OK and r.slack == 0.0
+    assert r.min_cbf_pred > 0.0  # the plan stays outside r_safe of the point
+    assert _heading_frame(r.x_pred[-1])[3] > math.radians(30)
     assert excess(r.x_pred[-1]) < excess(r.x_pred[0]) - 2.0
+    r = plan(fov_settings, 3.0)
+    assert r.status == NmpcStatus.SOFTENED
+    assert _heading_frame(r.x_pred[-1])[3] > math.radians(30)
+    for east_m in (6.0, 3.0):
+        assert abs(_heading_frame(plan(settings, east_m).x_pred[-1])[3]) < math.radians(1)
 
 
 @BOTH

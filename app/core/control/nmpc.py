@@ -86,8 +86,9 @@ class NmpcConfig:
     cbf_lambda : lambda of the second-order CBF, 1/s.
     fov : None, or (tan_h, tan_up, tan_down, v_free m/s): at every node, in the heading frame
         of the node's yaw, the lateral speed at most tan_h times the forward speed plus v_free,
-        the climb at most tan_up and the descent tan_down times it plus v_free (soft like the
-        state bounds): the vehicle flies inside the cone a level camera sees.
+        the climb at most tan_up and the descent tan_down times it plus v_free: the vehicle
+        flies inside the cone a level camera sees. Hard, and dropped for the step where they
+        make the QP infeasible (never softening the points' rows for the view's sake).
     r_safe_m : safety radius around each point, m (max(Qx, Qy) + psi).
     tilt_max_deg, rate_max_rad_s (roll, pitch, yaw), speed_max_m_s : state bounds.
     min_altitude_m : the floor of the ground barrier, m above the take-off ground.
@@ -477,14 +478,39 @@ class Nmpc:
         """Solve the condensed QP; returns (dz, DAQP exit flag, iterations, slack or None).
 
         First as a hard QP, warm-started from the previous active set (one or two
-        iterations in steady flight). Only if that QP is infeasible is it solved again with
-        slacks under an exact L1 penalty (:meth:`_solve_soft`: ``cbf_penalty`` per unit of
-        CBF violation, one slack per point; ``bound_penalty`` per unit of state-bound
-        violation, one per node): that QP always has a solution, and when the hard one is
-        feasible the exact penalty returns the same point. (DAQP's
+        iterations in steady flight). With the field-of-view rows (``fov``) and that QP
+        infeasible, it is solved again with only the view soft (:meth:`_solve_soft_view`,
+        ``bound_penalty`` per m/s outside it, one slack per node) and every other row hard:
+        the view is a preference, the points, the ground and the bounds are safety, and a
+        view out of reach (the vehicle drifting sideways faster than a node step can turn
+        the camera) must not soften their rows. Only if that QP is infeasible too is it
+        solved with slacks under an exact L1 penalty (:meth:`_solve_soft`: ``cbf_penalty``
+        per unit of CBF violation, one slack per point; ``bound_penalty`` per unit of
+        state-bound violation, one per node; no view rows): that QP always has a solution,
+        and when the hard one is feasible the exact penalty returns the same point. (DAQP's
         built-in soft constraints were measured at hundreds to thousands of iterations on
         these QPs, 5 to 15 ms; explicit slacks take tens.)
         """
+        dz, flag, iters = self._solve_hard(H, g)
+        if dz is None:
+            return np.full(self.nz, np.nan), flag, iters, None
+        if flag >= 0:
+            return dz, flag, iters, None
+        self._warm[:] = 0
+        if self._ns > 7 * self.N:
+            z, flag, it2 = self._solve_soft_view(H, g)
+            iters += it2
+            if flag >= 0:
+                return z[: self.nz], flag, iters, None
+        z, flag, it2 = self._solve_soft(H, g)
+        if flag < 0:
+            return z, flag, iters + it2, None
+        return z[: self.nz], flag, iters + it2, float(z[self.nz :].max(initial=0.0))
+
+    def _solve_hard(self, H: FloatArray, g: FloatArray) -> tuple[FloatArray | None, int, int]:
+        """The hard QP on the rows as they stand; returns (dz, DAQP exit flag, iterations) and,
+        when it is solved, keeps its active set as the next warm start. dz is None where H
+        has no Cholesky factor (the step fails: no QP is posed)."""
         nz = self.nz
         A, bl, bu = self._Abuf, self._bl, self._bu
         if self.m > _TRANSFORM_ROWS:
@@ -495,7 +521,7 @@ class Nmpc:
             try:
                 L = np.linalg.cholesky(H)
             except np.linalg.LinAlgError:
-                return np.full(nz, np.nan), -1, 0, None
+                return None, -1, 0
             LiT = np.linalg.inv(L).T
             At = self._At_y
             At[:nz] = LiT
@@ -506,7 +532,6 @@ class Nmpc:
             dz = LiT @ y
         else:
             dz, _f, flag, info = daqp.solve(H, g, A, bu, bl, self._warm.copy(), iter_limit=self.cfg.qp_iter_limit)
-        iters = int(info["iterations"])
         if flag >= 0:
             lam = info["lam"]
             warm = self._warm
@@ -514,17 +539,35 @@ class Nmpc:
             act = np.abs(lam) > 1e-12
             warm[act] = _DAQP_ACTIVE
             warm[act & (lam < 0)] |= _DAQP_LOWER
-            return dz, flag, iters, None
-        self._warm[:] = 0
-        z, flag, it2 = self._solve_soft(H, g)
-        if flag < 0:
-            return z, flag, iters + it2, None
-        return z[:nz], flag, iters + it2, float(z[nz:].max(initial=0.0))
+        return dz, flag, int(info["iterations"])
+
+    def _solve_soft_view(self, H: FloatArray, g: FloatArray) -> tuple[FloatArray, int, int]:
+        """The QP with only the view rows soft: variables [dz (4N), s_v (N)], one slack per
+        node on its four view rows under ``bound_penalty`` per m/s; every other row as in
+        the hard QP. Returns (z, DAQP exit flag, iterations)."""
+        N, nz, ns = self.N, self.nz, self._ns
+        n = nz + N
+        Hs = np.zeros((n, n))
+        Hs[:nz, :nz] = H
+        Hs[nz:, nz:] = np.eye(N) * 1e-3
+        gs = np.concatenate([g, np.full(N, self.cfg.bound_penalty)])
+        m = self.m
+        As = np.zeros((m, n))
+        As[:, :nz] = self._Abuf
+        view = np.arange(7 * N, ns)
+        upper = np.tile([True, False, True, False], N)  # tan fwd + free - lat >= ... as built
+        As[view, nz + np.repeat(np.arange(N), 4)] = np.where(upper, -1.0, 1.0)
+        lo = np.concatenate([self._bl[:nz], np.zeros(N), self._bl[nz:]])
+        hi = np.concatenate([self._bu[:nz], np.full(N, BIG), self._bu[nz:]])
+        z, _f, flag, info = daqp.solve(
+            Hs, gs, As, hi, lo, np.zeros(n + m, dtype=np.int32), iter_limit=max(self.cfg.qp_iter_limit, 1000)
+        )
+        return z, flag, int(info["iterations"])
 
     def _solve_soft(self, H: FloatArray, g: FloatArray) -> tuple[FloatArray, int, int]:
-        """The slack QP: variables [dz (4N), s_b (N), s_g (N), s_p (K)].
+        """The slack QP: variables [dz (4N), s_b (N), s_g (N), s_p (K), s_v (N, with ``fov``)].
 
-        Rows [tilt, rate lo, rate hi, speed, ground floor, ground ceiling, CBF]. ``s_b`` (one
+        Rows [tilt, rate lo, rate hi, speed, ground floor, ground ceiling, CBF, view]. ``s_b`` (one
         per node) softens that node's state-bound rows; the ground barrier's rows have their
         own ``s_g`` under ``ground_penalty``, so no amount of CBF violation makes ground
         violation cheaper; ``s_p`` (one per point, over all nodes) softens that point's CBF
@@ -532,19 +575,26 @@ class Nmpc:
         trunks too close to pass between at this speed) relaxes its own rows, not those of
         the points around it: with one slack per node shared by all its points, the first
         softened plans near a wall (dev seed 0, 3 m/s) were free to slide into the rest of it.
+        The view rows have their own ``s_v`` (one per node, ``bound_penalty`` per m/s), as in
+        :meth:`_solve_soft_view`: a view out of reach relaxes no bound, and a softened plan
+        still keeps out of where the camera has not looked where it can (read on dev seed 0,
+        dense forest at 10 m/s: without them, softened plans climbed at 25-38 deg, above the
+        view, into a trunk).
         """
         N, K, nz = self.N, self.K, self.nz
         ns = self._ns
         nc = self.m - ns
         kp = K if nc else 0
-        n = nz + 2 * N + kp
+        nv = N if ns > 7 * N else 0
+        n = nz + 2 * N + kp + nv
         sc = self.cfg.bound_penalty / self.cfg.cbf_penalty
         Hs = np.zeros((n, n))
         Hs[:nz, :nz] = H
         Hs[nz:, nz:] = np.eye(n - nz) * 1e-3
         pen = self.cfg.cbf_penalty
         gs = np.concatenate([g, np.full(N, pen), np.full(N, self.cfg.ground_penalty), np.full(kp, pen)])
-        m = 12 * N + (ns - 7 * N) + nc
+        gs = np.concatenate([gs, np.full(nv, self.cfg.bound_penalty)])
+        m = 12 * N + nc + 4 * nv
         As = np.zeros((m, n))
         lo = np.full(n + m, -BIG)
         hi = np.full(n + m, BIG)
@@ -581,21 +631,19 @@ class Nmpc:
             else:
                 lo[o + r : o + r + 2 * N] = bl[5 * N : 7 * N]
             r += 2 * N
-        if ns > 7 * N:
-            # field of view (4 a node, one-sided each): upper bounds with -s, lower with +s
-            nf = ns - 7 * N
-            fov_node = np.repeat(nodes, 4)
-            upper = np.tile([True, False, True, False], N)
-            As[r : r + nf, :nz] = sc * A[7 * N : ns]
-            As[r + np.arange(nf), nz + fov_node] = np.where(upper, -1.0, 1.0)
-            hi[o + r : o + r + nf] = np.where(upper, sc * bu[7 * N : ns], BIG)
-            lo[o + r : o + r + nf] = np.where(upper, -BIG, sc * bl[7 * N : ns])
-            r += nf
         if nc:
-            As[r:, :nz] = A[ns:]
+            As[r : r + nc, :nz] = A[ns:]
             # CBF rows are node-major, K points a node, then the same again per row kind.
             As[r + np.arange(nc), nz + 2 * N + np.tile(np.arange(K), nc // K)] = 1.0
-            lo[o + r :] = bl[ns:]
+            lo[o + r : o + r + nc] = bl[ns:]
+            r += nc
+        if nv:
+            # the view (4 a node, one-sided each, as built): upper bounds with -s_v, lower with +s_v
+            upper = np.tile([True, False, True, False], N)
+            As[r : r + 4 * N, :nz] = A[7 * N : ns]
+            As[r + np.arange(4 * N), nz + 2 * N + kp + np.repeat(nodes, 4)] = np.where(upper, -1.0, 1.0)
+            hi[o + r : o + r + 4 * N] = bu[7 * N : ns]
+            lo[o + r : o + r + 4 * N] = bl[7 * N : ns]
         z, _f, flag, info = daqp.solve(
             Hs, gs, As, hi, lo, np.zeros(n + m, dtype=np.int32), iter_limit=max(self.cfg.qp_iter_limit, 1000)
         )

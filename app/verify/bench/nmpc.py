@@ -126,7 +126,7 @@ class IpoptOcp:
             g += [-xj[5] + lg * hg + Sg[j], -a_j[2] - 2 * lg * xj[5] + lg**2 * hg + Sg[j]]
             lbg += [0.0, 0.0]
             ubg += [ca.inf, ca.inf]
-            if cfg.fov is not None:  # the field of view, in the node's heading frame (soft like the bounds)
+            if cfg.fov is not None:  # the field of view in the node's heading frame (the QP relaxes it alone)
                 t_h, t_up, t_dn, v_free = cfg.fov
                 yaw = ca.atan2(2 * (xj[6] * xj[9] + xj[7] * xj[8]), 1 - 2 * (xj[8] ** 2 + xj[9] ** 2))
                 fwd = ca.cos(yaw) * xj[3] + ca.sin(yaw) * xj[4]
