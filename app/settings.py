@@ -441,6 +441,13 @@ class NmpcSettings(StrictModel):
     first_order_rows: bool = Field(True, description="also constrain psi1 = hd + lambda h >= 0 at every node")
     cbf_penalty: float = Field(1e4, gt=0, description="L1 weight on CBF violation when the QP must be softened")
     bound_penalty: float = Field(1e3, gt=0, description="L1 weight on state-bound violation")
+    fov_penalty: float = Field(
+        30.0,
+        gt=0,
+        description="with fov_margin_deg: L1 weight on the view rows' violation where no input keeps them, per m/s "
+        "and node (the view is a preference: at 1e3, the bounds' weight, avoidance in the dense forest at 10 m/s hit "
+        "trunks in 5 of 18 dev flights, at 30 in none)",
+    )
     lm_regularisation: float = Field(1e-6, ge=0)
     qp_iter_limit: int = Field(200, ge=10)
     max_points: int | None = Field(

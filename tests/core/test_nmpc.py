@@ -333,7 +333,8 @@ def test_a_blind_start_turns_into_view_without_softening_the_points(settings: Se
     """Flying east at 4 m/s with the camera north (no input reaches the view within a node
     step). With a point 6 m ahead on the way, which the vehicle can keep clear of: only the
     view rows are relaxed (the step is not SOFTENED: the point's barrier and the bounds
-    hold), and the plan turns the camera east and brings the velocity towards the view.
+    hold), and the plan turns the camera east (20 deg or more over the horizon) and brings
+    the velocity towards the view.
     With the point 3 m ahead (too near to keep at 4 m/s) the step is SOFTENED, and its plan
     still turns the camera (the view has its own slack there, not dropped with the points').
     Without the view rows the plans keep the heading north."""
@@ -354,11 +355,11 @@ def test_a_blind_start_turns_into_view_without_softening_the_points(settings: Se
     r = plan(fov_settings, 6.0)
     assert r.status == NmpcStatus.OK and r.slack == 0.0
     assert r.min_cbf_pred > 0.0  # the plan stays outside r_safe of the point
-    assert _heading_frame(r.x_pred[-1])[3] > math.radians(30)
+    assert _heading_frame(r.x_pred[-1])[3] > math.radians(20)
     assert excess(r.x_pred[-1]) < excess(r.x_pred[0]) - 2.0
     r = plan(fov_settings, 3.0)
     assert r.status == NmpcStatus.SOFTENED
-    assert _heading_frame(r.x_pred[-1])[3] > math.radians(30)
+    assert _heading_frame(r.x_pred[-1])[3] > math.radians(20)
     for east_m in (6.0, 3.0):
         assert abs(_heading_frame(plan(settings, east_m).x_pred[-1])[3]) < math.radians(1)
 

@@ -99,6 +99,8 @@ class NmpcConfig:
         only when no input keeps it: the points' slack never buys ground violation.
     cbf_penalty : L1 weight on CBF violation, per m^2/s^2.
     bound_penalty : L1 weight on state-bound violation (in each bound's unit).
+    fov_penalty : L1 weight on the view rows' violation where no input keeps them, per m/s
+        outside the view and node (used only with ``fov``).
     lm_regularisation : Levenberg-Marquardt term added to the Hessian diagonal.
     qp_iter_limit : DAQP iteration cap.
     nu_scales : "all" scales every state weight by nu (the paper); "pos_vel" only the position
@@ -136,6 +138,7 @@ class NmpcConfig:
     nu_scales: str
     cbf_penalty: float
     bound_penalty: float
+    fov_penalty: float
     lm_regularisation: float
     qp_iter_limit: int
 
@@ -480,7 +483,7 @@ class Nmpc:
         First as a hard QP, warm-started from the previous active set (one or two
         iterations in steady flight). With the field-of-view rows (``fov``) and that QP
         infeasible, it is solved again with only the view soft (:meth:`_solve_soft_view`,
-        ``bound_penalty`` per m/s outside it, one slack per node) and every other row hard:
+        ``fov_penalty`` per m/s outside it, one slack per node) and every other row hard:
         the view is a preference, the points, the ground and the bounds are safety, and a
         view out of reach (the vehicle drifting sideways faster than a node step can turn
         the camera) must not soften their rows. Only if that QP is infeasible too is it
@@ -543,14 +546,14 @@ class Nmpc:
 
     def _solve_soft_view(self, H: FloatArray, g: FloatArray) -> tuple[FloatArray, int, int]:
         """The QP with only the view rows soft: variables [dz (4N), s_v (N)], one slack per
-        node on its four view rows under ``bound_penalty`` per m/s; every other row as in
+        node on its four view rows under ``fov_penalty`` per m/s; every other row as in
         the hard QP. Returns (z, DAQP exit flag, iterations)."""
         N, nz, ns = self.N, self.nz, self._ns
         n = nz + N
         Hs = np.zeros((n, n))
         Hs[:nz, :nz] = H
         Hs[nz:, nz:] = np.eye(N) * 1e-3
-        gs = np.concatenate([g, np.full(N, self.cfg.bound_penalty)])
+        gs = np.concatenate([g, np.full(N, self.cfg.fov_penalty)])
         m = self.m
         As = np.zeros((m, n))
         As[:, :nz] = self._Abuf
@@ -575,7 +578,7 @@ class Nmpc:
         trunks too close to pass between at this speed) relaxes its own rows, not those of
         the points around it: with one slack per node shared by all its points, the first
         softened plans near a wall (dev seed 0, 3 m/s) were free to slide into the rest of it.
-        The view rows have their own ``s_v`` (one per node, ``bound_penalty`` per m/s), as in
+        The view rows have their own ``s_v`` (one per node, ``fov_penalty`` per m/s), as in
         :meth:`_solve_soft_view`: a view out of reach relaxes no bound, and a softened plan
         still keeps out of where the camera has not looked where it can (read on dev seed 0,
         dense forest at 10 m/s: without them, softened plans climbed at 25-38 deg, above the
@@ -593,7 +596,7 @@ class Nmpc:
         Hs[nz:, nz:] = np.eye(n - nz) * 1e-3
         pen = self.cfg.cbf_penalty
         gs = np.concatenate([g, np.full(N, pen), np.full(N, self.cfg.ground_penalty), np.full(kp, pen)])
-        gs = np.concatenate([gs, np.full(nv, self.cfg.bound_penalty)])
+        gs = np.concatenate([gs, np.full(nv, self.cfg.fov_penalty)])
         m = 12 * N + nc + 4 * nv
         As = np.zeros((m, n))
         lo = np.full(n + m, -BIG)

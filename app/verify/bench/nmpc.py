@@ -83,6 +83,7 @@ class IpoptOcp:
         S = ca.SX.sym("S", N)
         Sg = ca.SX.sym("Sg", N)  # the ground barrier's own slack
         Sp = ca.SX.sym("Sp", K)  # each point's own slack (over the nodes), as in Nmpc._solve_soft
+        Sv = ca.SX.sym("Sv", N if cfg.fov is not None else 0)  # the view's own slack, as there
         x0 = ca.SX.sym("x0", 13)
         xr = ca.SX.sym("xr", 13, N)
         ur = ca.SX.sym("ur", 4, N)
@@ -126,17 +127,18 @@ class IpoptOcp:
             g += [-xj[5] + lg * hg + Sg[j], -a_j[2] - 2 * lg * xj[5] + lg**2 * hg + Sg[j]]
             lbg += [0.0, 0.0]
             ubg += [ca.inf, ca.inf]
-            if cfg.fov is not None:  # the field of view in the node's heading frame (the QP relaxes it alone)
+            if cfg.fov is not None:  # the field of view in the node's heading frame, its own slack
+                J += cfg.fov_penalty * Sv[j] + 1e-3 * Sv[j] ** 2
                 t_h, t_up, t_dn, v_free = cfg.fov
                 yaw = ca.atan2(2 * (xj[6] * xj[9] + xj[7] * xj[8]), 1 - 2 * (xj[8] ** 2 + xj[9] ** 2))
                 fwd = ca.cos(yaw) * xj[3] + ca.sin(yaw) * xj[4]
                 lat = -ca.sin(yaw) * xj[3] + ca.cos(yaw) * xj[4]
                 up = -xj[5]
                 g += [
-                    sc * (t_h * fwd + v_free - lat) + S[j],
-                    sc * (t_h * fwd + v_free + lat) + S[j],
-                    sc * (t_up * fwd + v_free - up) + S[j],
-                    sc * (t_dn * fwd + v_free + up) + S[j],
+                    t_h * fwd + v_free - lat + Sv[j],
+                    t_h * fwd + v_free + lat + Sv[j],
+                    t_up * fwd + v_free - up + Sv[j],
+                    t_dn * fwd + v_free + up + Sv[j],
                 ]
                 lbg += [0.0] * 4
                 ubg += [ca.inf] * 4
@@ -153,7 +155,7 @@ class IpoptOcp:
                     g += [hd + lam * h + Sp[k] + off]
                     lbg += [0.0]
                     ubg += [ca.inf]
-        z = ca.vertcat(ca.vec(X), ca.vec(U), S, Sg, Sp)
+        z = ca.vertcat(ca.vec(X), ca.vec(U), S, Sg, Sp, Sv)
         p = ca.vertcat(x0, ca.vec(xr), ca.vec(ur), nu, ca.vec(pts), act)
         self.nz = z.shape[0]
         self.solver = ca.nlpsol(
