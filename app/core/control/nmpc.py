@@ -87,8 +87,8 @@ class NmpcConfig:
     fov : None, or (tan_h, tan_up, tan_down, v_free m/s): at every node, in the heading frame
         of the node's yaw, the lateral speed at most tan_h times the forward speed plus v_free,
         the climb at most tan_up and the descent tan_down times it plus v_free: the vehicle
-        flies inside the cone a level camera sees. Hard, and dropped for the step where they
-        make the QP infeasible (never softening the points' rows for the view's sake).
+        flies inside the cone a level camera sees. Hard; where they make the QP infeasible they
+        alone are relaxed, under ``fov_penalty`` (never softening the points' or bounds' rows).
     r_safe_m : safety radius around each point, m (max(Qx, Qy) + psi).
     tilt_max_deg, rate_max_rad_s (roll, pitch, yaw), speed_max_m_s : state bounds.
     min_altitude_m : the floor of the ground barrier, m above the take-off ground.
@@ -293,6 +293,11 @@ class Nmpc:
         self._cos_tilt = math.cos(math.radians(cfg.tilt_max_deg))
         self._fov = fov_rows_input(cfg.fov)
         self._ns = ns
+        # The view rows' slacks (one a node, with fov): the columns and signs of rows 7N..11N-1,
+        # 4 a node as the condensing builds them, upper bounds (rows 0 and 2) -s, lower +s.
+        self._nv = N if cfg.fov is not None else 0
+        self._view_node = np.repeat(np.arange(self._nv), 4)
+        self._view_sign = np.tile([-1.0, 1.0, -1.0, 1.0], self._nv)
         self._x_pred = np.zeros((N + 1, NX))
         # Which state weights nu scales: all (the paper) or position and velocity only.
         self._nu_mask = nu_mask(cfg.nu_scales)
@@ -500,7 +505,7 @@ class Nmpc:
         if flag >= 0:
             return dz, flag, iters, None
         self._warm[:] = 0
-        if self._ns > 7 * self.N:
+        if self._nv:
             z, flag, it2 = self._solve_soft_view(H, g)
             iters += it2
             if flag >= 0:
@@ -557,9 +562,7 @@ class Nmpc:
         m = self.m
         As = np.zeros((m, n))
         As[:, :nz] = self._Abuf
-        view = np.arange(7 * N, ns)
-        upper = np.tile([True, False, True, False], N)  # tan fwd + free - lat >= ... as built
-        As[view, nz + np.repeat(np.arange(N), 4)] = np.where(upper, -1.0, 1.0)
+        As[np.arange(7 * N, ns), nz + self._view_node] = self._view_sign
         lo = np.concatenate([self._bl[:nz], np.zeros(N), self._bl[nz:]])
         hi = np.concatenate([self._bu[:nz], np.full(N, BIG), self._bu[nz:]])
         z, _f, flag, info = daqp.solve(
@@ -588,7 +591,7 @@ class Nmpc:
         ns = self._ns
         nc = self.m - ns
         kp = K if nc else 0
-        nv = N if ns > 7 * N else 0
+        nv = self._nv
         n = nz + 2 * N + kp + nv
         sc = self.cfg.bound_penalty / self.cfg.cbf_penalty
         Hs = np.zeros((n, n))
@@ -641,10 +644,9 @@ class Nmpc:
             lo[o + r : o + r + nc] = bl[ns:]
             r += nc
         if nv:
-            # the view (4 a node, one-sided each, as built): upper bounds with -s_v, lower with +s_v
-            upper = np.tile([True, False, True, False], N)
+            # the view (4 a node, one-sided each): upper bounds with -s_v, lower with +s_v
             As[r : r + 4 * N, :nz] = A[7 * N : ns]
-            As[r + np.arange(4 * N), nz + 2 * N + kp + np.repeat(nodes, 4)] = np.where(upper, -1.0, 1.0)
+            As[r + np.arange(4 * N), nz + 2 * N + kp + self._view_node] = self._view_sign
             hi[o + r : o + r + 4 * N] = bu[7 * N : ns]
             lo[o + r : o + r + 4 * N] = bl[7 * N : ns]
         z, _f, flag, info = daqp.solve(
