@@ -232,6 +232,20 @@ def fov_rows_input(fov: tuple[float, float, float, float] | None) -> FloatArray:
     return np.zeros(4) if fov is None else np.asarray(fov, dtype=float)
 
 
+def _linearisation_backend(
+    fn: ca.Function, codegen: bool, cache_dir: Path | None
+) -> tuple[CompiledFunction | InterpretedFunction, str]:
+    """(the linearisation as it will be called, "compiled" or "interpreted"): compiled to C and
+    cached when ``codegen`` and a compiler works, else CasADi's VM (with a warning if the
+    compilation failed)."""
+    if codegen:
+        try:
+            return CompiledFunction(compile_function(fn, cache_dir), fn), "compiled"
+        except CodegenError as e:
+            log.warning("falling back to CasADi's VM for the NMPC linearisation: %s", e)
+    return InterpretedFunction(fn), "interpreted"
+
+
 class Nmpc:
     """The CBF-NMPC solver: built once, then only numbers change.
 
@@ -251,18 +265,7 @@ class Nmpc:
         ns, nc = constraint_rows(cfg)
         self.m = ns + nc
         t0 = time.perf_counter()
-        fn = build_linearisation(quad, cfg)
-        self.backend = "interpreted"
-        self._fn: CompiledFunction | InterpretedFunction
-        if codegen:
-            try:
-                self._fn = CompiledFunction(compile_function(fn, cache_dir), fn)
-                self.backend = "compiled"
-            except CodegenError as e:
-                log.warning("falling back to CasADi's VM for the NMPC linearisation: %s", e)
-                self._fn = InterpretedFunction(fn)
-        else:
-            self._fn = InterpretedFunction(fn)
+        self._fn, self.backend = _linearisation_backend(build_linearisation(quad, cfg), codegen, cache_dir)
         self.build_s = time.perf_counter() - t0
 
         self._lin_out = self._fn.outputs  # X, A, B, acc, dax, dau (column-major, see build_linearisation)
