@@ -181,6 +181,12 @@ class CompletionSettings(StrictModel):
         description="what the fit puts at or beyond depth_max_m: none = no surface (inf: the far field and the sky "
         "are no obstacle), clamp = depth_max_m (a wall at the clamp, the risk points of which are phantoms)",
     )
+    rel_median_px: Literal[0, 3, 5] = Field(
+        0,
+        description="the network's relative depth median-filtered over this many px square before the fit and the "
+        "completion (0: not): the pooled minimum of a noisy map picks the noise's low tail, and the extrapolation "
+        "magnifies it; a median keeps the edges of trunks where a mean would blur them into phantoms",
+    )
     max_extrapolation: float | None = Field(
         3.0,
         gt=0,

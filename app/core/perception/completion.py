@@ -30,6 +30,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
+import cv2
 import numpy as np
 
 from app.core.perception.kernels import apply_completion, fit_rmse, gather_valid, normal_equations
@@ -53,6 +54,7 @@ class CompletionConfig:
     keep_sensed: bool
     beyond_range: Literal["none", "clamp"]
     max_extrapolation: float | None
+    rel_median_px: int
 
 
 @dataclass
@@ -109,6 +111,24 @@ def _polyval(c: FloatArray, x: np.ndarray) -> np.ndarray:
     for ck in c[-2::-1]:
         out *= x
         out += ck
+    return out
+
+
+def denoise_relative(rel: np.ndarray, k: int) -> np.ndarray:
+    """``rel`` (H, W) float32 median-filtered over k x k px (k 3 or 5; 0 or 1: as it is).
+
+    Non-finite pixels (unknown) stay unknown and count as the farthest of the frame in their
+    neighbours' windows (its smallest relative inverse depth), so they never make one nearer.
+    """
+    if k <= 1:
+        return rel
+    finite = np.isfinite(rel)
+    if finite.all():
+        return np.asarray(cv2.medianBlur(rel, k))
+    if not finite.any():
+        return rel
+    out = np.asarray(cv2.medianBlur(np.where(finite, rel, rel[finite].min()), k))
+    out[~finite] = np.nan
     return out
 
 
@@ -242,7 +262,7 @@ class DepthCompletion:
         rel : (H, W) float32 relative depth from the network (same resolution; non-finite = unknown).
         """
         cfg = self.cfg
-        rel32 = np.ascontiguousarray(rel, dtype=np.float32)
+        rel32 = denoise_relative(np.ascontiguousarray(rel, dtype=np.float32), cfg.rel_median_px)
         n_valid, n_taken, n_rel = gather_valid(depth_sensed_m, rel32, cfg.max_fit_px, self._x, self._y)
         diag: dict[str, float | str] = {"valid_px": float(n_valid)}
         status = "ok"
