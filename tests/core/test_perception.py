@@ -29,7 +29,9 @@ RNAV = Settings().perception_config()
 
 
 def completion_cfg(**changes: object) -> CompletionConfig:
-    return dataclasses.replace(RNAV.completion, **changes)  # type: ignore[arg-type]
+    """rnav's completion with ``changes``; the fit's cases feed relative depth drawn pixel by
+    pixel (no image to filter), so the median filter is off unless a case turns it on."""
+    return dataclasses.replace(RNAV.completion, **{"rel_median_px": 0, **changes})  # type: ignore[arg-type]
 
 
 def selector_cfg(**changes: object) -> SelectorConfig:
@@ -168,6 +170,69 @@ def test_robust_fits_ignore_outliers(robust: str, rng: np.random.Generator) -> N
     ).complete(sensed, rel)
     assert np.abs(rob.coeffs - [1.0, 2.0]).max() < 0.1
     assert np.abs(plain.coeffs - [1.0, 2.0]).max() > np.abs(rob.coeffs - [1.0, 2.0]).max()
+
+
+def _ramp_scene(rng: np.random.Generator, noise: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(true depth, sensed depth, network output) (120, 160): a floor-like ramp from 1.2 m
+    (bottom row) to 9 m (top), sensed within 3 m; the network's inverse depth with white
+    noise of ``noise`` (relative) on each pixel, as the simulated network has."""
+    rows = np.linspace(9.0, 1.2, 120, dtype=np.float32)
+    depth = np.repeat(rows[:, None], 160, axis=1)
+    sensed = np.where(depth < 3.0, depth, 0.0).astype(np.float32)
+    rel = (2.0 / depth * (1.0 + noise * rng.standard_normal(depth.shape)) + 0.05).astype(np.float32)
+    return depth, sensed, rel
+
+
+def test_the_median_filter_takes_the_noise_out_of_the_far_fields_minimum(rng: np.random.Generator) -> None:
+    """The pooled minimum of the completed depth picks the noise's low tail, and the
+    extrapolation magnifies it: 1 % noise on the network's output puts the minimum of each
+    17 px cell of the far field (5-9 m, unsensed) 3-4 % too near (in the median cell). A 3 px
+    median before the fit and the completion takes most of that out (and leaves a clean map as it is)."""
+    depth, sensed, rel = _ramp_scene(rng, 0.01)
+    rows = np.flatnonzero(depth[:, 0] > 5.0)
+    rows = rows[: len(rows) // 17 * 17]  # whole 17 px cells of the far field
+    worst = {}
+    for k in (0, 3):
+        cfg = completion_cfg(order=1, ema_alpha=None, keep_sensed=False, min_valid_px=50, rel_median_px=k)
+        out = DepthCompletion(cfg).complete(sensed, rel).depth_m
+        ratio = (out / depth)[rows, :153].reshape(-1, 17, 9, 17)
+        worst[k] = float(np.median(ratio.min(axis=(1, 3))))
+    assert worst[0] < 0.975  # measured 0.965
+    assert worst[3] > 0.985 and (1.0 - worst[3]) < 0.4 * (1.0 - worst[0])  # 0.992
+    depth, sensed, clean = _ramp_scene(rng, 0.0)
+    cfg = completion_cfg(order=1, ema_alpha=None, keep_sensed=False, min_valid_px=50, rel_median_px=3)
+    out = DepthCompletion(cfg).complete(sensed, clean).depth_m
+    np.testing.assert_allclose(out[1:-1], depth[1:-1], rtol=1e-3)
+
+
+def test_the_median_filter_keeps_a_trunks_edges() -> None:
+    """A trunk 4 m away against a background 12 m away: the filtered completion has each side's
+    depth and nothing between them (a mean would blur the edge into phantoms beside the trunk)."""
+    depth = np.full((60, 80), 12.0, dtype=np.float32)
+    depth[:, 30:41] = 4.0
+    depth[45:] = np.linspace(2.0, 1.0, 15, dtype=np.float32)[:, None]  # something sensed to fit on
+    sensed = np.where(depth < 3.0, depth, 0.0).astype(np.float32)
+    rel = (2.0 / depth + 0.05).astype(np.float32)
+    for k in (3, 5):
+        cfg = completion_cfg(order=1, ema_alpha=None, keep_sensed=False, min_valid_px=50, rel_median_px=k)
+        out = DepthCompletion(cfg).complete(sensed, rel).depth_m[:40]
+        assert np.isclose(out, 4.0, rtol=1e-3).sum() >= 40 * 11 - 4 * k
+        between = (out > 4.0 * 1.05) & (out < 12.0 * 0.95)
+        assert not between.any()
+
+
+def test_the_median_filter_leaves_unknown_pixels_unknown() -> None:
+    """Non-finite network pixels stay non-finite and never pull a neighbour nearer."""
+    from app.core.perception.completion import denoise_relative
+
+    rel = np.full((20, 20), 0.5, dtype=np.float32)
+    rel[10, 10] = np.nan
+    rel[5, 5] = np.inf
+    out = denoise_relative(rel, 3)
+    assert np.isnan(out[10, 10]) and np.isnan(out[5, 5])
+    finite = np.isfinite(out)
+    assert finite.sum() == 398 and (out[finite] <= 0.5).all()
+    assert denoise_relative(rel, 0) is rel
 
 
 # ----------------------------------------------------------------------------- TTC, pooling
