@@ -185,8 +185,8 @@ class CompletionSettings(StrictModel):
         3,
         description="the network's relative depth median-filtered over this many px square before the fit and the "
         "completion (0: not): the pooled minimum of a noisy map picks the noise's low tail, and the extrapolation "
-        "magnifies it (1 % noise per pixel: completed risk points 0.67-0.79 on a real surface in dev flights, 0.85-0.93 "
-        "with the filter); a median keeps the edges of trunks where a mean would blur them into phantoms",
+        "magnifies it (1 % noise per pixel: completed risk points 0.68-0.81 on a real surface in dev flights, "
+        "0.86-0.93 with the filter); a median keeps the edges of trunks where a mean would blur them into phantoms",
     )
     max_extrapolation: float | None = Field(
         3.0,
