@@ -9,6 +9,7 @@ never fighting the pilot, landed and disarmed after a land).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -18,7 +19,7 @@ import pytest
 from app.records.events import Event, EventKind
 from app.settings import Settings, load_settings
 from app.simulate import SimResult, fly_simulated
-from app.verify.faults import FAULTS, Fault, injector, markers, reaction_s
+from app.verify.faults import FAULTS, Fault, _thrust_times, injector, markers, reaction_s
 from sitl.autopilot import Event as AutopilotEvent
 from sitl.world import load_world
 from tests.missions import straight_north
@@ -59,7 +60,10 @@ LOCKSTEP = [n for n, f in FAULTS.items() if not f.realtime]
 @pytest.mark.parametrize("name", LOCKSTEP)
 def test_fault_gets_its_defined_response(name: str) -> None:
     fault = FAULTS[name]
-    res = _fly(fault)
+    # The hover-thrust estimate learns near hover only: at the goal, 3 s of it (1 s is the
+    # default hold) are what thrust_sag's check below needs, whatever the avoidance flew before.
+    hold = {"runtime": {"hold_before_land_s": 3.0}} if name == "thrust_sag" else None
+    res = _fly(fault, load_settings("sim").with_overrides(hold) if hold else None)
     s = res.summary
     ev = res.recorder.events
     assert not s.collided, (name, s.min_clearance_m)
@@ -102,10 +106,13 @@ def test_fault_gets_its_defined_response(name: str) -> None:
 
 
 def test_without_the_thrust_watch_the_ground_watch_lands_a_thrust_loss() -> None:
-    """The second line: with runtime.thrust_loss_ratio out of reach the same fault sinks the
-    vehicle to the ground, where it is held while rnav commands a climb; the ground watch lands it."""
+    """The second line: with runtime.thrust_loss_ratio out of reach a deeper loss (0.35 of the
+    thrust: hovering needs 2.9 x MPC_THR_HOVER, full thrust lifts 1.4 x the weight) sinks the
+    vehicle to the ground, where it is held while rnav commands a climb; the ground watch lands
+    it. (At thrust_loss's 0.42 the NMPC's ground barrier may catch the vehicle 0.1 m up and fly
+    it on low, off the ground: the first line's case.)"""
     s = load_settings("sim").with_overrides({"runtime": {"thrust_loss_ratio": 10.0}})
-    res = _fly(FAULTS["thrust_loss"], s)
+    res = _fly(dataclasses.replace(FAULTS["thrust_loss"], apply=_thrust_times(0.35)), s)
     ev = res.recorder.events
     assert not res.summary.collided and res.summary.mission_state == "aborted"
     assert not any(e.kind == EventKind.FAULT and "thrust lost" in e.detail for e in ev)
