@@ -227,7 +227,7 @@ def _stale(ctx: FaultContext) -> None:
     ctx.drone.telemetry_paused = True
 
 
-def _thrust_times(factor: float) -> Callable[[FaultContext], None]:
+def thrust_times(factor: float) -> Callable[[FaultContext], None]:
     """From now on each offboard thrust command makes ``factor`` of its thrust (the simulated
     vehicle: thrust-to-weight 4, MPC_THR_HOVER 0.25; rnav's estimate corrects that by 30 % at most).
     0.42 (a damaged propeller, a failing battery): it can still hover, at 0.6 = 2.4 x what the
@@ -464,7 +464,7 @@ FAULTS: dict[str, Fault] = {
             "runtime.thrust_loss_window_s: land (the autopilot lands and disarms)",
             ("action:land",),
             ("aborted",),
-            _thrust_times(0.42),
+            thrust_times(0.42),
             # the motors' lag, then half the 1 s window measured: in near-level flight above
             # runtime.ground_contact_height_m (lower, the ground watch's 1 s)
             max_reaction_s=3.0,
@@ -476,7 +476,7 @@ FAULTS: dict[str, Fault] = {
             "estimate corrects MPC_THR_HOVER by up to 30 %",
             (),
             ("done",),
-            _thrust_times(0.7),
+            thrust_times(0.7),
         ),
         Fault(
             "link_lost",

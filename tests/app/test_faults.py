@@ -19,7 +19,7 @@ import pytest
 from app.records.events import Event, EventKind
 from app.settings import Settings, load_settings
 from app.simulate import SimResult, fly_simulated
-from app.verify.faults import FAULTS, Fault, _thrust_times, injector, markers, reaction_s
+from app.verify.faults import FAULTS, Fault, injector, markers, reaction_s, thrust_times
 from sitl.autopilot import Event as AutopilotEvent
 from sitl.world import load_world
 from tests.missions import straight_north
@@ -112,7 +112,7 @@ def test_without_the_thrust_watch_the_ground_watch_lands_a_thrust_loss() -> None
     it. (At thrust_loss's 0.42 the NMPC's ground barrier may catch the vehicle 0.1 m up and fly
     it on low, off the ground: the first line's case.)"""
     s = load_settings("sim").with_overrides({"runtime": {"thrust_loss_ratio": 10.0}})
-    res = _fly(dataclasses.replace(FAULTS["thrust_loss"], apply=_thrust_times(0.35)), s)
+    res = _fly(dataclasses.replace(FAULTS["thrust_loss"], apply=thrust_times(0.35)), s)
     ev = res.recorder.events
     assert not res.summary.collided and res.summary.mission_state == "aborted"
     assert not any(e.kind == EventKind.FAULT and "thrust lost" in e.detail for e in ev)

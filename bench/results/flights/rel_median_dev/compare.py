@@ -25,7 +25,7 @@ def main() -> None:
                 line += " | " + "-".rjust(30)
                 continue
             ok = sum(r["success"] for r in rs)
-            contacts = sum(r["cause"] in ("obstacle", "ground") for r in rs)
+            contacts = sum(r["collided"] for r in rs)  # the flight's cause: ground or obstacle
             fa = sum(r["false_abort"] for r in rs)
             v = np.nanmedian([r["achieved_speed_m_s"] for r in rs])
             p = np.nanmedian([np.nan if r["risk_point_precision"] is None else r["risk_point_precision"] for r in rs])

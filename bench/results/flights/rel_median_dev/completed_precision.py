@@ -7,7 +7,8 @@ Flies each bench flight (``world_type:speed:seed``, rnav, nominal, lock-step) wi
 perception pipeline's ``process`` wrapped to note, per risk point, whether its depth was
 sensed, inferred past the border or completed, the completion's status, and how far past its
 fit's band (in widths of the band, disparity) the completed depth lies; prints the fraction of
-each kind within 0.3 m of a real surface (the simulator's truth, as the bench's precision).
+each kind within ``PRECISION_TOLERANCE_M`` (0.3 m) of a real surface (the simulator's truth, as the
+bench's precision).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 
 import app.core.perception.pipeline as pipeline
 from app.flight.runtime import build_nmpc
+from app.records.truth import PRECISION_TOLERANCE_M
 from app.simulate import fly_simulated
 from app.verify.bench.flights import FlightSpec, flight_inputs
 
@@ -48,7 +50,7 @@ def main() -> None:
         rows.clear()
         res = fly_simulated(settings, mission, world, seed=int(seed), nmpc=build_nmpc(settings), stop_on_collision=True)
         a = np.array(rows, dtype=float).reshape(-1, 8)
-        near = world.distances(a[:, 5:8]) <= 0.3
+        near = world.distances(a[:, 5:8]) <= PRECISION_TOLERANCE_M
         kind, fresh, depth, lo, hi = a[:, 0], a[:, 1] > 0, a[:, 2], a[:, 3], a[:, 4]
         print(f"{arg}: {res.summary.mission_state}, {len(a)} points, {near.mean():.3f} on a real surface")
         for name, m in (("sensed", kind == 0), ("inferred", kind == 1), ("completed", kind == 2)):
